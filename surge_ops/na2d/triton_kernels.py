@@ -152,6 +152,34 @@ def _in_window(qi, qj, ki, kj, lx, ly, KX: tl.constexpr, KY: tl.constexpr, CX: t
     return (ki[None, :] >= sx) & (ki[None, :] < sx + KX) & (kj[None, :] >= sy) & (kj[None, :] < sy + KY)
 
 
+@triton.jit
+def _query_tile(X, Y, DX, DY, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
+                TX: tl.constexpr, TY: tl.constexpr):
+    """This program's query tile and the key halo its windows need.
+
+    Returns the dilation group's origin (gx, gy) and lengths (lx, ly); the queries' group
+    coordinates (qi, qj), map coordinates (qx, qy) and validity; and the halo, one contiguous range
+    per axis from the first query's window start to the last one's end: its first key
+    (first_x, first_y) and extent (rows, cols).
+    """
+    gx, tx, gy, ty = _tile_of_program(tl.program_id(0), X, Y, DX, DY, TX, TY)
+    lx = (X - gx + DX - 1) // DX
+    ly = (Y - gy + DY - 1) // DY
+    # Groups shorter than the longest one leave some programs without a tile: they store nothing
+    # and their key loop is empty (cols = 0).
+    active = (tx * TX < lx) & (ty * TY < ly)
+    m = tl.arange(0, TX * TY)
+    qi = tx * TX + m // TY
+    qj = ty * TY + m % TY
+    q_valid = (qi < tl.where(active, lx, 0)) & (qj < ly)
+    first_x = tl.maximum(_window_start(tx * TX, lx, KX, CX), 0)
+    first_y = tl.maximum(_window_start(ty * TY, ly, KY, CY), 0)
+    rows = _window_start(tl.minimum(tx * TX + TX, lx) - 1, lx, KX, CX) + KX - first_x
+    cols = _window_start(tl.minimum(ty * TY + TY, ly) - 1, ly, KY, CY) + KY - first_y
+    cols = tl.where(active, cols, 0)
+    return gx, gy, lx, ly, qi, qj, gx + DX * qi, gy + DY * qj, q_valid, first_x, first_y, rows, cols
+
+
 # ----------------------------------------------------------------------------------------------
 # QK-LayerNorm + 2-D RoPE prologue (used by na2d_qknorm_rope)
 # ----------------------------------------------------------------------------------------------
@@ -215,34 +243,18 @@ def _na2d_fwd_kernel(
     NORM: tl.constexpr, ROPE: tl.constexpr, PRECISION: tl.constexpr,
     TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr,
 ):
-    gx, tx, gy, ty = _tile_of_program(tl.program_id(0), X, Y, DX, DY, TX, TY)
-    lx = (X - gx + DX - 1) // DX
-    ly = (Y - gy + DY - 1) // DY
-    # Groups shorter than the longest one leave some programs without a tile: they store nothing.
-    active = (tx * TX < lx) & (ty * TY < ly)
+    gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
+        X, Y, DX, DY, KX, KY, CX, CY, TX, TY)
     bh = tl.program_id(1)
     b = (bh // H).to(tl.int64)
     h = bh % H
     hk = h // KV_GROUP
     dtype = Q.dtype.element_ty
 
-    m = tl.arange(0, TX * TY)
-    qi = tx * TX + m // TY
-    qj = ty * TY + m % TY
-    q_valid = (qi < tl.where(active, lx, 0)) & (qj < ly)
-    qx = gx + DX * qi
-    qy = gy + DY * qj
     q = _load_rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy, q_valid, D).to(tl.float32)
     if NORM:
         q = _norm_rope(q, QW, QB, eps, qx, qy, q_valid, SIN, COS, X, dtype, D, ROPE)
     q = _to(q, dtype)
-
-    # The tile's halo: from the first query's window start to the last query's window end.
-    first_x = tl.maximum(_window_start(tx * TX, lx, KX, CX), 0)
-    first_y = tl.maximum(_window_start(ty * TY, ly, KY, CY), 0)
-    rows = _window_start(tl.minimum(tx * TX + TX, lx) - 1, lx, KX, CX) + KX - first_x
-    cols = _window_start(tl.minimum(ty * TY + TY, ly) - 1, ly, KY, CY) + KY - first_y
-    cols = tl.where(active, cols, 0)
 
     k_base = K + b * skb + hk * skh
     v_base = V + b * svb + hk * svh
@@ -299,23 +311,14 @@ def _na2d_bwd_dq_kernel(
     """dq of one query tile, and delta = rowsum(dO * O) for the key-centric kernel.
 
     ``O`` and ``DO`` share the strides ``so*`` (the op makes grad_out contiguous like out)."""
-    gx, tx, gy, ty = _tile_of_program(tl.program_id(0), X, Y, DX, DY, TX, TY)
-    lx = (X - gx + DX - 1) // DX
-    ly = (Y - gy + DY - 1) // DY
-    # Groups shorter than the longest one leave some programs without a tile: they store nothing.
-    active = (tx * TX < lx) & (ty * TY < ly)
+    gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
+        X, Y, DX, DY, KX, KY, CX, CY, TX, TY)
     bh = tl.program_id(1)
     b = (bh // H).to(tl.int64)
     h = bh % H
     hk = h // KV_GROUP
     dtype = Q.dtype.element_ty
 
-    m = tl.arange(0, TX * TY)
-    qi = tx * TX + m // TY
-    qj = ty * TY + m % TY
-    q_valid = (qi < tl.where(active, lx, 0)) & (qj < ly)
-    qx = gx + DX * qi
-    qy = gy + DY * qj
     q = _load_rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy, q_valid, D)
     o_offsets = b * sob + h * soh + qx * sox + qy * soy
     do = _load_rows(DO, o_offsets, q_valid, D)
@@ -324,12 +327,6 @@ def _na2d_bwd_dq_kernel(
     row = ((b * X + qx) * Y + qy) * H + h
     tl.store(DELTA + row, delta, mask=q_valid)
     lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
-
-    first_x = tl.maximum(_window_start(tx * TX, lx, KX, CX), 0)
-    first_y = tl.maximum(_window_start(ty * TY, ly, KY, CY), 0)
-    rows = _window_start(tl.minimum(tx * TX + TX, lx) - 1, lx, KX, CX) + KX - first_x
-    cols = _window_start(tl.minimum(ty * TY + TY, ly) - 1, ly, KY, CY) + KY - first_y
-    cols = tl.where(active, cols, 0)
 
     k_base = K + b * skb + hk * skh
     v_base = V + b * svb + hk * svh
