@@ -41,7 +41,14 @@ def parse_shape(text: str) -> tuple[int, int, int]:
 def make_inputs(shape, dtype, with_edge: bool, device="cuda"):
     B, H, W = shape
     gen = torch.Generator(device=device).manual_seed(0)
-    z = 0.5 + 3.5 * torch.rand(B, H, W, device=device, generator=gen)
+    # Smooth depth with one occlusion step per sample (a foreground block at half the depth), so the
+    # edge mask removes a thin outline, as on real scenes, rather than (with i.i.d. depth) every pair.
+    rows = torch.linspace(0, 1, H, device=device)[:, None]
+    cols = torch.linspace(0, 1, W, device=device)[None, :]
+    phase = 6.28 * torch.rand(B, 1, 1, device=device, generator=gen)
+    z = 2.0 + 0.5 * torch.sin(3 * rows + 2 * cols + phase)
+    foreground = (rows > 0.25) & (rows < 0.6) & (cols > 0.3) & (cols < 0.7)
+    z = torch.where(foreground, 0.5 * z, z)
     gt = torch.cat([torch.randn(B, H, W, 2, device=device, generator=gen) * z[..., None], z[..., None]], -1)
     pred = (gt * (1 + 0.1 * torch.randn(B, H, W, 3, device=device, generator=gen))).to(dtype)
     valid = torch.rand(B, H, W, device=device, generator=gen) > 0.1

@@ -1,0 +1,100 @@
+"""Small versions of the ``bench_na2d.py`` rows, on whatever device is present (pytest-benchmark).
+
+    pytest benchmarks/test_bench_na2d.py --benchmark-only
+
+On a GPU: the NAD's 64^2 x 8 heads stage (D 64, k 9) in bf16 and fp32 for every backend that can
+run. On a CPU: a 12 x 12 map (Triton in its interpreter: tooling, not speed). Each benchmark also
+checks its result against the torch reference, so a number never comes from a wrong kernel.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import surge_ops
+from benchmarks import bench_na2d as bench
+from benchmarks import harness
+
+GPU = torch.cuda.is_available()
+DEVICE = torch.device("cuda" if GPU else "cpu")
+SIDE, HEADS, HEAD_DIM, KERNEL = (64, 8, 64, 9) if GPU else (12, 2, 16, 5)
+DTYPES = ["bf16", "fp32"] if GPU else ["fp32"]
+TOLERANCE = {"bf16": 2e-2, "fp32": 1e-4}
+
+
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm())
+
+
+def inputs(dtype_name: str, count: int = 3):
+    gen = torch.Generator(DEVICE).manual_seed(torch.seed() % 2**62)
+    return [torch.randn(1, SIDE, SIDE, HEADS, HEAD_DIM, generator=gen, device=DEVICE, dtype=bench.DTYPES[dtype_name])
+            for _ in range(count)]
+
+
+def implementation(name: str):
+    if not GPU and name == "flex":
+        pytest.skip("flex attention under torch.compile is timed on GPUs only")
+    fn, reason = bench.na2d_impl(name, KERNEL, SIDE, DEVICE)
+    if fn is None:
+        pytest.skip(f"{name}: {reason}")
+    if isinstance(fn, bench.KernelsOnly):
+        return lambda q, k, v: fn.forward(q, k, v)[0]
+    return fn
+
+
+def timed(benchmark, fn):
+    def call():
+        out = fn()
+        harness.synchronize(DEVICE)
+        return out
+
+    return benchmark.pedantic(call, rounds=5, warmup_rounds=1, iterations=1)
+
+
+@pytest.mark.parametrize("dtype_name", DTYPES)
+@pytest.mark.parametrize("impl", bench.NA2D_IMPLS)
+def test_na2d_forward(benchmark, impl, dtype_name):
+    attend = implementation(impl)
+    q, k, v = inputs(dtype_name)
+    with torch.no_grad():
+        out = timed(benchmark, lambda: attend(q, k, v))
+        ref = surge_ops.na2d(q.double(), k.double(), v.double(), KERNEL, backend="torch")
+    assert rel_err(out, ref) < TOLERANCE[dtype_name]
+
+
+@pytest.mark.parametrize("dtype_name", DTYPES)
+@pytest.mark.parametrize("impl", [i for i in bench.NA2D_IMPLS if i != "triton-kernels"])
+def test_na2d_forward_backward(benchmark, impl, dtype_name):
+    attend = implementation(impl)
+    if impl == "natten" and not GPU:
+        pytest.skip("natten has no backward pass on the CPU")
+    q, k, v = inputs(dtype_name)
+    timed(benchmark, bench.forward_and_backward(attend, (q, k, v)))
+    leaves = [t.detach().requires_grad_() for t in (q, k, v)]
+    ref_leaves = [t.detach().double().requires_grad_() for t in (q, k, v)]
+    grad = torch.randn_like(q)
+    grads = torch.autograd.grad(attend(*leaves), leaves, grad)
+    ref_grads = torch.autograd.grad(surge_ops.na2d(*ref_leaves, KERNEL, backend="torch"), ref_leaves, grad.double())
+    for name, got, ref in zip("qkv", grads, ref_grads):
+        assert rel_err(got, ref) < TOLERANCE[dtype_name], f"d{name}"
+
+
+@pytest.mark.parametrize("dtype_name", DTYPES)
+@pytest.mark.parametrize("impl", bench.FUSED_IMPLS)
+def test_fused_core_forward_backward(benchmark, impl, dtype_name):
+    if impl == "unfused-natten" and not GPU:
+        pytest.skip("natten has no backward pass on the CPU")
+    fn, reason = bench.fused_impl(impl, HEADS, KERNEL)
+    if fn is None:
+        pytest.skip(f"{impl}: {reason}")
+    dtype = bench.DTYPES[dtype_name]
+    qkv = torch.randn(1, SIDE, SIDE, 3 * HEADS * HEAD_DIM, device=DEVICE, dtype=dtype)
+    params = [torch.randn(HEAD_DIM, device=DEVICE, dtype=dtype) * 0.2 + offset for offset in (1, 0, 1, 0)]
+    timed(benchmark, bench.forward_and_backward(fn, (qkv, *params)))
+    with torch.no_grad():
+        out = fn(qkv, *params)
+        ref = surge_ops.na2d_qknorm_rope(qkv.double(), *(p.double() for p in params), heads=HEADS,
+                                         kernel_size=KERNEL, backend="torch")
+    assert rel_err(out, ref) < TOLERANCE[dtype_name]
