@@ -212,6 +212,20 @@ def test_cuda_backend_unavailable_says_why_and_how():
         na2d(q, q, q, 3, backend="cuda")
 
 
+@pytest.mark.parametrize("op", ["na2d", "qknorm_rope"])
+def test_automatic_choice_skips_cuda_for_tf32_fp32(op, monkeypatch):
+    """The CUDA kernels have no TF32 path: with TF32 allowed, backend=None must not pick them for fp32."""
+    import importlib
+
+    backend = importlib.import_module(f"surge_ops.{op}.cuda").BACKEND
+    x = torch.zeros(1, 4, 4, 12)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+    assert "TF32" in backend.auto_refusal(x)
+    assert backend.auto_refusal(x.bfloat16()) is None
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+    assert backend.auto_refusal(x) is None
+
+
 def test_unknown_backend_is_rejected():
     q = torch.randn(1, 9, 9, 1, 8)
     with pytest.raises(ValueError, match="backend"):
