@@ -10,6 +10,7 @@
 // Staged tokens are padded by 16 bytes so that ldmatrix's eight row addresses hit distinct banks.
 #pragma once
 
+#include "na2d/qk_norm.cuh"
 #include "na2d/stage.cuh"
 
 namespace surge::na2d::mma {
@@ -142,9 +143,12 @@ struct ForwardArgs {
   float* lse;
   RowStats stats;
   Geometry g;
+  NormArgs norm;  // used when the kernel is instantiated with Norm (the fused NAD attention core)
 };
 
-template <typename T, int D>
+// Norm: q and k are the raw slots of the packed qkv; the query tile and every staged key row are
+// LayerNormed and rotated in shared memory before the tensor cores read them.
+template <typename T, int D, bool Norm>
 __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   using S = Shape<T, D>;
   extern __shared__ __align__(16) char smem[];
@@ -180,13 +184,25 @@ __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
                                  span.row0 + step, span, slots);
   };
   auto compute = [&](int step, int buf) {
-    if (step == 0) load_a_fragments<T, D>(qf, tile, warp);
     const int row = span.row0 + step;
+    char* keys = stages + buf * stage_bytes;
+    if constexpr (Norm) {
+      if (step == 0)
+        normalize_staged<T, D>(tile, S::kStride, kTile * kTile, a.norm, 0, [&](int r, int& x, int& y) {
+          x = t.x.group + g.dx * min(t.x.first + r / kTile, t.x.length - 1);
+          y = t.y.group + g.dy * min(t.y.first + r % kTile, t.y.length - 1);
+        });
+      normalize_staged<T, D>(keys, S::kStride, span.cols, a.norm, 1, [&](int c, int& x, int& y) {
+        x = t.x.group + g.dx * row;
+        y = t.y.group + g.dy * (span.col0 + c);
+      });
+      __syncthreads();
+    }
+    if (step == 0) load_a_fragments<T, D>(qf, tile, warp);
     bool row_used[2];
 #pragma unroll
     for (int r = 0; r < 2; ++r) row_used[r] = row >= win_x[r] && row < win_x[r] + g.kx;
     if (!w.live || !(row_used[0] || row_used[1])) return;
-    const char* keys = stages + buf * stage_bytes;
     const char* values = keys + slots * S::kStride;
     for (int ch = 0; ch < chunks; ++ch) {
       float s[2][4];

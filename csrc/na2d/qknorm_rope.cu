@@ -1,15 +1,16 @@
 // The fused NAD attention core (QK-LayerNorm + 2-D RoPE + na2d), forward and backward.
 //
-// Forward: one pass over q and k of the packed qkv writes their LayerNormed + rotated copies (in the
-// input dtype, rounded where the reference rounds: after the LayerNorm and after the rotation), then
-// the na2d kernels read those and v straight out of qkv through its strides.
-// Backward: the normalised q/k are recomputed the same way, the na2d backward writes dv into dqkv's v
-// slot and fp32 gradients of the normalised q/k, and one more pass inverts the rotation and the
+// Forward, bf16/fp16: the tensor-core kernel reads q, k and v straight out of the packed qkv through
+// its strides and normalises + rotates the query tile and each staged key row in shared memory
+// (qk_norm.cuh): the normalised q and k never reach global memory. fp32 (the exact FMA kernels): one
+// pass over q and k writes their normalised + rotated copies, then the na2d kernels read those.
+// Backward: the normalised q/k are materialised by that pass, the na2d backward writes dv into dqkv's
+// v slot and fp32 gradients of the normalised q/k, and one more pass inverts the rotation and the
 // LayerNorm, writing dqkv's q/k slots and per-warp partial sums of the parameter gradients (summed in a
 // fixed order: deterministic).
 //
-// Both small passes use one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32
-// (for D = 32 a rotation pair spans two lanes).
+// Both row passes use one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32
+// (for D = 32 a rotation pair spans two lanes). Rounding is the reference's (see qk_norm.cuh).
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
@@ -20,12 +21,10 @@ namespace {
 constexpr int kRowWarps = 8;  // warps per block of the row passes
 
 struct RowPassArgs {
-  const void* qkv;      // [B, X, Y, 3, H, D] contiguous
-  const float* params;  // [4, D]: q weight, q bias, k weight, k bias
-  const float* freqs;   // [D / 4] rotation frequencies, or nullptr without RoPE
+  const void* qkv;  // [B, X, Y, 3, H, D] contiguous
+  NormArgs norm;
   int X, Y, heads;
-  int64_t rows;         // B * X * Y * H
-  float eps;
+  int64_t rows;     // B * X * Y * H
 };
 
 struct PrologueArgs {
@@ -47,14 +46,6 @@ template <int D>
 struct RowShape {
   static constexpr int kPerLane = D / 32;
 };
-
-// Rotation angle of the pair holding channel c of the token at (x, y): rows for the first D / 4
-// pairs, columns for the rest.
-template <int D>
-__device__ __forceinline__ float rope_angle(const float* freqs, int c, int x, int y) {
-  const int pair = c / 2, bands = D / 4;
-  return pair < bands ? static_cast<float>(x) * freqs[pair] : static_cast<float>(y) * freqs[pair - bands];
-}
 
 // The channel paired with element e of this lane (same lane for D >= 64, the neighbour lane for D = 32).
 template <int D>
@@ -109,8 +100,8 @@ __global__ void __launch_bounds__(32 * kRowWarps) prologue_kernel(PrologueArgs a
   float v[D / 32];
   load_row<T, D>(src, v);
   float mean, rstd;
-  row_moments<D>(v, a.r.eps, mean, rstd);
-  const float* weight = a.r.params + (2 * which) * D;
+  row_moments<D>(v, a.r.norm.eps, mean, rstd);
+  const float* weight = a.r.norm.params + (2 * which) * D;
   const float* bias = weight + D;
 #pragma unroll
   for (int e = 0; e < D / 32; ++e) {
@@ -123,9 +114,9 @@ __global__ void __launch_bounds__(32 * kRowWarps) prologue_kernel(PrologueArgs a
   for (int e = 0; e < D / 32; ++e) {
     const int ch = lane * (D / 32) + e;
     out[e] = v[e];
-    if (a.r.freqs != nullptr) {
+    if (a.r.norm.freqs != nullptr) {
       float s, co;
-      sincosf(rope_angle<D>(a.r.freqs, ch, c.x, c.y), &s, &co);
+      sincosf(rope_angle<D>(a.r.norm.freqs, ch, c.x, c.y), &s, &co);
       const float other = partner<D>(v, e);
       out[e] = ch % 2 == 0 ? v[e] * co - other * s : v[e] * co + other * s;
     }
@@ -142,7 +133,7 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
   const int64_t first = static_cast<int64_t>(warp) * a.rows_per_warp;
   const int64_t last = min(first + a.rows_per_warp, a.r.rows);
   const int HD = a.r.heads * D;
-  const float* weight = a.r.params + (2 * which) * D;
+  const float* weight = a.r.norm.params + (2 * which) * D;
   const float* grads = which ? a.dk_normed : a.dq_normed;
   float dweight[D / 32], dbias[D / 32];
 #pragma unroll
@@ -153,13 +144,13 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
     float g[D / 32], x[D / 32];
     load_row<float, D>(grads + row * D, g);
     load_row<T, D>(static_cast<const T*>(a.r.qkv) + c.token * 3 * HD + which * HD + c.head * D, x);
-    if (a.r.freqs != nullptr) {  // the rotation's transpose: rotate by -angle
+    if (a.r.norm.freqs != nullptr) {  // the rotation's transpose: rotate by -angle
       float rotated[D / 32];
 #pragma unroll
       for (int e = 0; e < D / 32; ++e) {
         const int ch = lane * (D / 32) + e;
         float s, co;
-        sincosf(rope_angle<D>(a.r.freqs, ch, c.x, c.y), &s, &co);
+        sincosf(rope_angle<D>(a.r.norm.freqs, ch, c.x, c.y), &s, &co);
         const float other = partner<D>(g, e);
         rotated[e] = ch % 2 == 0 ? g[e] * co + other * s : g[e] * co - other * s;
       }
@@ -167,7 +158,7 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
       for (int e = 0; e < D / 32; ++e) g[e] = rotated[e];
     }
     float mean, rstd;
-    row_moments<D>(x, a.r.eps, mean, rstd);
+    row_moments<D>(x, a.r.norm.eps, mean, rstd);
     float normed[D / 32], dnormed[D / 32], sum_dn = 0.f, sum_dn_n = 0.f;
 #pragma unroll
     for (int e = 0; e < D / 32; ++e) {
@@ -215,6 +206,7 @@ Fused make_fused(const at::Tensor& qkv, const at::Tensor& qw, const at::Tensor& 
   TORCH_CHECK(heads > 0 && qkv.size(3) % (3 * heads) == 0, "qkv's last dim must be divisible by 3 * heads");
   Fused f;
   f.qkv = qkv.contiguous();
+  TORCH_CHECK(reinterpret_cast<uintptr_t>(f.qkv.data_ptr()) % 16 == 0, "qkv must be 16-byte aligned");
   f.B = qkv.size(0), f.X = qkv.size(1), f.Y = qkv.size(2), f.heads = heads, f.D = qkv.size(3) / (3 * heads);
   f.params = at::stack({qw, qb, kw, kb}).to(at::kFloat).contiguous();
   TORCH_CHECK(f.params.size(1) == f.D, "LayerNorm parameters must have shape (head_dim,)");
@@ -223,11 +215,14 @@ Fused make_fused(const at::Tensor& qkv, const at::Tensor& qw, const at::Tensor& 
   return f;
 }
 
+NormArgs norm_args(const Fused& f) {
+  return NormArgs{f.params.data_ptr<float>(), f.freqs.defined() ? f.freqs.data_ptr<float>() : nullptr,
+                  static_cast<float>(f.eps)};
+}
+
 RowPassArgs row_pass_args(const Fused& f) {
-  return RowPassArgs{f.qkv.data_ptr(), f.params.data_ptr<float>(),
-                     f.freqs.defined() ? f.freqs.data_ptr<float>() : nullptr, static_cast<int>(f.X),
-                     static_cast<int>(f.Y), static_cast<int>(f.heads), f.B * f.X * f.Y * f.heads,
-                     static_cast<float>(f.eps)};
+  return RowPassArgs{f.qkv.data_ptr(), norm_args(f), static_cast<int>(f.X), static_cast<int>(f.Y),
+                     static_cast<int>(f.heads), f.B * f.X * f.Y * f.heads};
 }
 
 // (normalised + rotated q, k), each [B, X, Y, H, D] in qkv's dtype.
@@ -256,10 +251,11 @@ std::tuple<at::Tensor, at::Tensor> qknorm_rope_fwd(const at::Tensor& qkv, const 
                                                    double scale, bool allow_tf32) {
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
-  auto [qn, kn] = normalize_and_rotate(f);
   const at::Tensor v = slot(f.qkv, f, 2);
-  const Problem p = make_problem(qn, kn, kernel_size, dilation, scale, allow_tf32);
-  auto [out, lse] = forward_into_new(qn, kn, v, p);
+  const bool staged_norm = f.qkv.scalar_type() != at::kFloat;  // the tensor-core kernel normalises as it stages
+  auto [q, k] = staged_norm ? std::pair{slot(f.qkv, f, 0), slot(f.qkv, f, 1)} : normalize_and_rotate(f);
+  const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
+  auto [out, lse] = forward_into_new(q, k, v, p, staged_norm ? norm_args(f) : NormArgs{});
   return {out.view({f.B, f.X, f.Y, f.heads * f.D}), lse};
 }
 

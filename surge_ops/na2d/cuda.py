@@ -20,10 +20,11 @@ MAX_GRID = 65535  # batch and heads are grid dimensions
 
 
 def aligned(t: torch.Tensor) -> torch.Tensor:
-    """``t`` itself when the kernels can read it in place (contiguous head dim, 16-byte rows), else a copy."""
+    """``t`` itself when the kernels can read it in place (contiguous head dim, 16-byte rows), else a
+    fresh contiguous copy (a clone: ``contiguous()`` would return a contiguous but misaligned view as is)."""
     element = t.element_size()
     ok = t.stride(-1) == 1 and t.data_ptr() % 16 == 0 and all((s * element) % 16 == 0 for s in t.stride()[:-1])
-    return t if ok else t.contiguous()
+    return t if ok else t.clone(memory_format=torch.contiguous_format)
 
 
 def neighborhood_refusal(nb: Neighborhood) -> str | None:

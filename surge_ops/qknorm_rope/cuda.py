@@ -1,5 +1,6 @@
-"""The ``cuda`` backend of ``na2d_qknorm_rope``: LayerNorm + RoPE passes and the na2d kernels of
-``csrc/na2d`` (``torch.ops.surge_ops_C.na2d_qknorm_rope_fwd`` / ``_bwd``)."""
+"""The ``cuda`` backend of ``na2d_qknorm_rope``: the na2d kernels of ``csrc/na2d`` with QK-LayerNorm
++ RoPE applied as q and the key halo are staged (bf16/fp16 forward) or by row passes (fp32, backward)
+(``torch.ops.surge_ops_C.na2d_qknorm_rope_fwd`` / ``_bwd``; design in docs/kernels.md)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import torch
 
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
-from ..na2d.cuda import allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal, tf32_refusal
+from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal, tf32_refusal
 from .rope import rope_temperature
 
 HEAD_DIMS = (32, 64, 128)
@@ -39,13 +40,13 @@ class CudaBackend:
     def forward(self, qkv, norm_params, heads, nb: Neighborhood, eps, rope, scale):
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None
         return cuda_ops().na2d_qknorm_rope_fwd(
-            qkv, *norm_params, freqs, heads, list(nb.kernel_size), list(nb.dilation), eps, scale, allow_tf32()
+            aligned(qkv), *norm_params, freqs, heads, list(nb.kernel_size), list(nb.dilation), eps, scale, allow_tf32()
         )
 
     def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb: Neighborhood, eps, rope, scale):
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None
         return cuda_ops().na2d_qknorm_rope_bwd(
-            grad_out, qkv, *norm_params, freqs, out, lse, heads, list(nb.kernel_size), list(nb.dilation), eps,
+            grad_out, aligned(qkv), *norm_params, freqs, out, lse, heads, list(nb.kernel_size), list(nb.dilation), eps,
             scale, allow_tf32(),
         )
 
