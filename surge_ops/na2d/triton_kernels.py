@@ -180,6 +180,16 @@ def _query_tile(X, Y, DX, DY, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constex
     return gx, gy, lx, ly, qi, qj, gx + DX * qi, gy + DY * qj, q_valid, first_x, first_y, rows, cols
 
 
+@triton.jit
+def _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N: tl.constexpr):
+    """Keys n0 .. n0 + BLOCK_N of a row-major ``rows x cols`` halo: validity, group coordinates
+    (ki, kj) and map coordinates (kx, ky)."""
+    n = n0 + tl.arange(0, BLOCK_N)
+    ki = first_x + n // cols
+    kj = first_y + n % cols
+    return n < rows * cols, ki, kj, gx + DX * ki, gy + DY * kj
+
+
 # ----------------------------------------------------------------------------------------------
 # QK-LayerNorm + 2-D RoPE prologue (used by na2d_qknorm_rope)
 # ----------------------------------------------------------------------------------------------
@@ -262,12 +272,7 @@ def _na2d_fwd_kernel(
     l_i = tl.zeros((TX * TY,), tl.float32)
     acc = tl.zeros((TX * TY, D), tl.float32)
     for n0 in range(0, rows * cols, BLOCK_N):
-        n = n0 + tl.arange(0, BLOCK_N)
-        k_valid = n < rows * cols
-        ki = first_x + n // cols
-        kj = first_y + n % cols
-        kx = gx + DX * ki
-        ky = gy + DY * kj
+        k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
         k = _load_rows(k_base, kx * skx + ky * sky, k_valid, D)
         if NORM:
             k = _to(_norm_rope(k.to(tl.float32), KW, KB, eps, kx, ky, k_valid, SIN, COS, X, dtype, D, ROPE), dtype)
@@ -332,12 +337,7 @@ def _na2d_bwd_dq_kernel(
     v_base = V + b * svb + hk * svh
     dq = tl.zeros((TX * TY, D), tl.float32)
     for n0 in range(0, rows * cols, BLOCK_N):
-        n = n0 + tl.arange(0, BLOCK_N)
-        k_valid = n < rows * cols
-        ki = first_x + n // cols
-        kj = first_y + n % cols
-        kx = gx + DX * ki
-        ky = gy + DY * kj
+        k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
         k = _load_rows(k_base, kx * skx + ky * sky, k_valid, D)
         v = _load_rows(v_base, kx * svx + ky * svy, k_valid, D)
         s = _dot(q, tl.trans(k), PRECISION) * scale_log2
