@@ -15,16 +15,13 @@ import torch
 import surge_ops
 from benchmarks import bench_na2d as bench
 from benchmarks import harness
+from tests.surge_ops.kernel_checks import rel_err
 
 GPU = torch.cuda.is_available()
 DEVICE = torch.device("cuda" if GPU else "cpu")
 SIDE, HEADS, HEAD_DIM, KERNEL = (64, 8, 64, 9) if GPU else (12, 2, 16, 5)
 DTYPES = ["bf16", "fp32"] if GPU else ["fp32"]
 TOLERANCE = {"bf16": 2e-2, "fp32": 1e-4}
-
-
-def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a.double() - b.double()).norm() / b.double().norm())
 
 
 def inputs(dtype_name: str, count: int = 3):

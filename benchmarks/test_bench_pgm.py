@@ -15,6 +15,7 @@ import torch
 import surge_ops
 from benchmarks import bench_pgm as bench
 from benchmarks import harness
+from tests.surge_ops.kernel_checks import rel_err
 
 GPU = torch.cuda.is_available()
 DEVICE = "cuda" if GPU else "cpu"
@@ -43,4 +44,4 @@ def test_pgm_forward_backward(benchmark, variant):
     (ref_grad,) = torch.autograd.grad(ref_loss, ref_pred)
     loss = surge_ops.pgm_loss(pred, gt, valid, edge, backend="torch" if variant in ("eager", "compile") else variant)
     assert abs(float(loss) - float(ref_loss)) <= 1e-5 * abs(float(ref_loss))
-    assert float((grad.double() - ref_grad).norm() / ref_grad.norm()) < 1e-5
+    assert rel_err(grad, ref_grad) < 1e-5

@@ -1,15 +1,11 @@
-import os
 import random
 import zlib
 
 import pytest
 import torch
 
-# Triton decides at decoration time whether to interpret: set it before anything imports triton.
-if not torch.cuda.is_available():
-    os.environ.setdefault("TRITON_INTERPRET", "1")
-
-from .seeding import SEED  # noqa: E402  (fresh every run; SURGE_TEST_SEED=... replays one)
+# TRITON_INTERPRET is set by the root conftest.py (before anything imports triton).
+from .seeding import SEED  # (fresh every run; SURGE_TEST_SEED=... replays one)
 
 
 def pytest_report_header(config):

@@ -14,12 +14,7 @@ from surge_ops._checks import neighborhood
 from surge_ops.na2d.reference import na2d_reference
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
-
-
-def rel_err(actual, expected) -> float:
-    actual, expected = actual.double(), expected.double()
-    assert not actual.isnan().any()
-    return ((actual - expected).norm() / expected.norm()).item()
+from .kernel_checks import rel_err
 
 
 def make_inputs(B, X, Y, H, D, dtype=torch.float32, seed=0):

@@ -15,7 +15,7 @@ from surge_ops.na2d import triton as na2d_triton
 from surge_ops.qknorm_rope import triton as fused_triton
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import NAD_STAGES, TOLERANCE  # noqa: F401
+from .kernel_checks import NAD_STAGES, TOLERANCE, rel_err  # noqa: F401
 
 pytestmark = pytest.mark.skipif(
     na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
@@ -28,12 +28,6 @@ requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs 
 PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2}
 PARAMETER_GRADS = ("dq_weight", "dq_bias", "dk_weight", "dk_bias")
 GRAD_NAMES = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
-
-
-def rel_err(actual, expected) -> float:
-    actual, expected = actual.double(), expected.double()
-    assert not actual.isnan().any(), "NaN in the output: an element was never written"
-    return ((actual - expected).norm() / expected.norm()).item()
 
 
 @pytest.fixture(autouse=True)
