@@ -1,5 +1,5 @@
-// Backward launchers, tensor cores (bf16/fp16): dq per query tile, dk/dv per key tile. One
-// translation unit per dtype (backward_mma_bf16.cu, backward_mma_fp16.cu) so that they build in parallel.
+// Backward launchers, tensor cores (bf16/fp16, fp32 as TF32): dq per query tile, dk/dv per key tile. One
+// translation unit per dtype (backward_mma_{bf16,fp16,tf32}.cu) so that they build in parallel.
 #pragma once
 
 #include "na2d/launch.h"

@@ -1,4 +1,4 @@
-// Forward launchers: tensor cores for bf16/fp16, exact FMA for fp32.
+// Forward launchers: tensor cores for bf16/fp16 and for fp32 when TF32 is allowed, exact FMA otherwise.
 #include "na2d/launch.h"
 #include "na2d/mma.cuh"
 #include "na2d/simt.cuh"
@@ -38,7 +38,7 @@ void forward_typed(const Problem& p, const ForwardViews& v) {
     constexpr int D = decltype(dim)::value;
     constexpr bool kCanNorm = !std::is_same_v<T, float> && D >= 32;
     TORCH_CHECK(!norm || kCanNorm, "na2d forward: the staged QK-norm prologue needs 16-bit inputs and head_dim >= 32");
-    if constexpr (std::is_same_v<T, float>) forward_simt<T, D>(p, v);
+    if constexpr (std::is_same_v<T, float>) p.simt ? forward_simt<T, D>(p, v) : forward_mma<T, D, false>(p, v);
     else if constexpr (kCanNorm) norm ? forward_mma<T, D, true>(p, v) : forward_mma<T, D, false>(p, v);
     else forward_mma<T, D, false>(p, v);
   });

@@ -11,7 +11,7 @@ struct Problem {
   Geometry g;
   int head_dim;
   at::ScalarType dtype;
-  bool simt;          // exact FMA kernels (fp32) instead of tensor cores (bf16/fp16)
+  bool simt;          // exact FMA kernels (fp32 without TF32) instead of tensor cores
   int max_group_y;    // length of the longest dilation group along Y (sizes the dk/dv staging)
   cudaStream_t stream;
 };
@@ -37,6 +37,7 @@ struct BackwardViews {
 void launch_forward(const Problem& p, const ForwardViews& v);
 void launch_backward_mma_bf16(const Problem& p, const BackwardViews& v);
 void launch_backward_mma_fp16(const Problem& p, const BackwardViews& v);
+void launch_backward_mma_tf32(const Problem& p, const BackwardViews& v);
 void launch_backward_simt(const Problem& p, const BackwardViews& v);
 void launch_delta(const Problem& p, const BackwardViews& v);
 

@@ -1,5 +1,5 @@
-// Tensor-core (mma.sync m16n8k16, bf16/fp16, fp32 accumulation) neighbourhood attention: forward,
-// dq and dk/dv.
+// Tensor-core neighbourhood attention: forward, dq and dk/dv. bf16/fp16 through mma.sync m16n8k16,
+// fp32 through TF32 (m16n8k8, operands rounded to nearest by cvt.rna), always with fp32 accumulation.
 //
 // A CTA (4 warps) owns an 8 x 8 tile of tokens in dilation-group coordinates; warp w owns tile rows
 // 2w and 2w + 1, i.e. 16 tokens = the 16 rows of an mma tile (row m <-> tile row 2w + m / 8, column
@@ -8,7 +8,14 @@
 // multiplied densely in chunks of 16 tokens, and every score outside a token's k x k window is masked.
 // With k = 9 a staged key row is exactly one 16-key chunk, so a query tile costs 10 chunks per warp.
 // Staged tokens are padded by 16 bytes so that ldmatrix's eight row addresses hit distinct banks.
+//
+// One k-step of either mma is 32 bytes of a token (16 bf16 or 8 tf32), so the Q K^T fragments are
+// loaded by the same ldmatrix addresses for both (an 8 x 8 b16 matrix is 8 rows x 4 fp32 words, and
+// lane l receives word l % 4 of row l / 4: exactly the tf32 A/B fragment element). Only P V differs:
+// see accumulate_tf32.
 #pragma once
+
+#include <type_traits>
 
 #include "na2d/qk_norm.cuh"
 #include "na2d/stage.cuh"
@@ -22,7 +29,7 @@ constexpr int kChunk = 16;
 template <typename T, int D>
 struct Shape {
   static constexpr int kStride = D * static_cast<int>(sizeof(T)) + 16;  // bytes per staged token
-  static constexpr int kSlices = D / 16;                                  // k-steps over the head dim
+  static constexpr int kSlices = D * static_cast<int>(sizeof(T)) / 32;   // 32-byte k-steps over the head dim
   static constexpr int kTiles = D / 8;                                    // n-tiles over the head dim
 };
 
@@ -45,19 +52,41 @@ __device__ __forceinline__ void stage_tile(char* smem, const TokenView& a, const
   }
 }
 
+template <typename T, int D>
+using Fragments = uint32_t[Shape<T, D>::kSlices][4];
+
+// Operand registers as the mma wants them: 16-bit pairs as loaded, fp32 rounded to tf32.
+template <typename T, int N>
+__device__ __forceinline__ void as_operands(uint32_t (&r)[N]) {
+  if constexpr (std::is_same_v<T, float>) {
+#pragma unroll
+    for (int i = 0; i < N; ++i) r[i] = to_tf32(r[i]);
+  }
+}
+
+// One 32-byte k-step: D[16 x 8] += A[16 x k] * B[k x 8].
+template <typename T>
+__device__ __forceinline__ void mma_step(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+  if constexpr (std::is_same_v<T, float>) mma_1688_tf32(d, a, b0, b1);
+  else mma_16816<T>(d, a, b0, b1);
+}
+
 // A-operand fragments (16 rows x D) of warp `warp`'s 16 tile tokens.
 template <typename T, int D>
-__device__ __forceinline__ void load_a_fragments(uint32_t (&frag)[D / 16][4], const char* tile, int warp) {
+__device__ __forceinline__ void load_a_fragments(Fragments<T, D>& frag, const char* tile, int warp) {
   using S = Shape<T, D>;
   const int lane = threadIdx.x % 32;
   const int row = 16 * warp + lane % 8 + 8 * (lane / 8 % 2);
 #pragma unroll
-  for (int ks = 0; ks < S::kSlices; ++ks) ldmatrix_x4(frag[ks], tile + row * S::kStride + (ks * 16 + 8 * (lane / 16)) * 2);
+  for (int ks = 0; ks < S::kSlices; ++ks) {
+    ldmatrix_x4(frag[ks], tile + row * S::kStride + ks * 32 + 16 * (lane / 16));
+    as_operands<T>(frag[ks]);
+  }
 }
 
 // acc[16 x 16 tokens of a chunk] = A[16 x D] * B^T, B = 16 staged tokens (row-major, D contiguous).
 template <typename T, int D>
-__device__ __forceinline__ void scores(float (&acc)[2][4], const uint32_t (&a)[D / 16][4], const char* chunk) {
+__device__ __forceinline__ void scores(float (&acc)[2][4], const Fragments<T, D>& a, const char* chunk) {
   using S = Shape<T, D>;
   const int lane = threadIdx.x % 32;
   const char* row = chunk + (lane % 8 + 8 * (lane / 16)) * S::kStride + 8 * (lane / 8 % 2) * 2;
@@ -69,14 +98,34 @@ __device__ __forceinline__ void scores(float (&acc)[2][4], const uint32_t (&a)[D
   for (int ks = 0; ks < S::kSlices; ++ks) {
     uint32_t b[4];
     ldmatrix_x4(b, row + ks * 32);
-    mma_16816<T>(acc[0], a[ks], b[0], b[1]);
-    mma_16816<T>(acc[1], a[ks], b[2], b[3]);
+    as_operands<T>(b);
+    mma_step<T>(acc[0], a[ks], b[0], b[1]);
+    mma_step<T>(acc[1], a[ks], b[2], b[3]);
   }
 }
 
-// acc[16 x D] += P[16 x 16 tokens] * B, B = the same 16 staged tokens (rows of D).
+// TF32 P V. ldmatrix.trans moves 16-bit elements, so it cannot transpose fp32 V; and the tf32 A
+// fragment (lane (g, t) holds columns t and t + 4) is not the accumulator's (columns 2t, 2t + 1). The
+// contraction order is free, so k-index t of an 8-key step stands for key 2t and t + 4 for key 2t + 1:
+// P's accumulator registers are then the A fragment as they are, and B is two scalar shared-memory
+// reads per mma (rows 2t / 2t + 1, column g: distinct banks with the 16-byte row padding).
+template <int D>
+__device__ __forceinline__ void accumulate_tf32(float (&acc)[D / 8][4], const float (&p)[2][4], const char* chunk) {
+  using S = Shape<float, D>;
+  const int g = threadIdx.x % 32 / 4, t = threadIdx.x % 4;
+#pragma unroll
+  for (int n = 0; n < 2; ++n) {
+    const uint32_t a[4] = {to_tf32(p[n][0]), to_tf32(p[n][2]), to_tf32(p[n][1]), to_tf32(p[n][3])};
+    const float* even = reinterpret_cast<const float*>(chunk + (8 * n + 2 * t) * S::kStride) + g;
+    const float* odd = reinterpret_cast<const float*>(chunk + (8 * n + 2 * t + 1) * S::kStride) + g;
+#pragma unroll
+    for (int dt = 0; dt < D / 8; ++dt) mma_1688_tf32(acc[dt], a, to_tf32(even[8 * dt]), to_tf32(odd[8 * dt]));
+  }
+}
+
+// acc[16 x D] += P[16 x 16 tokens] * B, B = the same 16 staged tokens (rows of D); 16-bit P and B.
 template <typename T, int D>
-__device__ __forceinline__ void accumulate(float (&acc)[D / 8][4], const float (&p)[2][4], const char* chunk) {
+__device__ __forceinline__ void accumulate_16bit(float (&acc)[D / 8][4], const float (&p)[2][4], const char* chunk) {
   using S = Shape<T, D>;
   const int lane = threadIdx.x % 32;
   const uint32_t a[4] = {pack2<T>(p[0][0], p[0][1]), pack2<T>(p[0][2], p[0][3]), pack2<T>(p[1][0], p[1][1]),
@@ -89,6 +138,12 @@ __device__ __forceinline__ void accumulate(float (&acc)[D / 8][4], const float (
     mma_16816<T>(acc[2 * dp], a, b[0], b[1]);
     mma_16816<T>(acc[2 * dp + 1], a, b[2], b[3]);
   }
+}
+
+template <typename T, int D>
+__device__ __forceinline__ void accumulate(float (&acc)[D / 8][4], const float (&p)[2][4], const char* chunk) {
+  if constexpr (std::is_same_v<T, float>) accumulate_tf32<D>(acc, p, chunk);
+  else accumulate_16bit<T, D>(acc, p, chunk);
 }
 
 // Column (0..15) inside a chunk of accumulator element (n-tile n, element e) of this lane.
@@ -170,7 +225,7 @@ __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   for (int r = 0; r < 2; ++r) win_x[r] = window_start(w.i[r], t.x.length, g.kx);
   const int win_y = window_start(w.j, t.y.length, g.ky) - span.col0;
 
-  uint32_t qf[S::kSlices][4];
+  Fragments<T, D> qf;
   float acc[S::kTiles][4];
 #pragma unroll
   for (int n = 0; n < S::kTiles; ++n)
@@ -296,7 +351,7 @@ __global__ void __launch_bounds__(kThreads) dq_kernel(BackwardArgs a) {
   }
   const int win_y = window_start(w.j, t.y.length, g.ky) - span.col0;
 
-  uint32_t qf[S::kSlices][4], of[S::kSlices][4];
+  Fragments<T, D> qf, of;
   float acc[S::kTiles][4];
 #pragma unroll
   for (int n = 0; n < S::kTiles; ++n)
@@ -362,7 +417,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(BackwardArgs a) {
 
   const WarpRows w = warp_rows(t, warp);  // rows = keys here
 
-  uint32_t kf[S::kSlices][4], vf[S::kSlices][4];
+  Fragments<T, D> kf, vf;
   float dk[S::kTiles][4], dv[S::kTiles][4];
 #pragma unroll
   for (int n = 0; n < S::kTiles; ++n)

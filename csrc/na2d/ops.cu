@@ -45,7 +45,6 @@ RowStats row_stats(const at::Tensor& stats) {
 
 Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef kernel_size,
                      at::IntArrayRef dilation, double scale, bool allow_tf32) {
-  (void)allow_tf32;  // fp32 runs the exact FMA kernels (TF32 tensor cores are not implemented)
   TORCH_CHECK(kernel_size.size() == 2 && dilation.size() == 2, "kernel_size and dilation must be pairs");
   Problem p;
   Geometry& g = p.g;
@@ -71,7 +70,7 @@ Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef k
   g.scale_log2 = static_cast<float>(scale) * kLog2e;
   p.head_dim = static_cast<int>(q.size(4));
   p.dtype = q.scalar_type();
-  p.simt = p.dtype == at::kFloat;
+  p.simt = p.dtype == at::kFloat && !allow_tf32;  // fp32: exact FMA unless TF32 tensor cores are allowed
   p.max_group_y = group_length(g.Y, g.dy, 0);
   p.stream = current_stream(q.device());
   return p;
@@ -110,7 +109,7 @@ void backward_into(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
                       mutable_token_view(dq), mutable_token_view(dk), mutable_token_view(dv), fp32_grads};
   launch_delta(p, views);
   switch (p.dtype) {
-    case at::kFloat: launch_backward_simt(p, views); break;
+    case at::kFloat: p.simt ? launch_backward_simt(p, views) : launch_backward_mma_tf32(p, views); break;
     case at::kBFloat16: launch_backward_mma_bf16(p, views); break;
     case at::kHalf: launch_backward_mma_fp16(p, views); break;
     default: TORCH_CHECK(false, "na2d backward (cuda): unsupported dtype ", p.dtype);

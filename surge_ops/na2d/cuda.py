@@ -1,8 +1,8 @@
 """The ``cuda`` backend of ``na2d``: the compiled kernels in ``csrc/na2d`` (``torch.ops.surge_ops_C``).
 
-bf16/fp16 run on tensor cores (mma.sync, fp32 accumulation); fp32 runs exact FMA kernels. There is no
-TF32 kernel yet: when ``torch.backends.cuda.matmul.allow_tf32`` is set, ``backend=None`` passes fp32
-calls to the Triton backend (whose dots then use TF32), while ``backend="cuda"`` still runs exact fp32.
+bf16/fp16 run on tensor cores (mma.sync, fp32 accumulation). fp32 follows
+``torch.backends.cuda.matmul.allow_tf32``, read at every call: allowed, it runs on the tensor cores as
+TF32 (operands rounded to nearest); not allowed, the exact FMA kernels run (IEEE fp32).
 Tensors are read through their strides; one that is not 16-byte aligned is copied first.
 """
 
@@ -55,13 +55,6 @@ def allow_tf32() -> bool:
     return bool(torch.backends.cuda.matmul.allow_tf32)
 
 
-def tf32_refusal(t: torch.Tensor) -> str | None:
-    """Why automatic selection should skip these kernels: TF32 is allowed and only other backends use it."""
-    if t.dtype == torch.float32 and allow_tf32():
-        return "allow_tf32 is set and the CUDA kernels have no TF32 path (they would run exact fp32)"
-    return None
-
-
 class CudaBackend:
     name = "cuda"
 
@@ -70,9 +63,6 @@ class CudaBackend:
 
     def unsupported(self, q, k, v, nb: Neighborhood, scale) -> str | None:
         return tensor_refusal(q, q.shape[-1]) or neighborhood_refusal(nb) or grid_refusal(q.shape[0], q.shape[3])
-
-    def auto_refusal(self, q, *args) -> str | None:
-        return tf32_refusal(q)
 
     def forward(self, q, k, v, nb: Neighborhood, scale: float):
         q, k, v = aligned(q), aligned(k), aligned(v)

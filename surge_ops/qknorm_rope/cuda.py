@@ -8,7 +8,7 @@ import torch
 
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
-from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal, tf32_refusal
+from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal
 from .rope import rope_temperature
 
 HEAD_DIMS = (32, 64, 128)
@@ -33,9 +33,6 @@ class CudaBackend:
             or neighborhood_refusal(nb)
             or grid_refusal(qkv.shape[0], heads)
         )
-
-    def auto_refusal(self, qkv, *args) -> str | None:
-        return tf32_refusal(qkv)
 
     def forward(self, qkv, norm_params, heads, nb: Neighborhood, eps, rope, scale):
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None

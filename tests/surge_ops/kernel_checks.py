@@ -11,6 +11,10 @@ import torch
 NAD_STAGES = [(32, 16), (64, 8), (128, 4), (256, 2), (512, 1)]
 
 TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 1e-2, torch.float16: 5e-3}
+# fp32 inputs on TF32 tensor cores: operands keep 10 mantissa bits (unit roundoff 2^-11). The lower
+# bound tells a TF32 run from an exact one, so a test of the TF32 path fails if exact kernels ran.
+TF32_TOLERANCE = 5e-3
+TF32_EXACT_BELOW = 1e-5
 
 
 def rel_err(actual: torch.Tensor, expected: torch.Tensor) -> float:

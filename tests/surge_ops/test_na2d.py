@@ -212,18 +212,23 @@ def test_cuda_backend_unavailable_says_why_and_how():
         na2d(q, q, q, 3, backend="cuda")
 
 
-@pytest.mark.parametrize("op", ["na2d", "qknorm_rope"])
-def test_automatic_choice_skips_cuda_for_tf32_fp32(op, monkeypatch):
-    """The CUDA kernels have no TF32 path: with TF32 allowed, backend=None must not pick them for fp32."""
-    import importlib
+@pytest.mark.parametrize("allowed", [False, True])
+def test_cuda_backend_passes_the_tf32_flag_to_the_kernels(allowed, monkeypatch):
+    """fp32 runs TF32 tensor cores or exact FMA kernels by torch's flag, read at call time."""
+    from surge_ops.na2d import cuda as na2d_cuda
 
-    backend = importlib.import_module(f"surge_ops.{op}.cuda").BACKEND
-    x = torch.zeros(1, 4, 4, 12)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
-    assert "TF32" in backend.auto_refusal(x)
-    assert backend.auto_refusal(x.bfloat16()) is None
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
-    assert backend.auto_refusal(x) is None
+    seen = {}
+
+    class RecordingOps:
+        def na2d_fwd(self, *args):
+            seen["allow_tf32"] = args[-1]
+            return args[0], None
+
+    monkeypatch.setattr(na2d_cuda, "cuda_ops", RecordingOps)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", allowed)
+    q = torch.zeros(1, 8, 8, 1, 16)
+    na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
+    assert seen["allow_tf32"] is allowed
 
 
 def test_unknown_backend_is_rejected():

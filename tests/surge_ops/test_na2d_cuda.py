@@ -1,7 +1,8 @@
 """The CUDA na2d kernels (csrc/na2d) against the torch reference run in float64 on the GPU.
 
 Every output buffer the extension allocates is NaN-filled first (SURGE_OPS_CUDA_POISON=1), so an
-element the kernels fail to write shows up as NaN. fp32 runs with TF32 off (exact FMA kernels).
+element the kernels fail to write shows up as NaN. fp32 runs with TF32 off (exact FMA kernels) except
+in the TF32 tests, which allow it and so run the tensor-core kernels on fp32 inputs.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import surge_ops
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import cuda as na2d_cuda
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
-from .kernel_checks import NAD_STAGES, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
 
 REASON = na2d_cuda.BACKEND.unavailable()
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(REASON is not None, reason=str(REASON))]
@@ -32,7 +33,7 @@ def run_backend(q, k, v, nb, scale, grad_out):
     return out, lse, grads
 
 
-def check_against_reference(q, k, v, kernel_size, dilation=1):
+def check_against_reference(q, k, v, kernel_size, dilation=1, tolerance=None):
     nb = neighborhood(kernel_size, dilation, False, q.shape[1:3])
     scale = q.shape[-1] ** -0.5
     grad_out = torch.randn_like(q)
@@ -44,8 +45,8 @@ def check_against_reference(q, k, v, kernel_size, dilation=1):
     errors.update({name: rel_err(g, r) for name, g, r in zip(("dq", "dk", "dv"), grads, ref_grads)})
     assert out.dtype == q.dtype and out.shape == q.shape and lse.dtype == torch.float32
     assert all(g.shape == t.shape and g.dtype == t.dtype for g, t in zip(grads, (q, k, v)))
-    assert max(errors.values()) < TOLERANCE[q.dtype], errors
-    return nb, scale, grad_out, (out, lse, grads)
+    assert max(errors.values()) < (tolerance or TOLERANCE[q.dtype]), errors
+    return nb, scale, grad_out, (out, lse, grads), errors
 
 
 # The NAD decoder's stages for a 512 x 512 image: (side, heads), D = 64, k = 9.
@@ -81,6 +82,26 @@ def test_odd_shapes(case, dtype):
     check_against_reference(*make_inputs(B, X, Y, H, D, dtype, kv_heads), kernel_size, dilation)
 
 
+TF32_CASES = ["borders-nonsquare-batch", "not-tile-divisible-k9", "dilation2", "even-kernel-dilation",
+              "kernel13-bigger-than-tile", "gqa", "head-dim-128", "head-dim-16"]
+
+
+@pytest.mark.parametrize("case", ["nad-512x512h1", "nad-64x64h8", *TF32_CASES])
+def test_tf32_tensor_cores(case, monkeypatch):
+    """allow_tf32 puts fp32 on the tensor cores: TF32 accuracy, and measurably not the exact kernels."""
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+    if case.startswith("nad-"):
+        side, heads = {"nad-512x512h1": (512, 1), "nad-64x64h8": (64, 8)}[case]
+        shape, kernel_size, dilation = (1, side, side, heads, heads, 64), 9, 1
+    else:
+        B, X, Y, H, kv_heads, D, kernel_size, dilation = ODD_CASES[case]
+        shape = (B, X, Y, H, kv_heads, D)
+    B, X, Y, H, kv_heads, D = shape
+    q, k, v = make_inputs(B, X, Y, H, D, torch.float32, kv_heads)
+    *_, errors = check_against_reference(q, k, v, kernel_size, dilation, tolerance=TF32_TOLERANCE)
+    assert errors["out"] > TF32_EXACT_BELOW, f"exact-fp32 accuracy with TF32 allowed: {errors}"
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_strided_views_of_packed_qkv(dtype):
     """q, k, v as strided slices of one packed tensor (the fused op's layout) give the same result."""
@@ -91,8 +112,10 @@ def test_strided_views_of_packed_qkv(dtype):
     check_against_reference(q, k, v, 7, (1, 2))
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
-def test_deterministic(dtype):
+@pytest.mark.parametrize("precision", ["fp32", "tf32", "bf16"])
+def test_deterministic(precision, monkeypatch):
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", precision == "tf32")
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     q, k, v = make_inputs(2, 37, 29, 2, 64, dtype)
     nb = neighborhood(9, 1, False, q.shape[1:3])
     grad_out = torch.randn_like(q)

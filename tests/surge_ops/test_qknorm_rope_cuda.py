@@ -11,7 +11,7 @@ import surge_ops
 from surge_ops._checks import neighborhood
 from surge_ops.qknorm_rope import cuda as fused_cuda
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
-from .kernel_checks import NAD_STAGES, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
 
 REASON = fused_cuda.BACKEND.unavailable()
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(REASON is not None, reason=str(REASON))]
@@ -25,7 +25,7 @@ def make_inputs(B, X, Y, H, D, dtype):
     return qkv, params
 
 
-def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True):
+def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, tf32=False):
     D = qkv.shape[-1] // (3 * heads)
     nb = neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     scale = D**-0.5
@@ -43,7 +43,9 @@ def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=Tr
     errors.update({name: rel_err(g, r) for name, g, r in zip(names, grads, ref_grads)})
     assert out.shape == (*qkv.shape[:-1], heads * D) and out.dtype == qkv.dtype
     assert all(g.shape == t.shape and g.dtype == t.dtype for g, t in zip(grads, (qkv, *params)))
-    assert max(errors.values()) < TOLERANCE[qkv.dtype], errors
+    assert max(errors.values()) < (TF32_TOLERANCE if tf32 else TOLERANCE[qkv.dtype]), errors
+    if tf32:
+        assert errors["out"] > TF32_EXACT_BELOW, f"exact-fp32 accuracy with TF32 allowed: {errors}"
     return grads
 
 
@@ -71,6 +73,14 @@ ODD_CASES = {
 def test_odd_shapes(case, dtype):
     B, X, Y, H, D, kernel_size, dilation, rope = ODD_CASES[case]
     check_against_reference(*make_inputs(B, X, Y, H, D, dtype), H, kernel_size, dilation, rope)
+
+
+@pytest.mark.parametrize("case", ["nad-128x128h4", "borders-nonsquare-batch", "dilation2", "head-dim-128", "no-rope"])
+def test_tf32_tensor_cores(case, monkeypatch):
+    """allow_tf32: fp32 attention on TF32 tensor cores (the LayerNorm/RoPE passes stay fp32)."""
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+    B, X, Y, H, D, kernel_size, dilation, rope = (1, 128, 128, 4, 64, 9, 1, True) if case.startswith("nad") else ODD_CASES[case]
+    check_against_reference(*make_inputs(B, X, Y, H, D, torch.float32), H, kernel_size, dilation, rope, tf32=True)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
