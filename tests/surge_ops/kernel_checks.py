@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 
@@ -23,11 +25,47 @@ def rel_err(actual: torch.Tensor, expected: torch.Tensor) -> float:
     return ((actual - expected).norm() / expected.norm()).item()
 
 
+# The LayerNorm parameter gradients of the fused core are sums over every token of products that
+# largely cancel, so the bf16 roundings inside the attention backward (P and dS enter the dots in bf16)
+# weigh more in them than in any one element: seen up to 1.003e-2 on small CPU maps; allowed 2e-2.
+PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 1e-2}
+FUSED_GRADS = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
+
+
+def fused_grad_errors(grads, ref_grads, rope: bool) -> dict[str, float]:
+    """rel_err of each gradient of na2d_qknorm_rope; checks the one gradient that is zero in exact math."""
+    errors = {}
+    for name, g, r in zip(FUSED_GRADS, grads, ref_grads):
+        if name == "dk_bias" and not rope:
+            # Without RoPE a shared key bias shifts every score of a query equally: its true gradient
+            # is zero, so only its size relative to the weight gradient is meaningful.
+            assert g.double().norm() <= 1e-3 * grads[3].double().norm(), "dk_bias should vanish without RoPE"
+            continue
+        errors[name] = rel_err(g, r)
+    return errors
+
+
+def assert_fused_within(errors: dict[str, float], dtype: torch.dtype, tf32: bool = False) -> None:
+    for name, error in errors.items():
+        table = PARAMETER_TOLERANCE if name in FUSED_GRADS[1:] else TOLERANCE
+        limit = TF32_TOLERANCE if tf32 else table[dtype]
+        assert error < limit, (name, errors)
+
+
+@contextlib.contextmanager
+def matmul_tf32(allowed: bool):
+    """torch.backends.cuda.matmul.allow_tf32 = allowed inside the block, restored after it."""
+    previous = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = allowed
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = previous
+
+
 @pytest.fixture(autouse=True)
 def poisoned_and_strict(monkeypatch):
     """The CUDA extension NaN-fills every buffer it allocates; fp32 runs without TF32."""
     monkeypatch.setenv("SURGE_OPS_CUDA_POISON", "1")
-    previous = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32 = previous
+    with matmul_tf32(False):
+        yield

@@ -14,7 +14,9 @@ import surge_ops
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import cuda as na2d_cuda
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
-from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
+from .kernel_checks import (  # noqa: F401
+    NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, matmul_tf32, poisoned_and_strict, rel_err,
+)
 
 REASON = na2d_cuda.BACKEND.unavailable()
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(REASON is not None, reason=str(REASON))]
@@ -87,9 +89,8 @@ TF32_CASES = ["borders-nonsquare-batch", "not-tile-divisible-k9", "dilation2", "
 
 
 @pytest.mark.parametrize("case", ["nad-512x512h1", "nad-64x64h8", *TF32_CASES])
-def test_tf32_tensor_cores(case, monkeypatch):
+def test_tf32_tensor_cores(case):
     """allow_tf32 puts fp32 on the tensor cores: TF32 accuracy, and measurably not the exact kernels."""
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
     if case.startswith("nad-"):
         side, heads = {"nad-512x512h1": (512, 1), "nad-64x64h8": (64, 8)}[case]
         shape, kernel_size, dilation = (1, side, side, heads, heads, 64), 9, 1
@@ -98,7 +99,8 @@ def test_tf32_tensor_cores(case, monkeypatch):
         shape = (B, X, Y, H, kv_heads, D)
     B, X, Y, H, kv_heads, D = shape
     q, k, v = make_inputs(B, X, Y, H, D, torch.float32, kv_heads)
-    *_, errors = check_against_reference(q, k, v, kernel_size, dilation, tolerance=TF32_TOLERANCE)
+    with matmul_tf32(True):
+        *_, errors = check_against_reference(q, k, v, kernel_size, dilation, tolerance=TF32_TOLERANCE)
     assert errors["out"] > TF32_EXACT_BELOW, f"exact-fp32 accuracy with TF32 allowed: {errors}"
 
 
@@ -113,14 +115,14 @@ def test_strided_views_of_packed_qkv(dtype):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "tf32", "bf16"])
-def test_deterministic(precision, monkeypatch):
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", precision == "tf32")
+def test_deterministic(precision):
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     q, k, v = make_inputs(2, 37, 29, 2, 64, dtype)
     nb = neighborhood(9, 1, False, q.shape[1:3])
     grad_out = torch.randn_like(q)
-    first = run_backend(q, k, v, nb, 0.125, grad_out)
-    second = run_backend(q, k, v, nb, 0.125, grad_out)
+    with matmul_tf32(precision == "tf32"):
+        first = run_backend(q, k, v, nb, 0.125, grad_out)
+        second = run_backend(q, k, v, nb, 0.125, grad_out)
     for a, b in zip([first[0], first[1], *first[2]], [second[0], second[1], *second[2]]):
         assert torch.equal(a, b)
 

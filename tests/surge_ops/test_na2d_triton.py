@@ -18,7 +18,7 @@ from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import NAD_STAGES, TOLERANCE, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, rel_err  # noqa: F401
 
 pytestmark = pytest.mark.skipif(
     na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
@@ -128,10 +128,10 @@ def test_refuses_what_it_cannot_run():
 @requires_cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("side,heads", NAD_STAGES, ids=[f"{s}x{s}x{h}" for s, h in NAD_STAGES])
-def test_nad_stage_shapes_cuda(side, heads, dtype, monkeypatch):
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+def test_nad_stage_shapes_cuda(side, heads, dtype):
     q, k, v = make_inputs(1, side, side, heads, 64, dtype, device="cuda", seed=side)
-    check_against_reference(q, k, v, 9)
+    with matmul_tf32(False):
+        check_against_reference(q, k, v, 9)
 
 
 def test_automatic_selection_never_picks_the_interpreter():

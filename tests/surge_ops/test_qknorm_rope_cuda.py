@@ -11,7 +11,9 @@ import surge_ops
 from surge_ops._checks import neighborhood
 from surge_ops.qknorm_rope import cuda as fused_cuda
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
-from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, poisoned_and_strict, rel_err  # noqa: F401
+from .kernel_checks import (  # noqa: F401
+    NAD_STAGES, TF32_EXACT_BELOW, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_and_strict, rel_err,
+)
 
 REASON = fused_cuda.BACKEND.unavailable()
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(REASON is not None, reason=str(REASON))]
@@ -25,25 +27,24 @@ def make_inputs(B, X, Y, H, D, dtype):
     return qkv, params
 
 
-def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, tf32=False):
+def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, tf32=False, grad_out=None):
     D = qkv.shape[-1] // (3 * heads)
     nb = neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     scale = D**-0.5
-    out, lse = fused_cuda.BACKEND.forward(qkv, params, heads, nb, EPS, rope, scale)
-    grad_out = torch.randn_like(out)
-    grads = fused_cuda.BACKEND.backward(grad_out, qkv, params, out, lse, heads, nb, EPS, rope, scale)
+    with matmul_tf32(tf32):
+        out, lse = fused_cuda.BACKEND.forward(qkv, params, heads, nb, EPS, rope, scale)
+        grad_out = torch.randn_like(out) if grad_out is None else grad_out
+        grads = fused_cuda.BACKEND.backward(grad_out, qkv, params, out, lse, heads, nb, EPS, rope, scale)
     # fp32 against float64; bf16/fp16 against the reference in their own dtype, which rounds the
     # normalised and rotated q/k to it exactly where the kernels do (attention itself runs in fp32).
     ref_dtype = torch.float64 if qkv.dtype == torch.float32 else qkv.dtype
     qkv_ref, params_ref = qkv.to(ref_dtype), [p.to(ref_dtype) for p in params]
     ref_out, ref_lse = na2d_qknorm_rope_reference(qkv_ref, params_ref, heads, nb, EPS, rope, scale)
     ref_grads = na2d_qknorm_rope_reference_backward(grad_out.to(ref_dtype), qkv_ref, params_ref, heads, nb, EPS, rope, scale)
-    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse)}
-    names = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
-    errors.update({name: rel_err(g, r) for name, g, r in zip(names, grads, ref_grads)})
+    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse), **fused_grad_errors(grads, ref_grads, rope)}
     assert out.shape == (*qkv.shape[:-1], heads * D) and out.dtype == qkv.dtype
     assert all(g.shape == t.shape and g.dtype == t.dtype for g, t in zip(grads, (qkv, *params)))
-    assert max(errors.values()) < (TF32_TOLERANCE if tf32 else TOLERANCE[qkv.dtype]), errors
+    assert_fused_within(errors, qkv.dtype, tf32)
     if tf32:
         assert errors["out"] > TF32_EXACT_BELOW, f"exact-fp32 accuracy with TF32 allowed: {errors}"
     return grads
@@ -76,9 +77,8 @@ def test_odd_shapes(case, dtype):
 
 
 @pytest.mark.parametrize("case", ["nad-128x128h4", "borders-nonsquare-batch", "dilation2", "head-dim-128", "no-rope"])
-def test_tf32_tensor_cores(case, monkeypatch):
+def test_tf32_tensor_cores(case):
     """allow_tf32: fp32 attention on TF32 tensor cores (the LayerNorm/RoPE passes stay fp32)."""
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
     B, X, Y, H, D, kernel_size, dilation, rope = (1, 128, 128, 4, 64, 9, 1, True) if case.startswith("nad") else ODD_CASES[case]
     check_against_reference(*make_inputs(B, X, Y, H, D, torch.float32), H, kernel_size, dilation, rope, tf32=True)
 
@@ -86,8 +86,9 @@ def test_tf32_tensor_cores(case, monkeypatch):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_deterministic(dtype):
     qkv, params = make_inputs(2, 33, 30, 2, 64, dtype)
-    first = check_against_reference(qkv, params, 2, 9)
-    second = check_against_reference(qkv, params, 2, 9)
+    grad_out = torch.randn(*qkv.shape[:-1], qkv.shape[-1] // 3, device="cuda", dtype=dtype)
+    first = check_against_reference(qkv, params, 2, 9, grad_out=grad_out)
+    second = check_against_reference(qkv, params, 2, 9, grad_out=grad_out)
     for a, b in zip(first, second):
         assert torch.equal(a, b)
 

@@ -15,20 +15,12 @@ from surge_ops.na2d import triton as na2d_triton
 from surge_ops.qknorm_rope import triton as fused_triton
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import NAD_STAGES, TOLERANCE, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, rel_err
 
 pytestmark = pytest.mark.skipif(
     na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
 )
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-
-# The LayerNorm parameter gradients are sums over every token of products that largely cancel, so the
-# bf16 roundings inside the attention backward (P and dS enter the dots in bf16) weigh more in them
-# than in any one element: seen up to 1.003e-2 on small CPU maps; allowed 2e-2 in bf16.
-PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2}
-PARAMETER_GRADS = ("dq_weight", "dq_bias", "dk_weight", "dk_bias")
-GRAD_NAMES = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
-
 
 @pytest.fixture(autouse=True)
 def poisoned_buffers(monkeypatch):
@@ -57,19 +49,10 @@ def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=Tr
     qkv64, params64 = qkv.double(), [p.double() for p in params]
     ref_out, ref_lse = na2d_qknorm_rope_reference(qkv64, params64, *args)
     ref_grads = na2d_qknorm_rope_reference_backward(grad_out.double(), qkv64, params64, *args)
-    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse)}
-    for name, g, r in zip(GRAD_NAMES, grads, ref_grads):
-        assert g.shape == r.shape and g.dtype == qkv.dtype, name
-        if name == "dk_bias" and not rope:
-            # Without RoPE a shared key bias shifts every score of a query equally: its true gradient
-            # is zero, so only its size relative to the weight gradient is meaningful.
-            assert g.double().norm() <= 1e-3 * grads[3].double().norm()
-            continue
-        errors[name] = rel_err(g, r)
+    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse), **fused_grad_errors(grads, ref_grads, rope)}
+    assert all(g.shape == r.shape and g.dtype == qkv.dtype for g, r in zip(grads, ref_grads))
     assert out.shape == qkv.shape[:3] + (heads * D,) and out.dtype == qkv.dtype
-    for name, error in errors.items():
-        limit = (PARAMETER_TOLERANCE if name in PARAMETER_GRADS else TOLERANCE)[qkv.dtype]
-        assert error < limit, (name, errors)
+    assert_fused_within(errors, qkv.dtype)
 
 
 CPU_CASES = {
@@ -114,7 +97,7 @@ def test_public_op_autograd():
 @requires_cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("side,heads", NAD_STAGES, ids=[f"{s}x{s}x{h}" for s, h in NAD_STAGES])
-def test_nad_stage_shapes_cuda(side, heads, dtype, monkeypatch):
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+def test_nad_stage_shapes_cuda(side, heads, dtype):
     qkv, params = make_inputs(1, side, side, heads, 64, dtype, device="cuda", seed=side)
-    check_against_reference(qkv, params, heads, 9)
+    with matmul_tf32(False):
+        check_against_reference(qkv, params, heads, 9)
