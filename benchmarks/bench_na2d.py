@@ -2,8 +2,9 @@
 
 For every stage of a 512 x 512 image (token maps 32^2 x 16 heads ... 512^2 x 1 head, head dim 64,
 kernel 9) and every dtype, times the forward pass and forward + backward of each na2d
-implementation -- ``triton`` (through the public op), ``triton-kernels`` (the backend's
-forward/backward called directly, to separate kernel time from Python dispatch), ``cuda`` (when built), the torch ``reference``, ``natten`` (its
+implementation -- ``triton`` and ``cuda`` (when built) through the public op, ``triton-kernels`` and
+``cuda-kernels`` (the backend's forward/backward called directly, to separate kernel time from the
+host time of the public op), the torch ``reference``, ``natten`` (its
 fastest backend on this machine, compiled flex attention where natten has no compiled library) and
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile`` -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d).
@@ -38,7 +39,7 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 # (token-map side, heads) of the NAD attention stages for a 512 x 512 image.
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "reference", "natten", "flex")
+NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex")
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "unfused-natten")
 
 
@@ -115,35 +116,34 @@ def surge_na2d(backend: str, kernel_size: int):
 
 
 class KernelsOnly:
-    """The Triton backend's forward/backward called directly: kernel time without the custom op,
-    the dispatcher and autograd (their CPU cost dominates the small stages)."""
+    """A kernel backend's forward/backward called directly: kernel time without the custom op, the
+    dispatcher and autograd (their host cost dominates the small stages)."""
 
-    def __init__(self, kernel_size: int, side: int):
+    def __init__(self, backend: str, kernel_size: int, side: int):
         from surge_ops._checks import neighborhood
+        from surge_ops.na2d.op import dispatcher
 
+        self.backend = dispatcher.get(backend)
         self.nb = neighborhood(kernel_size, 1, False, (side, side))
 
     def forward(self, q, k, v):
-        from surge_ops.na2d import triton as na2d_triton
-
-        return na2d_triton.forward(q, k, v, self.nb, q.shape[-1] ** -0.5)
+        return self.backend.forward(q, k, v, self.nb, q.shape[-1] ** -0.5)
 
     def forward_and_backward(self, q, k, v):
-        from surge_ops.na2d import triton as na2d_triton
-
         scale = q.shape[-1] ** -0.5
-        out, lse = na2d_triton.forward(q, k, v, self.nb, scale)
+        out, lse = self.backend.forward(q, k, v, self.nb, scale)
         grad = torch.randn_like(out)
-        return lambda: na2d_triton.backward(grad, q, k, v, *na2d_triton.forward(q, k, v, self.nb, scale), self.nb,
-                                            scale)
+        return lambda: self.backend.backward(grad, q, k, v, *self.backend.forward(q, k, v, self.nb, scale), self.nb,
+                                             scale)
 
 
 def na2d_impl(name: str, kernel_size: int, side: int, device):
     """(function, None) or (None, reason it cannot run here)."""
     available = surge_ops.backends()["na2d"]
-    if name == "triton-kernels":
-        reason = available.get("triton")
-        return (KernelsOnly(kernel_size, side), None) if reason is None else (None, reason)
+    if name.endswith("-kernels"):
+        backend = name.removesuffix("-kernels")
+        reason = available.get(backend, f"no {backend} backend")
+        return (KernelsOnly(backend, kernel_size, side), None) if reason is None else (None, reason)
     if name in ("triton", "cuda"):
         reason = available.get(name, f"no {name} backend")
         return (surge_na2d(name, kernel_size), None) if reason is None else (None, reason)

@@ -62,7 +62,7 @@ def test_na2d_forward(benchmark, impl, dtype_name):
 
 
 @pytest.mark.parametrize("dtype_name", DTYPES)
-@pytest.mark.parametrize("impl", [i for i in bench.NA2D_IMPLS if i != "triton-kernels"])
+@pytest.mark.parametrize("impl", [i for i in bench.NA2D_IMPLS if not i.endswith("-kernels")])
 def test_na2d_forward_backward(benchmark, impl, dtype_name):
     attend = implementation(impl)
     if impl == "natten" and not GPU:

@@ -132,10 +132,28 @@ def cached(fn: Callable[[], str | None]) -> Callable[[], str | None]:
     return wrapper
 
 
-# Order of the kernel backends for backend=None. The CUDA kernels have not yet run their GPU test suite
-# (tests/surge_ops/test_*_cuda.py); until they pass it, the Triton kernels, which match the float64
-# reference on an H100, come first and `cuda` runs only when asked for by name.
-KERNEL_PREFERENCE = ("triton", "cuda")
+def eager_inference(*tensors: torch.Tensor) -> bool:
+    """True when a call may skip its custom op and run the chosen backend directly.
+
+    The custom ops exist for torch.compile, autograd and fake-tensor tracing; in plain eager inference
+    they only add host time (about 20 us a call on a CPU host, measured by
+    ``benchmarks/bench_dispatch.py``), which the NAD pays in each of its attention blocks. "Plain"
+    means: not compiling, no functorch transform, no torch-function or dispatch mode, only ordinary
+    tensors, and no gradient to record.
+    """
+    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+        return False
+    if torch._C._is_torch_function_mode_enabled() or torch._C._len_torch_dispatch_stack() > 0:
+        return False
+    if any(type(t) is not torch.Tensor for t in tensors):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
+# Order of the kernel backends for backend=None: the CUDA kernels pass their GPU test suite
+# (tests/surge_ops/test_*_cuda.py) and are faster than the Triton ones at every NAD stage shape on an
+# H100 (benchmarks/results/bench_na2d_*, pgm_*); Triton covers what they refuse.
+KERNEL_PREFERENCE = ("cuda", "triton")
 
 
 def kernel_backends(package: str, modules: Sequence[str] = KERNEL_PREFERENCE) -> list[Backend]:

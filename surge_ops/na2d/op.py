@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, kernel_backends
+from .._dispatch import Dispatcher, eager_inference, kernel_backends
 from .backends import NattenBackend, TorchBackend
 
 # Order is preference for backend=None; the kernels register themselves in front of the reference.
@@ -63,6 +63,8 @@ def na2d(
     chosen = dispatcher.select(backend, query, key, value, nb, scale)
     if hasattr(chosen, "delegate"):
         return chosen.delegate(query, key, value, nb, scale)
+    if eager_inference(query, key, value):
+        return chosen.forward(query, key, value, nb, scale)[0]
     out, _ = na2d_forward(query, key, value, *_flat(nb), scale, chosen.name)
     return out
 

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, kernel_backends
+from .._dispatch import Dispatcher, eager_inference, kernel_backends
 from .backends import TorchBackend
 
 dispatcher = Dispatcher("na2d_qknorm_rope")
@@ -67,6 +67,8 @@ def na2d_qknorm_rope(
     scale = _checks.resolve_scale(scale, head_dim)
     params = list(norm_params.values())
     chosen = dispatcher.select(backend, qkv, params, heads, nb, eps, rope, scale)
+    if eager_inference(qkv, *params):
+        return chosen.forward(qkv, params, heads, nb, eps, rope, scale)[0]
     out, _ = na2d_qknorm_rope_forward(
         qkv, *params, heads, list(nb.kernel_size), list(nb.dilation), eps, rope, scale, chosen.name
     )

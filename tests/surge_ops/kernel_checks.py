@@ -38,8 +38,12 @@ def fused_grad_errors(grads, ref_grads, rope: bool) -> dict[str, float]:
     for name, g, r in zip(FUSED_GRADS, grads, ref_grads):
         if name == "dk_bias" and not rope:
             # Without RoPE a shared key bias shifts every score of a query equally: its true gradient
-            # is zero, so only its size relative to the weight gradient is meaningful.
-            assert g.double().norm() <= 1e-3 * grads[3].double().norm(), "dk_bias should vanish without RoPE"
+            # is zero, so only its size relative to the weight gradient is meaningful. What is left is
+            # the rounding of P and dS to the input dtype (Triton, 2 x 13 x 17 x 2 heads, D = 64, k = 7:
+            # |dk_bias| / |dk_weight| = 3.9e-3 bf16, 5.4e-4 fp16, 3.2e-7 fp32, i.e. about eps / 2).
+            bound = max(4 * torch.finfo(g.dtype).eps, 1e-5)
+            ratio = (g.double().norm() / grads[3].double().norm()).item()
+            assert ratio <= bound, f"dk_bias should vanish without RoPE: |dk_bias| / |dk_weight| = {ratio:.2e}"
             continue
         errors[name] = rel_err(g, r)
     return errors

@@ -336,3 +336,21 @@ def test_error_bad_scale_type():
     q, k, v = qkv()
     with pytest.raises(TypeError, match="scale"):
         na2d(q, k, v, 3, scale="0.1")
+
+
+def test_eager_inference_calls_the_backend_without_the_custom_op(monkeypatch):
+    """Plain no-grad calls skip the custom op (host time only); calls that need autograd go through it."""
+    from surge_ops.na2d import op as na2d_op
+
+    calls = []
+    custom_op = na2d_op.na2d_forward
+    monkeypatch.setattr(na2d_op, "na2d_forward", lambda *args: calls.append(args) or custom_op(*args))
+    q, k, v = (torch.randn(2, 9, 11, 2, 8) for _ in range(3))
+    expected = na2d(q, k, v, 5, backend="torch")
+    assert calls == []
+    with torch.no_grad():
+        na2d(q.requires_grad_(), k, v, 5, backend="torch")
+    assert calls == []
+    got = na2d(q, k, v, 5, backend="torch")
+    assert len(calls) == 1 and got.requires_grad
+    torch.testing.assert_close(got.detach(), expected, rtol=0, atol=0)

@@ -1,0 +1,134 @@
+"""Host time of one ``surge_ops`` call on top of its kernel: checks, backend selection, custom op.
+
+A NAD forward makes one attention call per block (15 at 512 x 512), so a few tens of microseconds of
+Python per call add up to a visible share of the decoder's latency in eager mode. This script times,
+on a small map (so the kernel itself is short), per call and without synchronising:
+
+* ``backend``: the chosen backend's ``forward`` alone (the kernel launch and its allocations);
+* ``public (inference)``: ``surge_ops.na2d`` / ``na2d_qknorm_rope`` without gradients, which runs the
+  backend directly (``surge_ops._dispatch.eager_inference``);
+* ``custom op``: the ``torch.library`` custom op that torch.compile and autograd go through;
+* ``public (grad)``: the public call on inputs that require grad (custom op + autograd record).
+
+The overhead of a path is its time minus ``backend``. ``--stub`` registers a backend that only
+allocates its outputs, so that on a CPU (where the reference's compute would drown it) the rows show
+the Python layers alone.
+
+Examples:
+  python benchmarks/bench_dispatch.py                 # CUDA backend when built, else the best here
+  python benchmarks/bench_dispatch.py --device cpu --stub
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from benchmarks import harness  # noqa: E402
+import surge_ops  # noqa: E402
+from surge_ops import _checks  # noqa: E402
+from surge_ops.na2d import op as na2d_op  # noqa: E402
+from surge_ops.qknorm_rope import op as fused_op  # noqa: E402
+
+
+def host_us(fn, iters: int, device: str) -> float:
+    for _ in range(max(10, iters // 10)):
+        fn()
+    harness.synchronize(torch.device(device))
+    start = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    elapsed = time.perf_counter() - start
+    harness.synchronize(torch.device(device))
+    return elapsed / iters * 1e6
+
+
+class StubBackend:
+    """Allocates the outputs a backend would return and computes nothing."""
+
+    name = "stub"
+
+    def unavailable(self):
+        return None
+
+    def unsupported(self, *args, **kwargs):
+        return None
+
+    def forward(self, x, *args):
+        if x.dim() == 5:  # na2d: q, k, v, nb, scale
+            return torch.empty_like(x), x.new_empty(x.shape[:-1])
+        heads = args[1]  # fused: qkv, norm_params, heads, ...
+        return x.new_empty(*x.shape[:-1], x.shape[-1] // 3), x.new_empty(*x.shape[:-1], heads)
+
+
+def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int):
+    q = torch.randn(1, side, side, heads, head_dim, device=device)
+    nb = _checks.neighborhood(kernel_size, 1, False, (side, side))
+    scale = head_dim**-0.5
+    chosen = na2d_op.dispatcher.select(backend, q, q, q, nb, scale)
+    if not hasattr(chosen, "forward"):  # natten runs its own op (no custom op of ours to skip)
+        chosen = na2d_op.dispatcher.select("torch", q, q, q, nb, scale)
+    leaf = q.clone().requires_grad_()
+    flat = (list(nb.kernel_size), list(nb.dilation), list(nb.is_causal), scale, chosen.name)
+    return chosen.name, {
+        "backend": lambda: chosen.forward(q, q, q, nb, scale),
+        "public (inference)": lambda: surge_ops.na2d(q, q, q, kernel_size, backend=chosen.name),
+        "custom op": lambda: na2d_op.na2d_forward(q, q, q, *flat),
+        "public (grad)": lambda: surge_ops.na2d(leaf, leaf, leaf, kernel_size, backend=chosen.name),
+    }
+
+
+def fused_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int):
+    qkv = torch.randn(1, side, side, 3 * heads * head_dim, device=device)
+    params = [torch.ones(head_dim, device=device), torch.zeros(head_dim, device=device)] * 2
+    nb = _checks.neighborhood(kernel_size, 1, False, (side, side))
+    scale = head_dim**-0.5
+    chosen = fused_op.dispatcher.select(backend, qkv, params, heads, nb, 1e-6, True, scale)
+    leaf = qkv.clone().requires_grad_()
+    kw = dict(heads=heads, kernel_size=kernel_size, backend=chosen.name)
+    custom = (heads, list(nb.kernel_size), list(nb.dilation), 1e-6, True, scale, chosen.name)
+    return chosen.name, {
+        "backend": lambda: chosen.forward(qkv, params, heads, nb, 1e-6, True, scale),
+        "public (inference)": lambda: surge_ops.na2d_qknorm_rope(qkv, *params, **kw),
+        "custom op": lambda: fused_op.na2d_qknorm_rope_forward(qkv, *params, *custom),
+        "public (grad)": lambda: surge_ops.na2d_qknorm_rope(leaf, *params, **kw),
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--backend", default=None, help="backend to time (default: what backend=None picks)")
+    parser.add_argument("--stub", action="store_true", help="time the Python layers over a backend that computes nothing")
+    parser.add_argument("--side", type=int, default=16, help="token map side (small: the kernel is not the point)")
+    parser.add_argument("--iters", type=int, default=2000)
+    parser.add_argument("--out", default="benchmarks/results", help="results folder")
+    args = parser.parse_args(argv)
+
+    if args.stub:
+        for dispatcher in (na2d_op.dispatcher, fused_op.dispatcher):
+            if "stub" not in dispatcher.names:
+                dispatcher.register(StubBackend())
+        args.backend = "stub"
+    rows = []
+    for op, paths in (("na2d", na2d_paths), ("na2d_qknorm_rope", fused_paths)):
+        backend, fns = paths(args.backend, args.device, args.side, 2, 32, 5)
+        base = None
+        for path, fn in fns.items():
+            us = host_us(fn, args.iters, args.device)
+            base = us if base is None else base
+            rows.append({"op": op, "backend": backend, "path": path, "host_us": us, "overhead_us": us - base})
+            print(f"{op:18s} {backend:7s} {path:20s} {us:8.1f} us  (+{us - base:.1f})")
+    extra = {"side": args.side, "iters": args.iters, "stub": args.stub}
+    path = harness.write_results("dispatch", rows, device=args.device, extra=extra,
+                                 out_dir=args.out)
+    print("written:", path)
+
+
+if __name__ == "__main__":
+    main()
