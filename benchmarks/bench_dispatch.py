@@ -6,9 +6,10 @@ on a small map (so the kernel itself is short), per call and without synchronisi
 
 * ``backend``: the chosen backend's ``forward`` alone (the kernel launch and its allocations);
 * ``public (inference)``: ``surge_ops.na2d`` / ``na2d_qknorm_rope`` without gradients, which runs the
-  backend directly (``surge_ops._dispatch.eager_inference``);
+  backend directly (``surge_ops._dispatch.plain_eager``);
 * ``custom op``: the ``torch.library`` custom op that torch.compile and autograd go through;
-* ``public (grad)``: the public call on inputs that require grad (custom op + autograd record).
+* ``public (grad)``: the public call on inputs that require grad (recording autograd), and
+  ``public fwd+bwd`` / ``custom op fwd+bwd``: a forward and ``torch.autograd.grad`` through either path.
 
 The overhead of a path is its time minus ``backend``. ``--stub`` registers a backend that only
 allocates its outputs, so that on a CPU (where the reference's compute would drown it) the rows show
@@ -65,6 +66,21 @@ class StubBackend:
         heads = args[1]  # fused: qkv, norm_params, heads, ...
         return x.new_empty(*x.shape[:-1], x.shape[-1] // 3), x.new_empty(*x.shape[:-1], heads)
 
+    def backward(self, grad_out, *args):
+        if grad_out.dim() == 5:  # na2d: grad_out, q, k, v, out, lse, nb, scale
+            return tuple(torch.empty_like(t) for t in args[:3])
+        qkv, params = args[0], args[1]
+        return (torch.empty_like(qkv), *(torch.empty_like(p) for p in params))
+
+
+def backward_through(forward, leaves):
+    def step():
+        out = forward()
+        out = out[0] if isinstance(out, tuple) else out
+        torch.autograd.grad(out, leaves, torch.ones_like(out))
+
+    return step
+
 
 def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int):
     q = torch.randn(1, side, side, heads, head_dim, device=device)
@@ -80,6 +96,9 @@ def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim
         "public (inference)": lambda: surge_ops.na2d(q, q, q, kernel_size, backend=chosen.name),
         "custom op": lambda: na2d_op.na2d_forward(q, q, q, *flat),
         "public (grad)": lambda: surge_ops.na2d(leaf, leaf, leaf, kernel_size, backend=chosen.name),
+        "public fwd+bwd": backward_through(lambda: surge_ops.na2d(leaf, leaf, leaf, kernel_size, backend=chosen.name),
+                                           [leaf]),
+        "custom op fwd+bwd": backward_through(lambda: na2d_op.na2d_forward(leaf, leaf, leaf, *flat), [leaf]),
     }
 
 
@@ -97,6 +116,9 @@ def fused_paths(backend: str | None, device: str, side: int, heads: int, head_di
         "public (inference)": lambda: surge_ops.na2d_qknorm_rope(qkv, *params, **kw),
         "custom op": lambda: fused_op.na2d_qknorm_rope_forward(qkv, *params, *custom),
         "public (grad)": lambda: surge_ops.na2d_qknorm_rope(leaf, *params, **kw),
+        "public fwd+bwd": backward_through(lambda: surge_ops.na2d_qknorm_rope(leaf, *params, **kw), [leaf]),
+        "custom op fwd+bwd": backward_through(lambda: fused_op.na2d_qknorm_rope_forward(leaf, *params, *custom),
+                                              [leaf]),
     }
 
 

@@ -132,22 +132,26 @@ def cached(fn: Callable[[], str | None]) -> Callable[[], str | None]:
     return wrapper
 
 
-def eager_inference(*tensors: torch.Tensor) -> bool:
-    """True when a call may skip its custom op and run the chosen backend directly.
+def plain_eager(*tensors: torch.Tensor) -> bool:
+    """True when a call may bypass its custom op and run the chosen backend directly.
 
-    The custom ops exist for torch.compile, autograd and fake-tensor tracing; in plain eager inference
-    they only add host time (about 20 us a call on a CPU host, measured by
-    ``benchmarks/bench_dispatch.py``), which the NAD pays in each of its attention blocks. "Plain"
-    means: not compiling, no functorch transform, no torch-function or dispatch mode, only ordinary
-    tensors, and no gradient to record.
+    The custom ops exist for torch.compile and fake-tensor tracing; in plain eager mode they only add
+    host time, which the NAD pays in each of its attention blocks. Measured on a CPU host by
+    ``benchmarks/bench_dispatch.py --stub``: torch's custom-op autograd costs about 20 us a call more
+    than an ``autograd.Function``, and the custom op about 10 us more than no wrapper at inference.
+    "Plain" means: not compiling, no functorch transform, no torch-function or dispatch mode, and
+    only ordinary tensors. Autograd then goes through the op's eager ``autograd.Function``, whose
+    backward calls the same backend as the custom op's.
     """
     if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
         return False
     if torch._C._is_torch_function_mode_enabled() or torch._C._len_torch_dispatch_stack() > 0:
         return False
-    if any(type(t) is not torch.Tensor for t in tensors):
-        return False
-    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+    return all(type(t) is torch.Tensor for t in tensors)
+
+
+def records_grad(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 # Order of the kernel backends for backend=None: the CUDA kernels pass their GPU test suite

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, eager_inference, kernel_backends
+from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import NattenBackend, TorchBackend
 
 # Order is preference for backend=None; the kernels register themselves in front of the reference.
@@ -63,7 +63,9 @@ def na2d(
     chosen = dispatcher.select(backend, query, key, value, nb, scale)
     if hasattr(chosen, "delegate"):
         return chosen.delegate(query, key, value, nb, scale)
-    if eager_inference(query, key, value):
+    if plain_eager(query, key, value):
+        if records_grad(query, key, value):
+            return EagerNa2d.apply(query, key, value, chosen, nb, scale)
         return chosen.forward(query, key, value, nb, scale)[0]
     out, _ = na2d_forward(query, key, value, *_flat(nb), scale, chosen.name)
     return out
@@ -116,3 +118,20 @@ def _backward(ctx, grad_out, grad_lse):
 
 
 na2d_forward.register_autograd(_backward, setup_context=_setup_context)
+
+
+class EagerNa2d(torch.autograd.Function):
+    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
+
+    @staticmethod
+    def forward(ctx, query, key, value, backend, nb: Neighborhood, scale: float):
+        out, lse = backend.forward(query, key, value, nb, scale)
+        ctx.save_for_backward(query, key, value, out, lse)
+        ctx.backend, ctx.nb, ctx.scale = backend, nb, scale
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        query, key, value, out, lse = ctx.saved_tensors
+        dq, dk, dv = ctx.backend.backward(grad_out.contiguous(), query, key, value, out, lse, ctx.nb, ctx.scale)
+        return dq, dk, dv, None, None, None

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .. import _checks
-from .._dispatch import Dispatcher, kernel_backends
+from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 
 dispatcher = Dispatcher("pgm")
@@ -81,12 +81,15 @@ def pgm_loss(
     chosen = dispatcher.select(backend, pred, gt, valid, edge_mask)
     if hasattr(chosen, "delegate"):
         return chosen.delegate(pred, gt, valid, edge_mask, float(eps), reduction)
-    edge = None if edge_mask is None else edge_mask.contiguous()
-    compute_grad = torch.is_grad_enabled() and pred.requires_grad
-    per_sample, _ = pgm_forward(
-        pred.contiguous(), gt.contiguous(), valid.contiguous(), edge,
-        float(eps), reduction == "none", compute_grad, chosen.name,
-    )
+    inputs = (pred.contiguous(), gt.contiguous(), valid.contiguous(), None if edge_mask is None else edge_mask.contiguous())
+    compute_grad = records_grad(pred)
+    if plain_eager(*(t for t in inputs if t is not None)):
+        if compute_grad:
+            per_sample = EagerPgm.apply(*inputs, chosen, float(eps), reduction == "none")
+        else:
+            per_sample, _ = chosen.forward(*inputs, float(eps), reduction == "none", False)
+    else:
+        per_sample, _ = pgm_forward(*inputs, float(eps), reduction == "none", compute_grad, chosen.name)
     return per_sample if reduction == "none" else per_sample.sum()
 
 
@@ -110,13 +113,33 @@ def _setup_context(ctx, inputs, output):
     ctx.save_for_backward(output[1])
 
 
-def _backward(ctx, grad_loss, _grad_of_grad):
+def _scaled_grad(ctx, grad_loss):
+    """d loss / d pred, from the gradient the kernel saved, times the incoming gradient (per sample)."""
     (grad,) = ctx.saved_tensors
-    if grad.numel() == 0 and grad_loss.numel() > 0 and ctx.needs_input_grad[0]:
+    if not ctx.needs_input_grad[0]:
+        return None
+    if grad.numel() == 0 and grad_loss.numel() > 0:
         raise RuntimeError("pgm_forward ran with compute_grad=False, so it saved no gradient for pred")
-    scale = grad_loss.to(torch.float32).view(-1, 1, 1, 1)
-    dpred = (grad * scale).to(ctx.pred_dtype) if ctx.needs_input_grad[0] else None
-    return dpred, None, None, None, None, None, None, None
+    return (grad * grad_loss.to(torch.float32).view(-1, 1, 1, 1)).to(ctx.pred_dtype)
+
+
+def _backward(ctx, grad_loss, _grad_of_grad):
+    return _scaled_grad(ctx, grad_loss), None, None, None, None, None, None, None
 
 
 pgm_forward.register_autograd(_backward, setup_context=_setup_context)
+
+
+class EagerPgm(torch.autograd.Function):
+    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
+
+    @staticmethod
+    def forward(ctx, pred, gt, valid, edge_mask, backend, eps: float, per_sample: bool):
+        loss, grad = backend.forward(pred, gt, valid, edge_mask, eps, per_sample, True)
+        ctx.pred_dtype = pred.dtype
+        ctx.save_for_backward(grad)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_loss):
+        return _scaled_grad(ctx, grad_loss), None, None, None, None, None, None

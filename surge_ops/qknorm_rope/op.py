@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, eager_inference, kernel_backends
+from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 
 dispatcher = Dispatcher("na2d_qknorm_rope")
@@ -67,7 +67,9 @@ def na2d_qknorm_rope(
     scale = _checks.resolve_scale(scale, head_dim)
     params = list(norm_params.values())
     chosen = dispatcher.select(backend, qkv, params, heads, nb, eps, rope, scale)
-    if eager_inference(qkv, *params):
+    if plain_eager(qkv, *params):
+        if records_grad(qkv, *params):
+            return EagerQkNormRope.apply(qkv, *params, chosen, heads, nb, eps, rope, scale)
         return chosen.forward(qkv, params, heads, nb, eps, rope, scale)[0]
     out, _ = na2d_qknorm_rope_forward(
         qkv, *params, heads, list(nb.kernel_size), list(nb.dilation), eps, rope, scale, chosen.name
@@ -127,3 +129,23 @@ def _backward(ctx, grad_out, grad_lse):
 
 
 na2d_qknorm_rope_forward.register_autograd(_backward, setup_context=_setup_context)
+
+
+class EagerQkNormRope(torch.autograd.Function):
+    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
+
+    @staticmethod
+    def forward(ctx, qkv, q_norm_weight, q_norm_bias, k_norm_weight, k_norm_bias, backend, heads, nb, eps, rope,
+                scale):
+        params = [q_norm_weight, q_norm_bias, k_norm_weight, k_norm_bias]
+        out, lse = backend.forward(qkv, params, heads, nb, eps, rope, scale)
+        ctx.save_for_backward(qkv, *params, out, lse)
+        ctx.args = (backend, heads, nb, eps, rope, scale)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        qkv, qw, qb, kw, kb, out, lse = ctx.saved_tensors
+        backend, heads, nb, eps, rope, scale = ctx.args
+        grads = backend.backward(grad_out.contiguous(), qkv, [qw, qb, kw, kb], out, lse, heads, nb, eps, rope, scale)
+        return (*grads, None, None, None, None, None, None)

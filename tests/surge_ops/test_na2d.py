@@ -338,19 +338,27 @@ def test_error_bad_scale_type():
         na2d(q, k, v, 3, scale="0.1")
 
 
-def test_eager_inference_calls_the_backend_without_the_custom_op(monkeypatch):
-    """Plain no-grad calls skip the custom op (host time only); calls that need autograd go through it."""
+def test_plain_eager_calls_bypass_the_custom_op_with_the_same_numbers(monkeypatch):
+    """Eager calls run the backend directly (autograd through EagerNa2d); the custom op path, which
+    torch.compile takes, gives the same outputs and gradients."""
     from surge_ops.na2d import op as na2d_op
 
     calls = []
     custom_op = na2d_op.na2d_forward
     monkeypatch.setattr(na2d_op, "na2d_forward", lambda *args: calls.append(args) or custom_op(*args))
-    q, k, v = (torch.randn(2, 9, 11, 2, 8) for _ in range(3))
-    expected = na2d(q, k, v, 5, backend="torch")
-    assert calls == []
+    q, k, v = (torch.randn(2, 9, 11, 4, 8, dtype=torch.float64) for _ in range(3))
+    k, v = k[..., :2, :], v[..., :2, :]  # GQA: 4 query heads, 2 kv heads
+    grad = torch.randn_like(q)
+    eager_leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    eager = na2d(*eager_leaves, 5, dilation=(1, 2), backend="torch")
+    eager.backward(grad)
     with torch.no_grad():
-        na2d(q.requires_grad_(), k, v, 5, backend="torch")
+        inference = na2d(*eager_leaves, 5, dilation=(1, 2), backend="torch")
     assert calls == []
-    got = na2d(q, k, v, 5, backend="torch")
-    assert len(calls) == 1 and got.requires_grad
-    torch.testing.assert_close(got.detach(), expected, rtol=0, atol=0)
+    op_leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    out, _ = custom_op(*op_leaves, [5, 5], [1, 2], [False, False], 8**-0.5, "torch")
+    out.backward(grad)
+    torch.testing.assert_close(eager, out, rtol=0, atol=0)
+    torch.testing.assert_close(inference, out.detach(), rtol=0, atol=0)
+    for a, b in zip(eager_leaves, op_leaves):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)

@@ -394,3 +394,22 @@ def test_occlusion_edges_bad_inputs(kwargs, error, message):
     args.update(kwargs)
     with pytest.raises(error, match=message):
         occlusion_edges(**args)
+
+
+@pytest.mark.skipif(surge_ops.backends()["pgm"]["triton"] is not None, reason="needs the triton backend")
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_plain_eager_path_matches_the_custom_op(reduction):
+    """Eager calls bypass the custom op (autograd through EagerPgm): same loss and gradient. (The
+    torch backend is a plain autograd function, so the kernel path is checked with Triton.)"""
+    pred, gt, valid = random_maps(2, 7, 9)
+    edges = random_edges(2, 7, 9)
+    weights = torch.rand(2) if reduction == "none" else None
+    eager = pred.clone().requires_grad_()
+    loss = pgm_loss(eager, gt, valid, edges, reduction=reduction, backend="triton")
+    (loss if weights is None else (loss * weights).sum()).backward()
+    op = pred.clone().requires_grad_()
+    per_sample, _ = pgm_forward(op, gt, valid, edges, 1e-6, reduction == "none", True, "triton")
+    ref = per_sample if reduction == "none" else per_sample.sum()
+    (ref if weights is None else (ref * weights).sum()).backward()
+    torch.testing.assert_close(loss, ref, rtol=0, atol=0)
+    torch.testing.assert_close(eager.grad, op.grad, rtol=0, atol=0)

@@ -111,3 +111,21 @@ def test_reference_matches_timm():
     q, k = norm_rope(q, *params[:2]), norm_rope(k, *params[2:])
     expected, _ = na2d_reference(q.double(), k.double(), v.double(), nb, D**-0.5)
     assert rel_err(out, expected.flatten(-2)) < 1e-5
+
+
+def test_plain_eager_path_matches_the_custom_op():
+    """Eager calls bypass the custom op (autograd through EagerQkNormRope): same outputs and gradients."""
+    import surge_ops
+    from surge_ops.qknorm_rope.op import na2d_qknorm_rope_forward
+
+    qkv, params = make_inputs(2, 9, 10, 2, 16, torch.float64)
+    grad = torch.randn(2, 9, 10, 32, dtype=torch.float64)
+    eager = [t.clone().requires_grad_() for t in (qkv, *params)]
+    out = surge_ops.na2d_qknorm_rope(*eager, heads=2, kernel_size=5, dilation=(1, 2), backend="torch")
+    out.backward(grad)
+    op = [t.clone().requires_grad_() for t in (qkv, *params)]
+    ref, _ = na2d_qknorm_rope_forward(*op, 2, [5, 5], [1, 2], 1e-6, True, 16**-0.5, "torch")
+    ref.backward(grad)
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    for a, b in zip(eager, op):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
