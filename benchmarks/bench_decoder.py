@@ -933,23 +933,8 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
                 continue
             results.append({"decoder": decoder, "backend": backend, "policy": policy, "size": size,
                             "compiled": compiled is not None, "calls_profiled": 5,
-                            "kernels": top_events(prof, on_gpu, top)})
+                            "kernels": harness.top_events(prof, on_gpu, top, calls=5)})
     return results
-
-
-def top_events(prof, on_gpu: bool, top: int) -> list[dict]:
-    def self_us(event):
-        if not on_gpu:
-            return event.self_cpu_time_total
-        return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
-
-    events = [e for e in prof.key_averages() if self_us(e) > 0]
-    if on_gpu:
-        events = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA] or events
-    total = sum(self_us(e) for e in events) or 1.0
-    events.sort(key=self_us, reverse=True)
-    return [{"kernel": e.key[:160], "calls": e.count, "ms_per_decoder_call": self_us(e) / 1e3 / 5,
-             "share": self_us(e) / total} for e in events[:top]]
 
 
 # ---------------------------------------------------------------------------------------------

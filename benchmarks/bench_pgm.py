@@ -102,8 +102,13 @@ def bench_shape(shape, args) -> list[dict]:
         row.update(ms=ms, achieved_over_floor=ms / floor, achieved_over_autograd_floor=ms / autograd_floor,
                    speedup_vs_eager=(eager_ms / ms) if eager_ms else None,
                    peak_mib=harness.peak_memory_mib(step))
-        rows.append(row)
         print(f"  {row['shape']:>12} {variant:>8}: {ms:8.3f} ms  ({ms / floor:5.2f}x floor)", flush=True)
+        if args.profile:
+            row["profile"] = harness.profile_step(step)
+            print(f"    host {row['profile']['host_ms_per_call']:.3f} ms a call (profiled); device kernels:")
+            for k in row["profile"]["kernels"]:
+                print(f"      {k['ms_per_call']:8.4f} ms  {k['calls']:4d}x  {k['kernel'][:90]}")
+        rows.append(row)
     return rows
 
 
@@ -117,6 +122,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-edge", action="store_true", help="time without an edge mask")
     parser.add_argument("--warmup", type=int, default=10, help="untimed calls first (default: 10)")
     parser.add_argument("--iters", type=int, default=50, help="timed calls; the median is reported (default: 50)")
+    parser.add_argument("--profile", action="store_true",
+                        help="also profile each variant: host time a call and its top device kernels (torch profiler)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
     args = parser.parse_args(argv)
     bad = [v for v in args.variants if v not in VARIANTS]
@@ -129,7 +136,7 @@ def main(argv=None) -> int:
     rows = [row for shape in args.shapes for row in bench_shape(shape, args)]
     path = harness.write_results("pgm", rows, extra={"copy_bandwidth_gbs": harness.copy_bandwidth_gbs()},
                                  out_dir=args.out)
-    print(harness.markdown_table(rows))
+    print(harness.markdown_table([{k: v for k, v in row.items() if k != "profile"} for row in rows]))
     print(f"wrote {path}")
     return 0
 

@@ -51,6 +51,43 @@ def time_ms(fn: Callable[[], object], *, warmup: int = 10, iters: int = 50, devi
     return statistics.median(samples)
 
 
+def top_events(prof, on_gpu: bool, top: int, calls: int) -> list[dict]:
+    """The ``top`` events of a torch profile by self time (CUDA kernels on a GPU, CPU ops on a CPU),
+    each with its time per profiled call and its share of the total."""
+
+    def self_us(event):
+        if not on_gpu:
+            return event.self_cpu_time_total
+        return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
+
+    events = [e for e in prof.key_averages() if self_us(e) > 0]
+    if on_gpu:
+        events = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA] or events
+    total = sum(self_us(e) for e in events) or 1.0
+    events.sort(key=self_us, reverse=True)
+    return [{"kernel": e.key[:160], "calls": e.count, "ms_per_call": self_us(e) / 1e3 / calls,
+             "share": self_us(e) / total} for e in events[:top]]
+
+
+def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, device="cuda") -> dict:
+    """Host time per call and the top device kernels of ``calls`` calls of ``step`` (torch profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    device = torch.device(device)
+    on_gpu = device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if on_gpu else [])
+    for _ in range(3):
+        step()
+    synchronize(device)
+    with profile(activities=activities) as prof:
+        start = time.perf_counter()
+        for _ in range(calls):
+            step()
+        host_ms = (time.perf_counter() - start) * 1e3 / calls
+        synchronize(device)
+    return {"host_ms_per_call": host_ms, "kernels": top_events(prof, on_gpu, top, calls)}
+
+
 def peak_memory_mib(fn: Callable[[], object], device="cuda") -> float:
     """Peak device memory allocated while running ``fn`` once, above what was allocated before."""
     device = torch.device(device)

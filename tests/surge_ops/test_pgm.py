@@ -280,6 +280,25 @@ def test_compiled_loss_matches_eager():
     torch.testing.assert_close(got_grad, want_grad, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("backend", backend_params(["triton", "cuda"]))
+def test_compiled_kernel_loss_matches_eager(backend):
+    """torch.compile(fullgraph=True) traces the kernels' custom op (eager calls bypass it); on the CPU
+    with aot_eager, which needs no C++ compiler but still traces the fake and autograd registrations."""
+    device = backend_device(backend)
+    pred, gt, valid = random_maps(2, 8, 11, device=device)
+    edges = random_edges(2, 8, 11, device)
+
+    def loss_fn(p, g, v, e):
+        return 10 * pgm_loss(p, g, v, e, backend=backend) + pgm_loss(p, g, v, reduction="none", backend=backend).sum()
+
+    torch._dynamo.reset()
+    compiled = torch.compile(loss_fn, fullgraph=True, backend="inductor" if device == "cuda" else "aot_eager")
+    want, want_grad = value_and_grad(loss_fn, pred, gt, valid, edges)
+    got, got_grad = value_and_grad(compiled, pred, gt, valid, edges)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(got_grad, want_grad, rtol=1e-6, atol=1e-8)
+
+
 def test_pgm_is_listed():
     assert set(surge_ops.backends()["pgm"]) == {"cuda", "triton", "torch"}
     assert surge_ops.backends()["pgm"]["torch"] is None

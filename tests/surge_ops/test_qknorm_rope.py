@@ -129,3 +129,26 @@ def test_plain_eager_path_matches_the_custom_op():
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
     for a, b in zip(eager, op):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
+
+
+def test_torch_compile_fullgraph_traces_the_custom_op():
+    """torch.compile goes through the custom op (fake + autograd registrations; eager calls bypass it)
+    and matches eager in value and gradient. aot_eager: no C++ compiler needed on a CPU."""
+    import surge_ops
+
+    qkv, params = make_inputs(1, 8, 9, 2, 16, torch.float64)
+
+    def attend(x, *p):
+        return surge_ops.na2d_qknorm_rope(x, *p, heads=2, kernel_size=5, backend="torch").square().sum()
+
+    torch._dynamo.reset()
+    compiled = torch.compile(attend, fullgraph=True, backend="aot_eager")
+    results = []
+    for fn in (attend, compiled):
+        leaves = [t.clone().requires_grad_() for t in (qkv, *params)]
+        value = fn(*leaves)
+        results.append((value, torch.autograd.grad(value, leaves)))
+    (want, want_grads), (got, got_grads) = results
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    for a, b in zip(got_grads, want_grads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
