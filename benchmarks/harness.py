@@ -151,12 +151,17 @@ def _driver() -> str | None:
 
 
 def _commit() -> str | None:
+    """HEAD's short hash, with "+dirty" when tracked files differ from it (the numbers then belong to
+    the working tree, not to that commit)."""
+    here = pathlib.Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=pathlib.Path(__file__).resolve().parent)
-        return out.stdout.strip() or None
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=here).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                 text=True, timeout=10, cwd=here).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
+    return (head + ("+dirty" if changed else "")) or None
 
 
 def environment(device="cuda") -> dict:
