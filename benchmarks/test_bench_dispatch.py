@@ -1,0 +1,38 @@
+"""``bench_dispatch.py`` end to end on a tiny map: every path of both ops runs and gives a result.
+
+    pytest benchmarks/test_bench_dispatch.py
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from benchmarks import bench_dispatch as bench
+from surge_ops.na2d import op as na2d_op
+from surge_ops.qknorm_rope import op as fused_op
+
+PATHS = ("backend", "public (inference)", "custom op", "public (grad)", "public fwd+bwd", "custom op fwd+bwd")
+
+
+@pytest.fixture
+def restore_dispatchers():
+    saved = [dict(d._backends) for d in (na2d_op.dispatcher, fused_op.dispatcher)]
+    yield
+    for d, backends in zip((na2d_op.dispatcher, fused_op.dispatcher), saved):
+        d._backends.clear()
+        d._backends.update(backends)
+
+
+@pytest.mark.parametrize("stub", [True, False])
+def test_every_path_is_timed(tmp_path, stub, restore_dispatchers):
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    args = ["--device", device, "--iters", "20", "--side", "12", "--out", str(tmp_path)]
+    bench.main([*args, "--stub"] if stub else [*args, "--backend", "torch"])
+    (result,) = tmp_path.glob("dispatch_*.json")
+    rows = json.loads(result.read_text())["rows"]
+    assert [(r["op"], r["path"]) for r in rows] == [(op, p) for op in ("na2d", "na2d_qknorm_rope") for p in PATHS]
+    assert all(r["host_us"] > 0 for r in rows)
+    assert {r["backend"] for r in rows} == {"stub" if stub else "torch"}
