@@ -282,22 +282,26 @@ def main(argv=None):
                 **{f"matmul_TFLOPs_{n}": harness.matmul_tflops(d, args.tf32) for n, d in DTYPES.items()}}
     print("ceilings:", {k: round(v, 1) for k, v in ceilings.items()}, flush=True)
     columns = ["op", "stage", "dtype", "impl", "pass", "ms", "floor_ms", "x_floor", "note"]
-    rows = []
-    for side in args.stages:
-        for dtype_name in args.dtypes:
-            producers = [na2d_rows(args, side, dtype_name, device)]
-            if not args.no_fused:
-                producers.append(fused_rows(args, side, dtype_name, device))
-            for producer in producers:
-                for row in producer:
-                    rows.append(row)
-                    print("  ".join(cell(row.get(c, "")) for c in columns), flush=True)
-            torch.cuda.empty_cache()
+    rows, interrupted = [], False
+    try:
+        for side in args.stages:
+            for dtype_name in args.dtypes:
+                producers = [na2d_rows(args, side, dtype_name, device)]
+                if not args.no_fused:
+                    producers.append(fused_rows(args, side, dtype_name, device))
+                for producer in producers:
+                    for row in producer:
+                        rows.append(row)
+                        print("  ".join(cell(row.get(c, "")) for c in columns), flush=True)
+                torch.cuda.empty_cache()
+    except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep the rows measured so far
+        interrupted = True
+        print("interrupted: writing the rows measured so far", flush=True)
     add_speedups(rows)
     policy = "tf32" if args.tf32 else "fp32-strict (fp32 rows); bf16 inputs"
-    path = harness.write_results("bench_na2d", rows, extra={"ceilings": ceilings, "policy": policy,
-                                                            "kernel_size": args.kernel_size, "head_dim": args.head_dim},
-                                 out_dir=args.out)
+    extra = {"ceilings": ceilings, "policy": policy, "kernel_size": args.kernel_size, "head_dim": args.head_dim,
+             "interrupted": interrupted}
+    path = harness.write_results("bench_na2d", rows, extra=extra, out_dir=args.out)
     print()
     print(harness.markdown_table(rows))
     print(f"\nwritten: {path}")

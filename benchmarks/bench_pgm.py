@@ -133,9 +133,15 @@ def main(argv=None) -> int:
         parser.error("needs a CUDA GPU (the floors and timings are for the card)")
     print(f"pgm_loss forward+backward on {harness.card_name()}, copy bandwidth "
           f"{harness.copy_bandwidth_gbs():.0f} GB/s", flush=True)
-    rows = [row for shape in args.shapes for row in bench_shape(shape, args)]
-    path = harness.write_results("pgm", rows, extra={"copy_bandwidth_gbs": harness.copy_bandwidth_gbs()},
-                                 out_dir=args.out)
+    rows, interrupted = [], False
+    try:
+        for shape in args.shapes:
+            rows.extend(bench_shape(shape, args))
+    except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep the shapes measured so far
+        interrupted = True
+        print("interrupted: writing the rows measured so far", flush=True)
+    extra = {"copy_bandwidth_gbs": harness.copy_bandwidth_gbs(), "interrupted": interrupted}
+    path = harness.write_results("pgm", rows, extra=extra, out_dir=args.out)
     print(harness.markdown_table([{k: v for k, v in row.items() if k != "profile"} for row in rows]))
     print(f"wrote {path}")
     return 0

@@ -25,7 +25,9 @@ step() {  # step NAME SECONDS COMMAND...: runs with a time limit, logs to $OUT/N
   local name=$1 limit=$2; shift 2
   local t0=$SECONDS
   echo "=== $name (limit ${limit}s): $*" | tee -a "$OUT/suite.log"
-  timeout -k 10 "$limit" "$@" > "$OUT/$name.log" 2>&1
+  # SIGINT first: pytest then prints its summary of what ran, and the benchmarks write the rows they
+  # have (KeyboardInterrupt); SIGKILL 15 s later if the step is still there.
+  timeout -s INT -k 15 "$limit" "$@" > "$OUT/$name.log" 2>&1
   local rc=$?
   printf '%-22s rc=%-3s %5ss\n' "$name" "$rc" "$((SECONDS - t0))" | tee -a "$SUMMARY"
   tail -n 5 "$OUT/$name.log" | sed 's/^/    /'
@@ -50,7 +52,7 @@ if has build; then
 fi
 
 if has test; then
-  step pytest_cuda "${LIMIT_TEST:-300}" python3 -m pytest -m cuda -v -p no:cacheprovider -rs --durations=15 --junitxml="$OUT/pytest_cuda.xml" ${TEST_PATHS:-tests}
+  step pytest_cuda "${LIMIT_TEST:-300}" python3 -m pytest -m cuda -v -p no:cacheprovider -rfEs --tb=short --durations=15 --junitxml="$OUT/pytest_cuda.xml" ${TEST_PATHS:-tests}
 fi
 
 if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then
