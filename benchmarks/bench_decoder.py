@@ -748,6 +748,22 @@ def run_matrix(args, settings: Settings) -> list[dict]:
     todo = cases(args)
     rows = []
     bar = tqdm(todo, desc="decoder bench", unit="row", file=sys.stderr, disable=None)  # no bar in a log file
+    try:
+        measure_cases(args, settings, bar, models, compiler, rows)
+    except KeyboardInterrupt:  # e.g. `timeout -s INT`: report the rows measured so far
+        tqdm.write(f"interrupted after {len(rows)} of {len(todo)} rows: reporting those", file=sys.stderr)
+        args.profile = False
+    models.switch("none")
+    profiles = profile_top_kernels(args, settings, models, compiler) if args.profile else []
+    models.switch(None)
+    add_ratios(rows)
+    return sorted(rows, key=table_order), profiles
+
+
+def measure_cases(args, settings: Settings, bar, models: ModelCache, compiler: Compiler, rows: list[dict]) -> None:
+    """Appends one row per case of ``bar`` to ``rows`` (as it goes, so an interrupted run keeps them)."""
+    from tqdm import tqdm
+
     for case in bar:
         bar.set_postfix_str(f"{case.mode} {case.encoder} {case.decoder} {case.backend} {case.policy} {case.size}px b{case.batch}")
         row = case.key()
@@ -768,11 +784,6 @@ def run_matrix(args, settings: Settings) -> list[dict]:
             add_work(row, case, settings)
         rows.append(row)
         tqdm.write(summary_line(row), file=sys.stderr)
-    models.switch("none")
-    profiles = profile_top_kernels(args, settings, models, compiler) if args.profile else []
-    models.switch(None)
-    add_ratios(rows)
-    return sorted(rows, key=table_order), profiles
 
 
 def summary_line(row: dict) -> str:
