@@ -284,7 +284,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
   args.rows_per_warp = static_cast<int>(std::max<int64_t>(1, (args.r.rows + target_warps - 1) / target_warps));
   const int64_t warps = (args.r.rows + args.rows_per_warp - 1) / args.rows_per_warp;
   const int64_t blocks = (warps + kRowWarps - 1) / kRowWarps;
-  at::Tensor partials = at::zeros({blocks * kRowWarps, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
+  // Every warp of the grid writes its slot (zeros when it has no rows), so no zero-fill is needed.
+  at::Tensor partials = new_output({blocks * kRowWarps, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
   args.partials = partials.data_ptr<float>();
   const cudaStream_t stream = current_stream(f.qkv.device());
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {

@@ -4,21 +4,23 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
 from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal
-from .rope import rope_temperature
+from .rope import band_frequencies, neighborhood_temperature
 
 HEAD_DIMS = (32, 64, 128)
 
 
-def rope_frequencies(nb: Neighborhood, head_dim: int, device) -> torch.Tensor:
-    """The D/4 band frequencies, computed exactly as :func:`surge_ops.qknorm_rope.rope.rope_tables` does."""
-    temperature = max(rope_temperature(k, d) for k, d in zip(nb.kernel_size, nb.dilation))
-    bands = head_dim // 4
-    return 1.0 / (temperature ** (torch.arange(bands, device=device, dtype=torch.float32) / bands))
+@functools.lru_cache(maxsize=32)
+def rope_frequencies(nb: Neighborhood, head_dim: int, device: torch.device) -> torch.Tensor:
+    """The D/4 band frequencies (``rope.band_frequencies``). Cached: they depend on the neighbourhood
+    and head dim only, and building them is four small launches per call."""
+    return band_frequencies(head_dim, neighborhood_temperature(nb.kernel_size, nb.dilation), device)
 
 
 class CudaBackend:

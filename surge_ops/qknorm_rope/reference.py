@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from .._checks import Neighborhood
 from ..na2d.reference import na2d_reference, na2d_reference_backward
-from .rope import apply_rope, rope_tables, rope_temperature
+from .rope import apply_rope, neighborhood_temperature, rope_tables
 
 
 def split_qkv(qkv: torch.Tensor, heads: int):
@@ -26,7 +26,7 @@ def normalize_and_rotate(q, k, norm_params, nb: Neighborhood, eps: float, rope: 
     q = F.layer_norm(q, (D,), q_weight, q_bias, eps)
     k = F.layer_norm(k, (D,), k_weight, k_bias, eps)
     if rope:
-        temperature = max(rope_temperature(ks, d) for ks, d in zip(nb.kernel_size, nb.dilation))
+        temperature = neighborhood_temperature(nb.kernel_size, nb.dilation)
         sin, cos = rope_tables(q.shape[1], q.shape[2], D, temperature, q.device)
         q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
     return q, k
@@ -62,7 +62,7 @@ def na2d_qknorm_rope_reference_backward(grad_out, qkv, norm_params, heads, nb, e
     acc = torch.promote_types(qkv.dtype, torch.float32)
     dq, dk = dq.to(acc), dk.to(acc)
     if rope:
-        temperature = max(rope_temperature(ks, d) for ks, d in zip(nb.kernel_size, nb.dilation))
+        temperature = neighborhood_temperature(nb.kernel_size, nb.dilation)
         sin, cos = rope_tables(q.shape[1], q.shape[2], q.shape[-1], temperature, q.device)
         dq, dk = apply_rope(dq, -sin, cos), apply_rope(dk, -sin, cos)
     q_weight, _, k_weight, _ = norm_params

@@ -17,12 +17,23 @@ def rope_temperature(kernel_size: int, dilation: int = 1) -> float:
     return max(1.0, (dilation * (kernel_size - 1) + 1) / math.pi)
 
 
+def neighborhood_temperature(kernel_size, dilation) -> float:
+    """The temperature of a per-axis neighbourhood: the larger axis's (both axes share one table)."""
+    return max(rope_temperature(k, d) for k, d in zip(kernel_size, dilation))
+
+
+def band_frequencies(head_dim: int, temperature: float, device=None) -> torch.Tensor:
+    """The D/4 fp32 frequencies w_m = T^(-m / (D/4)), computed as timm does (every backend uses these)."""
+    bands = head_dim // 4
+    return 1.0 / (temperature ** (torch.arange(bands, device=device, dtype=torch.float32) / bands))
+
+
 def rope_tables(X: int, Y: int, head_dim: int, temperature: float, device=None):
     """(sin, cos), each [X, Y, head_dim] in fp32, one angle per channel pair repeated twice."""
     if head_dim % 4:
         raise ValueError(f"head_dim must be divisible by 4 for 2-D RoPE, got {head_dim}")
     bands = head_dim // 4
-    freqs = 1.0 / (temperature ** (torch.arange(bands, device=device, dtype=torch.float32) / bands))
+    freqs = band_frequencies(head_dim, temperature, device)
     rows = torch.arange(X, device=device, dtype=torch.float32)[:, None, None] * freqs  # [X, 1, M]
     cols = torch.arange(Y, device=device, dtype=torch.float32)[None, :, None] * freqs  # [1, Y, M]
     angles = torch.cat([rows.expand(X, Y, bands), cols.expand(X, Y, bands)], dim=-1)

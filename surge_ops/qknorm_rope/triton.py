@@ -18,7 +18,7 @@ import torch
 
 from .._checks import Neighborhood
 from ..na2d import triton as na2d_triton
-from .rope import rope_temperature
+from .rope import band_frequencies, neighborhood_temperature
 
 ROWS_PER_BLOCK = 32
 
@@ -28,9 +28,7 @@ def rope_tables(X: int, Y: int, head_dim: int, nb: Neighborhood, device: torch.d
     """(sin, cos) [X + Y, D/4] fp32: row angles then column angles, the same fp32 products as
     ``rope.rope_tables`` (which expands them to [X, Y, D]). Cached: they depend on the shape only,
     and building them is several small launches per call."""
-    temperature = max(rope_temperature(k, d) for k, d in zip(nb.kernel_size, nb.dilation))
-    bands = head_dim // 4
-    freqs = 1.0 / (temperature ** (torch.arange(bands, device=device, dtype=torch.float32) / bands))
+    freqs = band_frequencies(head_dim, neighborhood_temperature(nb.kernel_size, nb.dilation), device)
     positions = torch.cat([torch.arange(X, device=device, dtype=torch.float32),
                            torch.arange(Y, device=device, dtype=torch.float32)])
     angles = positions[:, None] * freqs

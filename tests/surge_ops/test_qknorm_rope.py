@@ -152,3 +152,17 @@ def test_torch_compile_fullgraph_traces_the_custom_op():
     torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
     for a, b in zip(got_grads, want_grads):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_cuda_backend_frequencies_are_the_reference_tables():
+    """The CUDA kernels rotate by rope_frequencies(...) bands; they must be the reference's angles."""
+    from surge_ops.qknorm_rope.cuda import rope_frequencies
+    from surge_ops.qknorm_rope.rope import rope_tables
+
+    nb = neighborhood((7, 9), (2, 1), False, (20, 20))
+    freqs = rope_frequencies(nb, 32, torch.device("cpu"))
+    assert rope_frequencies(nb, 32, torch.device("cpu")) is freqs  # cached
+    sin, _ = rope_tables(5, 6, 32, max((7 - 1) * 2 + 1, 9) / math.pi, "cpu")
+    x, y = torch.meshgrid(torch.arange(5.0), torch.arange(6.0), indexing="ij")
+    angles = torch.cat([x[..., None] * freqs, y[..., None] * freqs], -1).repeat_interleave(2, -1)
+    torch.testing.assert_close(angles.sin(), sin, rtol=0, atol=0)
