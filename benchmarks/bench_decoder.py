@@ -534,8 +534,9 @@ class ModelCache:
 class Compiler:
     """torch.compile(dynamic=True) per model, within a budget of compile seconds; failures fall back."""
 
-    def __init__(self, mode: str, budget_s: float):
+    def __init__(self, mode: str, budget_s: float, compile_mode: str = "default"):
         self.mode, self.budget_s, self.spent_s = mode, budget_s, 0.0
+        self.compile_mode = compile_mode  # torch.compile's mode: "reduce-overhead" adds CUDA graphs
         self.compiled: dict[int, Callable] = {}
         self.failed: dict[int, str] = {}
 
@@ -554,7 +555,7 @@ class Compiler:
 
     def wrap(self, module: nn.Module) -> Callable:
         if id(module) not in self.compiled:
-            self.compiled[id(module)] = torch.compile(module, dynamic=True)
+            self.compiled[id(module)] = torch.compile(module, dynamic=True, mode=self.compile_mode)
         return self.compiled[id(module)]
 
     def forget(self, module: nn.Module) -> None:
@@ -743,7 +744,7 @@ def priority(case: Case, best: str | None):
 def run_matrix(args, settings: Settings) -> list[dict]:
     from tqdm import tqdm
 
-    compiler = Compiler(args.compile, args.compile_budget_s)
+    compiler = Compiler(args.compile, args.compile_budget_s, args.compile_mode)
     models = ModelCache(compiler)
     todo = cases(args)
     rows = []
@@ -1082,6 +1083,10 @@ def parse_args(argv=None):
     parser.add_argument("--compile", choices=("auto", "all", "none"), default="auto",
                         help="auto: compile the 512 px batch-1 inference rows (the paper's protocol) while the "
                              "budget lasts, eager elsewhere; all: every inference row; none: eager only")
+    parser.add_argument("--compile-mode", choices=("default", "reduce-overhead", "max-autotune-no-cudagraphs"),
+                        default="default",
+                        help="torch.compile mode of the compiled rows: default is the paper's protocol; reduce-overhead "
+                             "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's)")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
     parser.add_argument("--warmup", type=int, default=10)
@@ -1122,7 +1127,7 @@ def main(argv=None) -> pathlib.Path:
     settings = Settings(device, args.scale, args.warmup, args.iters, min(5, args.iters), args.row_budget_s)
     started = time.perf_counter()
     rows, profiles = run_matrix(args, settings)
-    extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
+    extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile, "compile_mode": args.compile_mode,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder."}
     if args.scenes:
         try:
