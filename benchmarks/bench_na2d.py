@@ -7,7 +7,8 @@ implementation -- ``triton`` and ``cuda`` (when built) through the public op, ``
 host time of the public op), the torch ``reference``, ``natten`` (its
 fastest backend on this machine, compiled flex attention where natten has no compiled library) and
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile`` -- and the fused
-core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d).
+core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
+``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly.
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -40,7 +41,7 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex")
-FUSED_IMPLS = ("fused-triton", "fused-cuda", "unfused-natten")
+FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "unfused-natten")
 
 
 def parse_args(argv=None):
@@ -156,7 +157,33 @@ def na2d_impl(name: str, kernel_size: int, side: int, device):
     return flex_na2d(kernel_size, side, device), None
 
 
+class FusedKernelsOnly:
+    """The fused core's backend forward + backward called directly (no custom op, dispatch, autograd)."""
+
+    def __init__(self, backend: str, heads: int, kernel_size: int):
+        from surge_ops.qknorm_rope.op import dispatcher
+
+        self.backend, self.heads, self.kernel_size = dispatcher.get(backend), heads, kernel_size
+
+    def forward_and_backward(self, qkv, *params):
+        from surge_ops._checks import neighborhood
+
+        nb = neighborhood(self.kernel_size, 1, False, qkv.shape[1:3])
+        args = (self.heads, nb, 1e-6, True, (qkv.shape[-1] // (3 * self.heads)) ** -0.5)
+        grad = self.grad = torch.randn_like(self.backend.forward(qkv, list(params), *args)[0])
+
+        def step():  # returns (d qkv, d q_norm_weight, d q_norm_bias, d k_norm_weight, d k_norm_bias)
+            out, lse = self.backend.forward(qkv, list(params), *args)
+            return self.backend.backward(grad, qkv, list(params), out, lse, *args)
+
+        return step
+
+
 def fused_impl(name: str, heads: int, kernel_size: int):
+    if name.endswith("-kernels"):
+        backend = name.removeprefix("fused-").removesuffix("-kernels")
+        reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
+        return (FusedKernelsOnly(backend, heads, kernel_size), None) if reason is None else (None, reason)
     if name.startswith("fused-"):
         backend = name.removeprefix("fused-")
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
@@ -252,8 +279,11 @@ def fused_rows(args, side, dtype_name, device):
             yield {**label, "ms": None, "note": f"unavailable: {reason}"}
             continue
         bytes_moved, flops = attention_costs(side, heads, D, k, qkv.element_size(), False, args.batch)
-        yield time_row(label, lambda fn=fn: forward_and_backward(fn, (qkv, *params)), bytes_moved, flops, dtype,
-                       args.tf32, args.iters)
+        if isinstance(fn, FusedKernelsOnly):
+            make_step = lambda fn=fn: fn.forward_and_backward(qkv, *params)  # noqa: E731
+        else:
+            make_step = lambda fn=fn: forward_and_backward(fn, (qkv, *params))  # noqa: E731
+        yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters)
 
 
 def add_speedups(rows):

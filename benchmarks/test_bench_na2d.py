@@ -89,6 +89,13 @@ def test_fused_core_forward_backward(benchmark, impl, dtype_name):
     dtype = bench.DTYPES[dtype_name]
     qkv = torch.randn(1, SIDE, SIDE, 3 * HEADS * HEAD_DIM, device=DEVICE, dtype=dtype)
     params = [torch.randn(HEAD_DIM, device=DEVICE, dtype=dtype) * 0.2 + offset for offset in (1, 0, 1, 0)]
+    if isinstance(fn, bench.FusedKernelsOnly):
+        dqkv = timed(benchmark, fn.forward_and_backward(qkv, *params))[0]
+        leaves = [t.detach().double().requires_grad_() for t in (qkv, *params)]
+        ref = surge_ops.na2d_qknorm_rope(*leaves, heads=HEADS, kernel_size=KERNEL, backend="torch")
+        (ref_dqkv,) = torch.autograd.grad(ref, leaves[:1], fn.grad.double())
+        assert rel_err(dqkv, ref_dqkv) < TOLERANCE[dtype_name]
+        return
     timed(benchmark, bench.forward_and_backward(fn, (qkv, *params)))
     with torch.no_grad():
         out = fn(qkv, *params)
