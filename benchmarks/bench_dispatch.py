@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import statistics
 import sys
 import time
 
@@ -37,16 +38,20 @@ from surge_ops.na2d import op as na2d_op  # noqa: E402
 from surge_ops.qknorm_rope import op as fused_op  # noqa: E402
 
 
-def host_us(fn, iters: int, device: str) -> float:
+def host_us(fn, iters: int, device: str, blocks: int = 20) -> float:
+    """Median over ``blocks`` blocks of the mean host time of a call (a shared host's hiccups drop out)."""
     for _ in range(max(10, iters // 10)):
         fn()
     harness.synchronize(torch.device(device))
-    start = time.perf_counter()
-    for _ in range(iters):
-        fn()
-    elapsed = time.perf_counter() - start
+    per_block = max(1, iters // blocks)
+    samples = []
+    for _ in range(blocks):
+        start = time.perf_counter()
+        for _ in range(per_block):
+            fn()
+        samples.append((time.perf_counter() - start) / per_block * 1e6)
     harness.synchronize(torch.device(device))
-    return elapsed / iters * 1e6
+    return statistics.median(samples)
 
 
 class StubBackend:
