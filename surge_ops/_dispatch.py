@@ -132,6 +132,17 @@ def cached(fn: Callable[[], str | None]) -> Callable[[], str | None]:
     return wrapper
 
 
+def _mode_probes():
+    """torch's (private) probes for transforms and modes; None if this torch lacks one, and then
+    every call takes the custom op, which is always correct."""
+    names = ("_are_functorch_transforms_active", "_is_torch_function_mode_enabled", "_len_torch_dispatch_stack")
+    probes = tuple(getattr(torch._C, name, None) for name in names)
+    return None if any(p is None for p in probes) else probes
+
+
+_MODE_PROBES = _mode_probes()
+
+
 def plain_eager(*tensors: torch.Tensor) -> bool:
     """True when a call may bypass its custom op and run the chosen backend directly.
 
@@ -143,9 +154,10 @@ def plain_eager(*tensors: torch.Tensor) -> bool:
     only ordinary tensors. Autograd then goes through the op's eager ``autograd.Function``, whose
     backward calls the same backend as the custom op's.
     """
-    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+    if _MODE_PROBES is None or torch.compiler.is_compiling():
         return False
-    if torch._C._is_torch_function_mode_enabled() or torch._C._len_torch_dispatch_stack() > 0:
+    functorch_active, function_mode, dispatch_stack = _MODE_PROBES
+    if functorch_active() or function_mode() or dispatch_stack() > 0:
         return False
     return all(type(t) is torch.Tensor for t in tensors)
 

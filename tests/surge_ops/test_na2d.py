@@ -362,3 +362,19 @@ def test_plain_eager_calls_bypass_the_custom_op_with_the_same_numbers(monkeypatc
     torch.testing.assert_close(inference, out.detach(), rtol=0, atol=0)
     for a, b in zip(eager_leaves, op_leaves):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
+
+
+def test_without_torch_mode_probes_every_call_takes_the_custom_op(monkeypatch):
+    """plain_eager relies on private torch probes; a torch without them must still give right answers."""
+    from surge_ops import _dispatch
+    from surge_ops.na2d import op as na2d_op
+
+    monkeypatch.setattr(_dispatch, "_MODE_PROBES", None)
+    calls = []
+    custom_op = na2d_op.na2d_forward
+    monkeypatch.setattr(na2d_op, "na2d_forward", lambda *args: calls.append(args) or custom_op(*args))
+    q = torch.randn(1, 7, 8, 1, 8)
+    out = na2d(q, q, q, 3, backend="torch")
+    assert len(calls) == 1
+    monkeypatch.setattr(_dispatch, "_MODE_PROBES", _dispatch._mode_probes())
+    torch.testing.assert_close(out, na2d(q, q, q, 3, backend="torch"), rtol=0, atol=0)
