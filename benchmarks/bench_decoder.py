@@ -914,12 +914,8 @@ def best_backend(backends: Sequence[str]) -> str | None:
 def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: Compiler, top: int = 15) -> list[dict]:
     """Top CUDA kernels (CPU ops on a CPU) by self time, for each decoder at 512 px batch 1, as timed
     (compiled where the row was)."""
-    from torch.profiler import ProfilerActivity, profile
-
     device = settings.device
     size = 512 if 512 in args.sizes else args.sizes[0]
-    on_gpu = device.type == "cuda"
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if on_gpu else [])
     results = []
     for decoder in DECODERS:
         backend = NO_BACKEND if decoder == "convstack-l" else best_backend(args.backends)
@@ -933,19 +929,12 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
             call = workload.make_call(compiled) if compiled is not None else workload.once
             try:
                 with POLICIES[policy].flags(), POLICIES[policy].autocast_scope(device), torch.inference_mode():
-                    for _ in range(3):
-                        call()
-                    harness.synchronize(device)
-                    with profile(activities=activities) as prof:
-                        for _ in range(5):
-                            call()
-                        harness.synchronize(device)
+                    profiled = harness.profile_step(call, calls=5, top=top, device=device)
             except Exception as error:  # noqa: BLE001
                 results.append({"decoder": decoder, "backend": backend, "policy": policy, "error": one_line(error)})
                 continue
             results.append({"decoder": decoder, "backend": backend, "policy": policy, "size": size,
-                            "compiled": compiled is not None, "calls_profiled": 5,
-                            "kernels": harness.top_events(prof, on_gpu, top, calls=5)})
+                            "compiled": compiled is not None, "calls_profiled": 5, **profiled})
     return results
 
 
@@ -1127,7 +1116,8 @@ def main(argv=None) -> pathlib.Path:
     settings = Settings(device, args.scale, args.warmup, args.iters, min(5, args.iters), args.row_budget_s)
     started = time.perf_counter()
     rows, profiles = run_matrix(args, settings)
-    extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile, "compile_mode": args.compile_mode,
+    extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
+             "compile_mode": args.compile_mode,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder."}
     if args.scenes:
         try:

@@ -131,7 +131,8 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--backend", default=None, help="backend to time (default: what backend=None picks)")
-    parser.add_argument("--stub", action="store_true", help="time the Python layers over a backend that computes nothing")
+    parser.add_argument("--stub", action="store_true",
+                        help="time the Python layers over a backend that computes nothing")
     parser.add_argument("--side", type=int, default=16, help="token map side (small: the kernel is not the point)")
     parser.add_argument("--iters", type=int, default=2000)
     parser.add_argument("--out", default="benchmarks/results", help="results folder")

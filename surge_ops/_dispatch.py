@@ -141,6 +141,7 @@ def _mode_probes():
 
 
 _MODE_PROBES = _mode_probes()
+_PLAIN_TYPES = (torch.Tensor, torch.nn.Parameter)
 
 
 def plain_eager(*tensors: torch.Tensor) -> bool:
@@ -151,7 +152,7 @@ def plain_eager(*tensors: torch.Tensor) -> bool:
     ``benchmarks/bench_dispatch.py --stub``: torch's custom-op autograd costs about 20 us a call more
     than an ``autograd.Function``, and the custom op about 10 us more than no wrapper at inference.
     "Plain" means: not compiling, no functorch transform, no torch-function or dispatch mode, and
-    only ordinary tensors. Autograd then goes through the op's eager ``autograd.Function``, whose
+    only ordinary tensors or ``nn.Parameter``s (a module's LayerNorm weights; no subclass behaviour). Autograd then goes through the op's eager ``autograd.Function``, whose
     backward calls the same backend as the custom op's.
     """
     if _MODE_PROBES is None or torch.compiler.is_compiling():
@@ -159,7 +160,7 @@ def plain_eager(*tensors: torch.Tensor) -> bool:
     functorch_active, function_mode, dispatch_stack = _MODE_PROBES
     if functorch_active() or function_mode() or dispatch_stack() > 0:
         return False
-    return all(type(t) is torch.Tensor for t in tensors)
+    return all(type(t) in _PLAIN_TYPES for t in tensors)
 
 
 def records_grad(*tensors: torch.Tensor) -> bool:

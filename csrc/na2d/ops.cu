@@ -91,7 +91,7 @@ std::tuple<at::Tensor, at::Tensor> forward_into_new(const at::Tensor& q, const a
                                                     const Problem& p, const NormArgs& norm) {
   at::Tensor out = new_output(q.sizes(), q.options());
   at::Tensor lse = new_output({q.size(0), q.size(1), q.size(2), q.size(3)}, q.options().dtype(at::kFloat));
-  const ForwardViews views{token_view(q), token_view(k),         token_view(v), mutable_token_view(out),
+  const ForwardViews views{token_view(q), token_view(k), token_view(v), mutable_token_view(out),
                            lse.data_ptr<float>(), row_stats(lse), norm};
   launch_forward(p, views);
   return {out, lse};

@@ -81,7 +81,8 @@ def pgm_loss(
     chosen = dispatcher.select(backend, pred, gt, valid, edge_mask)
     if hasattr(chosen, "delegate"):
         return chosen.delegate(pred, gt, valid, edge_mask, float(eps), reduction)
-    inputs = (pred.contiguous(), gt.contiguous(), valid.contiguous(), None if edge_mask is None else edge_mask.contiguous())
+    edge = None if edge_mask is None else edge_mask.contiguous()
+    inputs = (pred.contiguous(), gt.contiguous(), valid.contiguous(), edge)
     compute_grad = records_grad(pred)
     if plain_eager(*(t for t in inputs if t is not None)):
         if compute_grad:

@@ -25,10 +25,12 @@ def rel_err(actual: torch.Tensor, expected: torch.Tensor) -> float:
     return ((actual - expected).norm() / expected.norm()).item()
 
 
-# The LayerNorm parameter gradients of the fused core are sums over every token of products that
-# largely cancel, so the bf16 roundings inside the attention backward (P and dS enter the dots in bf16)
-# weigh more in them than in any one element: seen up to 1.003e-2 on small CPU maps; allowed 2e-2.
-PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 1e-2}
+# The Triton fused core's LayerNorm parameter gradients, against a float64 reference: sums over every
+# token of products that largely cancel, so the bf16 roundings inside the attention backward (P and dS
+# enter the dots in bf16) weigh more in them than in any one element: seen up to 1.003e-2 on small CPU
+# maps; allowed 2e-2. (The CUDA tests compare 16-bit runs with a reference in the same dtype and keep
+# TOLERANCE for these gradients too.)
+PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2}
 FUSED_GRADS = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
 
 
@@ -49,9 +51,10 @@ def fused_grad_errors(grads, ref_grads, rope: bool) -> dict[str, float]:
     return errors
 
 
-def assert_fused_within(errors: dict[str, float], dtype: torch.dtype, tf32: bool = False) -> None:
+def assert_fused_within(errors: dict[str, float], dtype: torch.dtype, parameter_tolerance=PARAMETER_TOLERANCE,
+                        tf32: bool = False) -> None:
     for name, error in errors.items():
-        table = PARAMETER_TOLERANCE if name in FUSED_GRADS[1:] else TOLERANCE
+        table = parameter_tolerance if name in FUSED_GRADS[1:] else TOLERANCE
         limit = TF32_TOLERANCE if tf32 else table[dtype]
         assert error < limit, (name, errors)
 

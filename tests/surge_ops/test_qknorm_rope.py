@@ -113,6 +113,21 @@ def test_reference_matches_timm():
     assert rel_err(out, expected.flatten(-2)) < 1e-5
 
 
+def test_module_parameters_take_the_plain_eager_path(monkeypatch):
+    """The NAD passes its LayerNorm nn.Parameters: those calls must bypass the custom op too."""
+    import surge_ops
+    from surge_ops.qknorm_rope import op as fused_op
+
+    calls = []
+    custom_op = fused_op.na2d_qknorm_rope_forward
+    monkeypatch.setattr(fused_op, "na2d_qknorm_rope_forward", lambda *args: calls.append(args) or custom_op(*args))
+    qkv, params = make_inputs(1, 8, 9, 2, 16)
+    norm = [torch.nn.Parameter(p) for p in params]
+    out = surge_ops.na2d_qknorm_rope(qkv, *norm, heads=2, kernel_size=5, backend="torch")
+    out.sum().backward()
+    assert calls == [] and all(p.grad is not None for p in norm)
+
+
 def test_plain_eager_path_matches_the_custom_op():
     """Eager calls bypass the custom op (autograd through EagerQkNormRope): same outputs and gradients."""
     import surge_ops

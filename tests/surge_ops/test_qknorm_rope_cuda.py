@@ -12,7 +12,8 @@ from surge_ops._checks import neighborhood
 from surge_ops.qknorm_rope import cuda as fused_cuda
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from .kernel_checks import (  # noqa: F401
-    NAD_STAGES, TF32_EXACT_BELOW, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_and_strict, rel_err,
+    NAD_STAGES, TF32_EXACT_BELOW, TOLERANCE, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_and_strict,
+    rel_err,
 )
 
 REASON = fused_cuda.BACKEND.unavailable()
@@ -44,7 +45,7 @@ def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=Tr
     errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse), **fused_grad_errors(grads, ref_grads, rope)}
     assert out.shape == (*qkv.shape[:-1], heads * D) and out.dtype == qkv.dtype
     assert all(g.shape == t.shape and g.dtype == t.dtype for g, t in zip(grads, (qkv, *params)))
-    assert_fused_within(errors, qkv.dtype, tf32)
+    assert_fused_within(errors, qkv.dtype, parameter_tolerance=TOLERANCE, tf32=tf32)
     if tf32:
         assert errors["out"] > TF32_EXACT_BELOW, f"exact-fp32 accuracy with TF32 allowed: {errors}"
     return grads
@@ -79,7 +80,8 @@ def test_odd_shapes(case, dtype):
 @pytest.mark.parametrize("case", ["nad-128x128h4", "borders-nonsquare-batch", "dilation2", "head-dim-128", "no-rope"])
 def test_tf32_tensor_cores(case):
     """allow_tf32: fp32 attention on TF32 tensor cores (the LayerNorm/RoPE passes stay fp32)."""
-    B, X, Y, H, D, kernel_size, dilation, rope = (1, 128, 128, 4, 64, 9, 1, True) if case.startswith("nad") else ODD_CASES[case]
+    nad_stage = (1, 128, 128, 4, 64, 9, 1, True)
+    B, X, Y, H, D, kernel_size, dilation, rope = nad_stage if case.startswith("nad") else ODD_CASES[case]
     check_against_reference(*make_inputs(B, X, Y, H, D, torch.float32), H, kernel_size, dilation, rope, tf32=True)
 
 
