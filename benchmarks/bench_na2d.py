@@ -234,11 +234,14 @@ def attention_costs(side, heads, D, k, elem, fwd_only: bool, batch: int):
 def time_row(label: dict, make_step, bytes_moved, flops, dtype, tf32, iters):
     """Times ``make_step()`` (built here, so a failure while building it is also just a row)."""
     try:
-        ms = harness.time_ms(make_step(), warmup=3, iters=iters)
+        step = make_step()
+        ms = harness.time_ms(step, warmup=3, iters=iters)
+        gpu_ms = harness.device_ms(step)
     except Exception as exc:  # a failing implementation is a row, not the end of the run
         return {**label, "ms": None, "note": f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
     floor = harness.floor_ms(bytes_moved=bytes_moved, flops=flops, dtype=dtype, tf32=tf32)
-    return {**label, "ms": ms, "floor_ms": floor, "x_floor": ms / floor}
+    return {**label, "ms": ms, "gpu_ms": gpu_ms, "floor_ms": floor, "x_floor": ms / floor,
+            "gpu_x_floor": gpu_ms / floor}
 
 
 def na2d_rows(args, side, dtype_name, device):
@@ -311,7 +314,7 @@ def main(argv=None):
     ceilings = {"copy_GBps": harness.copy_bandwidth_gbs(),
                 **{f"matmul_TFLOPs_{n}": harness.matmul_tflops(d, args.tf32) for n, d in DTYPES.items()}}
     print("ceilings:", {k: round(v, 1) for k, v in ceilings.items()}, flush=True)
-    columns = ["op", "stage", "dtype", "impl", "pass", "ms", "floor_ms", "x_floor", "note"]
+    columns = ["op", "stage", "dtype", "impl", "pass", "ms", "gpu_ms", "floor_ms", "x_floor", "gpu_x_floor", "note"]
     rows, interrupted = [], False
     try:
         for side in args.stages:

@@ -88,6 +88,27 @@ def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, d
     return {"host_ms_per_call": host_ms, "kernels": top_events(prof, on_gpu, top, calls)}
 
 
+def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> float:
+    """Device time per call of ``fn``: the summed self time of its CUDA kernels (torch profiler).
+    Unlike ``time_ms`` it leaves out host time and launch gaps, so it is what a kernel's floor is
+    compared with when the host, not the GPU, sets the wall time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    device = torch.device(device)
+    if device.type != "cuda":
+        return float("nan")
+    fn()
+    synchronize(device)
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(calls):
+            fn()
+        synchronize(device)
+    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    total_us = sum(getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)
+                   for e in kernels)
+    return total_us / 1e3 / calls
+
+
 def peak_memory_mib(fn: Callable[[], object], device="cuda") -> float:
     """Peak device memory allocated while running ``fn`` once, above what was allocated before."""
     device = torch.device(device)
