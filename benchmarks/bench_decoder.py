@@ -753,9 +753,13 @@ def run_matrix(args, settings: Settings) -> list[dict]:
         measure_cases(args, settings, bar, models, compiler, rows)
     except KeyboardInterrupt:  # e.g. `timeout -s INT`: report the rows measured so far
         tqdm.write(f"interrupted after {len(rows)} of {len(todo)} rows: reporting those", file=sys.stderr)
-        args.profile = False
+        args.profile, args.scenes = False, 0  # out of time: write what was measured
     models.switch("none")
-    profiles = profile_top_kernels(args, settings, models, compiler) if args.profile else []
+    try:
+        profiles = profile_top_kernels(args, settings, models, compiler) if args.profile else []
+    except KeyboardInterrupt:
+        tqdm.write("interrupted while profiling: reporting the timings without profiles", file=sys.stderr)
+        profiles, args.scenes = [], 0
     models.switch(None)
     add_ratios(rows)
     return sorted(rows, key=table_order), profiles
@@ -1122,8 +1126,8 @@ def main(argv=None) -> pathlib.Path:
     if args.scenes:
         try:
             extra["quality"], extra["quality_source"] = quality_rows(args, settings)
-        except Exception as error:  # noqa: BLE001
-            extra["quality_error"] = one_line(error)
+        except (Exception, KeyboardInterrupt) as error:  # noqa: BLE001 -- the timings are written either way
+            extra["quality_error"] = one_line(error) or type(error).__name__
     if profiles:
         extra["profiles"] = profiles
     extra["ceilings"] = ceilings(device, args.policies)
