@@ -59,6 +59,9 @@ def parse_args(argv=None):
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--tf32", action="store_true", help="allow TF32 for fp32 matmuls (policy 'tf32')")
     parser.add_argument("--iters", type=int, default=30, help="timed repetitions per row (median reported)")
+    parser.add_argument("--profile-host", action="store_true",
+                        help="also record each row's top host-side operations (torch profiler), to see where "
+                             "the wall time beyond gpu_ms goes")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default benchmarks/results)")
     return parser.parse_args(argv)
 
@@ -231,17 +234,18 @@ def attention_costs(side, heads, D, k, elem, fwd_only: bool, batch: int):
     return fwd_bytes + 8 * n * D * elem + 8 * n, 14 * n * k * k * D
 
 
-def time_row(label: dict, make_step, bytes_moved, flops, dtype, tf32, iters):
+def time_row(label: dict, make_step, bytes_moved, flops, dtype, tf32, iters, profile_host=False):
     """Times ``make_step()`` (built here, so a failure while building it is also just a row)."""
     try:
         step = make_step()
         ms = harness.time_ms(step, warmup=3, iters=iters)
         gpu_ms = harness.device_ms(step)
+        extra = {"host_profile": harness.profile_step(step, top=8, host=True)} if profile_host else {}
     except Exception as exc:  # a failing implementation is a row, not the end of the run
         return {**label, "ms": None, "note": f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
     floor = harness.floor_ms(bytes_moved=bytes_moved, flops=flops, dtype=dtype, tf32=tf32)
     return {**label, "ms": ms, "gpu_ms": gpu_ms, "floor_ms": floor, "x_floor": ms / floor,
-            "gpu_x_floor": gpu_ms / floor}
+            "gpu_x_floor": gpu_ms / floor, **extra}
 
 
 def na2d_rows(args, side, dtype_name, device):
@@ -265,7 +269,7 @@ def na2d_rows(args, side, dtype_name, device):
             else:
                 make_step = lambda fn=fn: forward_and_backward(fn, (q, kk, v))  # noqa: E731
             bytes_moved, flops = attention_costs(side, heads, D, k, q.element_size(), pass_name == "fwd", args.batch)
-            yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters)
+            yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters, args.profile_host)
 
 
 def fused_rows(args, side, dtype_name, device):
@@ -286,7 +290,7 @@ def fused_rows(args, side, dtype_name, device):
             make_step = lambda fn=fn: fn.forward_and_backward(qkv, *params)  # noqa: E731
         else:
             make_step = lambda fn=fn: forward_and_backward(fn, (qkv, *params))  # noqa: E731
-        yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters)
+        yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters, args.profile_host)
 
 
 def add_speedups(rows):
@@ -315,7 +319,15 @@ def main(argv=None):
                 **{f"matmul_TFLOPs_{n}": harness.matmul_tflops(d, args.tf32) for n, d in DTYPES.items()}}
     print("ceilings:", {k: round(v, 1) for k, v in ceilings.items()}, flush=True)
     columns = ["op", "stage", "dtype", "impl", "pass", "ms", "gpu_ms", "floor_ms", "x_floor", "gpu_x_floor", "note"]
-    rows, interrupted = [], False
+    policy = "tf32" if args.tf32 else "fp32-strict (fp32 rows); bf16 inputs"
+    extra = {"ceilings": ceilings, "policy": policy, "kernel_size": args.kernel_size, "head_dim": args.head_dim,
+             "interrupted": True, "host_profiles": []}
+    rows = []
+
+    def write():  # after every row: a run killed mid-way (a hung compile) keeps what it measured
+        add_speedups(rows)
+        return harness.write_results("bench_na2d", rows, extra=extra, out_dir=args.out)
+
     try:
         for side in args.stages:
             for dtype_name in args.dtypes:
@@ -324,17 +336,17 @@ def main(argv=None):
                     producers.append(fused_rows(args, side, dtype_name, device))
                 for producer in producers:
                     for row in producer:
+                        if "host_profile" in row:
+                            extra["host_profiles"].append({**{c: row[c] for c in columns[:5]},
+                                                           **row.pop("host_profile")})
                         rows.append(row)
                         print("  ".join(cell(row.get(c, "")) for c in columns), flush=True)
+                        write()
                 torch.cuda.empty_cache()
+        extra["interrupted"] = False
     except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep the rows measured so far
-        interrupted = True
         print("interrupted: writing the rows measured so far", flush=True)
-    add_speedups(rows)
-    policy = "tf32" if args.tf32 else "fp32-strict (fp32 rows); bf16 inputs"
-    extra = {"ceilings": ceilings, "policy": policy, "kernel_size": args.kernel_size, "head_dim": args.head_dim,
-             "interrupted": interrupted}
-    path = harness.write_results("bench_na2d", rows, extra=extra, out_dir=args.out)
+    path = write()
     print()
     print(harness.markdown_table(rows))
     print(f"\nwritten: {path}")

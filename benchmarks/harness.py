@@ -69,8 +69,9 @@ def top_events(prof, on_gpu: bool, top: int, calls: int) -> list[dict]:
              "share": self_us(e) / total} for e in events[:top]]
 
 
-def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, device="cuda") -> dict:
-    """Host time per call and the top device kernels of ``calls`` calls of ``step`` (torch profiler)."""
+def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, device="cuda", host: bool = False) -> dict:
+    """Host time per call and the top device kernels of ``calls`` calls of ``step`` (torch profiler);
+    ``host=True`` lists the top host-side (CPU) operations instead, to find where host time goes."""
     from torch.profiler import ProfilerActivity, profile
 
     device = torch.device(device)
@@ -85,7 +86,8 @@ def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, d
             step()
         host_ms = (time.perf_counter() - start) * 1e3 / calls
         synchronize(device)
-    return {"host_ms_per_call": host_ms, "kernels": top_events(prof, on_gpu, top, calls)}
+    key = "host_ops" if host else "kernels"
+    return {"host_ms_per_call": host_ms, key: top_events(prof, on_gpu and not host, top, calls)}
 
 
 def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> float:

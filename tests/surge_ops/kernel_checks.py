@@ -34,7 +34,10 @@ PARAMETER_TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2}
 FUSED_GRADS = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
 
 
-def fused_grad_errors(grads, ref_grads, rope: bool) -> dict[str, float]:
+TF32_EPS = 2.0**-10  # machine epsilon of TF32's 10-bit mantissa
+
+
+def fused_grad_errors(grads, ref_grads, rope: bool, tf32: bool = False) -> dict[str, float]:
     """rel_err of each gradient of na2d_qknorm_rope; checks the one gradient that is zero in exact math."""
     errors = {}
     for name, g, r in zip(FUSED_GRADS, grads, ref_grads):
@@ -42,8 +45,10 @@ def fused_grad_errors(grads, ref_grads, rope: bool) -> dict[str, float]:
             # Without RoPE a shared key bias shifts every score of a query equally: its true gradient
             # is zero, so only its size relative to the weight gradient is meaningful. What is left is
             # the rounding of P and dS to the input dtype (Triton, 2 x 13 x 17 x 2 heads, D = 64, k = 7:
-            # |dk_bias| / |dk_weight| = 3.9e-3 bf16, 5.4e-4 fp16, 3.2e-7 fp32, i.e. about eps / 2).
-            bound = max(4 * torch.finfo(g.dtype).eps, 1e-5)
+            # |dk_bias| / |dk_weight| = 3.9e-3 bf16, 5.4e-4 fp16, 3.2e-7 fp32, i.e. about eps / 2; CUDA
+            # on TF32, H100: 4.1e-4, TF32's eps / 2.4).
+            eps = TF32_EPS if tf32 else torch.finfo(g.dtype).eps
+            bound = max(4 * eps, 1e-5)
             ratio = (g.double().norm() / grads[3].double().norm()).item()
             assert ratio <= bound, f"dk_bias should vanish without RoPE: |dk_bias| / |dk_weight| = {ratio:.2e}"
             continue

@@ -42,7 +42,7 @@ def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=Tr
     qkv_ref, params_ref = qkv.to(ref_dtype), [p.to(ref_dtype) for p in params]
     ref_out, ref_lse = na2d_qknorm_rope_reference(qkv_ref, params_ref, heads, nb, EPS, rope, scale)
     ref_grads = na2d_qknorm_rope_reference_backward(grad_out.to(ref_dtype), qkv_ref, params_ref, heads, nb, EPS, rope, scale)
-    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse), **fused_grad_errors(grads, ref_grads, rope)}
+    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse), **fused_grad_errors(grads, ref_grads, rope, tf32)}
     assert out.shape == (*qkv.shape[:-1], heads * D) and out.dtype == qkv.dtype
     assert all(g.shape == t.shape and g.dtype == t.dtype for g, t in zip(grads, (qkv, *params)))
     assert_fused_within(errors, qkv.dtype, parameter_tolerance=TOLERANCE, tf32=tf32)
