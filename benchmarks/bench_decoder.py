@@ -186,7 +186,11 @@ def natten_note() -> str:
         return "natten not installed"
     if getattr(natten, "HAS_LIBNATTEN", False):
         return f"natten {natten.__version__} with its compiled library"
-    return f"natten {natten.__version__} without its compiled library (flex attention backend)"
+    from surge_ops.na2d.op import dispatcher
+
+    how = "compiled (torch_compile=True) for 16-bit inputs, eager for fp32" if dispatcher.get("natten").compile_flex \
+        else "eager"
+    return f"natten {natten.__version__} without its compiled library (flex attention backend, {how})"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1118,6 +1122,8 @@ def main(argv=None) -> pathlib.Path:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: torch sees no CUDA device (use --device cpu)")
     settings = Settings(device, args.scale, args.warmup, args.iters, min(5, args.iters), args.row_budget_s)
+    if device.type == "cuda" and "natten" in args.backends and Attention.parse("natten").unavailable() is None:
+        harness.allow_natten_flex_compile()  # eager flex attention runs out of memory at 512^2 tokens
     started = time.perf_counter()
     rows, profiles = run_matrix(args, settings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,

@@ -74,11 +74,7 @@ def parse_args(argv=None):
 def natten_na2d(kernel_size: int):
     import natten
 
-    try:
-        natten.allow_flex_compile()
-        natten.allow_flex_compile_backprop()
-    except AttributeError:
-        pass
+    harness.allow_natten_flex_compile()
 
     def run(q, k, v):
         # natten compiles its flex attention only for 16-bit inputs; fp32 runs it eagerly.

@@ -111,6 +111,18 @@ def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> flo
     return total_us / 1e3 / calls
 
 
+def allow_natten_flex_compile() -> None:
+    """Opts in to natten's compiled flex attention, its fastest backend where it has no compiled
+    library (natten warns that it cannot vouch for it), and has surge_ops' ``natten`` backend use it."""
+    import natten
+
+    from surge_ops.na2d.op import dispatcher
+
+    for name in ("allow_flex_compile", "allow_flex_compile_backprop"):
+        getattr(natten, name, lambda: None)()
+    dispatcher.get("natten").compile_flex = True
+
+
 def peak_memory_mib(fn: Callable[[], object], device="cuda") -> float:
     """Peak device memory allocated while running ``fn`` once, above what was allocated before."""
     device = torch.device(device)

@@ -50,6 +50,12 @@ class NattenBackend:
     """
 
     name = "natten"
+    # natten without its compiled library runs torch's flex attention eagerly, which materialises the
+    # N x N scores (out of memory on an 80 GB card at the NAD's 512^2 stage). Compiling it is natten's
+    # fastest path there, but natten makes it opt-in (natten.allow_flex_compile, with a warning about
+    # correctness); callers that opt in (the benchmarks) set this to pass torch_compile=True for the
+    # 16-bit inputs natten compiles.
+    compile_flex = False
 
     def unavailable(self) -> str | None:
         return _natten_missing()
@@ -66,6 +72,8 @@ class NattenBackend:
             # natten's CPU path goes through torch's eager flex attention, which warns on every call.
             warnings.simplefilter("ignore", UserWarning)
             warnings.simplefilter("ignore", FutureWarning)
+            extra = {"torch_compile": True} if self.compile_flex and q.dtype in (torch.float16, torch.bfloat16) else {}
             return natten.na2d(
-                q, k, v, kernel_size=nb.kernel_size, dilation=nb.dilation, is_causal=nb.is_causal, scale=scale
+                q, k, v, kernel_size=nb.kernel_size, dilation=nb.dilation, is_causal=nb.is_causal, scale=scale,
+                **extra,
             )

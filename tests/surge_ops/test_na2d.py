@@ -378,3 +378,21 @@ def test_without_torch_mode_probes_every_call_takes_the_custom_op(monkeypatch):
     assert len(calls) == 1
     monkeypatch.setattr(_dispatch, "_MODE_PROBES", _dispatch._mode_probes())
     torch.testing.assert_close(out, na2d(q, q, q, 3, backend="torch"), rtol=0, atol=0)
+
+
+def test_natten_backend_compiles_flex_only_when_asked_and_only_for_16_bit(monkeypatch):
+    """The natten backend passes torch_compile=True (natten's compiled flex attention) only after a
+    caller opts in, and only for the 16-bit inputs natten compiles."""
+    from surge_ops.na2d.op import dispatcher
+
+    calls = []
+    monkeypatch.setattr(natten, "na2d", lambda *args, **kwargs: calls.append(kwargs.get("torch_compile")) or args[0])
+    backend = dispatcher.get("natten")
+    nb = neighborhood(3, 1, False, (5, 5))
+    q32 = torch.randn(1, 5, 5, 1, 16)
+    backend.delegate(q32, q32, q32, nb, 0.25)
+    monkeypatch.setattr(backend, "compile_flex", True)
+    backend.delegate(q32, q32, q32, nb, 0.25)
+    q16 = q32.bfloat16()
+    backend.delegate(q16, q16, q16, nb, 0.25)
+    assert calls == [None, None, True]
