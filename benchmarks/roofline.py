@@ -1,0 +1,168 @@
+"""Where an eager decoder's time must go: a per-operation roofline, computed without a GPU.
+
+Runs one forward of NAD or ConvStack-L on the meta device under a dispatch mode that sees every aten
+operation (and the fused attention custom op), and gives each one the time it needs at least on a
+card: ``max(bytes / copy bandwidth, FLOPs / matmul rate)``, where bytes are its inputs read once plus
+its outputs written once. Summed per kind of operation (matmul, convolution, attention, elementwise
+and normalisation, copies, ...), this is the floor of *eager* execution -- each op a kernel that
+round-trips its tensors through memory -- which the measured eager time of ``bench_decoder.py`` can
+be read against. The number of operations that launch kernels is printed too: with ~5-10 us of
+host time each, it is the floor of host time per forward.
+
+The rates default to those measured on an NVIDIA H100 80GB HBM3 by ``bench_decoder.py`` (copy
+2981 GB/s; dense matmul 782 TFLOP/s bf16, 408 tf32, 51.3 fp32); pass ``--ceilings RESULT.json`` to
+take another card's. The bf16 policy is modelled by a bf16 model (autocast keeps a few ops in fp32:
+a small underestimate of their bytes).
+
+Examples:
+  python benchmarks/roofline.py                                   # NAD and ConvStack-L, 512 px, bf16
+  python benchmarks/roofline.py --size 512 --batch 8 --policy tf32
+  python benchmarks/roofline.py --ceilings benchmarks/results/decoder_<card>_<date>.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import pathlib
+import sys
+import warnings
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from benchmarks import bench_decoder as bench  # noqa: E402
+
+H100_CEILINGS = {"copy_gbs": 2981.4, "bfloat16_tflops": 782.4, "tf32_tflops": 408.1, "float32_tflops": 51.3}
+POLICY_DTYPES = {"bf16": (torch.bfloat16, "bfloat16_tflops"), "tf32": (torch.float32, "tf32_tflops"),
+                 "fp32-strict": (torch.float32, "float32_tflops")}
+# Operations that launch no kernel (views, metadata).
+NO_KERNEL = {"view", "_unsafe_view", "reshape", "permute", "transpose", "t", "expand", "unsqueeze", "squeeze",
+             "select", "slice", "split", "split_with_sizes", "unbind", "alias", "detach", "as_strided",
+             "empty", "empty_strided", "new_empty", "lift_fresh", "dropout"}  # dropout: identity in eval
+KINDS = (("matmul", ("mm", "addmm", "bmm", "baddbmm", "linear")),
+         ("convolution", ("conv",)),
+         ("attention", ("na2d",)),
+         ("normalisation", ("norm", "native_layer_norm", "native_group_norm")),
+         ("copy / cast", ("copy", "_to_copy", "clone", "contiguous", "cat", "stack")),
+         ("elementwise", ("add", "mul", "sub", "div", "gelu", "silu", "relu", "exp", "sigmoid", "tanh", "where",
+                          "pow", "neg", "clamp", "rsqrt", "fill", "zeros", "ones", "full")))
+
+
+def kind_of(name: str) -> str:
+    for kind, keys in KINDS:
+        if any(key in name for key in keys):
+            return kind
+    return "other"
+
+
+def flops_of(name: str, args, out) -> int:
+    """2 MACs per multiply-add of the matmul and convolution ops; 4 N k^2 D heads for the attention
+    custom ops (fused core or na2d), whose insides no counter sees."""
+    if name == "linear":
+        x, weight = args[0], args[1]
+        return 2 * x.numel() * weight.shape[0]
+    if name in ("mm", "addmm"):
+        a, b = args[-2], args[-1]
+        return 2 * a.shape[0] * a.shape[1] * b.shape[1]
+    if name == "conv2d":
+        weight = args[1]
+        return 2 * out.numel() * weight[0].numel()
+    if name == "conv_transpose2d":
+        x, weight = args[0], args[1]
+        return 2 * x.numel() * weight[0].numel()
+    if name == "na2d_qknorm_rope_forward":
+        qkv, kernel_size = args[0], args[6]
+        b, x, y, c = qkv.shape
+        return 4 * b * x * y * kernel_size[0] * kernel_size[1] * (c // 3)
+    if name == "na2d_forward":
+        q, kernel_size = args[0], args[3]
+        return 4 * q.numel() * kernel_size[0] * kernel_size[1]
+    return 0
+
+
+class OpRecorder(TorchDispatchMode):
+    """Records (op name, bytes read + written, FLOPs) of every operation that runs."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops: list[tuple[str, int, int]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        name = func.overloadpacket.__name__ if hasattr(func, "overloadpacket") else str(func)
+        if name in NO_KERNEL or (name == "contiguous" and args[0].is_contiguous()):
+            return out
+        tensors_in = [t for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor)]
+        tensors_out = [t for t in tree_flatten(out)[0] if isinstance(t, torch.Tensor)]
+        moved = sum(t.numel() * t.element_size() for t in tensors_in + tensors_out)
+        self.ops.append((name, moved, flops_of(name, args, out)))
+        return out
+
+
+def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale) -> list[tuple[str, int, int]]:
+    grid = size // bench.UPSAMPLING
+    with torch.device("meta"):
+        torch.manual_seed(0)
+        model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
+        features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
+    recorder = OpRecorder()
+    with torch.inference_mode(), recorder, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model(features)
+    return recorder.ops
+
+
+def summarise(ops, ceilings: dict, rate_key: str) -> list[dict]:
+    bandwidth, rate = ceilings["copy_gbs"] * 1e9, ceilings[rate_key] * 1e12
+    by_kind: dict[str, dict] = collections.defaultdict(lambda: {"ops": 0, "gb": 0.0, "gflop": 0.0, "floor_ms": 0.0})
+    for name, moved, flops in ops:
+        row = by_kind[kind_of(name)]
+        row["ops"] += 1
+        row["gb"] += moved / 1e9
+        row["gflop"] += flops / 1e9
+        row["floor_ms"] += max(moved / bandwidth, flops / rate) * 1e3
+    total = sum(r["floor_ms"] for r in by_kind.values()) or 1.0
+    rows = [{"kind": kind, **r, "share": r["floor_ms"] / total} for kind, r in by_kind.items()]
+    return sorted(rows, key=lambda r: -r["floor_ms"])
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--decoders", nargs="+", default=list(bench.DECODERS), choices=bench.DECODERS)
+    parser.add_argument("--size", type=int, default=512, help="output side in px (a multiple of 16)")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--policy", default="bf16", choices=list(POLICY_DTYPES))
+    parser.add_argument("--scale", default="paper", choices=list(bench.SCALES))
+    parser.add_argument("--ceilings", type=pathlib.Path, default=None, metavar="RESULT.json",
+                        help="a bench_decoder.py result whose measured ceilings to use (default: the H100's)")
+    args = parser.parse_args(argv)
+    if args.size % bench.UPSAMPLING:
+        parser.error(f"--size must be a multiple of {bench.UPSAMPLING}, got {args.size}")
+    return args
+
+
+def main(argv=None) -> dict[str, list[dict]]:
+    args = parse_args(argv)
+    ceilings = json.loads(args.ceilings.read_text())["ceilings"] if args.ceilings else H100_CEILINGS
+    dtype, rate_key = POLICY_DTYPES[args.policy]
+    report = {}
+    for decoder in args.decoders:
+        ops = record(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale])
+        rows = report[decoder] = summarise(ops, ceilings, rate_key)
+        total = sum(r["floor_ms"] for r in rows)
+        print(f"\n{decoder}, {args.size} px, batch {args.batch}, {args.policy}: {len(ops)} kernel-launching ops, "
+              f"eager floor {total:.3f} ms")
+        print(f"{'kind':15s} {'ops':>5s} {'GB':>8s} {'GFLOP':>9s} {'floor ms':>9s} {'share':>6s}")
+        for r in rows:
+            print(f"{r['kind']:15s} {r['ops']:5d} {r['gb']:8.3f} {r['gflop']:9.1f} {r['floor_ms']:9.3f} {r['share']:6.1%}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""The per-operation roofline of benchmarks/roofline.py, checked against counts made independently."""
+
+from __future__ import annotations
+
+import torch
+
+from benchmarks import bench_decoder as bench
+from benchmarks import roofline
+
+
+def test_flops_match_the_meta_flop_count_and_the_attention_formula():
+    """matmul + convolution + attention FLOPs equal bench_decoder's count (FlopCounterMode + the
+    attention hooks) for both decoders at the tiny scale."""
+    scale = bench.SCALES["tiny"]
+    for decoder in bench.DECODERS:
+        ops = roofline.record(decoder, 64, 2, torch.float32, scale)
+        case = bench.Case("decoder", "none", decoder, "torch" if decoder == "nad" else bench.NO_BACKEND, "fp32", 64, 2)
+        work = bench.count_work(case, "tiny")
+        assert sum(flops for _, _, flops in ops) == work["matmul"] + work["conv"] + work["attention"]
+
+
+def test_bytes_and_floor_of_one_linear():
+    """A lone Linear: bytes are input + weight + bias + output once; the floor is the larger of the
+    bandwidth and compute times."""
+    layer = torch.nn.Linear(32, 48).to("meta")
+    recorder = roofline.OpRecorder()
+    with torch.inference_mode(), recorder:
+        layer(torch.empty(10, 32, device="meta"))
+    (name, moved, flops), = recorder.ops
+    assert roofline.kind_of(name) == "matmul"
+    assert moved == 4 * (10 * 32 + 48 * 32 + 48 + 10 * 48) and flops == 2 * 10 * 32 * 48
+    ceilings = {"copy_gbs": 1.0, "float32_tflops": 1e-3}  # 1 GB/s and 1 GFLOP/s: easy arithmetic
+    (row,) = roofline.summarise(recorder.ops, ceilings, "float32_tflops")
+    assert row["floor_ms"] == max(moved / 1e9, flops / 1e9) * 1e3 and row["share"] == 1.0
+
+
+def test_cli_reports_both_decoders(capsys):
+    report = roofline.main(["--scale", "tiny", "--size", "64", "--policy", "fp32-strict"])
+    assert set(report) == set(bench.DECODERS)
+    assert "eager floor" in capsys.readouterr().out
