@@ -62,6 +62,8 @@ def parse_args(argv=None):
     parser.add_argument("--profile-host", action="store_true",
                         help="also record each row's top host-side operations (torch profiler), to see where "
                              "the wall time beyond gpu_ms goes")
+    parser.add_argument("--device", default="cuda", choices=["cuda", "cpu"],
+                        help="cpu only checks that the script runs (the torch reference, tiny timings)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default benchmarks/results)")
     return parser.parse_args(argv)
 
@@ -230,16 +232,16 @@ def attention_costs(side, heads, D, k, elem, fwd_only: bool, batch: int):
     return fwd_bytes + 8 * n * D * elem + 8 * n, 14 * n * k * k * D
 
 
-def time_row(label: dict, make_step, bytes_moved, flops, dtype, tf32, iters, profile_host=False):
+def time_row(label: dict, make_step, bytes_moved, flops, dtype, args, device):
     """Times ``make_step()`` (built here, so a failure while building it is also just a row)."""
     try:
         step = make_step()
-        ms = harness.time_ms(step, warmup=3, iters=iters)
-        gpu_ms = harness.device_ms(step)
-        extra = {"host_profile": harness.profile_step(step, top=8, host=True)} if profile_host else {}
+        ms = harness.time_ms(step, warmup=3, iters=args.iters, device=device)
+        gpu_ms = harness.device_ms(step, device=device)
+        extra = {"host_profile": harness.profile_step(step, top=8, device=device, host=True)} if args.profile_host else {}
     except Exception as exc:  # a failing implementation is a row, not the end of the run
         return {**label, "ms": None, "note": f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
-    floor = harness.floor_ms(bytes_moved=bytes_moved, flops=flops, dtype=dtype, tf32=tf32)
+    floor = harness.floor_ms(bytes_moved=bytes_moved, flops=flops, dtype=dtype, tf32=args.tf32, device=device)
     return {**label, "ms": ms, "gpu_ms": gpu_ms, "floor_ms": floor, "x_floor": ms / floor,
             "gpu_x_floor": gpu_ms / floor, **extra}
 
@@ -265,7 +267,7 @@ def na2d_rows(args, side, dtype_name, device):
             else:
                 make_step = lambda fn=fn: forward_and_backward(fn, (q, kk, v))  # noqa: E731
             bytes_moved, flops = attention_costs(side, heads, D, k, q.element_size(), pass_name == "fwd", args.batch)
-            yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters, args.profile_host)
+            yield time_row(label, make_step, bytes_moved, flops, dtype, args, device)
 
 
 def fused_rows(args, side, dtype_name, device):
@@ -286,7 +288,7 @@ def fused_rows(args, side, dtype_name, device):
             make_step = lambda fn=fn: fn.forward_and_backward(qkv, *params)  # noqa: E731
         else:
             make_step = lambda fn=fn: forward_and_backward(fn, (qkv, *params))  # noqa: E731
-        yield time_row(label, make_step, bytes_moved, flops, dtype, args.tf32, args.iters, args.profile_host)
+        yield time_row(label, make_step, bytes_moved, flops, dtype, args, device)
 
 
 def add_speedups(rows):
@@ -307,12 +309,12 @@ def cell(value) -> str:
 
 def main(argv=None):
     args = parse_args(argv)
-    if not torch.cuda.is_available():
-        raise SystemExit("bench_na2d.py times GPU kernels: no CUDA device is visible")
-    device = torch.device("cuda")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("bench_na2d.py times GPU kernels: no CUDA device is visible (--device cpu to check the script)")
+    device = torch.device(args.device)
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
-    ceilings = {"copy_GBps": harness.copy_bandwidth_gbs(),
-                **{f"matmul_TFLOPs_{n}": harness.matmul_tflops(d, args.tf32) for n, d in DTYPES.items()}}
+    ceilings = {"copy_GBps": harness.copy_bandwidth_gbs(device),
+                **{f"matmul_TFLOPs_{n}": harness.matmul_tflops(d, args.tf32, device) for n, d in DTYPES.items()}}
     print("ceilings:", {k: round(v, 1) for k, v in ceilings.items()}, flush=True)
     columns = ["op", "stage", "dtype", "impl", "pass", "ms", "gpu_ms", "floor_ms", "x_floor", "gpu_x_floor", "note"]
     policy = "tf32" if args.tf32 else "fp32-strict (fp32 rows); bf16 inputs"
@@ -322,7 +324,7 @@ def main(argv=None):
 
     def write():  # after every row: a run killed mid-way (a hung compile) keeps what it measured
         add_speedups(rows)
-        return harness.write_results("bench_na2d", rows, extra=extra, out_dir=args.out)
+        return harness.write_results("bench_na2d", rows, device=device, extra=extra, out_dir=args.out)
 
     try:
         for side in args.stages:
@@ -338,7 +340,8 @@ def main(argv=None):
                         rows.append(row)
                         print("  ".join(cell(row.get(c, "")) for c in columns), flush=True)
                         write()
-                torch.cuda.empty_cache()
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
         extra["interrupted"] = False
     except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep the rows measured so far
         print("interrupted: writing the rows measured so far", flush=True)

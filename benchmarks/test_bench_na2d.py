@@ -102,3 +102,18 @@ def test_fused_core_forward_backward(benchmark, impl, dtype_name):
         ref = surge_ops.na2d_qknorm_rope(qkv.double(), *(p.double() for p in params), heads=HEADS,
                                          kernel_size=KERNEL, backend="torch")
     assert rel_err(out, ref) < TOLERANCE[dtype_name]
+
+
+def test_script_runs_end_to_end_on_the_cpu(tmp_path):
+    """``main`` writes its JSON and markdown (rows, ceilings, completion flag), here on the CPU with
+    the torch reference at the smallest NAD stage."""
+    import json
+
+    bench.main(["--device", "cpu", "--stages", "32", "--impls", "reference", "--dtypes", "fp32", "--no-fused",
+                "--passes", "fwd", "--iters", "1", "--head-dim", "16", "--out", str(tmp_path)])
+    (result,) = tmp_path.glob("bench_na2d_*.json")
+    data = json.loads(result.read_text())
+    assert data["interrupted"] is False and data["host_profiles"] == []
+    (row,) = data["rows"]
+    assert row["impl"] == "reference" and row["ms"] > 0 and row["floor_ms"] > 0
+    assert result.with_suffix(".md").exists()
