@@ -176,6 +176,7 @@ def card_name(device="cuda") -> str:
     return "cpu"
 
 
+@functools.lru_cache(maxsize=None)  # per process: results are rewritten after every row
 def _driver() -> str | None:
     try:
         out = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
@@ -185,6 +186,7 @@ def _driver() -> str | None:
         return None
 
 
+@functools.lru_cache(maxsize=None)
 def _commit() -> str | None:
     """HEAD's short hash, with "+dirty" when tracked files differ from it (the numbers then belong to
     the working tree, not to that commit)."""
