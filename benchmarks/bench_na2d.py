@@ -23,10 +23,8 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import math
 import pathlib
 import sys
-import warnings
 
 import torch
 import torch.nn.functional as F
@@ -74,18 +72,10 @@ def parse_args(argv=None):
 
 
 def natten_na2d(kernel_size: int):
-    import natten
-
+    """``natten.na2d`` on its fastest path here, through surge_ops' ``natten`` backend (which passes
+    ``torch_compile=True`` for the 16-bit inputs natten compiles; fp32 runs natten eagerly)."""
     harness.allow_natten_flex_compile()
-
-    def run(q, k, v):
-        # natten compiles its flex attention only for 16-bit inputs; fp32 runs it eagerly.
-        compiled = q.dtype in (torch.float16, torch.bfloat16)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return natten.na2d(q, k, v, kernel_size=kernel_size, torch_compile=compiled)
-
-    return run
+    return surge_na2d("natten", kernel_size)
 
 
 def flex_na2d(kernel_size: int, side: int, device):

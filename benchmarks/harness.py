@@ -51,14 +51,17 @@ def time_ms(fn: Callable[[], object], *, warmup: int = 10, iters: int = 50, devi
     return statistics.median(samples)
 
 
+def _self_device_us(event) -> float:
+    """An event's own device time (the attribute's name changed across torch versions)."""
+    return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
+
+
 def top_events(prof, on_gpu: bool, top: int, calls: int) -> list[dict]:
     """The ``top`` events of a torch profile by self time (CUDA kernels on a GPU, CPU ops on a CPU),
     each with its time per profiled call and its share of the total."""
 
     def self_us(event):
-        if not on_gpu:
-            return event.self_cpu_time_total
-        return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
+        return _self_device_us(event) if on_gpu else event.self_cpu_time_total
 
     events = [e for e in prof.key_averages() if self_us(e) > 0]
     if on_gpu:
@@ -106,8 +109,7 @@ def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> flo
             fn()
         synchronize(device)
     kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
-    total_us = sum(getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)
-                   for e in kernels)
+    total_us = sum(_self_device_us(e) for e in kernels)
     return total_us / 1e3 / calls
 
 
