@@ -139,6 +139,8 @@ DECODER_LABEL = {"nad": "NAD", "convstack-l": "ConvStack-L"}
 ENCODERS = ("none", "dinov2-l", "dinov2-g")
 ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 BACKENDS = ("cuda", "triton", "natten", "torch")
+# "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
+TAIL_SUFFIX = "+tail"
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
 # The paper's Table (H100, ms, GiB); decoders in fp32, encoders under bf16 autocast.
@@ -159,14 +161,16 @@ class Attention:
 
     fused: bool
     backend: str
+    tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
-        if name == "natten":
-            return cls(fused=False, backend="natten")  # natten has no fused QK-norm + RoPE
-        if name.startswith("unfused-"):
-            return cls(fused=False, backend=name.removeprefix("unfused-"))
-        return cls(fused=True, backend=name)
+        base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
+        if base == "natten":
+            return cls(fused=False, backend="natten", tail=tail)  # natten has no fused QK-norm + RoPE
+        if base.startswith("unfused-"):
+            return cls(fused=False, backend=base.removeprefix("unfused-"), tail=tail)
+        return cls(fused=True, backend=base, tail=tail)
 
     def unavailable(self) -> str | None:
         import surge_ops
@@ -229,9 +233,15 @@ def build_encoder(encoder: str, scale: Scale) -> nn.Module:
 
 
 def set_attention(model: nn.Module, attention: Attention | None) -> None:
-    """The NAD's runtime choice of attention (a no-op for ConvStack-L)."""
+    """The NAD's runtime choice of attention and block tail (a no-op for ConvStack-L)."""
     if attention is not None and hasattr(model, "set_attention"):
         model.set_attention(fused=attention.fused, backend=attention.backend)
+        set_block_tail(model, attention.tail)
+
+
+def set_block_tail(model: nn.Module, fused: bool | None) -> None:
+    if hasattr(model, "set_block_tail"):
+        model.set_block_tail(fused=fused)
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:
@@ -259,6 +269,9 @@ class Head(nn.Module):
     def set_attention(self, fused: bool | None = None, backend: str | None = None):
         set_attention(self.decoder, Attention(fused, backend))
 
+    def set_block_tail(self, fused: bool | None = None):
+        set_block_tail(self.decoder, fused)
+
     def forward(self, features: list[Tensor]) -> Tensor:
         return run_decoder(self.decoder, features)
 
@@ -285,6 +298,9 @@ class FullModel(nn.Module):
 
     def set_attention(self, fused: bool | None = None, backend: str | None = None):
         set_attention(self.surge.points_head, Attention(fused, backend))
+
+    def set_block_tail(self, fused: bool | None = None):
+        set_block_tail(self.surge.points_head, fused)
 
     def forward(self, image: Tensor, num_tokens: int) -> Tensor:
         if not self.decoder_autocast:
@@ -1069,7 +1085,8 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: cuda, triton, torch (fused op), natten (the released unfused chain), "
-                             "unfused-<backend> (default: %(default)s)")
+                             "unfused-<backend>; a '+tail' suffix (cuda+tail) also ends every NAD block in the "
+                             "fused proj + MLP + residual op (default: %(default)s)")
     parser.add_argument("--encoders", nargs="+", choices=ENCODERS, default=None,
                         help="none = decoder alone; dinov2-l / dinov2-g = full model (random weights) "
                              "(default: all; --quick: none dinov2-l)")

@@ -6,7 +6,8 @@ implementation -- ``triton`` and ``cuda`` (when built) through the public op, ``
 ``cuda-kernels`` (the backend's forward/backward called directly, to separate kernel time from the
 host time of the public op), the torch ``reference``, ``natten`` (its
 fastest backend on this machine, compiled flex attention where natten has no compiled library) and
-torch ``flex`` attention with a neighbourhood block mask under ``torch.compile`` -- and the fused
+torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
+(no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
 ``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly.
 
@@ -38,7 +39,7 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 # (token-map side, heads) of the NAD attention stages for a 512 x 512 image.
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex")
+NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex", "autograd-only")
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "unfused-natten")
 
 
@@ -103,6 +104,13 @@ def flex_na2d(kernel_size: int, side: int, device):
     return run
 
 
+def autograd_only(q, k, v):
+    """No attention: one elementwise op over the same three inputs. Its fwd+bwd row is what autograd's
+    engine costs per ``torch.autograd.grad`` call on this host (the wall time every fwd+bwd row pays
+    on top of its kernels; on a GPU the backward runs on the engine's device thread)."""
+    return q + k + v
+
+
 def surge_na2d(backend: str, kernel_size: int):
     return lambda q, k, v: surge_ops.na2d(q, k, v, kernel_size, backend=backend)
 
@@ -141,6 +149,8 @@ def na2d_impl(name: str, kernel_size: int, side: int, device):
         return (surge_na2d(name, kernel_size), None) if reason is None else (None, reason)
     if name == "reference":
         return surge_na2d("torch", kernel_size), None
+    if name == "autograd-only":
+        return autograd_only, None
     if name == "natten":
         if available.get("natten") is not None:
             return None, available["natten"]

@@ -7,7 +7,7 @@
 #   SUITE_STEPS="build test" bash benchmarks/gpu_suite.sh
 #   SUITE_STEPS="bench" BENCH_ARGS="--quick" bash benchmarks/gpu_suite.sh
 #
-# Steps: build, test, sanitize, bench (dispatch, na2d, pgm, decoder; BENCHES picks a subset). Each step's status is recorded; a failed
+# Steps: build, test, sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
 set -u
@@ -61,7 +61,7 @@ if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then
 fi
 
 if has bench; then
-  for bench in ${BENCHES:-dispatch na2d pgm decoder}; do
+  for bench in ${BENCHES:-dispatch na2d block_tail pgm decoder}; do
     script=benchmarks/bench_$bench.py
     args_var="BENCH_ARGS_${bench^^}"  # e.g. BENCH_ARGS_NA2D="--stages 32 512"
     limit_var="LIMIT_BENCH_${bench^^}"

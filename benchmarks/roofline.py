@@ -17,6 +17,7 @@ a small underestimate of their bytes).
 Examples:
   python benchmarks/roofline.py                                   # NAD and ConvStack-L, 512 px, bf16
   python benchmarks/roofline.py --size 512 --batch 8 --policy tf32
+  python benchmarks/roofline.py --block-tail        # NAD blocks ending in the fused proj + MLP op
   python benchmarks/roofline.py --ceilings benchmarks/results/decoder_<card>_<date>.json
 """
 
@@ -44,7 +45,8 @@ POLICY_DTYPES = {"bf16": (torch.bfloat16, "bfloat16_tflops"), "tf32": (torch.flo
 NO_KERNEL = {"view", "_unsafe_view", "reshape", "permute", "transpose", "t", "expand", "unsqueeze", "squeeze",
              "select", "slice", "split", "split_with_sizes", "unbind", "alias", "detach", "as_strided",
              "empty", "empty_strided", "new_empty", "lift_fresh", "dropout"}  # dropout: identity in eval
-KINDS = (("matmul", ("mm", "addmm", "bmm", "baddbmm", "linear")),
+KINDS = (("block tail (fused)", ("proj_residual_mlp",)),
+         ("matmul", ("mm", "addmm", "bmm", "baddbmm", "linear")),
          ("convolution", ("conv",)),
          ("attention", ("na2d",)),
          ("normalisation", ("norm", "native_layer_norm", "native_group_norm")),
@@ -62,7 +64,8 @@ def kind_of(name: str) -> str:
 
 def flops_of(name: str, args, out) -> int:
     """2 MACs per multiply-add of the matmul and convolution ops; 4 N k^2 D heads for the attention
-    custom ops (fused core or na2d), whose insides no counter sees."""
+    custom ops (fused core or na2d) and the three Linears of the fused block tail, whose insides no
+    counter sees."""
     if name == "linear":
         x, weight = args[0], args[1]
         return 2 * x.numel() * weight.shape[0]
@@ -82,6 +85,9 @@ def flops_of(name: str, args, out) -> int:
     if name == "na2d_forward":
         q, kernel_size = args[0], args[3]
         return 4 * q.numel() * kernel_size[0] * kernel_size[1]
+    if name == "proj_residual_mlp_forward":
+        attn, fc1_weight = args[0], args[4]
+        return 2 * attn.numel() * (attn.shape[-1] + 2 * fc1_weight.shape[0])
     return 0
 
 
@@ -105,11 +111,14 @@ class OpRecorder(TorchDispatchMode):
         return out
 
 
-def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale) -> list[tuple[str, int, int]]:
+def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
+           block_tail: bool = False) -> list[tuple[str, int, int]]:
+    """The ops of one forward; ``block_tail``: the NAD's blocks end in the fused proj_residual_mlp."""
     grid = size // bench.UPSAMPLING
     with torch.device("meta"):
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
+        model.set_block_tail(fused=block_tail)
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     recorder = OpRecorder()
     with torch.inference_mode(), recorder, warnings.catch_warnings():
@@ -139,6 +148,9 @@ def parse_args(argv=None):
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--policy", default="bf16", choices=list(POLICY_DTYPES))
     parser.add_argument("--scale", default="paper", choices=list(bench.SCALES))
+    parser.add_argument("--block-tail", action="store_true",
+                        help="the NAD's blocks end in the fused proj + residual + MLP + residual op "
+                             "(surge_ops.proj_residual_mlp: one read of attn and x, one write)")
     parser.add_argument("--ceilings", type=pathlib.Path, default=None, metavar="RESULT.json",
                         help="a bench_decoder.py result whose measured ceilings to use (default: the H100's)")
     args = parser.parse_args(argv)
@@ -153,7 +165,7 @@ def main(argv=None) -> dict[str, list[dict]]:
     dtype, rate_key = POLICY_DTYPES[args.policy]
     report = {}
     for decoder in args.decoders:
-        ops = record(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale])
+        ops = record(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
         rows = report[decoder] = summarise(ops, ceilings, rate_key)
         total = sum(r["floor_ms"] for r in rows)
         print(f"\n{decoder}, {args.size} px, batch {args.batch}, {args.policy}: {len(ops)} kernel-launching ops, "

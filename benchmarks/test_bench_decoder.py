@@ -107,3 +107,22 @@ def test_script_end_to_end(benchmark, tmp_path):
     latency.unlink()
     bench.main(["--plots-only", str(path)])
     assert latency.exists()
+
+
+def test_tail_suffix_fuses_every_block_tail():
+    """'<backend>+tail' keeps that attention and ends each NAD block in proj_residual_mlp; same output."""
+    from surge.models.nad import NADBlock
+
+    assert bench.Attention.parse("cuda+tail") == bench.Attention(fused=True, backend="cuda", tail=True)
+    assert bench.Attention.parse("natten+tail") == bench.Attention(fused=False, backend="natten", tail=True)
+    torch.manual_seed(0)
+    model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"])).eval()
+    features = bench.decoder_inputs(1, 4, bench.SCALES["tiny"], torch.device("cpu"))
+    outputs = {}
+    for name in ("torch", "torch+tail"):
+        bench.set_attention(model, bench.Attention.parse(name))
+        blocks = [m for m in model.modules() if isinstance(m, NADBlock)]
+        assert blocks and all(b.fused_tail == name.endswith("+tail") for b in blocks)
+        with torch.no_grad():
+            outputs[name] = model(features)
+    torch.testing.assert_close(outputs["torch+tail"], outputs["torch"], rtol=1e-5, atol=1e-5)

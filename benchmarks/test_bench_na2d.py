@@ -50,8 +50,11 @@ def timed(benchmark, fn):
     return benchmark.pedantic(call, rounds=5, warmup_rounds=1, iterations=1)
 
 
+ATTENTION_IMPLS = [i for i in bench.NA2D_IMPLS if i != "autograd-only"]
+
+
 @pytest.mark.parametrize("dtype_name", DTYPES)
-@pytest.mark.parametrize("impl", bench.NA2D_IMPLS)
+@pytest.mark.parametrize("impl", ATTENTION_IMPLS)
 def test_na2d_forward(benchmark, impl, dtype_name):
     attend = implementation(impl)
     q, k, v = inputs(dtype_name)
@@ -62,7 +65,7 @@ def test_na2d_forward(benchmark, impl, dtype_name):
 
 
 @pytest.mark.parametrize("dtype_name", DTYPES)
-@pytest.mark.parametrize("impl", [i for i in bench.NA2D_IMPLS if not i.endswith("-kernels")])
+@pytest.mark.parametrize("impl", [i for i in ATTENTION_IMPLS if not i.endswith("-kernels")])
 def test_na2d_forward_backward(benchmark, impl, dtype_name):
     attend = implementation(impl)
     if impl == "natten" and not GPU:
@@ -109,11 +112,12 @@ def test_script_runs_end_to_end_on_the_cpu(tmp_path):
     the torch reference at the smallest NAD stage."""
     import json
 
-    bench.main(["--device", "cpu", "--stages", "32", "--impls", "reference", "--dtypes", "fp32", "--no-fused",
-                "--passes", "fwd", "--iters", "1", "--head-dim", "16", "--out", str(tmp_path)])
+    bench.main(["--device", "cpu", "--stages", "32", "--impls", "reference", "autograd-only", "--dtypes", "fp32",
+                "--no-fused", "--passes", "fwd", "fwd+bwd", "--iters", "1", "--head-dim", "16", "--out", str(tmp_path)])
     (result,) = tmp_path.glob("bench_na2d_*.json")
     data = json.loads(result.read_text())
     assert data["interrupted"] is False and data["host_profiles"] == []
-    (row,) = data["rows"]
-    assert row["impl"] == "reference" and row["ms"] > 0 and row["floor_ms"] > 0
+    rows = {(r["impl"], r["pass"]): r for r in data["rows"]}
+    assert set(rows) == {(i, p) for i in ("reference", "autograd-only") for p in ("fwd", "fwd+bwd")}
+    assert all(r["ms"] > 0 and r["floor_ms"] > 0 for r in rows.values())
     assert result.with_suffix(".md").exists()

@@ -38,3 +38,22 @@ def test_cli_reports_both_decoders(capsys):
     report = roofline.main(["--scale", "tiny", "--size", "64", "--policy", "fp32-strict"])
     assert set(report) == set(bench.DECODERS)
     assert "eager floor" in capsys.readouterr().out
+
+
+def test_fused_block_tail_keeps_the_flops_and_moves_fewer_bytes():
+    """The fused proj + MLP op is charged the FLOPs of the three Linears it replaces (so the total is
+    the meta FLOP count again) and, per block, 3 C elements per token (attn, x, out) plus its weights."""
+    scale = bench.SCALES["tiny"]
+    batch, size = 2, 64
+    chain = roofline.record("nad", size, batch, torch.float32, scale)
+    fused = roofline.record("nad", size, batch, torch.float32, scale, block_tail=True)
+    assert sum(f for _, _, f in fused) == sum(f for _, _, f in chain)
+    side = size // bench.UPSAMPLING
+    expected = []
+    for width in scale.widths:
+        hidden = 4 * width
+        weights = width * width + width + 2 * hidden * width + hidden + width
+        expected += [4 * (3 * batch * side * side * width + weights)] * scale.depth
+        side *= 2
+    assert [moved for name, moved, _ in fused if name == "proj_residual_mlp_forward"] == expected
+    assert sum(m for _, m, _ in fused) < sum(m for _, m, _ in chain)

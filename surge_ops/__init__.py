@@ -1,4 +1,5 @@
-"""SurGe operators: neighborhood attention, the fused NAD attention core, the PGM loss.
+"""SurGe operators: neighborhood attention, the fused NAD attention core, the fused NAD block tail
+(proj + residual + MLP + residual), the PGM loss.
 
 Each op has one signature and several backends (``cuda``, ``triton``, ``torch`` and, for
 ``na2d``, ``natten``); ``backends()`` tells which can run on this machine and why not.
@@ -8,12 +9,13 @@ from ._dispatch import BackendUnavailableError
 from ._extension import build_info
 from .na2d import na2d
 from .pgm import occlusion_edges, pgm_loss
+from .proj_residual_mlp import proj_residual_mlp
 from .qknorm_rope import na2d_qknorm_rope
 
 __version__ = "0.1.0"
 
 
-_OPS = ("na2d", "qknorm_rope", "pgm")
+_OPS = ("na2d", "qknorm_rope", "proj_residual_mlp", "pgm")
 
 
 def _dispatchers():
@@ -33,4 +35,4 @@ def backends() -> dict[str, dict[str, str | None]]:
     return {d.op: d.availability() for d in _dispatchers()}
 
 
-__all__ = ["na2d", "na2d_qknorm_rope", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]
+__all__ = ["na2d", "na2d_qknorm_rope", "proj_residual_mlp", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]

@@ -11,6 +11,9 @@ upsampler's convs see a channels-last NCHW view. ``NAD.forward`` takes and retur
 the released module (permuted views, no copies for channels-last inputs);
 ``forward_channels_last`` is the same without the permutes.
 
+With :meth:`NAD.set_block_tail` a block's ``proj``, MLP and both residual sums run as one
+``surge_ops.proj_residual_mlp`` call, which keeps the MLP's 4C-wide hidden on chip.
+
 Attention runs through the fused ``surge_ops.na2d_qknorm_rope`` (``fused_attention=True``) or the
 unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``, ``surge_ops.na2d``), switchable per
 model with :meth:`NAD.set_attention`. Parameter names are the released ones.
@@ -83,12 +86,14 @@ class NeighborhoodAttention2d(nn.Module):
         return self.rope_temperature == fused_temperature
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        return self.proj_drop(self.proj(self.attend(x, rope)))
+
+    def attend(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """The attention core's ``[B, X, Y, C]`` output, before ``proj``."""
         qkv = self.qkv(x)
         if self.fused and self.can_fuse:
-            out = self._fused(qkv)
-        else:
-            out = self._unfused(qkv, rope)
-        return self.proj_drop(self.proj(out))
+            return self._fused(qkv)
+        return self._unfused(qkv, rope)
 
     def _fused(self, qkv: Tensor) -> Tensor:
         return surge_ops.na2d_qknorm_rope(
@@ -141,8 +146,26 @@ class NADBlock(nn.Module):
         hidden = int(dim * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), make_activation(act_layer), nn.Linear(hidden, dim))
         self.ls2 = LayerScale(dim, init_values) if init_values is not None else nn.Identity()
+        self.fused_tail = False
+        self.tail_backend: str | None = None
+
+    @property
+    def can_fuse_tail(self) -> bool:
+        """``surge_ops.proj_residual_mlp`` computes proj, both residual sums and a ReLU MLP with biases:
+        the released block, when it has no pre-norms, LayerScales or active dropout."""
+        plain = all(isinstance(m, nn.Identity) for m in (self.norm1, self.ls1, self.norm2, self.ls2))
+        fc1, act, fc2 = self.mlp
+        no_dropout = not self.training or self.attn.proj_drop.p == 0
+        biases = all(layer.bias is not None for layer in (self.attn.proj, fc1, fc2))
+        return plain and type(act) is nn.ReLU and no_dropout and biases
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        if self.fused_tail and self.can_fuse_tail:
+            fc1, _, fc2 = self.mlp
+            return surge_ops.proj_residual_mlp(
+                self.attn.attend(x, rope), x, self.attn.proj.weight, self.attn.proj.bias, fc1.weight, fc1.bias,
+                fc2.weight, fc2.bias, backend=self.tail_backend,
+            )
         x = x + self.ls1(self.attn(self.norm1(x), rope))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
@@ -290,4 +313,15 @@ class NAD(StagedDecoder):
             if fused is not None:
                 module.fused = fused
             module.backend = backend
+        return self
+
+    def set_block_tail(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
+        """Each block's proj + residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call
+        (``fused``; blocks with norms, LayerScales or another activation keep the module chain), and
+        its backend (None: automatic). Off by default."""
+        for block in self.modules():
+            if isinstance(block, NADBlock):
+                if fused is not None:
+                    block.fused_tail = fused
+                block.tail_backend = backend
         return self

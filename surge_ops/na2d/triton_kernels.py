@@ -21,18 +21,16 @@ stored in natural-log units.
 
 from __future__ import annotations
 
-import os
 
 import torch
 import triton
 import triton.language as tl
 
-INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
+from .. import _triton_math
+from .._triton_math import dot as _dot, to_dtype as _to
+
+INTERPRET = _triton_math.INTERPRET
 LOG2E = 1.4426950408889634
-# Two workarounds for Triton's interpreter (seen with Triton 3.9), compiled out on the GPU: its tl.dot
-# multiplies bf16/fp16 operands wrongly (products of 16-bit floats are exact in fp32, so an fp32 dot
-# of the upcast operands is the same math), and it truncates fp32 -> bf16 instead of rounding to nearest.
-_INTERPRETER_FIXES = tl.constexpr(INTERPRET)
 # The fp32 backward at 512^2 x 1 head ran 12x slower per element than at 256^2 x 2 heads (H100): the
 # only compile-time difference is Triton's specialisation of H == 1, so the backward kernels do not
 # specialise on the head counts (unconfirmed on the GPU at the time of writing; see docs/kernels.md).
@@ -73,26 +71,6 @@ def _pruner(block_name: str):
         return [c for c in configs if _tile_of_config(c, block_name) in wanted] or configs
 
     return prune
-
-
-@triton.jit
-def _to(x, dtype: tl.constexpr):
-    """x cast to dtype, rounding to nearest even as the GPU does."""
-    if _INTERPRETER_FIXES:
-        if dtype == tl.bfloat16:
-            bits = x.to(tl.float32).to(tl.uint32, bitcast=True)
-            bits = (bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF0000
-            x = bits.to(tl.float32, bitcast=True)
-    return x.to(dtype)
-
-
-@triton.jit
-def _dot(a, b, PRECISION: tl.constexpr):
-    if _INTERPRETER_FIXES:
-        result = tl.dot(a.to(tl.float32), b.to(tl.float32), input_precision="ieee")
-    else:
-        result = tl.dot(a, b, input_precision=PRECISION)
-    return result
 
 
 # ----------------------------------------------------------------------------------------------

@@ -217,3 +217,70 @@ def test_bad_arguments_name_the_argument():
         NAD(**tiny_nad_kwargs(head_dim=6))
     with pytest.raises(ValueError, match="upsample mode"):
         NAD(**tiny_nad_kwargs(upsample_mode="cubic"))
+
+
+def test_block_tail_is_off_by_default_and_follows_the_flag(monkeypatch):
+    calls = []
+    real = nad_module.surge_ops.proj_residual_mlp
+    monkeypatch.setattr(nad_module.surge_ops, "proj_residual_mlp",
+                        lambda *args, **kwargs: calls.append(kwargs["backend"]) or real(*args, **kwargs))
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch")
+    features = random_features(1, 4, 4, [12, 2, 2])
+    with torch.no_grad():
+        model(features)
+        assert calls == []
+        model.set_block_tail(fused=True, backend="torch")
+        model(features)
+        assert calls == ["torch"] * 4  # one per block
+        # LayerScale or another activation: the blocks keep the module chain
+        for overrides in (dict(init_values=0.5), dict(act_layer="gelu")):
+            other = NAD(**tiny_nad_kwargs(**overrides), attention_backend="torch").set_block_tail(fused=True)
+            other(features)
+            assert calls == ["torch"] * 4, overrides
+
+
+@pytest.mark.parametrize("fused_attention", [True, False])
+def test_fused_block_tail_equals_the_module_chain(fused_attention):
+    """Forward and every gradient, float64, so any difference is a wiring error, not rounding."""
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch", fused_attention=fused_attention).double()
+    randomize_(model)
+    features = [f.double().requires_grad_() if f is not None else None for f in random_features(2, 5, 3, [12, 2, 2])]
+
+    def run(fused_tail: bool):
+        model.set_block_tail(fused=fused_tail, backend="torch")
+        outputs = [o for o in model(features) if o is not None]
+        loss = sum((o * torch.cos(torch.arange(o.numel(), dtype=o.dtype).view_as(o))).sum() for o in outputs)
+        return outputs, torch.autograd.grad(loss, [*model.parameters(), features[0]])
+
+    (fused_out, fused_grads), (chain_out, chain_grads) = run(True), run(False)
+    for a, b in zip([*fused_out, *fused_grads], [*chain_out, *chain_grads]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_triton_block_tail_in_a_nad():
+    """The Triton kernel (CPU interpreter here) at the block widths it supports, against the chain."""
+    import surge_ops
+
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
+        pytest.skip(surge_ops.backends()["proj_residual_mlp"]["triton"])
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = NAD(**tiny_nad_kwargs(embed_dim=[32, 16, 16], head_dim=8), attention_backend="torch").to(device)
+    randomize_(model)
+    features = [f.to(device) if f is not None else None for f in random_features(1, 3, 5, [12, 2, 2])]
+    with torch.no_grad():
+        chain = model(features)[-1]
+        fused = model.set_block_tail(fused=True, backend="triton")(features)[-1]
+    torch.testing.assert_close(fused, chain, rtol=1e-4, atol=1e-4 * chain.abs().max().item())
+
+
+def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks():
+    from surge.models.nad import NADBlock
+
+    block = NADBlock(32, num_heads=2, qk_norm=True, kernel_size=5, rope_temperature=5 / math.pi).eval()
+    block.attn.backend, block.fused_tail, block.tail_backend = "torch", True, "torch"
+    randomize_(block)
+    x = torch.randn(2, 7, 6, 32)
+    torch._dynamo.reset()
+    compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
+    with torch.no_grad():
+        torch.testing.assert_close(compiled(x), block(x), rtol=1e-5, atol=1e-5)

@@ -234,9 +234,18 @@ def test_scale_invariance(backend):
     loss, grad = value_and_grad(pgm_loss, pred, gt, valid, reduction="none", backend=backend)
     scaled, scaled_grad = value_and_grad(pgm_loss, pred * scale, gt * scale, valid, reduction="none", backend=backend)
     torch.testing.assert_close(scaled, loss, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(scaled_grad * scale, grad, rtol=1e-4, atol=1e-7)
-    # pred alone rescaled: a different loss (the matching is against gt's scale, pair by pair)
-    assert not torch.allclose(pgm_loss(pred * scale, gt, valid, backend=backend), loss.mean())
+    # a gradient element is a sum of pair terms that can cancel to ~0, so its error is bounded
+    # against the largest element (fp32 rounding of the sum), not against its own size
+    torch.testing.assert_close(scaled_grad * scale, grad, rtol=1e-4, atol=2e-5 * grad.abs().max().item())
+    # each map's differences are divided by its own depth, so either map alone rescaled keeps the loss
+    torch.testing.assert_close(pgm_loss(pred * scale, gt, valid, reduction="none", backend=backend), loss,
+                               rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(pgm_loss(pred, gt / scale, valid, reduction="none", backend=backend), loss,
+                               rtol=1e-5, atol=1e-6)
+    # a shift is not a rescaling: it changes the depths that normalise the differences
+    shifted = pred.clone()
+    shifted[..., 2] += 1.0
+    assert not torch.allclose(pgm_loss(shifted, gt, valid, reduction="none", backend=backend), loss, rtol=1e-3)
 
 
 @pytest.mark.parametrize("backend", backend_params(KERNELS))

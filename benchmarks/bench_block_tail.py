@@ -1,0 +1,182 @@
+"""Forward time of the NAD block's tail -- proj, residual, MLP, residual -- fused and unfused.
+
+At the large NAD stages a block's token-wise Linear layers are bound by memory traffic: the eager
+chain (``x + proj(a)``, then ``y + fc2(relu(fc1(y)))``: six kernels) moves 26 C elements per
+token, the fused ``surge_ops.proj_residual_mlp`` 3 C (attn and x read, out written) plus its weights.
+Variants:
+
+* ``chain``: the eager module chain (cuBLAS Linears, elementwise kernels), what the NAD runs today;
+* ``compile``: that chain under ``torch.compile`` (the paper's protocol; inductor fuses the
+  elementwise work into the matmuls' neighbours but keeps the hidden in memory);
+* ``triton``: the fused kernel (``backend="triton"``);
+* ``torch``: the op's reference backend (the chain again, through the op's dispatch).
+
+Shapes are the stages of a 512 x 512 NAD where the fused kernel applies (64 channels at 512^2, 128 at
+256^2, 256 at 128^2; hidden 4 C), batch 1. Each row gives the floors: ``bytes_floor_ms`` (3 C
+elements per token + weights, once, over the measured copy bandwidth), ``flops_floor_ms``
+(``18 M C^2`` over the measured matmul rate of the dtype) and ``floor_ms``, their maximum; and the
+chain's bytes floor (``chain_bytes_floor_ms``), the best that the six unfused kernels can do.
+
+Examples:
+  python benchmarks/bench_block_tail.py                        # bf16, the three stages
+  python benchmarks/bench_block_tail.py --dtypes bf16 fp32 --tf32 --iters 100
+  python benchmarks/bench_block_tail.py --device cpu --stages 16x16 --variants chain torch triton
+Writes benchmarks/results/block_tail_<card>_<date>.json (and .md) and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+from benchmarks import harness  # noqa: E402
+import surge_ops  # noqa: E402
+
+VARIANTS = ("chain", "compile", "triton", "torch")
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+STAGES = {"512^2x64": (512, 64), "256^2x128": (256, 128), "128^2x256": (128, 256)}
+
+
+def parse_stage(text: str) -> tuple[int, int]:
+    if text in STAGES:
+        return STAGES[text]
+    try:
+        side, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a stage is SIDExWIDTH (e.g. 512x64) or one of {list(STAGES)}, "
+                                         f"got {text!r}") from None
+    return side, width
+
+
+class BlockTail(nn.Module):
+    """proj + residual + ReLU MLP + residual, as NADBlock's modules run them."""
+
+    def __init__(self, width: int, mlp_ratio: int = 4):
+        super().__init__()
+        self.proj = nn.Linear(width, width)
+        self.fc1 = nn.Linear(width, mlp_ratio * width)
+        self.fc2 = nn.Linear(mlp_ratio * width, width)
+
+    def forward(self, attn, x):
+        y = x + self.proj(attn)
+        return y + self.fc2(torch.relu(self.fc1(y)))
+
+    def weights(self):
+        return (self.proj.weight, self.proj.bias, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+
+
+def variant_fn(variant: str, module: BlockTail):
+    if variant == "chain":
+        return module
+    if variant == "compile":
+        return torch.compile(module, dynamic=False)
+    return lambda attn, x: surge_ops.proj_residual_mlp(attn, x, *module.weights(), backend=variant)
+
+
+def unavailable(variant: str, device: torch.device) -> str | None:
+    if variant == "compile" and device.type != "cuda":
+        return "torch.compile is timed on GPUs only"
+    if variant in ("triton", "torch"):
+        return surge_ops.backends()["proj_residual_mlp"][variant]
+    return None
+
+
+def costs(side: int, width: int, element: int, batch: int) -> dict[str, float]:
+    tokens = batch * side * side
+    hidden = 4 * width
+    weights = width * width + 2 * hidden * width + hidden + 2 * width
+    # eager: proj (a in, p out), add (x, p in, y out), fc1 (y in, z out), relu (z in, h out),
+    # fc2 (h in, m out), add (y, m in, out out): in elements per token
+    chain = (2 * width) + (3 * width) + (width + hidden) + (2 * hidden) + (hidden + width) + (3 * width)
+    return {"bytes": (3 * width * tokens + weights) * element, "chain_bytes": (chain * tokens + weights) * element,
+            "flops": 2 * tokens * width * (width + 2 * hidden)}
+
+
+def bench_stage(side: int, width: int, dtype_name: str, args, device: torch.device) -> list[dict]:
+    dtype = DTYPES[dtype_name]
+    torch.manual_seed(side + width)
+    module = BlockTail(width).to(device=device, dtype=dtype).eval()
+    attn, x = (torch.randn(args.batch, side, side, width, device=device, dtype=dtype) for _ in range(2))
+    cost = costs(side, width, attn.element_size(), args.batch)
+    floors = {"bytes_floor_ms": harness.floor_ms(bytes_moved=cost["bytes"], device=device),
+              "chain_bytes_floor_ms": harness.floor_ms(bytes_moved=cost["chain_bytes"], device=device),
+              "flops_floor_ms": harness.floor_ms(flops=cost["flops"], dtype=dtype, tf32=args.tf32, device=device)}
+    floor = max(floors["bytes_floor_ms"], floors["flops_floor_ms"])
+    rows, chain_ms = [], None
+    with torch.no_grad():
+        reference = module(attn, x)
+        for variant in args.variants:
+            row = {"stage": f"{side}^2x{width}", "dtype": dtype_name, "tf32": args.tf32, "variant": variant,
+                   **floors, "floor_ms": floor}
+            reason = unavailable(variant, device)
+            if reason is not None:
+                rows.append({**row, "skipped": reason})
+                continue
+            fn = variant_fn(variant, module)
+            try:
+                out = fn(attn, x)
+                step = lambda fn=fn: fn(attn, x)  # noqa: E731
+                ms = harness.time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
+                gpu_ms = harness.device_ms(step, device=device)
+            except Exception as exc:  # a failing variant is a row, not the end of the run
+                rows.append({**row, "failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"})
+                continue
+            chain_ms = ms if variant == "chain" else chain_ms
+            row.update(ms=ms, gpu_ms=gpu_ms, x_floor=ms / floor, gpu_x_floor=gpu_ms / floor,
+                       speedup_vs_chain=(chain_ms / ms) if chain_ms else None,
+                       rel_err_vs_chain=((out.double() - reference.double()).norm() / reference.double().norm()).item(),
+                       peak_mib=harness.peak_memory_mib(step, device=device))
+            print(f"  {row['stage']:>11} {dtype_name:>4} {variant:>8}: {ms:8.4f} ms wall, {gpu_ms:8.4f} ms device "
+                  f"({gpu_ms / floor:5.2f}x floor {floor:.4f} ms)", flush=True)
+            rows.append(row)
+    return rows
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--stages", nargs="+", type=parse_stage, default=list(STAGES.values()),
+                        help=f"SIDExWIDTH maps (default: the NAD stages {list(STAGES)})")
+    parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=["bf16"])
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32 (torch.backends.cuda.matmul)")
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--iters", type=int, default=50, help="timed calls; the median is reported")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else None,
+                        help="cuda (default when present) or cpu (a smoke run: timings of the interpreter)")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
+    args = parser.parse_args(argv)
+    if args.device is None:
+        parser.error("no CUDA GPU here: pass --device cpu for a smoke run")
+    return args
+
+
+def main(argv=None) -> pathlib.Path:
+    args = parse_args(argv)
+    device = torch.device(args.device)
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    print(f"proj_residual_mlp forward on {harness.card_name(device)}, copy bandwidth "
+          f"{harness.copy_bandwidth_gbs(device.type):.0f} GB/s", flush=True)
+    rows, interrupted = [], False
+    try:
+        for dtype_name in args.dtypes:
+            for side, width in args.stages:
+                rows.extend(bench_stage(side, width, dtype_name, args, device))
+    except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep what was measured
+        interrupted = True
+        print("interrupted: writing the rows measured so far", flush=True)
+    extra = {"copy_bandwidth_gbs": harness.copy_bandwidth_gbs(device.type), "interrupted": interrupted}
+    path = harness.write_results("block_tail", rows, device=device, extra=extra, out_dir=args.out)
+    print(harness.markdown_table(rows))
+    print(f"wrote {path}")
+    return path
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""``surge_ops.proj_residual_mlp``: the NAD block after its attention core, in one op.
+
+At the NAD's large stages (64-256 channels over 128^2-512^2 tokens) the block's token-wise Linear
+layers and residual adds are bound by memory traffic, not arithmetic: eager torch writes and re-reads
+the 4C-wide MLP hidden twice and every residual sum once. Fused, a token's ``attn`` and ``x`` are
+read once and ``out`` written once (docs/performance.md has the arithmetic).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .. import _checks
+from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .backends import TorchBackend
+from .reference import BlockTailWeights, residual_dtype
+
+dispatcher = Dispatcher("proj_residual_mlp")
+for _backend in (*kernel_backends(__package__, ("triton",)), TorchBackend()):
+    dispatcher.register(_backend)
+
+
+def check_inputs(attn: Tensor, x: Tensor, weights: BlockTailWeights) -> None:
+    _checks.floating(attn, "attn")
+    _checks.floating(x, "x")
+    if attn.shape != x.shape or x.dim() < 2:
+        raise ValueError(f"attn and x must have one shape [..., C], got {tuple(attn.shape)} and {tuple(x.shape)}")
+    C = x.shape[-1]
+    hidden = weights.fc1_weight.shape[0] if weights.fc1_weight.dim() == 2 else -1
+    expected = {"proj_weight": (C, C), "proj_bias": (C,), "fc1_weight": (hidden, C), "fc1_bias": (hidden,),
+                "fc2_weight": (C, hidden), "fc2_bias": (C,)}
+    for name, w in weights._asdict().items():
+        _checks.floating(w, name)
+        if tuple(w.shape) != expected[name]:
+            raise ValueError(f"{name} must have shape {expected[name]} (C = {C}, hidden = fc1_weight.shape[0]), "
+                             f"got {tuple(w.shape)}")
+        if w.device != x.device:
+            raise ValueError(f"{name} is on {w.device} but x is on {x.device}")
+    if attn.device != x.device:
+        raise ValueError(f"attn is on {attn.device} but x is on {x.device}")
+
+
+def compute_dtype_of(attn: Tensor) -> torch.dtype:
+    """The Linear layers' operand dtype: the autocast dtype inside an autocast region, else attn's."""
+    device = attn.device.type
+    if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return attn.dtype
+
+
+def proj_residual_mlp(
+    attn: Tensor,
+    x: Tensor,
+    proj_weight: Tensor,
+    proj_bias: Tensor,
+    fc1_weight: Tensor,
+    fc1_bias: Tensor,
+    fc2_weight: Tensor,
+    fc2_bias: Tensor,
+    *,
+    backend: str | None = None,
+) -> Tensor:
+    """``y = x + proj(attn)``, then ``y + fc2(relu(fc1(y)))``: a NAD block after its attention core.
+
+    ``attn`` is the attention core's ``[..., C]`` output (before ``proj``), ``x`` the block's input;
+    the weights are ``nn.Linear``'s (``[out, in]``, with biases): proj ``C -> C``, fc1 ``C -> hidden``,
+    fc2 ``hidden -> C``. Numerically the eager module chain: Linear operands in the autocast dtype
+    inside an autocast region (else attn's dtype), each residual sum in ``promote(x.dtype, that)``.
+    Differentiable in every input. ``backend``: ``"triton"``, ``"torch"`` or ``None``.
+    """
+    weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    check_inputs(attn, x, weights)
+    compute_dtype = compute_dtype_of(attn)
+    chosen = dispatcher.select(backend, attn, x, weights, compute_dtype)
+    if plain_eager(attn, x, *weights):
+        if records_grad(attn, x, *weights):
+            return EagerProjResidualMlp.apply(attn, x, *weights, chosen, compute_dtype)
+        return chosen.forward(attn, x, weights, compute_dtype)
+    return proj_residual_mlp_forward(attn, x, *weights, compute_dtype, chosen.name)
+
+
+@torch.library.custom_op("surge_ops::proj_residual_mlp_forward", mutates_args=())
+def proj_residual_mlp_forward(
+    attn: Tensor, x: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor, fc1_bias: Tensor,
+    fc2_weight: Tensor, fc2_bias: Tensor, compute_dtype: torch.dtype, backend: str,
+) -> Tensor:
+    weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    return dispatcher.get(backend).forward(attn, x, weights, compute_dtype)
+
+
+@proj_residual_mlp_forward.register_fake
+def _(attn, x, proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, compute_dtype, backend):
+    return x.new_empty(x.shape, dtype=residual_dtype(x, compute_dtype))
+
+
+@torch.library.custom_op("surge_ops::proj_residual_mlp_backward", mutates_args=())
+def proj_residual_mlp_backward(
+    grad_out: Tensor, attn: Tensor, x: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor,
+    fc1_bias: Tensor, fc2_weight: Tensor, fc2_bias: Tensor, compute_dtype: torch.dtype, backend: str,
+) -> list[Tensor]:
+    weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    return list(dispatcher.get(backend).backward(grad_out, attn, x, weights, compute_dtype))
+
+
+@proj_residual_mlp_backward.register_fake
+def _(grad_out, attn, x, *rest):
+    return [torch.empty_like(t) for t in (attn, x, *rest[:6])]
+
+
+def _setup_context(ctx, inputs, output):
+    *tensors, compute_dtype, backend = inputs
+    ctx.args = (compute_dtype, backend)
+    ctx.save_for_backward(*tensors)
+
+
+def _backward(ctx, grad_out):
+    return (*proj_residual_mlp_backward(grad_out, *ctx.saved_tensors, *ctx.args), None, None)
+
+
+proj_residual_mlp_forward.register_autograd(_backward, setup_context=_setup_context)
+
+
+class EagerProjResidualMlp(torch.autograd.Function):
+    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
+
+    @staticmethod
+    def forward(ctx, attn, x, proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, backend,
+                compute_dtype):
+        weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+        ctx.save_for_backward(attn, x, *weights)
+        ctx.args = (backend, compute_dtype)
+        return backend.forward(attn, x, weights, compute_dtype)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        attn, x, *weights = ctx.saved_tensors
+        backend, compute_dtype = ctx.args
+        grads = backend.backward(grad_out, attn, x, BlockTailWeights(*weights), compute_dtype)
+        return (*grads, None, None)

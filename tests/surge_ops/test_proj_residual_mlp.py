@@ -1,0 +1,224 @@
+"""proj_residual_mlp: the reference against the eager module chain and autograd; the Triton kernel
+(CPU interpreter here, the GPU under ``-m cuda``) against float64; autocast, dispatch, custom op,
+torch.compile, errors. The Triton output buffer is NaN-filled before the kernel writes it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import surge_ops
+from surge_ops.proj_residual_mlp import triton as tail_triton
+from surge_ops.proj_residual_mlp.op import dispatcher, proj_residual_mlp_forward
+from surge_ops.proj_residual_mlp.reference import (
+    BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
+)
+from .kernel_checks import TOLERANCE, rel_err
+
+ALL_BACKENDS = ["torch", "triton"]
+
+
+def backend_device(backend: str) -> str:
+    reason = surge_ops.backends()["proj_residual_mlp"][backend]
+    if reason is not None:
+        pytest.skip(f"proj_residual_mlp backend {backend!r} unavailable: {reason}")
+    return "cuda" if backend == "triton" and torch.cuda.is_available() else "cpu"
+
+
+@pytest.fixture(autouse=True)
+def poisoned_output(monkeypatch):
+    monkeypatch.setattr(tail_triton, "empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
+                                                                                        device=device))
+
+
+class BlockTail(nn.Module):
+    """The eager chain the op replaces, as NADBlock runs it (no norms, no LayerScale)."""
+
+    def __init__(self, C: int, hidden: int):
+        super().__init__()
+        self.proj = nn.Linear(C, C)
+        self.mlp = nn.Sequential(nn.Linear(C, hidden), nn.ReLU(), nn.Linear(hidden, C))
+
+    def forward(self, attn, x):
+        x = x + self.proj(attn)
+        return x + self.mlp(x)
+
+    def weights(self) -> BlockTailWeights:
+        fc1, fc2 = self.mlp[0], self.mlp[2]
+        return BlockTailWeights(self.proj.weight, self.proj.bias, fc1.weight, fc1.bias, fc2.weight, fc2.bias)
+
+
+def make_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
+    module = BlockTail(C, hidden).to(device)
+    with torch.no_grad():
+        for p in module.parameters():  # biases large enough to matter, ReLU cutting about half
+            p.add_(torch.randn_like(p) * 0.1)
+    attn, x = (torch.randn(*lead, C, device=device, dtype=dtype) for _ in range(2))
+    return module, attn, x
+
+
+def call(backend, attn, x, weights, **kwargs):
+    return surge_ops.proj_residual_mlp(attn, x, *weights, backend=backend, **kwargs)
+
+
+CASES = {
+    # name: (leading dims, C, hidden); token counts not divisible by the interpreter's 16-row tile
+    "nad-block-4x": ((2, 5, 7), 32, 128),
+    "hidden-not-power-of-two": ((3, 11), 16, 80),
+    "one-token": ((1,), 64, 256),
+    "wide": ((1, 3, 6), 128, 512),
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_forward_matches_float64(backend, case, dtype):
+    device = backend_device(backend)
+    lead, C, hidden = CASES[case]
+    module, attn, x = make_case(lead, C, hidden, dtype, device)
+    weights = module.weights().to(dtype)
+    with torch.no_grad():
+        got = call(backend, attn, x, weights)
+        want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
+        eager = module.to(dtype)(attn, x)
+    assert got.shape == x.shape and got.dtype == dtype
+    assert rel_err(got, want) < TOLERANCE[dtype]
+    # the same roundings as the eager chain: in bf16 its error is bf16's, not double it
+    assert rel_err(got, eager) < TOLERANCE[dtype] / 2
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_autocast_matches_the_module_chain(backend):
+    """bf16 autocast with fp32 parameters: Linear operands in bf16, the fp32 stream stays fp32."""
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 9), 32, 128, device=device)
+    with torch.no_grad(), torch.autocast(device, dtype=torch.bfloat16):
+        eager = module(attn, x)
+        got = call(backend, attn.bfloat16(), x, module.weights())
+    assert got.dtype == eager.dtype == torch.float32
+    assert rel_err(got, eager) < 2e-3
+
+
+def test_reference_backward_is_autograd_of_the_forward():
+    module, attn, x = make_case((2, 3, 5), 16, 48, torch.float64)
+    module.double()
+    leaves = [t.detach().clone().requires_grad_() for t in (attn, x, *module.weights())]
+    out = proj_residual_mlp_reference(leaves[0], leaves[1], BlockTailWeights(*leaves[2:]), torch.float64)
+    grad_out = torch.randn_like(out)
+    want = torch.autograd.grad(out, leaves, grad_out)
+    got = proj_residual_mlp_reference_backward(grad_out, attn, x, module.weights(), torch.float64)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_gradients_match_the_module_chain(backend, dtype):
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 4, 5), 32, 96, dtype, device)
+    module.to(dtype)
+    attn, x = attn.requires_grad_(), x.requires_grad_()
+    grad_out = torch.randn_like(x)
+    params = list(module.weights())
+    want = torch.autograd.grad(module(attn, x), [attn, x, *params], grad_out)
+    got = torch.autograd.grad(call(backend, attn, x, module.weights()), [attn, x, *params], grad_out)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        assert g.dtype == w.dtype, name
+        assert rel_err(g, w) < TOLERANCE[dtype], name
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_custom_op_passes_opcheck(backend):
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 3, 4), 16, 64, device=device)
+    args = (attn.requires_grad_(), x.requires_grad_(), *(w.detach().requires_grad_() for w in module.weights()))
+    torch.library.opcheck(proj_residual_mlp_forward, (*args, torch.float32, backend))
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_compiled_block_tail_matches_eager(backend):
+    """fullgraph=True: no graph break around the custom op (aot_eager on the CPU, inductor on a GPU)."""
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 6, 5), 32, 128, device=device)
+
+    def tail(attn, x):
+        return call(backend, attn, x, module.weights()) * 2
+
+    torch._dynamo.reset()
+    compiled = torch.compile(tail, fullgraph=True, backend="inductor" if device == "cuda" else "aot_eager")
+    leaves = [attn.requires_grad_(), x.requires_grad_()]
+    want = tail(*leaves)
+    got = compiled(*leaves)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    grad_out = torch.randn_like(want)
+    for g, w in zip(torch.autograd.grad(got, leaves, grad_out), torch.autograd.grad(want, leaves, grad_out)):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+
+
+def test_triton_refuses_what_it_cannot_run_and_says_why():
+    module, attn, x = make_case((4,), 48, 192)
+    reason = tail_triton.BACKEND.unsupported(attn, x, module.weights(), torch.float32)
+    assert "width 48" in reason
+    module, attn, x = make_case((4,), 32, 136)
+    assert "multiple of 16" in tail_triton.BACKEND.unsupported(attn, x, module.weights(), torch.float32)
+
+
+def test_unsupported_request_falls_back_with_a_warning():
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
+        pytest.skip("triton unavailable")
+    module, attn, x = make_case((3,), 48, 192, device=backend_device("triton"))
+    with pytest.warns(RuntimeWarning, match="width 48"), torch.no_grad():
+        got = call("triton", attn, x, module.weights())
+    torch.testing.assert_close(got, module(attn, x))
+
+
+def test_cpu_auto_selection_uses_the_reference():
+    module, attn, x = make_case((3,), 32, 128)
+    chosen = dispatcher.select(None, attn, x, module.weights(), torch.float32)
+    assert chosen.name == "torch"
+
+
+@pytest.mark.parametrize("name, shape, match", [
+    ("proj_weight", (32, 16), r"proj_weight must have shape \(32, 32\)"),
+    ("fc1_bias", (127,), r"fc1_bias must have shape \(128,\)"),
+    ("fc2_weight", (128, 32), r"fc2_weight must have shape \(32, 128\)"),
+])
+def test_wrong_weight_shapes_name_the_argument(name, shape, match):
+    module, attn, x = make_case((3,), 32, 128)
+    weights = module.weights()._replace(**{name: torch.zeros(shape)})
+    with pytest.raises(ValueError, match=match):
+        call("torch", attn, x, weights)
+
+
+def test_other_bad_inputs_name_the_argument():
+    module, attn, x = make_case((3,), 32, 128)
+    with pytest.raises(ValueError, match="attn and x must have one shape"):
+        call("torch", attn[:2], x, module.weights())
+    with pytest.raises(TypeError, match="x must be a floating-point tensor"):
+        call("torch", attn, x.long(), module.weights())
+    with pytest.raises(TypeError, match="fc1_bias must be a torch.Tensor"):
+        call("torch", attn, x, module.weights()._replace(fc1_bias=None))
+    with pytest.raises(ValueError, match="unknown backend='cudnn'"):
+        call("cudnn", attn, x, module.weights())
+
+
+def test_is_listed():
+    assert set(surge_ops.backends()["proj_residual_mlp"]) == {"triton", "torch"}
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
+def test_triton_at_the_nad_stage_shapes(side, C, dtype):
+    """The stages the fused tail runs at in a 512 x 512 NAD (batch 1), against float64."""
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
+        pytest.skip("triton unavailable")
+    module, attn, x = make_case((1, side, side), C, 4 * C, dtype, "cuda")
+    weights = module.weights()
+    with torch.no_grad():
+        got = call("triton", attn, x, weights)
+        want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
+    assert rel_err(got, want) < TOLERANCE[dtype]
