@@ -7,7 +7,9 @@ its outputs written once. Summed per kind of operation (matmul, convolution, att
 and normalisation, copies, ...), this is the floor of *eager* execution -- each op a kernel that
 round-trips its tensors through memory -- which the measured eager time of ``bench_decoder.py`` can
 be read against. The number of operations that launch kernels is printed too: with ~5-10 us of
-host time each, it is the floor of host time per forward.
+host time each, it is the floor of host time per forward. It also prints the peak of the bytes held by
+the tensors the forward creates (weights and inputs excluded; no allocator rounding or library
+workspaces), the part of ``bench_decoder.py``'s peak memory that the decoder's structure decides.
 
 The rates default to those measured on an NVIDIA H100 80GB HBM3 by ``bench_decoder.py`` (copy
 2981 GB/s; dense matmul 782 TFLOP/s bf16, 408 tf32, 51.3 fp32); pass ``--ceilings RESULT.json`` to
@@ -29,6 +31,7 @@ import json
 import pathlib
 import sys
 import warnings
+import weakref
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -92,20 +95,40 @@ def flops_of(name: str, args, out) -> int:
 
 
 class OpRecorder(TorchDispatchMode):
-    """Records (op name, bytes read + written, FLOPs) of every operation that runs."""
+    """Records (op name, bytes read + written, FLOPs) of every operation that runs, and the peak of
+    the bytes held by tensors created under it (``peak_bytes``: a storage counts from the op that
+    creates it until its last view dies, as a caching allocator would see it, less its rounding)."""
 
     def __init__(self):
         super().__init__()
         self.ops: list[tuple[str, int, int]] = []
+        self.live_bytes = self.peak_bytes = 0
+        self._live: set[int] = set()
+
+    def _track(self, tensors) -> None:
+        for t in tensors:
+            storage = t.untyped_storage()
+            key = storage._cdata
+            if key in self._live:
+                continue
+            self._live.add(key)
+            self.live_bytes += storage.nbytes()
+            weakref.finalize(storage, self._release, key, storage.nbytes())
+        self.peak_bytes = max(self.peak_bytes, self.live_bytes)
+
+    def _release(self, key: int, nbytes: int) -> None:
+        self._live.discard(key)
+        self.live_bytes -= nbytes
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
         name = func.overloadpacket.__name__ if hasattr(func, "overloadpacket") else str(func)
+        tensors_out = [t for t in tree_flatten(out)[0] if isinstance(t, torch.Tensor)]
+        self._track(tensors_out)
         if name in NO_KERNEL or (name == "contiguous" and args[0].is_contiguous()):
             return out
         tensors_in = [t for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor)]
-        tensors_out = [t for t in tree_flatten(out)[0] if isinstance(t, torch.Tensor)]
         moved = sum(t.numel() * t.element_size() for t in tensors_in + tensors_out)
         self.ops.append((name, moved, flops_of(name, args, out)))
         return out
@@ -114,6 +137,12 @@ class OpRecorder(TorchDispatchMode):
 def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
            block_tail: bool = False) -> list[tuple[str, int, int]]:
     """The ops of one forward; ``block_tail``: the NAD's blocks end in the fused proj_residual_mlp."""
+    return run_recorded(decoder, size, batch, dtype, scale, block_tail).ops
+
+
+def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
+                 block_tail: bool = False) -> OpRecorder:
+    """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
     grid = size // bench.UPSAMPLING
     with torch.device("meta"):
         torch.manual_seed(0)
@@ -124,7 +153,7 @@ def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench
     with torch.inference_mode(), recorder, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model(features)
-    return recorder.ops
+    return recorder
 
 
 def summarise(ops, ceilings: dict, rate_key: str) -> list[dict]:
@@ -163,16 +192,22 @@ def main(argv=None) -> dict[str, list[dict]]:
     args = parse_args(argv)
     ceilings = json.loads(args.ceilings.read_text())["ceilings"] if args.ceilings else H100_CEILINGS
     dtype, rate_key = POLICY_DTYPES[args.policy]
-    report = {}
+    report, peaks = {}, {}
     for decoder in args.decoders:
-        ops = record(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
+        recorder = run_recorded(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
+        ops = recorder.ops
         rows = report[decoder] = summarise(ops, ceilings, rate_key)
+        peaks[decoder] = recorder.peak_bytes
         total = sum(r["floor_ms"] for r in rows)
         print(f"\n{decoder}, {args.size} px, batch {args.batch}, {args.policy}: {len(ops)} kernel-launching ops, "
-              f"eager floor {total:.3f} ms")
+              f"eager floor {total:.3f} ms, peak of the forward's own tensors {recorder.peak_bytes / 2**30:.3f} GiB")
         print(f"{'kind':15s} {'ops':>5s} {'GB':>8s} {'GFLOP':>9s} {'floor ms':>9s} {'share':>6s}")
         for r in rows:
             print(f"{r['kind']:15s} {r['ops']:5d} {r['gb']:8.3f} {r['gflop']:9.1f} {r['floor_ms']:9.3f} {r['share']:6.1%}")
+    if len(peaks) == 2:
+        nad, conv = (peaks[d] for d in bench.DECODERS)
+        print(f"\npeak of the forward's own tensors, NAD / ConvStack-L: {nad / conv:.2f} "
+              "(what bench_decoder's peak memory measures, less the allocator's rounding)")
     return report
 
 

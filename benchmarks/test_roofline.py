@@ -57,3 +57,25 @@ def test_fused_block_tail_keeps_the_flops_and_moves_fewer_bytes():
         side *= 2
     assert [moved for name, moved, _ in fused if name == "proj_residual_mlp_forward"] == expected
     assert sum(m for _, m, _ in fused) < sum(m for _, m, _ in chain)
+
+
+def test_peak_counts_storages_while_any_view_of_them_lives():
+    recorder = roofline.OpRecorder()
+    with torch.inference_mode(), recorder:
+        a = torch.empty(1000, device="meta")  # 4000 bytes
+        b = a * 2
+        del a
+        c = (b + 1).view(10, 100)  # the view shares its storage: no new bytes
+        del b
+        d = torch.empty(500, device="meta")
+        assert recorder.live_bytes == 4000 + 2000
+        del c, d
+    assert recorder.peak_bytes == 8000 and recorder.live_bytes == 0
+
+
+def test_fused_block_tail_lowers_the_nad_peak():
+    """Without the 4C hidden the NAD's forward holds fewer bytes at its peak (tiny scale)."""
+    scale = bench.SCALES["tiny"]
+    chain = roofline.run_recorded("nad", 64, 2, torch.float32, scale)
+    fused = roofline.run_recorded("nad", 64, 2, torch.float32, scale, block_tail=True)
+    assert 0 < fused.peak_bytes < chain.peak_bytes

@@ -19,8 +19,12 @@ from .._triton_math import INTERPRET, dot, to_dtype
 
 TL_DTYPES = {torch.float32: tl.float32, torch.bfloat16: tl.bfloat16, torch.float16: tl.float16}
 
-# (BLOCK_M, BLOCK_H, BLOCK_K, num_warps, num_stages)
-TILES = [(64, 32, 32, 4, 2), (64, 64, 64, 4, 2), (128, 32, 32, 8, 2), (128, 64, 32, 8, 2), (64, 64, 32, 8, 3)]
+# (BLOCK_M, BLOCK_H, BLOCK_K, num_warps, num_stages). Every program reads all 9 C^2 weights (from L2),
+# so the weight traffic is (M / BLOCK_M) * 9 C^2 elements: a tall row tile keeps it well under the
+# activations' 3 C M, as long as the two [BLOCK_M, C] fp32 accumulators fit the registers (_prune).
+TILES = [(64, 16, 16, 4, 2), (64, 32, 32, 4, 2), (64, 64, 64, 4, 2), (64, 64, 32, 8, 3), (128, 32, 32, 8, 2), (128, 64, 32, 8, 2),
+         (128, 64, 64, 8, 3), (256, 32, 32, 8, 2), (256, 64, 64, 8, 2)]
+MAX_ACCUMULATOR = 128 * 128  # BLOCK_M * C: a [BLOCK_M, C] fp32 tile of 64 KiB, 64 registers a thread at 8 warps
 
 
 def _configs() -> list[triton.Config]:
@@ -31,9 +35,12 @@ def _configs() -> list[triton.Config]:
 
 
 def _prune(configs, named_args, **kwargs):
-    """Slices must tile the widths exactly (the widths are powers of two, the hidden a multiple of 16)."""
-    C, hidden = named_args["C"], named_args["HIDDEN"]
-    return [c for c in configs if hidden % c.kwargs["BLOCK_H"] == 0 and c.kwargs["BLOCK_K"] <= C] or configs
+    """Slices must tile the widths exactly (the widths are powers of two, the hidden a multiple of 16),
+    and the accumulators must fit the registers."""
+    C, hidden = kwargs.get("C", named_args.get("C")), kwargs.get("HIDDEN", named_args.get("HIDDEN"))
+    fits = [c for c in configs if hidden % c.kwargs["BLOCK_H"] == 0 and c.kwargs["BLOCK_K"] <= C
+            and c.kwargs["BLOCK_M"] * C <= MAX_ACCUMULATOR]
+    return fits or [min(configs, key=lambda c: c.kwargs["BLOCK_M"] * c.kwargs["BLOCK_H"])]  # (64, 16, 16) fits all
 
 
 @triton.autotune(configs=_configs(), key=["C", "HIDDEN", "COMPUTE", "OUT_DTYPE", "PRECISION"],

@@ -222,3 +222,23 @@ def test_triton_at_the_nad_stage_shapes(side, C, dtype):
         got = call("triton", attn, x, weights)
         want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
     assert rel_err(got, want) < TOLERANCE[dtype]
+
+
+@pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
+def test_gpu_autotune_space_only_offers_tiles_that_cover_the_widths(C, hidden):
+    """The GPU's autotuning space, pruned for a shape, keeps only exact tilings that fit the registers
+    (the kernel has no masks along C or the hidden width)."""
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
+        pytest.skip("triton unavailable")
+    import importlib
+
+    import triton
+
+    tk = importlib.import_module("surge_ops.proj_residual_mlp.triton_kernels")
+    space = [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
+             for m, h, k, w, s in tk.TILES]
+    kept = tk._prune(space, {}, C=C, HIDDEN=hidden)
+    assert kept
+    for config in kept:
+        m, h, k = (config.kwargs[name] for name in ("BLOCK_M", "BLOCK_H", "BLOCK_K"))
+        assert hidden % h == 0 and C % k == 0 and m * C <= tk.MAX_ACCUMULATOR
