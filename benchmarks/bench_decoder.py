@@ -138,9 +138,9 @@ DECODERS = ("nad", "convstack-l")
 DECODER_LABEL = {"nad": "NAD", "convstack-l": "ConvStack-L"}
 ENCODERS = ("none", "dinov2-l", "dinov2-g")
 ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
-BACKENDS = ("cuda", "triton", "natten", "torch")
 # "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
 TAIL_SUFFIX = "+tail"
+BACKENDS = ("cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
 # The paper's Table (H100, ms, GiB); decoders in fp32, encoders under bf16 autocast.

@@ -102,6 +102,24 @@ def test_autocast_matches_the_module_chain(backend):
     assert rel_err(got, eager) < 2e-3
 
 
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_autocast_gradients_match_the_module_chain(backend):
+    """A bf16-autocast training step: fp32 parameters get fp32 gradients close to the chain's."""
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 3, 7), 32, 128, device=device)
+    x = x.requires_grad_()
+    params = list(module.weights())
+    with torch.autocast(device, dtype=torch.bfloat16):
+        a = (attn * 1.0).bfloat16().requires_grad_()
+        eager_out, fused_out = module(a, x), call(backend, a, x, module.weights())
+    grad_out = torch.randn_like(eager_out)
+    want = torch.autograd.grad(eager_out, [a, x, *params], grad_out)
+    got = torch.autograd.grad(fused_out, [a, x, *params], grad_out)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        assert g.dtype == w.dtype, name
+        assert rel_err(g, w) < TOLERANCE[torch.bfloat16], name
+
+
 def test_reference_backward_is_autograd_of_the_forward():
     module, attn, x = make_case((2, 3, 5), 16, 48, torch.float64)
     module.double()
