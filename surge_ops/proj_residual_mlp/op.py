@@ -26,12 +26,15 @@ def check_inputs(attn: Tensor, x: Tensor, weights: BlockTailWeights) -> None:
     _checks.floating(x, "x")
     if attn.shape != x.shape or x.dim() < 2:
         raise ValueError(f"attn and x must have one shape [..., C], got {tuple(attn.shape)} and {tuple(x.shape)}")
+    for name, w in weights._asdict().items():
+        _checks.floating(w, name)
     C = x.shape[-1]
-    hidden = weights.fc1_weight.shape[0] if weights.fc1_weight.dim() == 2 else -1
+    if weights.fc1_weight.dim() != 2:
+        raise ValueError(f"fc1_weight must be [hidden, C = {C}] (2-D), got shape {tuple(weights.fc1_weight.shape)}")
+    hidden = weights.fc1_weight.shape[0]
     expected = {"proj_weight": (C, C), "proj_bias": (C,), "fc1_weight": (hidden, C), "fc1_bias": (hidden,),
                 "fc2_weight": (C, hidden), "fc2_bias": (C,)}
     for name, w in weights._asdict().items():
-        _checks.floating(w, name)
         if tuple(w.shape) != expected[name]:
             raise ValueError(f"{name} must have shape {expected[name]} (C = {C}, hidden = fc1_weight.shape[0]), "
                              f"got {tuple(w.shape)}")

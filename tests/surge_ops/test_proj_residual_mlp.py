@@ -91,6 +91,17 @@ def test_forward_matches_float64(backend, case, dtype):
 
 
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_no_tokens_give_an_empty_output_and_zero_weight_gradients(backend):
+    device = backend_device(backend)
+    module, attn, x = make_case((2, 0, 5), 32, 128, device=device)
+    params = list(module.weights())
+    out = call(backend, attn.requires_grad_(), x, module.weights())
+    assert out.shape == (2, 0, 5, 32)
+    grads = torch.autograd.grad(out.sum(), [attn, *params])
+    assert grads[0].shape == attn.shape and all((g == 0).all() for g in grads[1:])
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
 def test_autocast_matches_the_module_chain(backend):
     """bf16 autocast with fp32 parameters: Linear operands in bf16, the fp32 stream stays fp32."""
     device = backend_device(backend)
@@ -219,6 +230,10 @@ def test_other_bad_inputs_name_the_argument():
         call("torch", attn, x.long(), module.weights())
     with pytest.raises(TypeError, match="fc1_bias must be a torch.Tensor"):
         call("torch", attn, x, module.weights()._replace(fc1_bias=None))
+    with pytest.raises(TypeError, match="fc1_weight must be a torch.Tensor"):
+        call("torch", attn, x, module.weights()._replace(fc1_weight=None))
+    with pytest.raises(ValueError, match=r"fc1_weight must be \[hidden, C = 32\] \(2-D\)"):
+        call("torch", attn, x, module.weights()._replace(fc1_weight=torch.zeros(128)))
     with pytest.raises(ValueError, match="unknown backend='cudnn'"):
         call("cudnn", attn, x, module.weights())
 
