@@ -255,8 +255,9 @@ class NAD(StagedDecoder):
     projection (None: none). SurGe uses ``dim_in=[1026, 2, 2, 2, 2]`` (encoder features + UV, then UV
     only) and ``dim_out=[None, None, None, None, 3]``. Per-stage arguments take a value or a list.
 
-    ``fused_attention`` / ``attention_backend`` choose the attention implementation (runtime
-    choices: they are not part of the checkpoint).
+    ``fused_attention`` / ``attention_backend`` choose the attention implementation and
+    ``fused_block_tail`` whether each block's proj + MLP + residuals run as one op
+    (:meth:`set_block_tail`); runtime choices, not part of the checkpoint.
     """
 
     def __init__(
@@ -281,6 +282,7 @@ class NAD(StagedDecoder):
         upsample_refine_padding_mode: str | Sequence[str] = "zeros",
         fused_attention: bool = True,
         attention_backend: str | None = None,
+        fused_block_tail: bool = False,
     ):
         super().__init__()
         n = len(embed_dim)
@@ -303,6 +305,7 @@ class NAD(StagedDecoder):
             for i in range(n)
         )
         self.set_attention(fused=fused_attention, backend=attention_backend)
+        self.set_block_tail(fused=fused_block_tail)
 
     def attention_modules(self) -> list[NeighborhoodAttention2d]:
         return [m for m in self.modules() if isinstance(m, NeighborhoodAttention2d)]

@@ -232,11 +232,13 @@ def test_block_tail_is_off_by_default_and_follows_the_flag(monkeypatch):
         model.set_block_tail(fused=True, backend="torch")
         model(features)
         assert calls == ["torch"] * 4  # one per block
+        NAD(**tiny_nad_kwargs(), fused_block_tail=True)(features)
+        assert calls == ["torch"] * 4 + [None] * 4
         # LayerScale or another activation: the blocks keep the module chain
         for overrides in (dict(init_values=0.5), dict(act_layer="gelu")):
             other = NAD(**tiny_nad_kwargs(**overrides), attention_backend="torch").set_block_tail(fused=True)
             other(features)
-            assert calls == ["torch"] * 4, overrides
+            assert calls == ["torch"] * 4 + [None] * 4, overrides
 
 
 @pytest.mark.parametrize("fused_attention", [True, False])
