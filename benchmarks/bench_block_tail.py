@@ -1,4 +1,5 @@
-"""Forward time of the NAD block's tail -- proj, residual, MLP, residual -- fused and unfused.
+"""Forward (and forward + backward) time of the NAD block's tail -- proj, residual, MLP, residual --
+fused and unfused.
 
 At the large NAD stages a block's token-wise Linear layers are bound by memory traffic: the eager
 chain (``x + proj(a)``, then ``y + fc2(relu(fc1(y)))``: six kernels) moves 26 C elements per
@@ -14,11 +15,12 @@ Variants:
 Shapes are the stages of a 512 x 512 NAD where the fused kernel applies (64 channels at 512^2, 128 at
 256^2, 256 at 128^2; hidden 4 C), batch 1. Each row gives the floors: ``bytes_floor_ms`` (3 C
 elements per token + weights, once, over the measured copy bandwidth), ``flops_floor_ms``
-(``18 M C^2`` over the measured matmul rate of the dtype) and ``floor_ms``, their maximum; and the
-chain's bytes floor (``chain_bytes_floor_ms``), the best that the six unfused kernels can do.
+(``18 M C^2`` over the measured matmul rate of the dtype; three times that forward + backward) and
+``floor_ms``, their maximum; and the chain's bytes floor (``chain_bytes_floor_ms``), the best that the
+six unfused kernels (and their autograd) can do. ``costs`` has the byte counts.
 
 Examples:
-  python benchmarks/bench_block_tail.py                        # bf16, the three stages
+  python benchmarks/bench_block_tail.py                        # bf16, the three stages, fwd and fwd+bwd
   python benchmarks/bench_block_tail.py --dtypes bf16 fp32 --tf32 --iters 100
   python benchmarks/bench_block_tail.py --device cpu --stages 16x16 --variants chain torch triton
 Writes benchmarks/results/block_tail_<card>_<date>.json (and .md) and prints the table.
@@ -87,23 +89,43 @@ def unavailable(variant: str, device: torch.device) -> str | None:
     return None
 
 
-def costs(side: int, width: int, element: int, batch: int) -> dict[str, float]:
+def costs(side: int, width: int, element: int, batch: int, backward: bool = False) -> dict[str, float]:
+    """Bytes and FLOPs of the floors. Forward: attn and x read, out written (3 C a token); the chain's
+    six kernels move 26 C. Forward + backward: also g, attn and x read and d attn, d x written
+    (8 C in all), three times the forward's FLOPs (the chain's autograd: 26 C + about 40 C)."""
     tokens = batch * side * side
     hidden = 4 * width
     weights = width * width + 2 * hidden * width + hidden + 2 * width
     # eager: proj (a in, p out), add (x, p in, y out), fc1 (y in, z out), relu (z in, h out),
     # fc2 (h in, m out), add (y, m in, out out): in elements per token
     chain = (2 * width) + (3 * width) + (width + hidden) + (2 * hidden) + (hidden + width) + (3 * width)
-    return {"bytes": (3 * width * tokens + weights) * element, "chain_bytes": (chain * tokens + weights) * element,
-            "flops": 2 * tokens * width * (width + 2 * hidden)}
+    fused = 3 * width
+    flops = 2 * tokens * width * (width + 2 * hidden)
+    if backward:
+        fused, chain, flops, weights = 8 * width, chain + 10 * hidden, 3 * flops, 2 * weights
+    return {"bytes": (fused * tokens + weights) * element, "chain_bytes": (chain * tokens + weights) * element,
+            "flops": flops}
 
 
-def bench_stage(side: int, width: int, dtype_name: str, args, device: torch.device) -> list[dict]:
+def make_step(fn, attn, x, params, backward: bool):
+    """One timed call: the forward (no autograd), or forward + backward to every input and weight."""
+    if not backward:
+        def forward():
+            with torch.no_grad():
+                return fn(attn, x)
+        return forward
+    leaves = [attn.detach().requires_grad_(), x.detach().requires_grad_(), *params]
+    grad = torch.randn_like(x)
+    return lambda: torch.autograd.grad(fn(*leaves[:2]), leaves, grad)
+
+
+def bench_stage(side: int, width: int, dtype_name: str, pass_name: str, args, device: torch.device) -> list[dict]:
     dtype = DTYPES[dtype_name]
+    backward = pass_name == "fwd+bwd"
     torch.manual_seed(side + width)
-    module = BlockTail(width).to(device=device, dtype=dtype).eval()
+    module = BlockTail(width).to(device=device, dtype=dtype).train(backward)
     attn, x = (torch.randn(args.batch, side, side, width, device=device, dtype=dtype) for _ in range(2))
-    cost = costs(side, width, attn.element_size(), args.batch)
+    cost = costs(side, width, attn.element_size(), args.batch, backward)
     floors = {"bytes_floor_ms": harness.floor_ms(bytes_moved=cost["bytes"], device=device),
               "chain_bytes_floor_ms": harness.floor_ms(bytes_moved=cost["chain_bytes"], device=device),
               "flops_floor_ms": harness.floor_ms(flops=cost["flops"], dtype=dtype, tf32=args.tf32, device=device)}
@@ -111,30 +133,31 @@ def bench_stage(side: int, width: int, dtype_name: str, args, device: torch.devi
     rows, chain_ms = [], None
     with torch.no_grad():
         reference = module(attn, x)
-        for variant in args.variants:
-            row = {"stage": f"{side}^2x{width}", "dtype": dtype_name, "tf32": args.tf32, "variant": variant,
-                   **floors, "floor_ms": floor}
-            reason = unavailable(variant, device)
-            if reason is not None:
-                rows.append({**row, "skipped": reason})
-                continue
-            fn = variant_fn(variant, module)
-            try:
+    for variant in args.variants:
+        row = {"stage": f"{side}^2x{width}", "dtype": dtype_name, "tf32": args.tf32, "pass": pass_name,
+               "variant": variant, **floors, "floor_ms": floor}
+        reason = unavailable(variant, device)
+        if reason is not None:
+            rows.append({**row, "skipped": reason})
+            continue
+        fn = variant_fn(variant, module)
+        try:
+            with torch.no_grad():
                 out = fn(attn, x)
-                step = lambda fn=fn: fn(attn, x)  # noqa: E731
-                ms = harness.time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
-                gpu_ms = harness.device_ms(step, device=device)
-            except Exception as exc:  # a failing variant is a row, not the end of the run
-                rows.append({**row, "failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"})
-                continue
-            chain_ms = ms if variant == "chain" else chain_ms
-            row.update(ms=ms, gpu_ms=gpu_ms, x_floor=ms / floor, gpu_x_floor=gpu_ms / floor,
-                       speedup_vs_chain=(chain_ms / ms) if chain_ms else None,
-                       rel_err_vs_chain=((out.double() - reference.double()).norm() / reference.double().norm()).item(),
-                       peak_mib=harness.peak_memory_mib(step, device=device))
-            print(f"  {row['stage']:>11} {dtype_name:>4} {variant:>8}: {ms:8.4f} ms wall, {gpu_ms:8.4f} ms device "
-                  f"({gpu_ms / floor:5.2f}x floor {floor:.4f} ms)", flush=True)
-            rows.append(row)
+            step = make_step(fn, attn, x, list(module.parameters()), backward)
+            ms = harness.time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
+            gpu_ms = harness.device_ms(step, device=device)
+        except Exception as exc:  # a failing variant is a row, not the end of the run
+            rows.append({**row, "failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"})
+            continue
+        chain_ms = ms if variant == "chain" else chain_ms
+        row.update(ms=ms, gpu_ms=gpu_ms, x_floor=ms / floor, gpu_x_floor=gpu_ms / floor,
+                   speedup_vs_chain=(chain_ms / ms) if chain_ms else None,
+                   rel_err_vs_chain=((out.double() - reference.double()).norm() / reference.double().norm()).item(),
+                   peak_mib=harness.peak_memory_mib(step, device=device))
+        print(f"  {row['stage']:>11} {dtype_name:>4} {pass_name:>7} {variant:>8}: {ms:8.4f} ms wall, "
+              f"{gpu_ms:8.4f} ms device ({gpu_ms / floor:5.2f}x floor {floor:.4f} ms)", flush=True)
+        rows.append(row)
     return rows
 
 
@@ -144,6 +167,8 @@ def parse_args(argv=None):
                         help=f"SIDExWIDTH maps (default: the NAD stages {list(STAGES)})")
     parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=["bf16"])
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"],
+                        help="forward only, and forward + backward to every input and weight")
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32 (torch.backends.cuda.matmul)")
     parser.add_argument("--warmup", type=int, default=10)
@@ -165,9 +190,10 @@ def main(argv=None) -> pathlib.Path:
           f"{harness.copy_bandwidth_gbs(device.type):.0f} GB/s", flush=True)
     rows, interrupted = [], False
     try:
-        for dtype_name in args.dtypes:
-            for side, width in args.stages:
-                rows.extend(bench_stage(side, width, dtype_name, args, device))
+        for pass_name in args.passes:
+            for dtype_name in args.dtypes:
+                for side, width in args.stages:
+                    rows.extend(bench_stage(side, width, dtype_name, pass_name, args, device))
     except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep what was measured
         interrupted = True
         print("interrupted: writing the rows measured so far", flush=True)

@@ -51,7 +51,7 @@ def test_script_end_to_end(tmp_path):
     path = bench.main(["--device", DEVICE.type, "--stages", f"{SIDE}x{WIDTH}", "--dtypes", "fp32",
                        "--variants", *variants, "--iters", "2", "--warmup", "1", "--out", str(tmp_path)])
     rows = json.loads(path.read_text())["rows"]
-    assert [r["variant"] for r in rows] == variants
+    assert [(r["pass"], r["variant"]) for r in rows] == [(p, v) for p in ("fwd", "fwd+bwd") for v in variants]
     for row in rows:
         assert row["floor_ms"] > 0 and row["chain_bytes_floor_ms"] > row["bytes_floor_ms"]
         assert ("ms" in row and row["rel_err_vs_chain"] < 1e-5) or row.get("skipped")

@@ -1,6 +1,6 @@
-"""The ``triton`` backend of ``proj_residual_mlp``: a fused forward (``triton_kernels.py``, imported
-only when it runs); the backward recomputes the block tail with torch matmuls (the reference's),
-so training saves no hidden activation either."""
+"""The ``triton`` backend of ``proj_residual_mlp``: fused forward and backward (``triton_kernels.py``,
+imported only when it runs). Neither stores the MLP's hidden: the backward recomputes it from the
+saved ``attn`` and ``x``."""
 
 from __future__ import annotations
 
@@ -67,7 +67,46 @@ class TritonBackend:
         return out.view(x.shape)
 
     def backward(self, grad_out, attn, x, weights, compute_dtype):
-        return proj_residual_mlp_reference_backward(grad_out, attn, x, weights, compute_dtype)
+        from . import triton_kernels as tk
+
+        a, xr, g = rows_of(attn), rows_of(x), rows_of(grad_out)
+        M, C = xr.shape
+        hidden = weights.fc1_weight.shape[0]
+        if M == 0:
+            return proj_residual_mlp_reference_backward(grad_out, attn, x, weights, compute_dtype)
+        d_a, d_x = empty((M, C), attn.dtype, x.device), empty((M, C), x.dtype, x.device)
+        y_c = empty((M, C), compute_dtype, x.device)
+        w = [t.contiguous() for t in weights]
+        dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
+                      PRECISION=dot_precision(compute_dtype))
+        tk.proj_residual_mlp_bwd_rows[lambda meta: (triton_cdiv(M, meta["BLOCK_M"]),)](
+            a, xr, g, d_a, d_x, y_c, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
+            d_x.stride(0), y_c.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)], **dtypes,
+        )
+        block_m, block_h, warps = tk.weight_grad_tiles(C, hidden)
+        chunks, rows_per_chunk = row_chunks(M, block_m, hidden // block_h, x.device)
+        partial_w1 = empty((chunks, hidden, C), torch.float32, x.device)
+        partial_b1 = empty((chunks, hidden), torch.float32, x.device)
+        partial_w2 = empty((chunks, C, hidden), torch.float32, x.device)
+        tk.proj_residual_mlp_bwd_weights[(chunks, hidden // block_h)](
+            y_c, g, w[2], w[3], w[4], partial_w1, partial_b1, partial_w2, M, rows_per_chunk, y_c.stride(0),
+            g.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **dtypes,
+        )
+        # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
+        d_y_c, g_c = d_x.to(compute_dtype), g.to(compute_dtype)
+        sum_dtype = torch.promote_types(compute_dtype, torch.float32)
+        grads = (d_a.view(attn.shape), d_x.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
+                 partial_w1.sum(0), partial_b1.sum(0), partial_w2.sum(0), g_c.sum(0, dtype=sum_dtype))
+        return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
+
+
+def row_chunks(M: int, block_m: int, slices: int, device: torch.device) -> tuple[int, int]:
+    """(chunks, rows per chunk) for the weight-gradient kernel: about four programs per SM in all
+    (chunks x hidden slices), each chunk a whole number of row tiles."""
+    sms = torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 2
+    wanted = max(1, min(triton_cdiv(M, block_m), 4 * sms // slices))
+    rows = triton_cdiv(triton_cdiv(M, wanted), block_m) * block_m
+    return triton_cdiv(M, rows), rows
 
 
 def triton_cdiv(a: int, b: int) -> int:

@@ -1,4 +1,4 @@
-"""The Triton forward of ``proj_residual_mlp``: one pass over the tokens, the MLP's hidden on chip.
+"""The Triton kernels of ``proj_residual_mlp``: one pass over the tokens, the MLP's hidden on chip.
 
 Each program owns ``BLOCK_M`` tokens (rows of the flattened ``[M, C]`` maps). It reads its rows of
 ``attn`` and ``x`` once, computes ``y = x + proj(attn)`` (the proj weight streamed in ``BLOCK_K``-row
@@ -6,7 +6,8 @@ slices), then walks the hidden width in ``BLOCK_H`` slices: ``relu(y @ fc1[slice
 registers only long enough to be multiplied into fc2's accumulator. It writes ``out`` once. Per token
 that is ``3 C`` elements of memory traffic against the ``2C + 3C + 5C + 8C + 5C + 3C = 26 C`` of the
 six eager kernels it replaces (proj, add, fc1, ReLU, fc2, add). The weights (``9 C^2`` elements, any float dtype,
-cast as they are loaded) are re-read by every program from L2.
+cast as they are loaded) are re-read by every program from L2. The backward (below) recomputes the
+hidden slice by slice in the same way and never stores it either.
 """
 
 from __future__ import annotations
@@ -27,6 +28,15 @@ TILES = [(64, 16, 16, 4, 2), (64, 32, 32, 4, 2), (64, 64, 64, 4, 2), (64, 64, 32
 MAX_ACCUMULATOR = 128 * 128  # BLOCK_M * C: a [BLOCK_M, C] fp32 tile of 64 KiB, 64 registers a thread at 8 warps
 
 
+def weight_grad_tiles(C: int, hidden: int) -> tuple[int, int, int]:
+    """(BLOCK_M, BLOCK_H, num_warps) of the weight-gradient kernel: its two fp32 accumulators,
+    [BLOCK_H, C] and [C, BLOCK_H], stay within 64 KiB together."""
+    if INTERPRET:
+        return 16, 16, 1
+    block_h = next(h for h in (64, 32, 16) if hidden % h == 0 and h * C <= 64 * 128)
+    return 64, block_h, 8
+
+
 def _configs() -> list[triton.Config]:
     if INTERPRET:  # one small tile keeps CPU tests quick and exercises the row and slice masks
         return [triton.Config({"BLOCK_M": 16, "BLOCK_H": 16, "BLOCK_K": 16}, num_warps=1, num_stages=1)]
@@ -43,6 +53,32 @@ def _prune(configs, named_args, **kwargs):
     return fits or [min(configs, key=lambda c: c.kwargs["BLOCK_M"] * c.kwargs["BLOCK_H"])]  # (64, 16, 16) fits all
 
 
+@triton.jit
+def _residual_stream(A, X, PROJ_W, PROJ_B, rows, row_ok, stride_a, stride_x, C: tl.constexpr,
+                     COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, PRECISION: tl.constexpr,
+                     BLOCK_M: tl.constexpr, BLOCK_K: tl.constexpr):
+    """y = x + proj(attn) for a tile of rows, rounded as eager torch rounds it (stream dtype)."""
+    cols = tl.arange(0, C)
+    p = tl.zeros((BLOCK_M, C), dtype=tl.float32)  # p[m, n] = sum_k attn[m, k] * proj_w[n, k]
+    for k0 in range(0, C, BLOCK_K):
+        ks = k0 + tl.arange(0, BLOCK_K)
+        a = tl.load(A + rows[:, None] * stride_a + ks[None, :], mask=row_ok, other=0.0)
+        w = tl.load(PROJ_W + cols[None, :] * C + ks[:, None])  # [BLOCK_K, C] = proj_w[:, ks].T
+        p += dot(to_dtype(a, COMPUTE), to_dtype(w, COMPUTE), PRECISION)
+    p = to_dtype(p + tl.load(PROJ_B + cols).to(tl.float32)[None, :], COMPUTE)
+    x = tl.load(X + rows[:, None] * stride_x + cols[None, :], mask=row_ok, other=0.0)
+    return to_dtype(x.to(tl.float32) + p.to(tl.float32), OUT_DTYPE)
+
+
+@triton.jit
+def _hidden_slice(y_c, FC1_W, FC1_B, hs, C: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr):
+    """relu(fc1(y))[:, hs] in the compute dtype."""
+    cols = tl.arange(0, C)
+    w1 = tl.load(FC1_W + hs[None, :] * C + cols[:, None])  # [C, BLOCK_H] = fc1_w[hs].T
+    z = dot(y_c, to_dtype(w1, COMPUTE), PRECISION) + tl.load(FC1_B + hs).to(tl.float32)[None, :]
+    return to_dtype(tl.maximum(z, 0.0), COMPUTE)
+
+
 @triton.autotune(configs=_configs(), key=["C", "HIDDEN", "COMPUTE", "OUT_DTYPE", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
@@ -55,28 +91,104 @@ def proj_residual_mlp_fwd(
     rows = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = (rows < M)[:, None]
     cols = tl.arange(0, C)
-
-    # y = x + proj(attn): p[m, n] = sum_k attn[m, k] * proj_w[n, k]
-    p = tl.zeros((BLOCK_M, C), dtype=tl.float32)
-    for k0 in range(0, C, BLOCK_K):
-        ks = k0 + tl.arange(0, BLOCK_K)
-        a = tl.load(A + rows[:, None] * stride_a + ks[None, :], mask=row_ok, other=0.0)
-        w = tl.load(PROJ_W + cols[None, :] * C + ks[:, None])  # [BLOCK_K, C] = proj_w[:, ks].T
-        p += dot(to_dtype(a, COMPUTE), to_dtype(w, COMPUTE), PRECISION)
-    p = to_dtype(p + tl.load(PROJ_B + cols).to(tl.float32)[None, :], COMPUTE)
-    x = tl.load(X + rows[:, None] * stride_x + cols[None, :], mask=row_ok, other=0.0)
-    y = to_dtype(x.to(tl.float32) + p.to(tl.float32), OUT_DTYPE)
+    y = _residual_stream(A, X, PROJ_W, PROJ_B, rows, row_ok, stride_a, stride_x, C, COMPUTE, OUT_DTYPE, PRECISION,
+                         BLOCK_M, BLOCK_K)
     y_c = to_dtype(y, COMPUTE)
 
     # m = fc2(relu(fc1(y))), hidden slice by hidden slice
     m = tl.zeros((BLOCK_M, C), dtype=tl.float32)
     for h0 in range(0, HIDDEN, BLOCK_H):
         hs = h0 + tl.arange(0, BLOCK_H)
-        w1 = tl.load(FC1_W + hs[None, :] * C + cols[:, None])  # [C, BLOCK_H] = fc1_w[hs].T
-        z = dot(y_c, to_dtype(w1, COMPUTE), PRECISION) + tl.load(FC1_B + hs).to(tl.float32)[None, :]
-        h = to_dtype(tl.maximum(z, 0.0), COMPUTE)
+        h = _hidden_slice(y_c, FC1_W, FC1_B, hs, C, COMPUTE, PRECISION)
         w2 = tl.load(FC2_W + cols[None, :] * HIDDEN + hs[:, None])  # [BLOCK_H, C] = fc2_w[:, hs].T
         m += dot(h, to_dtype(w2, COMPUTE), PRECISION)
     m = to_dtype(m + tl.load(FC2_B + cols).to(tl.float32)[None, :], COMPUTE)
     out = to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
     tl.store(OUT + rows[:, None] * stride_out + cols[None, :], out, mask=row_ok)
+
+
+# ---------------------------------------------------------------------------------------------
+# Backward. With g = d out: d m = g; d z = (g @ fc2_w) * (h > 0); d y = g + d z @ fc1_w;
+# d x = d y; d attn = d y @ proj_w. The row kernel computes these (and stores y in the compute
+# dtype for the next kernel); the weight kernel gives each program a hidden slice and a chunk of rows
+# and accumulates fc1's and fc2's weight gradients over them in registers (fp32 partials, summed on
+# the host); proj's weight gradient d y^T @ attn and the bias sums are plain torch ops on C-wide maps.
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDEN: tl.constexpr,
+                       COMPUTE: tl.constexpr, PRECISION: tl.constexpr):
+    """(h, d z) for the hidden slice hs, both in the compute dtype."""
+    cols = tl.arange(0, C)
+    h = _hidden_slice(y_c, FC1_W, FC1_B, hs, C, COMPUTE, PRECISION)
+    w2 = tl.load(FC2_W + cols[:, None] * HIDDEN + hs[None, :])  # [C, BLOCK_H] = fc2_w[:, hs]
+    d_h = to_dtype(dot(g_c, to_dtype(w2, COMPUTE), PRECISION), COMPUTE)
+    return h, tl.where(h > 0, d_h, 0.0).to(COMPUTE)
+
+
+@triton.autotune(configs=_configs(), key=["C", "HIDDEN", "COMPUTE", "OUT_DTYPE", "PRECISION"],
+                 prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
+@triton.jit
+def proj_residual_mlp_bwd_rows(
+    A, X, G, D_A, D_X, Y_C, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
+    stride_a, stride_x, stride_g, stride_da, stride_dx, stride_yc,
+    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
+    PRECISION: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
+):
+    rows = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
+    row_ok = (rows < M)[:, None]
+    cols = tl.arange(0, C)
+    y = _residual_stream(A, X, PROJ_W, PROJ_B, rows, row_ok, stride_a, stride_x, C, COMPUTE, OUT_DTYPE, PRECISION,
+                         BLOCK_M, BLOCK_K)
+    y_c = to_dtype(y, COMPUTE)
+    tl.store(Y_C + rows[:, None] * stride_yc + cols[None, :], y_c, mask=row_ok)
+    g = tl.load(G + rows[:, None] * stride_g + cols[None, :], mask=row_ok, other=0.0)
+    g_c = to_dtype(g, COMPUTE)
+
+    d_fc1_in = tl.zeros((BLOCK_M, C), dtype=tl.float32)  # d z @ fc1_w, the hidden's share of d y
+    for h0 in range(0, HIDDEN, BLOCK_H):
+        hs = h0 + tl.arange(0, BLOCK_H)
+        _, d_z = _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C, HIDDEN, COMPUTE, PRECISION)
+        w1 = tl.load(FC1_W + hs[:, None] * C + cols[None, :])  # [BLOCK_H, C] = fc1_w[hs]
+        d_fc1_in += dot(d_z, to_dtype(w1, COMPUTE), PRECISION)
+    d_y = to_dtype(g.to(tl.float32) + to_dtype(d_fc1_in, COMPUTE).to(tl.float32), OUT_DTYPE)
+    tl.store(D_X + rows[:, None] * stride_dx + cols[None, :], d_y.to(D_X.dtype.element_ty), mask=row_ok)
+
+    d_y_c = to_dtype(d_y, COMPUTE)
+    for k0 in range(0, C, BLOCK_K):  # d attn[:, ks] = d y @ proj_w[:, ks]
+        ks = k0 + tl.arange(0, BLOCK_K)
+        w = tl.load(PROJ_W + cols[:, None] * C + ks[None, :])  # [C, BLOCK_K]
+        d_a = to_dtype(dot(d_y_c, to_dtype(w, COMPUTE), PRECISION), COMPUTE)
+        tl.store(D_A + rows[:, None] * stride_da + ks[None, :], d_a.to(D_A.dtype.element_ty), mask=row_ok)
+
+
+@triton.jit
+def proj_residual_mlp_bwd_weights(
+    Y_C, G, FC1_W, FC1_B, FC2_W, D_FC1_W, D_FC1_B, D_FC2_W, M, rows_per_chunk,
+    stride_yc, stride_g,
+    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr,
+):
+    """Program (chunk, slice): fp32 partial gradients of fc1_w[hs], fc1_b[hs], fc2_w[:, hs] over
+    the chunk's rows, written to [chunk] of the partial buffers."""
+    chunk, h0 = tl.program_id(0), tl.program_id(1) * BLOCK_H
+    hs = h0 + tl.arange(0, BLOCK_H)
+    cols = tl.arange(0, C)
+    d_w1 = tl.zeros((BLOCK_H, C), dtype=tl.float32)
+    d_w2 = tl.zeros((C, BLOCK_H), dtype=tl.float32)
+    d_b1 = tl.zeros((BLOCK_H,), dtype=tl.float32)
+    start = chunk.to(tl.int64) * rows_per_chunk
+    for r0 in range(0, rows_per_chunk, BLOCK_M):
+        rows = start + r0 + tl.arange(0, BLOCK_M)
+        row_ok = (rows < M)[:, None]  # masked rows have g = 0, so d z = 0 and g^T h = 0 there
+        y_c = tl.load(Y_C + rows[:, None] * stride_yc + cols[None, :], mask=row_ok, other=0.0)
+        g_c = to_dtype(tl.load(G + rows[:, None] * stride_g + cols[None, :], mask=row_ok, other=0.0), COMPUTE)
+        h, d_z = _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C, HIDDEN, COMPUTE, PRECISION)
+        d_w1 += dot(tl.trans(d_z), y_c, PRECISION)
+        d_w2 += dot(tl.trans(g_c), h, PRECISION)
+        d_b1 += tl.sum(d_z.to(tl.float32), axis=0)
+    base = chunk.to(tl.int64) * HIDDEN * C
+    tl.store(D_FC1_W + base + hs[:, None] * C + cols[None, :], d_w1)
+    tl.store(D_FC2_W + base + cols[:, None] * HIDDEN + hs[None, :], d_w2)
+    tl.store(D_FC1_B + chunk.to(tl.int64) * HIDDEN + hs, d_b1)

@@ -59,6 +59,20 @@ def make_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
     return module, attn, x
 
 
+def clear_the_relu_kink(module: BlockTail, attn, x, margin: float = 0.02) -> None:
+    """Shifts each fc1 bias (by as little as it can) so that every pre-activation of these inputs is
+    at least ``margin`` from 0 in float64. ReLU's derivative jumps there: two correct 16-bit
+    computations whose fc1 outputs differ by a rounding (about 1e-3 here) can put a unit on either
+    side of it, and one flipped unit moves its token's gradient by a whole fc1 row."""
+    with torch.no_grad():
+        y = x.double() + F.linear(attn.double(), module.proj.weight.double(), module.proj.bias.double())
+        z = F.linear(y, module.mlp[0].weight.double(), module.mlp[0].bias.double()).reshape(-1, module.mlp[0].out_features)
+        for j, column in enumerate(z.T):
+            candidates = torch.cat([torch.zeros(1, dtype=z.dtype, device=z.device), -column - margin, -column + margin])
+            allowed = [d for d in sorted(candidates.tolist(), key=abs) if (column + d).abs().min() >= margin * 0.999]
+            module.mlp[0].bias[j] += allowed[0]
+
+
 def call(backend, attn, x, weights, **kwargs):
     return surge_ops.proj_residual_mlp(attn, x, *weights, backend=backend, **kwargs)
 
@@ -118,17 +132,33 @@ def test_autocast_gradients_match_the_module_chain(backend):
     """A bf16-autocast training step: fp32 parameters get fp32 gradients close to the chain's."""
     device = backend_device(backend)
     module, attn, x = make_case((2, 3, 7), 32, 128, device=device)
+    attn = attn.bfloat16()
+    clear_the_relu_kink(module, attn, x)
     x = x.requires_grad_()
     params = list(module.weights())
     with torch.autocast(device, dtype=torch.bfloat16):
-        a = (attn * 1.0).bfloat16().requires_grad_()
+        a = attn.clone().requires_grad_()
         eager_out, fused_out = module(a, x), call(backend, a, x, module.weights())
     grad_out = torch.randn_like(eager_out)
-    want = torch.autograd.grad(eager_out, [a, x, *params], grad_out)
+    eager = torch.autograd.grad(eager_out, [a, x, *params], grad_out)
     got = torch.autograd.grad(fused_out, [a, x, *params], grad_out)
-    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
-        assert g.dtype == w.dtype, name
-        assert rel_err(g, w) < TOLERANCE[torch.bfloat16], name
+    assert_grads_within_tolerance(got, eager, exact_grads(module, a, x, grad_out), torch.bfloat16)
+
+
+def exact_grads(module, attn, x, grad_out):
+    """float64 gradients of the chain w.r.t. (attn, x, weights...)."""
+    exact = BlockTail(x.shape[-1], module.mlp[0].out_features).to(x.device).double()
+    exact.load_state_dict(module.state_dict())
+    leaves = [attn.detach().double().requires_grad_(), x.detach().double().requires_grad_(), *exact.weights()]
+    return torch.autograd.grad(exact(*leaves[:2]), leaves, grad_out.double())
+
+
+def assert_grads_within_tolerance(got, eager, exact, dtype):
+    """Each gradient has the eager chain's dtype and is within the dtype's tolerance of float64 (with
+    the ReLU kink cleared, bf16 errors here stay under 5e-3, the chain's own about the same)."""
+    for name, g, e, x in zip(["attn", "x", *BlockTailWeights._fields], got, eager, exact):
+        assert g.dtype == e.dtype, name
+        assert rel_err(g, x) < TOLERANCE[dtype], (name, rel_err(g, x), rel_err(e, x))
 
 
 def test_reference_backward_is_autograd_of_the_forward():
@@ -143,20 +173,29 @@ def test_reference_backward_is_autograd_of_the_forward():
         torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12, msg=name)
 
 
+GRAD_CASES = {
+    # name: (leading dims, C, hidden); the Triton weight-gradient kernel splits the rows into chunks
+    # (here 1 chunk x 6 hidden slices, and 5 chunks of 16 rows, the last one of 6, x 1 slice)
+    "slices": ((2, 4, 5), 32, 96),
+    "chunks": ((7, 10), 16, 16),
+}
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("case", GRAD_CASES)
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
-def test_gradients_match_the_module_chain(backend, dtype):
+def test_gradients_match_the_module_chain(backend, case, dtype):
     device = backend_device(backend)
-    module, attn, x = make_case((2, 4, 5), 32, 96, dtype, device)
+    lead, C, hidden = GRAD_CASES[case]
+    module, attn, x = make_case(lead, C, hidden, dtype, device)
     module.to(dtype)
+    clear_the_relu_kink(module, attn, x)
     attn, x = attn.requires_grad_(), x.requires_grad_()
     grad_out = torch.randn_like(x)
     params = list(module.weights())
-    want = torch.autograd.grad(module(attn, x), [attn, x, *params], grad_out)
+    eager = torch.autograd.grad(module(attn, x), [attn, x, *params], grad_out)
     got = torch.autograd.grad(call(backend, attn, x, module.weights()), [attn, x, *params], grad_out)
-    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
-        assert g.dtype == w.dtype, name
-        assert rel_err(g, w) < TOLERANCE[dtype], name
+    assert_grads_within_tolerance(got, eager, exact_grads(module, attn, x, grad_out), dtype)
 
 
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
@@ -246,7 +285,8 @@ def test_is_listed():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
 def test_triton_at_the_nad_stage_shapes(side, C, dtype):
-    """The stages the fused tail runs at in a 512 x 512 NAD (batch 1), against float64."""
+    """The stages the fused tail runs at in a 512 x 512 NAD (batch 1), forward and backward against
+    float64 (bf16 weight gradients are sums over 2^14-2^18 tokens of rounded products: 2e-2)."""
     if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
         pytest.skip("triton unavailable")
     module, attn, x = make_case((1, side, side), C, 4 * C, dtype, "cuda")
@@ -255,6 +295,12 @@ def test_triton_at_the_nad_stage_shapes(side, C, dtype):
         got = call("triton", attn, x, weights)
         want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
     assert rel_err(got, want) < TOLERANCE[dtype]
+    grad_out = torch.randn_like(x)
+    grads = tail_triton.BACKEND.backward(grad_out, attn, x, weights, dtype)
+    want_grads = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
+                                                      weights.to(torch.float64), torch.float64)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], grads, want_grads):
+        assert rel_err(g, w) < (TOLERANCE[dtype] if dtype == torch.float32 else 2e-2), name
 
 
 @pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
