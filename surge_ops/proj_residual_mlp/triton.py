@@ -18,7 +18,7 @@ def dot_precision(compute_dtype: torch.dtype) -> str:
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """The output buffer (tests poison it with NaN)."""
+    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 
