@@ -233,15 +233,12 @@ def build_encoder(encoder: str, scale: Scale) -> nn.Module:
 
 
 def set_attention(model: nn.Module, attention: Attention | None) -> None:
-    """The NAD's runtime choice of attention and block tail (a no-op for ConvStack-L)."""
-    if attention is not None and hasattr(model, "set_attention"):
-        model.set_attention(fused=attention.fused, backend=attention.backend)
-        set_block_tail(model, attention.tail)
-
-
-def set_block_tail(model: nn.Module, fused: bool | None) -> None:
-    if hasattr(model, "set_block_tail"):
-        model.set_block_tail(fused=fused)
+    """The NAD's runtime choice of attention and block tail, on a decoder or on a ``Head`` /
+    ``FullModel`` around one (a no-op for ConvStack-L)."""
+    decoder = getattr(model, "decoder", model)
+    if attention is not None and hasattr(decoder, "set_attention"):
+        decoder.set_attention(fused=attention.fused, backend=attention.backend)
+        decoder.set_block_tail(fused=attention.tail)
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:
@@ -265,12 +262,6 @@ class Head(nn.Module):
     def __init__(self, decoder: nn.Module):
         super().__init__()
         self.decoder = decoder
-
-    def set_attention(self, fused: bool | None = None, backend: str | None = None):
-        set_attention(self.decoder, Attention(fused, backend))
-
-    def set_block_tail(self, fused: bool | None = None):
-        set_block_tail(self.decoder, fused)
 
     def forward(self, features: list[Tensor]) -> Tensor:
         return run_decoder(self.decoder, features)
@@ -296,11 +287,9 @@ class FullModel(nn.Module):
         self.surge = surge
         self.decoder_autocast = False
 
-    def set_attention(self, fused: bool | None = None, backend: str | None = None):
-        set_attention(self.surge.points_head, Attention(fused, backend))
-
-    def set_block_tail(self, fused: bool | None = None):
-        set_block_tail(self.surge.points_head, fused)
+    @property
+    def decoder(self) -> nn.Module:
+        return self.surge.points_head
 
     def forward(self, image: Tensor, num_tokens: int) -> Tensor:
         if not self.decoder_autocast:

@@ -147,7 +147,7 @@ def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale:
     with torch.device("meta"):
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
-        model.set_block_tail(fused=block_tail)
+        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail))
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     recorder = OpRecorder()
     with torch.inference_mode(), recorder, warnings.catch_warnings():

@@ -14,6 +14,17 @@ def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
+def dot_precision(dtype: torch.dtype) -> str:
+    """fp32 stays IEEE fp32 unless the user allowed TF32 for matmuls."""
+    if dtype == torch.float32 and torch.backends.cuda.matmul.allow_tf32 and not interpreting():
+        return "tf32"
+    return "ieee"
+
+
+def cdiv(a: int, b: int) -> int:
+    return -(-a // b)
+
+
 @cached
 def triton_unavailable() -> str | None:
     if importlib.util.find_spec("triton") is None:

@@ -9,18 +9,11 @@ import math
 import torch
 
 from .._checks import Neighborhood
-from .._triton import device_refusal, interpreter_refusal, interpreting, triton_unavailable  # noqa: F401
+from .._triton import device_refusal, dot_precision, interpreter_refusal, interpreting, triton_unavailable  # noqa: F401
 
 HEAD_DIMS = (16, 32, 64, 128)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 MAX_KERNEL = 13
-
-
-def dot_precision(dtype: torch.dtype) -> str:
-    """fp32 stays IEEE fp32 unless the user allowed TF32 for matmuls."""
-    if dtype == torch.float32 and torch.backends.cuda.matmul.allow_tf32 and not interpreting():
-        return "tf32"
-    return "ieee"
 
 
 def kernel_shape_refusal(head_dim: int, dtype: torch.dtype, kernel_size) -> str | None:

@@ -21,15 +21,12 @@ stored in natural-log units.
 
 from __future__ import annotations
 
-
 import torch
 import triton
 import triton.language as tl
 
-from .. import _triton_math
-from .._triton_math import dot as _dot, to_dtype as _to
+from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 
-INTERPRET = _triton_math.INTERPRET
 LOG2E = 1.4426950408889634
 # The fp32 backward at 512^2 x 1 head ran 12x slower per element than at 256^2 x 2 heads (H100): the
 # only compile-time difference is Triton's specialisation of H == 1, so the backward kernels do not

@@ -8,20 +8,16 @@ from __future__ import annotations
 
 import torch
 
-from .._triton import device_refusal, interpreter_refusal, triton_unavailable
+from .._triton import cdiv, device_refusal, interpreter_refusal, triton_unavailable
 
 BLOCK_H, BLOCK_W = 16, 32
-
-
-def _cdiv(a: int, b: int) -> int:
-    return -(-a // b)
 
 
 def _launch_shape(pred: torch.Tensor) -> tuple[int, tuple[int, int]]:
     """Tiles per row of tiles, and the grid (tiles per sample, samples)."""
     B, H, W, _ = pred.shape
-    n_tiles_w = _cdiv(W, BLOCK_W)
-    return n_tiles_w, (n_tiles_w * _cdiv(H, BLOCK_H), B)
+    n_tiles_w = cdiv(W, BLOCK_W)
+    return n_tiles_w, (n_tiles_w * cdiv(H, BLOCK_H), B)
 
 
 class TritonBackend:

@@ -6,20 +6,21 @@ from __future__ import annotations
 
 import torch
 
-from .._triton import device_refusal, interpreter_refusal, triton_unavailable
+from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import proj_residual_mlp_reference_backward, residual_dtype
 
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 
-def dot_precision(compute_dtype: torch.dtype) -> str:
-    return "tf32" if compute_dtype == torch.float32 and torch.backends.cuda.matmul.allow_tf32 else "ieee"
-
-
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
     """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
     return torch.empty(shape, dtype=dtype, device=device)
+
+
+def row_grid(M: int):
+    """One program per BLOCK_M rows."""
+    return lambda meta: (cdiv(M, meta["BLOCK_M"]),)
 
 
 def rows_of(t: torch.Tensor) -> torch.Tensor:
@@ -58,8 +59,7 @@ class TritonBackend:
         out = empty((M, C), out_dtype, x.device)
         if M:
             w = [t.contiguous() for t in weights]
-            grid = lambda meta: (triton_cdiv(M, meta["BLOCK_M"]),)  # noqa: E731
-            tk.proj_residual_mlp_fwd[grid](
+            tk.proj_residual_mlp_fwd[row_grid(M)](
                 a, xr, out, *w, M, a.stride(0), xr.stride(0), out.stride(0),
                 C=C, HIDDEN=weights.fc1_weight.shape[0], COMPUTE=tk.TL_DTYPES[compute_dtype],
                 OUT_DTYPE=tk.TL_DTYPES[out_dtype], PRECISION=dot_precision(compute_dtype),
@@ -79,7 +79,7 @@ class TritonBackend:
         w = [t.contiguous() for t in weights]
         dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
                       PRECISION=dot_precision(compute_dtype))
-        tk.proj_residual_mlp_bwd_rows[lambda meta: (triton_cdiv(M, meta["BLOCK_M"]),)](
+        tk.proj_residual_mlp_bwd_rows[row_grid(M)](
             a, xr, g, d_a, d_x, y_c, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
             d_x.stride(0), y_c.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)], **dtypes,
         )
@@ -104,13 +104,9 @@ def row_chunks(M: int, block_m: int, slices: int, device: torch.device) -> tuple
     """(chunks, rows per chunk) for the weight-gradient kernel: about four programs per SM in all
     (chunks x hidden slices), each chunk a whole number of row tiles."""
     sms = torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 2
-    wanted = max(1, min(triton_cdiv(M, block_m), 4 * sms // slices))
-    rows = triton_cdiv(triton_cdiv(M, wanted), block_m) * block_m
-    return triton_cdiv(M, rows), rows
-
-
-def triton_cdiv(a: int, b: int) -> int:
-    return -(-a // b)
+    wanted = max(1, min(cdiv(M, block_m), 4 * sms // slices))
+    rows = cdiv(cdiv(M, wanted), block_m) * block_m
+    return cdiv(M, rows), rows
 
 
 BACKEND = TritonBackend()
