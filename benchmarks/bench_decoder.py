@@ -419,6 +419,9 @@ class Workload:
     once: Callable[[], object]  # one timed call (eager)
     bytes_once: float
     make_call: Callable[[Callable], Callable[[], object]]  # module-like callable -> timed call
+    # Bytes this row's model holds between calls (weights, inputs, optimizer state): the base of its
+    # peak memory. Not torch.cuda.memory_allocated(), which also counts the other cached models.
+    resident_bytes: Callable[[], int]
 
 
 def parameter_bytes(module: nn.Module) -> int:
@@ -457,7 +460,8 @@ def decoder_workload(case: Case, scale: Scale, device, models) -> Workload:
         return lambda: fn(inputs)
 
     out_bytes = case.batch * 3 * case.size**2 * 4
-    return Workload(model, make_call(model), parameter_bytes(model) + tensor_bytes(inputs) + out_bytes, make_call)
+    resident = parameter_bytes(model) + tensor_bytes(inputs)
+    return Workload(model, make_call(model), resident + out_bytes, make_call, lambda: resident)
 
 
 def model_workload(case: Case, scale: Scale, device, models) -> Workload:
@@ -482,7 +486,8 @@ def model_workload(case: Case, scale: Scale, device, models) -> Workload:
         return lambda: fn(image, num_tokens)
 
     out_bytes = case.batch * 3 * case.size**2 * 4
-    return Workload(model, make_call(model), parameter_bytes(model) + tensor_bytes([image]) + out_bytes, make_call)
+    resident = parameter_bytes(model) + tensor_bytes([image])
+    return Workload(model, make_call(model), resident + out_bytes, make_call, lambda: resident)
 
 
 def train_workload(case: Case, scale: Scale, device, models) -> Workload:
@@ -505,7 +510,12 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
         return step
 
     # Parameters read forward and backward, gradients written and read, AdamW's moments read and written.
-    return Workload(model, make_call(model), 7 * parameter_bytes(model) + 2 * tensor_bytes(inputs), make_call)
+    def resident() -> int:  # AdamW's moments exist after the first step
+        state = [t for s in optimizer.state.values() for t in s.values()]
+        return parameter_bytes(model) + tensor_bytes(inputs) + tensor_bytes(state)
+
+    return Workload(model, make_call(model), 7 * parameter_bytes(model) + 2 * tensor_bytes(inputs), make_call,
+                    resident)
 
 
 class ModelCache:
@@ -593,12 +603,12 @@ def fallbacks_during(fn: Callable[[], object]) -> tuple[object, list[str]]:
     return out, notes
 
 
-def peak_gib(fn: Callable[[], object], device: torch.device) -> float:
-    """max_memory_allocated over one call, everything resident included (weights, inputs), in GiB."""
+def peak_gib(fn: Callable[[], object], resident_bytes: int, device: torch.device) -> float:
+    """The row's own resident bytes (weights, inputs, optimizer state) plus the most that one call
+    allocates above what was allocated before it (``max_memory_allocated``), in GiB."""
     if device.type != "cuda":
         return float("nan")
-    base = torch.cuda.memory_allocated(device)
-    return (base / 2**20 + harness.peak_memory_mib(fn, device)) / 1024
+    return (resident_bytes / 2**20 + harness.peak_memory_mib(fn, device)) / 1024
 
 
 @dataclasses.dataclass
@@ -650,7 +660,7 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
             warmup = min(settings.warmup, max(1, iters // 5)) if iters < settings.iters else settings.warmup
             row["ms"] = harness.time_ms(call, warmup=warmup, iters=iters, device=device)
             row["iters"], row["warmup"] = iters, warmup
-            row["peak_gib"] = peak_gib(call, device)
+            row["peak_gib"] = peak_gib(call, workload.resident_bytes(), device)
     if notes:
         row["dispatch_note"] = "; ".join(notes)
     return row

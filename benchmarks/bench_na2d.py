@@ -51,7 +51,9 @@ def parse_args(argv=None):
     parser.add_argument("--impls", nargs="+", default=list(NA2D_IMPLS + FUSED_IMPLS),
                         choices=list(NA2D_IMPLS + FUSED_IMPLS), help="implementations to time")
     parser.add_argument("--passes", nargs="+", default=["fwd", "fwd+bwd"], choices=["fwd", "fwd+bwd"],
-                        help="na2d passes to time (the fused comparison is always fwd+bwd)")
+                        help="na2d passes to time (--fused-passes for the fused core)")
+    parser.add_argument("--fused-passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd+bwd"],
+                        help="passes of the fused-core comparison (its target is forward + backward)")
     parser.add_argument("--no-fused", action="store_true", help="skip the na2d_qknorm_rope comparison")
     parser.add_argument("--kernel-size", type=int, default=9)
     parser.add_argument("--head-dim", type=int, default=64)
@@ -166,11 +168,18 @@ class FusedKernelsOnly:
 
         self.backend, self.heads, self.kernel_size = dispatcher.get(backend), heads, kernel_size
 
-    def forward_and_backward(self, qkv, *params):
+    def _args(self, qkv):
         from surge_ops._checks import neighborhood
 
         nb = neighborhood(self.kernel_size, 1, False, qkv.shape[1:3])
-        args = (self.heads, nb, 1e-6, True, (qkv.shape[-1] // (3 * self.heads)) ** -0.5)
+        return (self.heads, nb, 1e-6, True, (qkv.shape[-1] // (3 * self.heads)) ** -0.5)
+
+    def forward(self, qkv, *params):
+        args = self._args(qkv)
+        return lambda: self.backend.forward(qkv, list(params), *args)
+
+    def forward_and_backward(self, qkv, *params):
+        args = self._args(qkv)
         grad = self.grad = torch.randn_like(self.backend.forward(qkv, list(params), *args)[0])
 
         def step():  # returns (d qkv, d q_norm_weight, d q_norm_bias, d k_norm_weight, d k_norm_bias)
@@ -278,17 +287,22 @@ def fused_rows(args, side, dtype_name, device):
     params = [torch.randn(D, generator=gen, device=device, dtype=dtype) * 0.2 + offset for offset in (1, 0, 1, 0)]
     for name in (i for i in args.impls if i in FUSED_IMPLS):
         fn, reason = fused_impl(name, heads, k)
-        label = {"op": "qknorm_rope+na2d", "stage": f"{side}^2x{heads}", "dtype": dtype_name, "impl": name,
-                 "pass": "fwd+bwd"}
-        if fn is None:
-            yield {**label, "ms": None, "note": f"unavailable: {reason}"}
-            continue
-        bytes_moved, flops = attention_costs(side, heads, D, k, qkv.element_size(), False, args.batch)
-        if isinstance(fn, FusedKernelsOnly):
-            make_step = lambda fn=fn: fn.forward_and_backward(qkv, *params)  # noqa: E731
-        else:
-            make_step = lambda fn=fn: forward_and_backward(fn, (qkv, *params))  # noqa: E731
-        yield time_row(label, make_step, bytes_moved, flops, dtype, args, device)
+        for pass_name in args.fused_passes:
+            label = {"op": "qknorm_rope+na2d", "stage": f"{side}^2x{heads}", "dtype": dtype_name, "impl": name,
+                     "pass": pass_name}
+            if fn is None:
+                yield {**label, "ms": None, "note": f"unavailable: {reason}"}
+                continue
+            fwd_only = pass_name == "fwd"
+            bytes_moved, flops = attention_costs(side, heads, D, k, qkv.element_size(), fwd_only, args.batch)
+            if isinstance(fn, FusedKernelsOnly):
+                make_step = (lambda fn=fn: fn.forward(qkv, *params)) if fwd_only else (
+                    lambda fn=fn: fn.forward_and_backward(qkv, *params))
+            elif fwd_only:
+                make_step = lambda fn=fn: (lambda: fn(qkv, *params))  # noqa: E731
+            else:
+                make_step = lambda fn=fn: forward_and_backward(fn, (qkv, *params))  # noqa: E731
+            yield time_row(label, make_step, bytes_moved, flops, dtype, args, device)
 
 
 def add_speedups(rows):

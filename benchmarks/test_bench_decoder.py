@@ -126,3 +126,18 @@ def test_tail_suffix_fuses_every_block_tail():
         with torch.no_grad():
             outputs[name] = model(features)
     torch.testing.assert_close(outputs["torch+tail"], outputs["torch"], rtol=1e-5, atol=1e-5)
+
+
+def test_resident_bytes_are_the_rows_own():
+    """A row's peak memory starts from its own model, inputs and optimizer state, not from everything
+    allocated (the script keeps other models cached). Training adds AdamW's two moments per parameter
+    once the first step has made them."""
+    case = _case("train", "nad", policy="fp32-strict")
+    workload = bench.make_workload(case, SCALE, DEVICE)
+    params = bench.parameter_bytes(workload.module)
+    before = workload.resident_bytes()
+    assert before > params
+    other_model = bench.make_workload(_case("decoder", "convstack-l"), SCALE, DEVICE)  # noqa: F841 -- resident
+    assert workload.resident_bytes() == before
+    workload.once()
+    assert workload.resident_bytes() - before >= 2 * params

@@ -121,3 +121,20 @@ def test_script_runs_end_to_end_on_the_cpu(tmp_path):
     assert set(rows) == {(i, p) for i in ("reference", "autograd-only") for p in ("fwd", "fwd+bwd")}
     assert all(r["ms"] > 0 and r["floor_ms"] > 0 for r in rows.values())
     assert result.with_suffix(".md").exists()
+
+
+def test_fused_rows_time_each_requested_pass(tmp_path):
+    """``--fused-passes fwd fwd+bwd`` gives the fused-core comparison a forward row beside its
+    forward + backward row, each with its own floor (the forward moves fewer bytes)."""
+    import json
+
+    bench.main(["--device", "cpu", "--stages", "32", "--impls", "unfused-natten", "--dtypes", "fp32",
+                "--fused-passes", "fwd", "fwd+bwd", "--passes", "fwd", "--iters", "1", "--head-dim", "16",
+                "--out", str(tmp_path)])
+    (result,) = tmp_path.glob("bench_na2d_*.json")
+    rows = {r["pass"]: r for r in json.loads(result.read_text())["rows"] if r["op"] == "qknorm_rope+na2d"}
+    if any(r["ms"] is None for r in rows.values()):
+        pytest.skip(f"natten unavailable: {rows['fwd'].get('note')}")
+    assert set(rows) == {"fwd", "fwd+bwd"}
+    assert 0 < rows["fwd"]["floor_ms"] < rows["fwd+bwd"]["floor_ms"]
+    assert all(r["ms"] > 0 for r in rows.values())
