@@ -73,6 +73,31 @@ def clear_the_relu_kink(module: BlockTail, attn, x, margin: float = 0.02) -> Non
             module.mlp[0].bias[j] += allowed[0]
 
 
+def make_exact_mask_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
+    """A case whose ReLU mask every precision computes exactly, for maps too large to clear the kink
+    (at 2^18 tokens some fp32 pre-activation always lies within its rounding of 0, and each flipped
+    unit moves a weight gradient by 1/512 of its norm, 1e-3 in all: far over fp32's 1e-5).
+
+    attn, x and the proj / fc1 weights are ternary, {-1, 0, 1} times a power of two, so that
+    ``8 y = 8 x + 8 proj(attn)`` is an integer under 64 (exact in bf16) and ``64 z`` an integer plus
+    the fc1 bias's 0.5 (fc1's fp32 accumulation is exact and never 0): z's sign, hence the mask, is
+    float64's in every dtype. fc2 and the incoming gradient, downstream of the mask, stay Gaussian."""
+    gen = torch.Generator().manual_seed(torch.randint(2**31, ()).item())
+    ternary = lambda *shape: torch.randint(-1, 2, shape, generator=gen).double()  # noqa: E731
+    module = BlockTail(C, hidden).double()
+    with torch.no_grad():
+        # At most 48 nonzero inputs per proj output: |8 y| <= 8 + 48 + 1, an integer bf16 holds exactly.
+        kept = torch.rand(C, C, generator=gen).argsort(dim=1) < 48
+        module.proj.weight.copy_(torch.where(kept, ternary(C, C), 0) / 8)
+        module.proj.bias.copy_(ternary(C) / 8)
+        module.mlp[0].weight.copy_(ternary(hidden, C) / 8)
+        module.mlp[0].bias.copy_((torch.randint(-16, 16, (hidden,), generator=gen) + 0.5).double() / 64)
+        module.mlp[2].weight.normal_(0, hidden**-0.5, generator=gen)
+        module.mlp[2].bias.normal_(0, 0.1, generator=gen)
+    attn, x = ternary(*lead, C), ternary(*lead, C)
+    return module.to(device), attn.to(device, dtype), x.to(device, dtype)
+
+
 def call(backend, attn, x, weights, **kwargs):
     return surge_ops.proj_residual_mlp(attn, x, *weights, backend=backend, **kwargs)
 
@@ -281,16 +306,48 @@ def test_is_listed():
     assert set(surge_ops.backends()["proj_residual_mlp"]) == {"triton", "torch"}
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_exact_mask_case_is_exact_until_the_relu(dtype):
+    """make_exact_mask_case's promise: y and fc1's pre-activations are the same in dtype as in float64
+    (so the ReLU mask is), none is 0, and ReLU cuts a fair share of the units."""
+    module, attn, x = make_exact_mask_case((2, 9, 7), 256, 1024, dtype)
+    w = module.weights()
+    y64 = x.double() + F.linear(attn.double(), w.proj_weight, w.proj_bias)
+    z64 = F.linear(y64, w.fc1_weight, w.fc1_bias)
+    wd = w.to(dtype)
+    y = (x + F.linear(attn, wd.proj_weight, wd.proj_bias)).to(dtype)
+    z = F.linear(y, wd.fc1_weight, wd.fc1_bias)
+    assert torch.equal(y.double(), y64)
+    assert torch.equal(z > 0, z64 > 0) and (z64.abs() >= 0.5 / 64).all()
+    assert 0.2 < (z64 > 0).double().mean() < 0.8
+
+
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_gradients_on_an_exact_mask_case(backend):
+    """The same case at a size where clearing the kink would be slow: every gradient against float64."""
+    device = backend_device(backend)
+    module, attn, x = make_exact_mask_case((2, 13, 11), 32, 128, torch.float32, device)
+    weights = module.weights().to(torch.float32)
+    grad_out = torch.randn_like(x)
+    got = (tail_triton.BACKEND if backend == "triton" else dispatcher.get("torch")).backward(
+        grad_out, attn, x, weights, torch.float32)
+    want = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
+                                                weights.to(torch.float64), torch.float64)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        assert rel_err(g, w) < TOLERANCE[torch.float32], name
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
 def test_triton_at_the_nad_stage_shapes(side, C, dtype):
     """The stages the fused tail runs at in a 512 x 512 NAD (batch 1), forward and backward against
-    float64 (bf16 weight gradients are sums over 2^14-2^18 tokens of rounded products: 2e-2)."""
+    float64 (bf16 weight gradients are sums over 2^14-2^18 tokens of rounded products: 2e-2), on
+    inputs whose ReLU mask no rounding can change (make_exact_mask_case)."""
     if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
         pytest.skip("triton unavailable")
-    module, attn, x = make_case((1, side, side), C, 4 * C, dtype, "cuda")
-    weights = module.weights()
+    module, attn, x = make_exact_mask_case((1, side, side), C, 4 * C, dtype, "cuda")
+    weights = module.weights().to(torch.float32)
     with torch.no_grad():
         got = call("triton", attn, x, weights)
         want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
