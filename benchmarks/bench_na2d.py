@@ -9,7 +9,9 @@ fastest backend on this machine, compiled flex attention where natten has no com
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
-``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly.
+``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly; ``fused-cuda-prepass-kernels``
+is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d forward (its version 1),
+against normalising inside the forward kernel as it stages q and the keys (version 2, the default).
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -40,7 +42,8 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex", "autograd-only")
-FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "unfused-natten")
+FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
+               "unfused-natten")
 
 
 def parse_args(argv=None):
@@ -163,10 +166,8 @@ def na2d_impl(name: str, kernel_size: int, side: int, device):
 class FusedKernelsOnly:
     """The fused core's backend forward + backward called directly (no custom op, dispatch, autograd)."""
 
-    def __init__(self, backend: str, heads: int, kernel_size: int):
-        from surge_ops.qknorm_rope.op import dispatcher
-
-        self.backend, self.heads, self.kernel_size = dispatcher.get(backend), heads, kernel_size
+    def __init__(self, backend, heads: int, kernel_size: int):
+        self.backend, self.heads, self.kernel_size = backend, heads, kernel_size
 
     def _args(self, qkv):
         from surge_ops._checks import neighborhood
@@ -191,9 +192,18 @@ class FusedKernelsOnly:
 
 def fused_impl(name: str, heads: int, kernel_size: int):
     if name.endswith("-kernels"):
-        backend = name.removeprefix("fused-").removesuffix("-kernels")
+        from surge_ops.qknorm_rope.op import dispatcher
+
+        variant = name.removeprefix("fused-").removesuffix("-kernels")
+        backend = variant.removesuffix("-prepass")  # cuda-prepass: the row pass + plain na2d forward
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
-        return (FusedKernelsOnly(backend, heads, kernel_size), None) if reason is None else (None, reason)
+        if reason is not None:
+            return None, reason
+        if variant == "cuda-prepass":
+            from surge_ops.qknorm_rope.cuda import CudaBackend
+
+            return FusedKernelsOnly(CudaBackend(norm_while_staging=False), heads, kernel_size), None
+        return FusedKernelsOnly(dispatcher.get(backend), heads, kernel_size), None
     if name.startswith("fused-"):
         backend = name.removeprefix("fused-")
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")

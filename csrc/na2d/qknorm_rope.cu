@@ -248,11 +248,13 @@ std::tuple<at::Tensor, at::Tensor> qknorm_rope_fwd(const at::Tensor& qkv, const 
                                                    const at::Tensor& kw, const at::Tensor& kb,
                                                    const c10::optional<at::Tensor>& freqs, int64_t heads,
                                                    at::IntArrayRef kernel_size, at::IntArrayRef dilation, double eps,
-                                                   double scale, bool allow_tf32) {
+                                                   double scale, bool allow_tf32, bool norm_while_staging) {
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   const at::Tensor v = slot(f.qkv, f, 2);
-  const bool staged_norm = f.qkv.scalar_type() != at::kFloat;  // the tensor-core kernel normalises as it stages
+  // The 16-bit tensor-core kernel can normalise q and each key row as it stages them (version 2);
+  // otherwise a row pass writes the normalised q and k first (version 1, and always for fp32).
+  const bool staged_norm = norm_while_staging && f.qkv.scalar_type() != at::kFloat;
   auto [q, k] = staged_norm ? std::pair{slot(f.qkv, f, 0), slot(f.qkv, f, 1)} : normalize_and_rotate(f);
   const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
   auto [out, lse] = forward_into_new(q, k, v, p, staged_norm ? norm_args(f) : NormArgs{});
@@ -308,7 +310,7 @@ TORCH_LIBRARY_FRAGMENT(surge_ops_C, m) {
   m.def(
       "na2d_qknorm_rope_fwd(Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, Tensor k_norm_weight, "
       "Tensor k_norm_bias, Tensor? rope_freqs, int heads, int[] kernel_size, int[] dilation, float eps, float scale, "
-      "bool allow_tf32) -> (Tensor, Tensor)");
+      "bool allow_tf32, bool norm_while_staging) -> (Tensor, Tensor)");
   m.def(
       "na2d_qknorm_rope_bwd(Tensor grad_out, Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, "
       "Tensor k_norm_weight, Tensor k_norm_bias, Tensor? rope_freqs, Tensor out, Tensor lse, int heads, "

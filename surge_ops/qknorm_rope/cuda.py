@@ -24,7 +24,14 @@ def rope_frequencies(nb: Neighborhood, head_dim: int, device: torch.device) -> t
 
 
 class CudaBackend:
+    """``norm_while_staging``: the 16-bit forward normalises q and each key row in shared memory
+    (version 2, the default); False writes the normalised q and k with a row pass first and runs
+    plain na2d (version 1, what fp32 always does), kept so that benchmarks can compare the two."""
+
     name = "cuda"
+
+    def __init__(self, norm_while_staging: bool = True):
+        self.norm_while_staging = norm_while_staging
 
     def unavailable(self) -> str | None:
         return cuda_unavailable()
@@ -39,7 +46,8 @@ class CudaBackend:
     def forward(self, qkv, norm_params, heads, nb: Neighborhood, eps, rope, scale):
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None
         return cuda_ops().na2d_qknorm_rope_fwd(
-            aligned(qkv), *norm_params, freqs, heads, list(nb.kernel_size), list(nb.dilation), eps, scale, allow_tf32()
+            aligned(qkv), *norm_params, freqs, heads, list(nb.kernel_size), list(nb.dilation), eps, scale, allow_tf32(),
+            self.norm_while_staging,
         )
 
     def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb: Neighborhood, eps, rope, scale):
