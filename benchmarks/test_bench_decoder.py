@@ -141,3 +141,20 @@ def test_resident_bytes_are_the_rows_own():
     assert workload.resident_bytes() == before
     workload.once()
     assert workload.resident_bytes() - before >= 2 * params
+
+
+@pytest.mark.parametrize("attention", ["torch", "torch+tail"])
+def test_whole_nad_compiles_without_graph_breaks(attention):
+    """The compiled rows' protocol, torch.compile(dynamic=True), traces the whole NAD (fused attention
+    core, and with '+tail' the fused block tails) as one graph, and matches eager (aot_eager here: the
+    graph capture is what is under test, not inductor's CPU code)."""
+    torch.manual_seed(0)
+    model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"])).eval()
+    bench.set_attention(model, bench.Attention.parse(attention))
+    features = bench.decoder_inputs(1, 4, bench.SCALES["tiny"], torch.device("cpu"))
+    with torch.no_grad():
+        want = model(features)
+        got = torch.compile(model, fullgraph=True, dynamic=True, backend="aot_eager")(features)
+    for g, w in zip(got, want):
+        if w is not None:
+            torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
