@@ -1,6 +1,7 @@
 """The ``triton`` backend of ``proj_residual_mlp``: fused forward and backward (``triton_kernels.py``,
-imported only when it runs). Neither stores the MLP's hidden: the backward recomputes it from the
-saved ``attn`` and ``x``."""
+imported only when it runs). The forward stores no hidden; the backward recomputes it from the saved
+``attn`` and ``x``, and at the wide stages writes it (with its gradient) once for the two weight
+gradient matmuls (STORE_HIDDEN_FROM_WIDTH)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,10 @@ from .reference import proj_residual_mlp_reference_backward, residual_dtype
 
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+# From this width on, the row kernel writes h and d z and the fc1 / fc2 weight gradients are two
+# matmuls: the weight kernel, which recomputes both per hidden slice, re-reads y and the incoming
+# gradient hidden / BLOCK_H times (32 at C = 256) and repeats half the backward's arithmetic.
+STORE_HIDDEN_FROM_WIDTH = 128
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
@@ -76,28 +81,42 @@ class TritonBackend:
             return proj_residual_mlp_reference_backward(grad_out, attn, x, weights, compute_dtype)
         d_a, d_x = empty((M, C), attn.dtype, x.device), empty((M, C), x.dtype, x.device)
         y_c = empty((M, C), compute_dtype, x.device)
+        store_hidden = C >= STORE_HIDDEN_FROM_WIDTH
+        h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
         w = [t.contiguous() for t in weights]
         dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
                       PRECISION=dot_precision(compute_dtype))
         tk.proj_residual_mlp_bwd_rows[row_grid(M)](
-            a, xr, g, d_a, d_x, y_c, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
-            d_x.stride(0), y_c.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)], **dtypes,
+            a, xr, g, d_a, d_x, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
+            d_x.stride(0), y_c.stride(0), h.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)],
+            STORE_HIDDEN=store_hidden, **dtypes,
         )
+        d_y_c, g_c = d_x.to(compute_dtype), g.to(compute_dtype)
+        sum_dtype = torch.promote_types(compute_dtype, torch.float32)
+        if store_hidden:  # the reference's formulas on the stored hidden
+            fc_grads = (d_z.T @ y_c, d_z.sum(0, dtype=sum_dtype), g_c.T @ h)
+        else:
+            fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dtypes)
+        # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
+        grads = (d_a.view(attn.shape), d_x.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
+                 *fc_grads, g_c.sum(0, dtype=sum_dtype))
+        return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
+
+    @staticmethod
+    def _fc_weight_grads(y_c, g, w, M, C, hidden, dtypes):
+        """(d fc1_w, d fc1_b, d fc2_w) from the weight kernel: fp32 partials over row chunks, summed."""
+        from . import triton_kernels as tk
+
         block_m, block_h, warps = tk.weight_grad_tiles(C, hidden)
-        chunks, rows_per_chunk = row_chunks(M, block_m, hidden // block_h, x.device)
-        partial_w1 = empty((chunks, hidden, C), torch.float32, x.device)
-        partial_b1 = empty((chunks, hidden), torch.float32, x.device)
-        partial_w2 = empty((chunks, C, hidden), torch.float32, x.device)
+        chunks, rows_per_chunk = row_chunks(M, block_m, hidden // block_h, y_c.device)
+        partial_w1 = empty((chunks, hidden, C), torch.float32, y_c.device)
+        partial_b1 = empty((chunks, hidden), torch.float32, y_c.device)
+        partial_w2 = empty((chunks, C, hidden), torch.float32, y_c.device)
         tk.proj_residual_mlp_bwd_weights[(chunks, hidden // block_h)](
             y_c, g, w[2], w[3], w[4], partial_w1, partial_b1, partial_w2, M, rows_per_chunk, y_c.stride(0),
             g.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **dtypes,
         )
-        # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
-        d_y_c, g_c = d_x.to(compute_dtype), g.to(compute_dtype)
-        sum_dtype = torch.promote_types(compute_dtype, torch.float32)
-        grads = (d_a.view(attn.shape), d_x.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
-                 partial_w1.sum(0), partial_b1.sum(0), partial_w2.sum(0), g_c.sum(0, dtype=sum_dtype))
-        return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
+        return partial_w1.sum(0), partial_b1.sum(0), partial_w2.sum(0)
 
 
 def row_chunks(M: int, block_m: int, slices: int, device: torch.device) -> tuple[int, int]:

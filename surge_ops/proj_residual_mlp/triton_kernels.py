@@ -131,11 +131,14 @@ def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDE
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def proj_residual_mlp_bwd_rows(
-    A, X, G, D_A, D_X, Y_C, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
-    stride_a, stride_x, stride_g, stride_da, stride_dx, stride_yc,
+    A, X, G, D_A, D_X, Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
+    stride_a, stride_x, stride_g, stride_da, stride_dx, stride_yc, stride_hidden,
     C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
-    PRECISION: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
+    PRECISION: tl.constexpr, STORE_HIDDEN: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
 ):
+    """d x, d attn and y (compute dtype) of BLOCK_M rows; with STORE_HIDDEN also h and d z, for
+    the weight gradients by matmul."""
     rows = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = (rows < M)[:, None]
     cols = tl.arange(0, C)
@@ -149,7 +152,11 @@ def proj_residual_mlp_bwd_rows(
     d_fc1_in = tl.zeros((BLOCK_M, C), dtype=tl.float32)  # d z @ fc1_w, the hidden's share of d y
     for h0 in range(0, HIDDEN, BLOCK_H):
         hs = h0 + tl.arange(0, BLOCK_H)
-        _, d_z = _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C, HIDDEN, COMPUTE, PRECISION)
+        h, d_z = _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C, HIDDEN, COMPUTE, PRECISION)
+        if STORE_HIDDEN:
+            offsets = rows[:, None] * stride_hidden + hs[None, :]
+            tl.store(H_OUT + offsets, h, mask=row_ok)
+            tl.store(D_Z_OUT + offsets, d_z, mask=row_ok)
         w1 = tl.load(FC1_W + hs[:, None] * C + cols[None, :])  # [BLOCK_H, C] = fc1_w[hs]
         d_fc1_in += dot(d_z, to_dtype(w1, COMPUTE), PRECISION)
     d_y = to_dtype(g.to(tl.float32) + to_dtype(d_fc1_in, COMPUTE).to(tl.float32), OUT_DTYPE)

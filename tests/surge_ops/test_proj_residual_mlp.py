@@ -203,6 +203,7 @@ GRAD_CASES = {
     # (here 1 chunk x 6 hidden slices, and 5 chunks of 16 rows, the last one of 6, x 1 slice)
     "slices": ((2, 4, 5), 32, 96),
     "chunks": ((7, 10), 16, 16),
+    "stored-hidden": ((3, 7), 128, 160),  # C >= STORE_HIDDEN_FROM_WIDTH: weight gradients by matmul
 }
 
 
@@ -221,6 +222,22 @@ def test_gradients_match_the_module_chain(backend, case, dtype):
     eager = torch.autograd.grad(module(attn, x), [attn, x, *params], grad_out)
     got = torch.autograd.grad(call(backend, attn, x, module.weights()), [attn, x, *params], grad_out)
     assert_grads_within_tolerance(got, eager, exact_grads(module, attn, x, grad_out), dtype)
+
+
+@pytest.mark.parametrize("store_from", [16, 1024], ids=["stored-hidden", "weight-kernel"])
+def test_both_weight_gradient_routes_match_float64(monkeypatch, store_from):
+    """The Triton backward's two ways to the fc1 / fc2 weight gradients (the weight kernel's fp32
+    partials, or matmuls on the hidden the row kernel wrote) give the same gradients."""
+    backend_device("triton")
+    monkeypatch.setattr(tail_triton, "STORE_HIDDEN_FROM_WIDTH", store_from)
+    module, attn, x = make_exact_mask_case((2, 5, 3), 32, 96, torch.float32, backend_device("triton"))
+    weights = module.weights().to(torch.float32)
+    grad_out = torch.randn_like(x)
+    got = tail_triton.BACKEND.backward(grad_out, attn, x, weights, torch.float32)
+    want = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
+                                                weights.to(torch.float64), torch.float64)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        assert rel_err(g, w) < TOLERANCE[torch.float32], name
 
 
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
