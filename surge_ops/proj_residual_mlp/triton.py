@@ -79,7 +79,9 @@ class TritonBackend:
         hidden = weights.fc1_weight.shape[0]
         if M == 0:
             return proj_residual_mlp_reference_backward(grad_out, attn, x, weights, compute_dtype)
-        d_a, d_x = empty((M, C), attn.dtype, x.device), empty((M, C), x.dtype, x.device)
+        # d y in the stream's dtype: when x is narrower (bf16 x, fp32 compute), proj's gradients must
+        # see d y before it is rounded to x's dtype, as in the chain.
+        d_a, d_y = empty((M, C), attn.dtype, x.device), empty((M, C), residual_dtype(x, compute_dtype), x.device)
         y_c = empty((M, C), compute_dtype, x.device)
         store_hidden = C >= STORE_HIDDEN_FROM_WIDTH
         h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
@@ -87,18 +89,18 @@ class TritonBackend:
         dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
                       PRECISION=dot_precision(compute_dtype))
         tk.proj_residual_mlp_bwd_rows[row_grid(M)](
-            a, xr, g, d_a, d_x, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
-            d_x.stride(0), y_c.stride(0), h.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)],
+            a, xr, g, d_a, d_y, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
+            d_y.stride(0), y_c.stride(0), h.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)],
             STORE_HIDDEN=store_hidden, **dtypes,
         )
-        d_y_c, g_c = d_x.to(compute_dtype), g.to(compute_dtype)
+        d_y_c, g_c = d_y.to(compute_dtype), g.to(compute_dtype)
         sum_dtype = torch.promote_types(compute_dtype, torch.float32)
         if store_hidden:  # the reference's formulas on the stored hidden
             fc_grads = (d_z.T @ y_c, d_z.sum(0, dtype=sum_dtype), g_c.T @ h)
         else:
             fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dtypes)
         # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
-        grads = (d_a.view(attn.shape), d_x.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
+        grads = (d_a.view(attn.shape), d_y.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
                  *fc_grads, g_c.sum(0, dtype=sum_dtype))
         return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
 

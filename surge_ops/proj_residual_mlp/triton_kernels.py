@@ -131,8 +131,8 @@ def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDE
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def proj_residual_mlp_bwd_rows(
-    A, X, G, D_A, D_X, Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
-    stride_a, stride_x, stride_g, stride_da, stride_dx, stride_yc, stride_hidden,
+    A, X, G, D_A, D_Y, Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
+    stride_a, stride_x, stride_g, stride_da, stride_dy, stride_yc, stride_hidden,
     C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
     PRECISION: tl.constexpr, STORE_HIDDEN: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
@@ -160,7 +160,7 @@ def proj_residual_mlp_bwd_rows(
         w1 = tl.load(FC1_W + hs[:, None] * C + cols[None, :])  # [BLOCK_H, C] = fc1_w[hs]
         d_fc1_in += dot(d_z, to_dtype(w1, COMPUTE), PRECISION)
     d_y = to_dtype(g.to(tl.float32) + to_dtype(d_fc1_in, COMPUTE).to(tl.float32), OUT_DTYPE)
-    tl.store(D_X + rows[:, None] * stride_dx + cols[None, :], d_y.to(D_X.dtype.element_ty), mask=row_ok)
+    tl.store(D_Y + rows[:, None] * stride_dy + cols[None, :], d_y.to(D_Y.dtype.element_ty), mask=row_ok)
 
     d_y_c = to_dtype(d_y, COMPUTE)
     for k0 in range(0, C, BLOCK_K):  # d attn[:, ks] = d y @ proj_w[:, ks]

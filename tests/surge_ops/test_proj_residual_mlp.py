@@ -224,6 +224,24 @@ def test_gradients_match_the_module_chain(backend, case, dtype):
     assert_grads_within_tolerance(got, eager, exact_grads(module, attn, x, grad_out), dtype)
 
 
+@pytest.mark.parametrize("backend", ALL_BACKENDS)
+def test_narrow_stream_keeps_the_wide_gradient_for_proj(backend):
+    """x in bf16 and attn in fp32 (so fp32 Linears, an fp32 stream): as in the chain, x's gradient is
+    d y rounded to bf16, while proj's weight and bias gradients come from the fp32 d y."""
+    device = backend_device(backend)
+    module, attn, x = make_exact_mask_case((2, 5, 7), 32, 128, torch.float32, device)
+    x = x.to(torch.bfloat16).requires_grad_()
+    attn = attn.requires_grad_()
+    module.float()
+    params = list(module.weights())
+    grad_out = torch.randn(x.shape, device=device)
+    eager = torch.autograd.grad(module(attn, x), [attn, x, *params], grad_out)
+    got = torch.autograd.grad(call(backend, attn, x, module.weights()), [attn, x, *params], grad_out)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, eager):
+        assert g.dtype == w.dtype, name
+        assert rel_err(g, w) < (2 * 2**-8 if name == "x" else 1e-5), name
+
+
 @pytest.mark.parametrize("store_from", [16, 1024], ids=["stored-hidden", "weight-kernel"])
 def test_both_weight_gradient_routes_match_float64(monkeypatch, store_from):
     """The Triton backward's two ways to the fc1 / fc2 weight gradients (the weight kernel's fp32
