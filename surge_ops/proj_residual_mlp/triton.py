@@ -84,6 +84,7 @@ class TritonBackend:
         d_a, d_y = empty((M, C), attn.dtype, x.device), empty((M, C), residual_dtype(x, compute_dtype), x.device)
         y_c = empty((M, C), compute_dtype, x.device)
         store_hidden = C >= STORE_HIDDEN_FROM_WIDTH
+        # without STORE_HIDDEN the kernel never touches h and d z: any tensor serves as their pointers
         h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
         w = [t.contiguous() for t in weights]
         dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
