@@ -12,7 +12,9 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
   matmul TF32 off -- the paper's decoder setting), ``tf32`` (both on), ``bf16`` (autocast).
 * NAD attention backends: ``cuda`` / ``triton`` / ``torch`` run the fused ``na2d_qknorm_rope`` op with
   that backend; ``natten`` runs the unfused chain the released model runs (LayerNorm + RoPE +
-  ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>.
+  ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>;
+  ``cuda-prepass`` is the CUDA fused core with a LayerNorm + RoPE row pass before a plain na2d forward
+  (instead of normalising while staging); a ``+tail`` suffix also fuses every block's proj + MLP.
   Backends that cannot run here are listed with their reason instead of a time.
 * sizes: the output side in pixels. The decoder's output is 16x its token grid, so a size S runs the
   decoder on an (S/16) x (S/16) grid (32 x 32 at 512, as the paper's FLOP count); a ``model`` row
@@ -140,6 +142,7 @@ ENCODERS = ("none", "dinov2-l", "dinov2-g")
 ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 # "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
 TAIL_SUFFIX = "+tail"
+PREPASS = "cuda-prepass"  # the CUDA fused core with its LayerNorm + RoPE row pass before plain na2d
 BACKENDS = ("cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
@@ -162,10 +165,14 @@ class Attention:
     fused: bool
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
+    # cuda only: the fused forward normalises q and k while staging them (False: a row pass first)
+    norm_while_staging: bool = True
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
+        if base == PREPASS:
+            return cls(fused=True, backend="cuda", tail=tail, norm_while_staging=False)
         if base == "natten":
             return cls(fused=False, backend="natten", tail=tail)  # natten has no fused QK-norm + RoPE
         if base.startswith("unfused-"):
@@ -239,6 +246,11 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
     if attention is not None and hasattr(decoder, "set_attention"):
         decoder.set_attention(fused=attention.fused, backend=attention.backend)
         decoder.set_block_tail(fused=attention.tail)
+        if attention.fused and attention.backend == "cuda":
+            from surge_ops.qknorm_rope.op import dispatcher
+
+            # a process-wide switch of the registered backend, set before every NAD row is built or run
+            dispatcher.get("cuda").norm_while_staging = attention.norm_while_staging
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:
@@ -1084,8 +1096,9 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: cuda, triton, torch (fused op), natten (the released unfused chain), "
-                             "unfused-<backend>; a '+tail' suffix (cuda+tail) also ends every NAD block in the "
-                             "fused proj + MLP + residual op (default: %(default)s)")
+                             "unfused-<backend>, cuda-prepass (the CUDA core's row-pass forward); a '+tail' suffix "
+                             "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "
+                             "(default: %(default)s)")
     parser.add_argument("--encoders", nargs="+", choices=ENCODERS, default=None,
                         help="none = decoder alone; dinov2-l / dinov2-g = full model (random weights) "
                              "(default: all; --quick: none dinov2-l)")

@@ -158,3 +158,21 @@ def test_whole_nad_compiles_without_graph_breaks(attention):
     for g, w in zip(got, want):
         if w is not None:
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
+
+
+def test_prepass_name_selects_the_cuda_core_with_its_row_pass():
+    """'cuda-prepass' is the fused CUDA core with norm_while_staging off; the next 'cuda' row turns it
+    back on (the switch lives on the registered backend)."""
+    from surge_ops.qknorm_rope.op import dispatcher
+
+    assert bench.Attention.parse("cuda-prepass+tail") == bench.Attention(
+        fused=True, backend="cuda", tail=True, norm_while_staging=False)
+    model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
+    try:
+        bench.set_attention(model, bench.Attention.parse("cuda-prepass"))
+        assert dispatcher.get("cuda").norm_while_staging is False
+        assert all(m.backend == "cuda" for m in model.decoder.attention_modules())
+        bench.set_attention(model, bench.Attention.parse("cuda"))
+        assert dispatcher.get("cuda").norm_while_staging is True
+    finally:
+        dispatcher.get("cuda").norm_while_staging = True
