@@ -965,6 +965,9 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
             try:
                 with POLICIES[policy].flags(), POLICIES[policy].autocast_scope(device), torch.inference_mode():
                     profiled = harness.profile_step(call, calls=5, top=top, device=device)
+                    if device.type == "cuda":  # the eager decoders wait for their host: where it goes
+                        profiled["host_ops"] = harness.profile_step(call, calls=5, top=top, device=device,
+                                                                    host=True)["host_ops"]
             except Exception as error:  # noqa: BLE001
                 results.append({"decoder": decoder, "backend": backend, "policy": policy, "error": one_line(error)})
                 continue
@@ -1052,8 +1055,11 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
         if "kernels" not in prof:
             parts += [f"## Top kernels: {DECODER_LABEL[prof['decoder']]}, {prof['policy']}: {prof.get('error')}\n"]
             continue
-        parts += [f"## Top kernels: {DECODER_LABEL[prof['decoder']]} ({prof['backend']}), {prof['policy']}, "
-                  f"{prof['size']} px, {'compiled' if prof.get('compiled') else 'eager'}\n", harness.markdown_table(prof["kernels"]), ""]
+        title = (f"{DECODER_LABEL[prof['decoder']]} ({prof['backend']}), {prof['policy']}, {prof['size']} px, "
+                 f"{'compiled' if prof.get('compiled') else 'eager'}")
+        parts += [f"## Top kernels: {title}\n", harness.markdown_table(prof["kernels"]), ""]
+        if prof.get("host_ops"):
+            parts += [f"## Top host operations (self CPU time): {title}\n", harness.markdown_table(prof["host_ops"]), ""]
     md = json_path.with_suffix(".md")
     md.write_text("\n".join(parts))
     return md
@@ -1122,7 +1128,8 @@ def parse_args(argv=None):
                              "(default 20; --quick: 5)")
     parser.add_argument("--scenes", type=int, default=3, help="scenes for the quality comparison (0: skip it)")
     parser.add_argument("--profile", action="store_true",
-                        help="add the top 15 kernels of each decoder at 512 px, bf16 and fp32 (torch profiler)")
+                        help="add the top 15 kernels (and, on a GPU, host operations) of each decoder at 512 px, "
+                             "bf16 and fp32 (torch profiler)")
     parser.add_argument("--plots-only", type=pathlib.Path, metavar="RESULT.json",
                         help="regenerate the markdown and plots of a saved result and exit")
     parser.add_argument("--verbose", action="store_true", help="print tracebacks of failing rows")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import pathlib
 
 import pytest
 import torch
@@ -176,3 +177,20 @@ def test_prepass_name_selects_the_cuda_core_with_its_row_pass():
         assert dispatcher.get("cuda").norm_while_staging is True
     finally:
         dispatcher.get("cuda").norm_while_staging = True
+
+
+def test_report_lists_the_host_operations_of_a_profile(tmp_path):
+    """A GPU profile carries the top host operations beside the kernels; the markdown shows both."""
+    import shutil
+
+    source = next(pathlib.Path(__file__).parent.glob("results/decoder_tail_*.json"))
+    path = tmp_path / source.name
+    shutil.copy(source, path)
+    result = json.loads(path.read_text())
+    profile = result["profiles"][0]
+    profile["host_ops"] = [{"kernel": "aten::linear", "calls": 75, "ms_per_call": 0.9, "share": 0.2}]
+    path.write_text(json.dumps(result))
+    bench.main(["--plots-only", str(path)])
+    md = path.with_suffix(".md").read_text()
+    assert "## Top host operations (self CPU time): NAD (cuda), bf16, 512 px, eager" in md
+    assert "aten::linear" in md and md.count("## Top kernels") == len(result["profiles"])
