@@ -17,6 +17,9 @@ OUT=${SUITE_DIR:-$PWD/gpu_out}
 mkdir -p "$OUT"
 STEPS=${SUITE_STEPS:-"build test sanitize bench"}
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
+# Triton's autotuning results on disk: the tests and the benchmarks tune the same kernels and shapes,
+# and each step is its own process (compiled kernels are cached on disk already).
+export TRITON_CACHE_AUTOTUNING=${TRITON_CACHE_AUTOTUNING:-1}
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 SUMMARY=$OUT/summary.txt
 : > "$SUMMARY"
