@@ -98,6 +98,16 @@ def make_exact_mask_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
     return module.to(device), attn.to(device, dtype), x.to(device, dtype)
 
 
+def assert_triton_backward_within(attn, x, weights, compute_dtype, tolerance):
+    """Every gradient of the Triton backward against the reference backward in float64."""
+    grad_out = torch.randn_like(x)
+    got = tail_triton.BACKEND.backward(grad_out, attn, x, weights, compute_dtype)
+    want = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
+                                                weights.to(torch.float64), torch.float64)
+    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
+        assert rel_err(g, w) < tolerance, name
+
+
 def call(backend, attn, x, weights, **kwargs):
     return surge_ops.proj_residual_mlp(attn, x, *weights, backend=backend, **kwargs)
 
@@ -248,14 +258,8 @@ def test_both_weight_gradient_routes_match_float64(monkeypatch, store_from):
     partials, or matmuls on the hidden the row kernel wrote) give the same gradients."""
     backend_device("triton")
     monkeypatch.setattr(tail_triton, "STORE_HIDDEN_FROM_WIDTH", store_from)
-    module, attn, x = make_exact_mask_case((2, 5, 3), 32, 96, torch.float32, backend_device("triton"))
-    weights = module.weights().to(torch.float32)
-    grad_out = torch.randn_like(x)
-    got = tail_triton.BACKEND.backward(grad_out, attn, x, weights, torch.float32)
-    want = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
-                                                weights.to(torch.float64), torch.float64)
-    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
-        assert rel_err(g, w) < TOLERANCE[torch.float32], name
+    module, attn, x = make_exact_mask_case((2, 13, 11), 32, 96, torch.float32, backend_device("triton"))
+    assert_triton_backward_within(attn, x, module.weights().to(torch.float32), torch.float32, TOLERANCE[torch.float32])
 
 
 @pytest.mark.parametrize("backend", ALL_BACKENDS)
@@ -357,21 +361,6 @@ def test_exact_mask_case_is_exact_until_the_relu(dtype):
     assert 0.2 < (z64 > 0).double().mean() < 0.8
 
 
-@pytest.mark.parametrize("backend", ALL_BACKENDS)
-def test_gradients_on_an_exact_mask_case(backend):
-    """The same case at a size where clearing the kink would be slow: every gradient against float64."""
-    device = backend_device(backend)
-    module, attn, x = make_exact_mask_case((2, 13, 11), 32, 128, torch.float32, device)
-    weights = module.weights().to(torch.float32)
-    grad_out = torch.randn_like(x)
-    got = (tail_triton.BACKEND if backend == "triton" else dispatcher.get("torch")).backward(
-        grad_out, attn, x, weights, torch.float32)
-    want = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
-                                                weights.to(torch.float64), torch.float64)
-    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], got, want):
-        assert rel_err(g, w) < TOLERANCE[torch.float32], name
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
@@ -387,12 +376,7 @@ def test_triton_at_the_nad_stage_shapes(side, C, dtype):
         got = call("triton", attn, x, weights)
         want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
     assert rel_err(got, want) < TOLERANCE[dtype]
-    grad_out = torch.randn_like(x)
-    grads = tail_triton.BACKEND.backward(grad_out, attn, x, weights, dtype)
-    want_grads = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
-                                                      weights.to(torch.float64), torch.float64)
-    for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], grads, want_grads):
-        assert rel_err(g, w) < (TOLERANCE[dtype] if dtype == torch.float32 else 2e-2), name
+    assert_triton_backward_within(attn, x, weights, dtype, TOLERANCE[dtype] if dtype == torch.float32 else 2e-2)
 
 
 @pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
