@@ -14,7 +14,8 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
   that backend; ``natten`` runs the unfused chain the released model runs (LayerNorm + RoPE +
   ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>;
   ``cuda-prepass`` is the CUDA fused core with a LayerNorm + RoPE row pass before a plain na2d forward
-  (instead of normalising while staging); a ``+tail`` suffix also fuses every block's proj + MLP.
+  and ``cuda-key-prepass`` with a row pass over k only (instead of normalising q and every key row
+  while staging them); a ``+tail`` suffix also fuses every block's proj + MLP.
   Backends that cannot run here are listed with their reason instead of a time.
 * sizes: the output side in pixels. The decoder's output is 16x its token grid, so a size S runs the
   decoder on an (S/16) x (S/16) grid (32 x 32 at 512, as the paper's FLOP count); a ``model`` row
@@ -142,7 +143,8 @@ ENCODERS = ("none", "dinov2-l", "dinov2-g")
 ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 # "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
 TAIL_SUFFIX = "+tail"
-PREPASS = "cuda-prepass"  # the CUDA fused core with its LayerNorm + RoPE row pass before plain na2d
+# the CUDA fused core with a LayerNorm + RoPE row pass (over q and k, or k only) before its forward
+FORWARD_NORM_BACKENDS = {"cuda-prepass": "prepass", "cuda-key-prepass": "key-prepass"}
 BACKENDS = ("cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
@@ -165,14 +167,14 @@ class Attention:
     fused: bool
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
-    # cuda only: the fused forward normalises q and k while staging them (False: a row pass first)
-    norm_while_staging: bool = True
+    # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS)
+    forward_norm: str = "staged"
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
-        if base == PREPASS:
-            return cls(fused=True, backend="cuda", tail=tail, norm_while_staging=False)
+        if base in FORWARD_NORM_BACKENDS:
+            return cls(fused=True, backend="cuda", tail=tail, forward_norm=FORWARD_NORM_BACKENDS[base])
         if base == "natten":
             return cls(fused=False, backend="natten", tail=tail)  # natten has no fused QK-norm + RoPE
         if base.startswith("unfused-"):
@@ -250,7 +252,7 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
             from surge_ops.qknorm_rope.op import dispatcher
 
             # a process-wide switch of the registered backend, set before every NAD row is built or run
-            dispatcher.get("cuda").norm_while_staging = attention.norm_while_staging
+            dispatcher.get("cuda").forward_norm = attention.forward_norm
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:
@@ -1102,7 +1104,7 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: cuda, triton, torch (fused op), natten (the released unfused chain), "
-                             "unfused-<backend>, cuda-prepass (the CUDA core's row-pass forward); a '+tail' suffix "
+                             "unfused-<backend>, cuda-prepass / cuda-key-prepass (the CUDA core's row-pass forwards); a '+tail' suffix "
                              "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "
                              "(default: %(default)s)")
     parser.add_argument("--encoders", nargs="+", choices=ENCODERS, default=None,

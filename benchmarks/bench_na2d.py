@@ -9,9 +9,10 @@ fastest backend on this machine, compiled flex attention where natten has no com
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
-``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly; ``fused-cuda-prepass-kernels``
-is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d forward (its version 1),
-against normalising inside the forward kernel as it stages q and the keys (version 2, the default).
+``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly;
+``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
+forward and ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile normalised
+in the kernel), against normalising q and every staged key row inside the kernel (the default).
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -43,7 +44,7 @@ NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex", "autograd-only")
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
-               "unfused-natten")
+               "fused-cuda-key-prepass-kernels", "unfused-natten")
 
 
 def parse_args(argv=None):
@@ -195,14 +196,14 @@ def fused_impl(name: str, heads: int, kernel_size: int):
         from surge_ops.qknorm_rope.op import dispatcher
 
         variant = name.removeprefix("fused-").removesuffix("-kernels")
-        backend = variant.removesuffix("-prepass")  # cuda-prepass: the row pass + plain na2d forward
+        backend, _, forward_norm = variant.partition("-")  # cuda-key-prepass: CudaBackend("key-prepass")
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
         if reason is not None:
             return None, reason
-        if variant == "cuda-prepass":
+        if forward_norm:
             from surge_ops.qknorm_rope.cuda import CudaBackend
 
-            return FusedKernelsOnly(CudaBackend(norm_while_staging=False), heads, kernel_size), None
+            return FusedKernelsOnly(CudaBackend(forward_norm), heads, kernel_size), None
         return FusedKernelsOnly(dispatcher.get(backend), heads, kernel_size), None
     if name.startswith("fused-"):
         backend = name.removeprefix("fused-")

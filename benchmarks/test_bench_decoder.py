@@ -161,22 +161,24 @@ def test_whole_nad_compiles_without_graph_breaks(attention):
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
 
 
-def test_prepass_name_selects_the_cuda_core_with_its_row_pass():
-    """'cuda-prepass' is the fused CUDA core with norm_while_staging off; the next 'cuda' row turns it
-    back on (the switch lives on the registered backend)."""
+def test_prepass_names_select_the_cuda_core_with_its_row_passes():
+    """'cuda-prepass' / 'cuda-key-prepass' are the fused CUDA core with a row pass over q and k / k
+    only; the next 'cuda' row turns the staged forward back on (the switch lives on the registered
+    backend)."""
     from surge_ops.qknorm_rope.op import dispatcher
 
     assert bench.Attention.parse("cuda-prepass+tail") == bench.Attention(
-        fused=True, backend="cuda", tail=True, norm_while_staging=False)
+        fused=True, backend="cuda", tail=True, forward_norm="prepass")
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
     try:
-        bench.set_attention(model, bench.Attention.parse("cuda-prepass"))
-        assert dispatcher.get("cuda").norm_while_staging is False
-        assert all(m.backend == "cuda" for m in model.decoder.attention_modules())
+        for name, forward_norm in (("cuda-prepass", "prepass"), ("cuda-key-prepass", "key-prepass")):
+            bench.set_attention(model, bench.Attention.parse(name))
+            assert dispatcher.get("cuda").forward_norm == forward_norm
+            assert all(m.backend == "cuda" for m in model.decoder.attention_modules())
         bench.set_attention(model, bench.Attention.parse("cuda"))
-        assert dispatcher.get("cuda").norm_while_staging is True
+        assert dispatcher.get("cuda").forward_norm == "staged"
     finally:
-        dispatcher.get("cuda").norm_while_staging = True
+        dispatcher.get("cuda").forward_norm = "staged"
 
 
 def test_report_lists_the_host_operations_of_a_profile(tmp_path):

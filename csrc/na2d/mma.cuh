@@ -201,8 +201,8 @@ struct ForwardArgs {
   NormArgs norm;  // used when the kernel is instantiated with Norm (the fused NAD attention core)
 };
 
-// Norm: q and k are the raw slots of the packed qkv; the query tile and every staged key row are
-// LayerNormed and rotated in shared memory before the tensor cores read them.
+// Norm: q (and k unless a.norm.keys is false) are the raw slots of the packed qkv; the query tile (and
+// every staged key row) is LayerNormed and rotated in shared memory before the tensor cores read it.
 template <typename T, int D, bool Norm>
 __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   using S = Shape<T, D>;
@@ -247,11 +247,12 @@ __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
           x = t.x.group + g.dx * min(t.x.first + r / kTile, t.x.length - 1);
           y = t.y.group + g.dy * min(t.y.first + r % kTile, t.y.length - 1);
         });
-      normalize_staged<T, D>(keys, S::kStride, span.cols, a.norm, 1, [&](int c, int& x, int& y) {
-        x = t.x.group + g.dx * row;
-        y = t.y.group + g.dy * (span.col0 + c);
-      });
-      __syncthreads();
+      if (a.norm.keys)
+        normalize_staged<T, D>(keys, S::kStride, span.cols, a.norm, 1, [&](int c, int& x, int& y) {
+          x = t.x.group + g.dx * row;
+          y = t.y.group + g.dy * (span.col0 + c);
+        });
+      if (step == 0 || a.norm.keys) __syncthreads();
     }
     if (step == 0) load_a_fragments<T, D>(qf, tile, warp);
     bool row_used[2];

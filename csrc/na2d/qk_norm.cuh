@@ -14,6 +14,7 @@ struct NormArgs {
   const float* params = nullptr;  // [4, D] fp32: q weight, q bias, k weight, k bias; nullptr: no normalisation
   const float* freqs = nullptr;   // [D / 4] rotation frequencies; nullptr: no RoPE
   float eps = 0.f;
+  bool keys = true;  // false: k arrives normalised (a row pass wrote it) and only the query tile is normalised
 };
 
 // Rotation angle of the pair holding channel c of the token at map position (x, y): the first D / 4

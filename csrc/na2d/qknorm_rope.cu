@@ -1,9 +1,14 @@
 // The fused NAD attention core (QK-LayerNorm + 2-D RoPE + na2d), forward and backward.
 //
-// Forward, bf16/fp16: the tensor-core kernel reads q, k and v straight out of the packed qkv through
-// its strides and normalises + rotates the query tile and each staged key row in shared memory
-// (qk_norm.cuh): the normalised q and k never reach global memory. fp32 (the exact FMA kernels): one
-// pass over q and k writes their normalised + rotated copies, then the na2d kernels read those.
+// Forward, bf16/fp16, three ways (`forward_norm`, compared in benchmarks/bench_na2d.py):
+//   "staged":      the tensor-core kernel reads q, k and v straight out of the packed qkv through its
+//                  strides and normalises + rotates the query tile and each staged key row in shared
+//                  memory (qk_norm.cuh): the normalised q and k never reach global memory, but each key
+//                  is normalised by every tile whose halo holds it, on the critical path of a row step;
+//   "key-prepass": a row pass writes the normalised + rotated k once; the kernel normalises only its
+//                  query tile, in its prologue;
+//   "prepass":     a row pass writes the normalised + rotated q and k, then the plain na2d kernel.
+// fp32 (the exact FMA kernels and TF32) always takes "prepass".
 // Backward: the normalised q/k are materialised by that pass, the na2d backward writes dv into dqkv's
 // v slot and fp32 gradients of the normalised q/k, and one more pass inverts the rotation and the
 // LayerNorm, writing dqkv's q/k slots and per-warp partial sums of the parameter gradients (summed in a
@@ -29,7 +34,7 @@ struct RowPassArgs {
 
 struct PrologueArgs {
   RowPassArgs r;
-  void* q_out;  // [B, X, Y, H, D] contiguous
+  void* q_out;  // [B, X, Y, H, D] contiguous; nullptr: k only
   void* k_out;
 };
 
@@ -92,8 +97,9 @@ template <typename T, int D>
 __global__ void __launch_bounds__(32 * kRowWarps) prologue_kernel(PrologueArgs a) {
   const int64_t warp = (static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x) / 32;
   const int lane = threadIdx.x % 32;
-  if (warp >= 2 * a.r.rows) return;
-  const int which = static_cast<int>(warp / a.r.rows);  // 0: q, 1: k
+  const int first = a.q_out == nullptr ? 1 : 0;
+  if (warp >= (2 - first) * a.r.rows) return;
+  const int which = first + static_cast<int>(warp / a.r.rows);  // 0: q, 1: k
   const RowCoords c = row_coords(a.r, warp % a.r.rows);
   const int HD = a.r.heads * D;
   const T* src = static_cast<const T*>(a.r.qkv) + c.token * 3 * HD + which * HD + c.head * D;
@@ -225,12 +231,12 @@ RowPassArgs row_pass_args(const Fused& f) {
                      static_cast<int>(f.heads), f.B * f.X * f.Y * f.heads};
 }
 
-// (normalised + rotated q, k), each [B, X, Y, H, D] in qkv's dtype.
-std::pair<at::Tensor, at::Tensor> normalize_and_rotate(const Fused& f) {
-  at::Tensor qn = new_output({f.B, f.X, f.Y, f.heads, f.D}, f.qkv.options());
-  at::Tensor kn = new_output(qn.sizes(), qn.options());
-  const PrologueArgs args{row_pass_args(f), qn.data_ptr(), kn.data_ptr()};
-  const int64_t blocks = (2 * args.r.rows + kRowWarps - 1) / kRowWarps;
+// (normalised + rotated q, k), each [B, X, Y, H, D] in qkv's dtype; q is left undefined unless `with_q`.
+std::pair<at::Tensor, at::Tensor> normalize_and_rotate(const Fused& f, bool with_q = true) {
+  at::Tensor kn = new_output({f.B, f.X, f.Y, f.heads, f.D}, f.qkv.options());
+  at::Tensor qn = with_q ? new_output(kn.sizes(), kn.options()) : at::Tensor();
+  const PrologueArgs args{row_pass_args(f), with_q ? qn.data_ptr() : nullptr, kn.data_ptr()};
+  const int64_t blocks = ((with_q ? 2 : 1) * args.r.rows + kRowWarps - 1) / kRowWarps;
   const cudaStream_t stream = current_stream(f.qkv.device());
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {
     prologue_kernel<decltype(tag), decltype(dim)::value>
@@ -248,16 +254,26 @@ std::tuple<at::Tensor, at::Tensor> qknorm_rope_fwd(const at::Tensor& qkv, const 
                                                    const at::Tensor& kw, const at::Tensor& kb,
                                                    const c10::optional<at::Tensor>& freqs, int64_t heads,
                                                    at::IntArrayRef kernel_size, at::IntArrayRef dilation, double eps,
-                                                   double scale, bool allow_tf32, bool norm_while_staging) {
+                                                   double scale, bool allow_tf32, c10::string_view forward_norm) {
+  TORCH_CHECK(forward_norm == "staged" || forward_norm == "key-prepass" || forward_norm == "prepass",
+              "na2d_qknorm_rope_fwd: forward_norm must be 'staged', 'key-prepass' or 'prepass', got '", forward_norm,
+              "'");
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   const at::Tensor v = slot(f.qkv, f, 2);
-  // The 16-bit tensor-core kernel can normalise q and each key row as it stages them (version 2);
-  // otherwise a row pass writes the normalised q and k first (version 1, and always for fp32).
-  const bool staged_norm = norm_while_staging && f.qkv.scalar_type() != at::kFloat;
-  auto [q, k] = staged_norm ? std::pair{slot(f.qkv, f, 0), slot(f.qkv, f, 1)} : normalize_and_rotate(f);
+  // Only the 16-bit tensor-core kernel normalises in shared memory (see the top of this file).
+  const bool in_kernel = forward_norm != "prepass" && f.qkv.scalar_type() != at::kFloat;
+  const bool keys_in_kernel = in_kernel && forward_norm == "staged";
+  at::Tensor q = slot(f.qkv, f, 0), k = slot(f.qkv, f, 1);
+  if (!keys_in_kernel) {
+    auto [qn, kn] = normalize_and_rotate(f, /*with_q=*/!in_kernel);
+    k = kn;
+    if (!in_kernel) q = qn;
+  }
+  NormArgs norm = in_kernel ? norm_args(f) : NormArgs{};
+  norm.keys = keys_in_kernel;
   const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
-  auto [out, lse] = forward_into_new(q, k, v, p, staged_norm ? norm_args(f) : NormArgs{});
+  auto [out, lse] = forward_into_new(q, k, v, p, norm);
   return {out.view({f.B, f.X, f.Y, f.heads * f.D}), lse};
 }
 
@@ -310,7 +326,7 @@ TORCH_LIBRARY_FRAGMENT(surge_ops_C, m) {
   m.def(
       "na2d_qknorm_rope_fwd(Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, Tensor k_norm_weight, "
       "Tensor k_norm_bias, Tensor? rope_freqs, int heads, int[] kernel_size, int[] dilation, float eps, float scale, "
-      "bool allow_tf32, bool norm_while_staging) -> (Tensor, Tensor)");
+      "bool allow_tf32, str forward_norm) -> (Tensor, Tensor)");
   m.def(
       "na2d_qknorm_rope_bwd(Tensor grad_out, Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, "
       "Tensor k_norm_weight, Tensor k_norm_bias, Tensor? rope_freqs, Tensor out, Tensor lse, int heads, "

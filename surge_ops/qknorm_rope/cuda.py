@@ -14,6 +14,11 @@ from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal,
 from .rope import band_frequencies, neighborhood_temperature
 
 HEAD_DIMS = (32, 64, 128)
+# Where the 16-bit forward applies QK-LayerNorm + RoPE (csrc/na2d/qknorm_rope.cu; fp32 is always
+# "prepass"): "staged" normalises the query tile and every staged key row in shared memory, so the
+# normalised q and k never reach global memory; "key-prepass" writes the normalised k with a row pass
+# and normalises only the query tile in the kernel; "prepass" writes both, then runs plain na2d.
+FORWARD_NORMS = ("staged", "key-prepass", "prepass")
 
 
 @functools.lru_cache(maxsize=32)
@@ -24,14 +29,23 @@ def rope_frequencies(nb: Neighborhood, head_dim: int, device: torch.device) -> t
 
 
 class CudaBackend:
-    """``norm_while_staging``: the 16-bit forward normalises q and each key row in shared memory
-    (version 2, the default); False writes the normalised q and k with a row pass first and runs
-    plain na2d (version 1, what fp32 always does), kept so that benchmarks can compare the two."""
+    """``forward_norm``: one of ``FORWARD_NORMS``; the three are kept so that benchmarks can compare
+    them (``bench_na2d.py --impls fused-cuda-kernels fused-cuda-key-prepass-kernels ...``)."""
 
     name = "cuda"
 
-    def __init__(self, norm_while_staging: bool = True):
-        self.norm_while_staging = norm_while_staging
+    def __init__(self, forward_norm: str = "staged"):
+        self.forward_norm = forward_norm
+
+    @property
+    def forward_norm(self) -> str:
+        return self._forward_norm
+
+    @forward_norm.setter
+    def forward_norm(self, value: str) -> None:
+        if value not in FORWARD_NORMS:
+            raise ValueError(f"forward_norm must be one of {FORWARD_NORMS}, got {value!r}")
+        self._forward_norm = value
 
     def unavailable(self) -> str | None:
         return cuda_unavailable()
@@ -47,7 +61,7 @@ class CudaBackend:
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None
         return cuda_ops().na2d_qknorm_rope_fwd(
             aligned(qkv), *norm_params, freqs, heads, list(nb.kernel_size), list(nb.dilation), eps, scale, allow_tf32(),
-            self.norm_while_staging,
+            self.forward_norm,
         )
 
     def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb: Neighborhood, eps, rope, scale):

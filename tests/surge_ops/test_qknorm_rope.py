@@ -181,3 +181,15 @@ def test_cuda_backend_frequencies_are_the_reference_tables():
     x, y = torch.meshgrid(torch.arange(5.0), torch.arange(6.0), indexing="ij")
     angles = torch.cat([x[..., None] * freqs, y[..., None] * freqs], -1).repeat_interleave(2, -1)
     torch.testing.assert_close(angles.sin(), sin, rtol=0, atol=0)
+
+
+def test_cuda_backend_refuses_an_unknown_forward_norm():
+    """The forward's normalisation placement is checked where it is set, not deep in the launcher."""
+    from surge_ops.qknorm_rope.cuda import FORWARD_NORMS, CudaBackend
+
+    backend = CudaBackend()
+    assert backend.forward_norm == FORWARD_NORMS[0]
+    with pytest.raises(ValueError, match="forward_norm"):
+        CudaBackend("in-kernel")
+    with pytest.raises(ValueError, match="forward_norm"):
+        backend.forward_norm = "keys"

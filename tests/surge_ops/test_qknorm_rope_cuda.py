@@ -62,23 +62,22 @@ def test_nad_stage_shapes(side, heads, dtype):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 @pytest.mark.parametrize("case", [(1, 64, 64, 8, 64, 9, 1), (2, 19, 23, 3, 32, 7, 2), (1, 21, 19, 2, 128, 13, 1)],
                          ids=["nad-64x64h8", "odd-dilation2", "d128-k13"])
-def test_prepass_forward_matches_the_staged_forward(case, dtype):
-    """The forward with a LayerNorm + RoPE row pass before plain na2d (norm_while_staging=False) and
-    the one that normalises while staging compute the same roundings of q and k: same output to the
-    attention's fp32 accumulation order, both every element written."""
+def test_prepass_forwards_match_the_staged_forward(case, dtype):
+    """The forwards with a LayerNorm + RoPE row pass (over q and k, or k only) and the one that
+    normalises q and every key row while staging them compute the same roundings of q and k: same
+    output to the attention's fp32 accumulation order, every element written."""
     B, X, Y, H, D, k, d = case
     qkv, params = make_inputs(B, X, Y, H, D, dtype)
     nb = neighborhood(k, d, False, (X, Y))
-    outs = {}
-    for staged in (True, False):
-        outs[staged] = fused_cuda.CudaBackend(norm_while_staging=staged).forward(qkv, params, H, nb, EPS, True, D**-0.5)
-    for t in (*outs[True], *outs[False]):
-        assert torch.isfinite(t).all()
+    outs = {norm: fused_cuda.CudaBackend(norm).forward(qkv, params, H, nb, EPS, True, D**-0.5)
+            for norm in fused_cuda.FORWARD_NORMS}
     ref_out, ref_lse = na2d_qknorm_rope_reference(qkv, params, H, nb, EPS, True, D**-0.5)
-    for staged, (out, lse) in outs.items():
-        assert rel_err(out, ref_out) < TOLERANCE[dtype], staged
-        assert rel_err(lse, ref_lse) < TOLERANCE[dtype], staged
-    assert rel_err(outs[False][0], outs[True][0]) < TOLERANCE[dtype] / 4
+    for norm, (out, lse) in outs.items():
+        assert torch.isfinite(out).all() and torch.isfinite(lse).all(), norm
+        assert rel_err(out, ref_out) < TOLERANCE[dtype], norm
+        assert rel_err(lse, ref_lse) < TOLERANCE[dtype], norm
+        assert rel_err(out, outs["staged"][0]) < TOLERANCE[dtype] / 4, norm
+
 
 
 ODD_CASES = {
