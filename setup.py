@@ -4,7 +4,8 @@
 * otherwise -> the pure-Python package (Triton and torch backends), with one line saying why.
 
 ``SURGE_OPS_FORCE_CUDA=1`` makes a failed precondition an error instead of a fallback;
-``SURGE_OPS_NO_CUDA=1`` skips the extension; ``TORCH_CUDA_ARCH_LIST`` picks targets (default 9.0).
+``SURGE_OPS_NO_CUDA=1`` skips the extension; ``TORCH_CUDA_ARCH_LIST`` picks targets (default 9.0);
+``SURGE_OPS_NA2D_STAGES=N`` sets the na2d kernels' pipeline depth (default 3, for tuning).
 """
 
 import glob
@@ -45,6 +46,9 @@ def extension_modules(cpp_extension):
         for p in glob.glob(os.path.join(ROOT, pattern), recursive=True)
     )
     nvcc = ["-O3", "-std=c++17", "-lineinfo", "--expt-relaxed-constexpr"]
+    stages = os.environ.get("SURGE_OPS_NA2D_STAGES")
+    if stages:  # pipeline depth of the na2d kernels (csrc/na2d/stage.cuh), for tuning
+        nvcc.append(f"-DSURGE_NA2D_STAGES={int(stages)}")
     if os.environ.get("SURGE_OPS_PTXAS_VERBOSE") == "1":
         nvcc.append("-Xptxas=-v")  # registers, shared memory and spills of every kernel
     flags = {"cxx": ["-O3", "-std=c++17"], "nvcc": nvcc}

@@ -7,7 +7,13 @@
 
 namespace surge::na2d {
 
-constexpr int kStages = 3;
+// Rows in flight + the one being computed on. A build-time knob (SURGE_OPS_NA2D_STAGES=N when
+// building) so that the depth can be timed without editing the source; 3 unless measured otherwise.
+#ifndef SURGE_NA2D_STAGES
+#define SURGE_NA2D_STAGES 3
+#endif
+constexpr int kStages = SURGE_NA2D_STAGES;
+static_assert(kStages >= 2 && kStages <= 8, "SURGE_NA2D_STAGES must be 2..8");
 
 // Where a CTA's neighbour rows start and how many tokens each holds.
 struct RowSpan {
