@@ -4,7 +4,8 @@ For every stage of a 512 x 512 image (token maps 32^2 x 16 heads ... 512^2 x 1 h
 kernel 9) and every dtype, times the forward pass and forward + backward of each na2d
 implementation -- ``triton`` and ``cuda`` (when built) through the public op, ``triton-kernels`` and
 ``cuda-kernels`` (the backend's forward/backward called directly, to separate kernel time from the
-host time of the public op), the torch ``reference``, ``natten`` (its
+host time of the public op; ``cuda-packed-kernels`` on q, k, v that are strided slots of one packed
+tensor, as in the NAD), the torch ``reference``, ``natten`` (its
 fastest backend on this machine, compiled flex attention where natten has no compiled library) and
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
@@ -42,7 +43,9 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 # (token-map side, heads) of the NAD attention stages for a 512 x 512 image.
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "reference", "natten", "flex", "autograd-only")
+NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "cuda-packed-kernels", "reference", "natten", "flex",
+              "autograd-only")
+PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
                "fused-cuda-key-prepass-kernels", "unfused-natten")
 
@@ -67,6 +70,9 @@ def parse_args(argv=None):
     parser.add_argument("--profile-host", action="store_true",
                         help="also record each row's top host-side operations (torch profiler), to see where "
                              "the wall time beyond gpu_ms goes")
+    parser.add_argument("--profile-kernels", action="store_true",
+                        help="also record each row's top device kernels (torch profiler), to see which kernel "
+                             "of an op takes its gpu_ms")
     parser.add_argument("--device", default="cuda", choices=["cuda", "cpu"],
                         help="cpu only checks that the script runs (the torch reference, tiny timings)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default benchmarks/results)")
@@ -85,9 +91,8 @@ def natten_na2d(kernel_size: int):
     return surge_na2d("natten", kernel_size)
 
 
-def flex_na2d(kernel_size: int, side: int, device):
-    """torch flex attention over the flattened map with NATTEN's window rule as a block mask."""
-    from torch.nn.attention.flex_attention import create_block_mask, flex_attention
+def neighbourhood_mask_mod(kernel_size: int, side: int):
+    """NATTEN's window rule (inward shift at the borders) over the row-major flattened side x side map."""
 
     def window_start(i):
         return torch.clamp(i - kernel_size // 2, 0, side - kernel_size)
@@ -97,8 +102,41 @@ def flex_na2d(kernel_size: int, side: int, device):
         sx, sy = window_start(qx), window_start(qy)
         return (kx >= sx) & (kx < sx + kernel_size) & (ky >= sy) & (ky < sy + kernel_size)
 
-    n = side * side
-    mask = create_block_mask(neighbourhood, None, None, n, n, device=device, _compile=True)
+    return neighbourhood
+
+
+def neighbourhood_block_mask(kernel_size: int, side: int, device, block: int = 128):
+    """The flex BlockMask of the neighbourhood, built from the windows' geometry instead of by
+    evaluating the mask over all N x N pairs (``create_block_mask`` does that, and needs 256 GiB at
+    512^2). Every listed block is a partial block (the mask_mod decides inside it); a query block's
+    list holds every key block of the rows its windows touch, over the columns they touch: a
+    superset of the blocks with a neighbour, so nothing is left out."""
+    from torch.nn.attention.flex_attention import BlockMask
+
+    n, half = side * side, kernel_size // 2
+    start = lambda i: min(max(i - half, 0), side - kernel_size)  # noqa: E731
+    lists = []
+    for first in range(0, n, block):
+        last = min(first + block, n) - 1
+        (x0, y0), (x1, y1) = divmod(first, side), divmod(last, side)
+        c0, c1 = (start(y0), start(y1) + kernel_size) if x0 == x1 else (0, side)
+        blocks = set()
+        for row in range(start(x0), start(x1) + kernel_size):
+            blocks.update(range((row * side + c0) // block, (row * side + c1 - 1) // block + 1))
+        lists.append(sorted(blocks))
+    indices = torch.zeros(1, 1, len(lists), len(lists), dtype=torch.int32)  # flex wants one slot per key block
+    for i, kv in enumerate(lists):
+        indices[0, 0, i, :len(kv)] = torch.tensor(kv, dtype=torch.int32)
+    counts = torch.tensor([len(kv) for kv in lists], dtype=torch.int32).view(1, 1, -1)
+    return BlockMask.from_kv_blocks(counts.to(device), indices.to(device), BLOCK_SIZE=block,
+                                    mask_mod=neighbourhood_mask_mod(kernel_size, side), seq_lengths=(n, n))
+
+
+def flex_na2d(kernel_size: int, side: int, device):
+    """torch flex attention over the flattened map with NATTEN's window rule as a block mask."""
+    from torch.nn.attention.flex_attention import flex_attention
+
+    mask = neighbourhood_block_mask(kernel_size, side, device)
     compiled = torch.compile(flex_attention, dynamic=False)
 
     def run(q, k, v):
@@ -147,7 +185,7 @@ def na2d_impl(name: str, kernel_size: int, side: int, device):
     """(function, None) or (None, reason it cannot run here)."""
     available = surge_ops.backends()["na2d"]
     if name.endswith("-kernels"):
-        backend = name.removesuffix("-kernels")
+        backend = name.removesuffix("-kernels").removesuffix(PACKED)
         reason = available.get(backend, f"no {backend} backend")
         return (KernelsOnly(backend, kernel_size, side), None) if reason is None else (None, reason)
     if name in ("triton", "cuda"):
@@ -258,7 +296,11 @@ def time_row(label: dict, make_step, bytes_moved, flops, dtype, args, device):
         step = make_step()
         ms = harness.time_ms(step, warmup=3, iters=args.iters, device=device)
         gpu_ms = harness.device_ms(step, device=device)
-        extra = {"host_profile": harness.profile_step(step, top=8, device=device, host=True)} if args.profile_host else {}
+        extra = {}
+        if args.profile_host:
+            extra["host_profile"] = harness.profile_step(step, top=8, device=device, host=True)
+        if args.profile_kernels:
+            extra["kernel_profile"] = harness.profile_step(step, top=8, device=device)
     except Exception as exc:  # a failing implementation is a row, not the end of the run
         return {**label, "ms": None, "note": f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:120]}"}
     floor = harness.floor_ms(bytes_moved=bytes_moved, flops=flops, dtype=dtype, tf32=args.tf32, device=device)
@@ -270,9 +312,11 @@ def na2d_rows(args, side, dtype_name, device):
     heads, D, k = NAD_STAGES[side], args.head_dim, args.kernel_size
     dtype = DTYPES[dtype_name]
     gen = torch.Generator(device).manual_seed(side)
-    q, kk, v = (torch.randn(args.batch, side, side, heads, D, generator=gen, device=device, dtype=dtype)
-                for _ in range(3))
+    separate = [torch.randn(args.batch, side, side, heads, D, generator=gen, device=device, dtype=dtype)
+                for _ in range(3)]
+    packed = torch.stack(separate, dim=3).unbind(3)
     for name in (i for i in args.impls if i in NA2D_IMPLS):
+        q, kk, v = packed if PACKED in name else separate
         fn, reason = na2d_impl(name, k, side, device)
         for pass_name in args.passes:
             label = {"op": "na2d", "stage": f"{side}^2x{heads}", "dtype": dtype_name, "impl": name, "pass": pass_name}
@@ -344,7 +388,7 @@ def main(argv=None):
     columns = ["op", "stage", "dtype", "impl", "pass", "ms", "gpu_ms", "floor_ms", "x_floor", "gpu_x_floor", "note"]
     policy = "tf32" if args.tf32 else "fp32-strict (fp32 rows); bf16 inputs"
     extra = {"ceilings": ceilings, "policy": policy, "kernel_size": args.kernel_size, "head_dim": args.head_dim,
-             "interrupted": True, "host_profiles": []}
+             "interrupted": True, "host_profiles": [], "kernel_profiles": []}
     rows = []
 
     def write():  # after every row: a run killed mid-way (a hung compile) keeps what it measured
@@ -359,9 +403,9 @@ def main(argv=None):
                     producers.append(fused_rows(args, side, dtype_name, device))
                 for producer in producers:
                     for row in producer:
-                        if "host_profile" in row:
-                            extra["host_profiles"].append({**{c: row[c] for c in columns[:5]},
-                                                           **row.pop("host_profile")})
+                        for profile in ("host_profile", "kernel_profile"):
+                            if profile in row:
+                                extra[profile + "s"].append({**{c: row[c] for c in columns[:5]}, **row.pop(profile)})
                         rows.append(row)
                         print("  ".join(cell(row.get(c, "")) for c in columns), flush=True)
                         write()

@@ -138,3 +138,20 @@ def test_fused_rows_time_each_requested_pass(tmp_path):
     assert set(rows) == {"fwd", "fwd+bwd"}
     assert 0 < rows["fwd"]["floor_ms"] < rows["fwd+bwd"]["floor_ms"]
     assert all(r["ms"] > 0 for r in rows.values())
+
+
+@pytest.mark.parametrize("side,kernel_size,block", [(12, 5, 16), (20, 7, 16), (32, 9, 128)])
+def test_flex_block_mask_from_the_geometry_holds_every_neighbour(side, kernel_size, block):
+    """The analytic BlockMask lists every block that create_block_mask's N x N evaluation finds, and
+    flex attention with it is neighbourhood attention."""
+    from torch.nn.attention.flex_attention import create_block_mask, flex_attention
+
+    ours = bench.neighbourhood_block_mask(kernel_size, side, "cpu", block=block)
+    dense = create_block_mask(bench.neighbourhood_mask_mod(kernel_size, side), None, None, side * side, side * side,
+                              device="cpu", BLOCK_SIZE=block)
+    assert bool(((dense.to_dense() > 0) <= (ours.to_dense() > 0)).all())
+    q, k, v = (torch.randn(1, 2, side * side, 16, dtype=torch.float64) for _ in range(3))
+    out = flex_attention(q, k, v, block_mask=ours)
+    to_map = lambda t: t.transpose(1, 2).reshape(1, side, side, 2, 16)  # noqa: E731
+    ref = surge_ops.na2d(to_map(q), to_map(k), to_map(v), kernel_size, backend="torch")
+    torch.testing.assert_close(to_map(out), ref)
