@@ -25,26 +25,29 @@ __device__ __forceinline__ float rope_angle(const float* freqs, int c, int x, in
   return pair < bands ? static_cast<float>(x) * freqs[pair] : static_cast<float>(y) * freqs[pair - bands];
 }
 
-// Normalises (and rotates) in place `count` staged 16-bit tokens, token r at `tokens + r * stride_bytes`,
-// with the q (`which` = 0) or k (1) parameters; `position(r, x, y)` gives token r's map coordinates.
-// D / 8 consecutive threads own a token, 8 channels (4 rotation pairs) each, so a 128-thread CTA does
-// 16 tokens of D = 64 per pass. Every thread of the CTA must call it (warp shuffles over full warps);
-// the caller synchronises before the tokens are read.
-template <typename T, int D, typename Position>
-__device__ __forceinline__ void normalize_staged(char* tokens, int stride_bytes, int count, const NormArgs& n,
-                                                 int which, Position&& position) {
+// Normalises (and rotates) `count` tokens: token r is read from `src(r)` and written to `dst(r)` (16-byte
+// aligned pointers, possibly the same place), with the q (`which` = 0) or k (1) parameters;
+// `position(r, x, y)` gives token r's map coordinates. D / 8 consecutive threads own a token, 8 channels
+// (4 rotation pairs, one or two 16-byte chunks) each, so 128 threads do 16 tokens of D = 64 per pass.
+// Every thread of the block must call it (warp shuffles over full warps); a caller that reads the
+// tokens back from shared memory synchronises first.
+template <typename T, int D, typename Src, typename Dst, typename Position>
+__device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, int which, Src&& src, Dst&& dst,
+                                                 Position&& position) {
   constexpr int kGroup = D / 8;
-  static_assert(sizeof(T) == 2, "normalize_staged: 16-bit tokens (8 channels = one 16-byte chunk per thread)");
-  static_assert(kGroup >= 2 && kGroup <= 32 && 32 % kGroup == 0, "normalize_staged: D must be 16..256, a power of two");
+  constexpr int kChunks = 8 * static_cast<int>(sizeof(T)) / 16;  // 16-byte chunks of 8 channels
+  static_assert(kGroup >= 2 && kGroup <= 32 && 32 % kGroup == 0, "normalize_tokens: D must be 16..256, a power of two");
   const int part = threadIdx.x % kGroup;
   const float* weight = n.params + 2 * which * D + part * 8;
   const float* bias = weight + D;
   for (int base = 0; base < count; base += static_cast<int>(blockDim.x) / kGroup) {
     const int r = base + static_cast<int>(threadIdx.x) / kGroup;
     const bool live = r < count;  // idle groups still join the shuffles, with zeros
-    uint4* chunk = reinterpret_cast<uint4*>(tokens + (live ? r : 0) * stride_bytes) + part;  // 8 channels
     alignas(16) T raw[8];
-    *reinterpret_cast<uint4*>(raw) = live ? *chunk : make_uint4(0, 0, 0, 0);
+#pragma unroll
+    for (int c = 0; c < kChunks; ++c)
+      reinterpret_cast<uint4*>(raw)[c] =
+          live ? reinterpret_cast<const uint4*>(src(r))[part * kChunks + c] : make_uint4(0, 0, 0, 0);
     float v[8];
 #pragma unroll
     for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
@@ -69,8 +72,19 @@ __device__ __forceinline__ void normalize_staged(char* tokens, int stride_bytes,
     }
 #pragma unroll
     for (int e = 0; e < 8; ++e) raw[e] = from_float<T>(v[e]);
-    if (live) *chunk = *reinterpret_cast<const uint4*>(raw);
+    if (live)
+#pragma unroll
+      for (int c = 0; c < kChunks; ++c)
+        reinterpret_cast<uint4*>(dst(r))[part * kChunks + c] = reinterpret_cast<const uint4*>(raw)[c];
   }
+}
+
+// In place, `count` staged tokens, token r at `tokens + r * stride_bytes` (shared memory).
+template <typename T, int D, typename Position>
+__device__ __forceinline__ void normalize_staged(char* tokens, int stride_bytes, int count, const NormArgs& n,
+                                                 int which, Position&& position) {
+  auto token = [&](int r) { return tokens + r * stride_bytes; };
+  normalize_tokens<T, D>(count, n, which, token, token, position);
 }
 
 }  // namespace surge::na2d

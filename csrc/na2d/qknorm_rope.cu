@@ -14,8 +14,9 @@
 // LayerNorm, writing dqkv's q/k slots and per-warp partial sums of the parameter gradients (summed in a
 // fixed order: deterministic).
 //
-// Both row passes use one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32
-// (for D = 32 a rotation pair spans two lanes). Rounding is the reference's (see qk_norm.cuh).
+// The forward's row pass is qk_norm.cuh's normalize_tokens (D / 8 threads a row). The gradient pass
+// uses one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32 (for D = 32 a
+// rotation pair spans two lanes). Rounding is the reference's (see qk_norm.cuh).
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
@@ -93,42 +94,31 @@ __device__ __forceinline__ RowCoords row_coords(const RowPassArgs& a, int64_t ro
   return c;
 }
 
+// The forward's row pass: D / 8 threads per (token, head) row with 16-byte loads and stores, through
+// the very code that normalises staged tokens in the tensor-core forward (qk_norm.cuh), so both round
+// alike. Block (x, y): rows [x R, x R + R) of q (y = 0, when written) or k.
+constexpr int kPrologueThreads = 256;
+
 template <typename T, int D>
-__global__ void __launch_bounds__(32 * kRowWarps) prologue_kernel(PrologueArgs a) {
-  const int64_t warp = (static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x) / 32;
-  const int lane = threadIdx.x % 32;
-  const int first = a.q_out == nullptr ? 1 : 0;
-  if (warp >= (2 - first) * a.r.rows) return;
-  const int which = first + static_cast<int>(warp / a.r.rows);  // 0: q, 1: k
-  const RowCoords c = row_coords(a.r, warp % a.r.rows);
-  const int HD = a.r.heads * D;
-  const T* src = static_cast<const T*>(a.r.qkv) + c.token * 3 * HD + which * HD + c.head * D;
-  float v[D / 32];
-  load_row<T, D>(src, v);
-  float mean, rstd;
-  row_moments<D>(v, a.r.norm.eps, mean, rstd);
-  const float* weight = a.r.norm.params + (2 * which) * D;
-  const float* bias = weight + D;
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) {
-    const int ch = lane * (D / 32) + e;
-    v[e] = to_float(from_float<T>((v[e] - mean) * rstd * weight[ch] + bias[ch]));
-  }
-  T* dst = static_cast<T*>(which ? a.k_out : a.q_out) + (c.token * a.r.heads + c.head) * D;
-  float out[D / 32];
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) {
-    const int ch = lane * (D / 32) + e;
-    out[e] = v[e];
-    if (a.r.norm.freqs != nullptr) {
-      float s, co;
-      sincosf(rope_angle<D>(a.r.norm.freqs, ch, c.x, c.y), &s, &co);
-      const float other = partner<D>(v, e);
-      out[e] = ch % 2 == 0 ? v[e] * co - other * s : v[e] * co + other * s;
-    }
-  }
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) dst[lane * (D / 32) + e] = from_float<T>(out[e]);
+__global__ void __launch_bounds__(kPrologueThreads) prologue_kernel(PrologueArgs a) {
+  constexpr int kRowsPerBlock = kPrologueThreads / (D / 8);
+  const int which = (a.q_out == nullptr ? 1 : 0) + static_cast<int>(blockIdx.y);  // 0: q, 1: k
+  const int rows = static_cast<int>(a.r.rows), heads = a.r.heads;  // rows < 2^31: checked on the host
+  const int block_first = static_cast<int>(blockIdx.x) * kRowsPerBlock;
+  const int count = min(kRowsPerBlock, rows - block_first);
+  const T* qkv = static_cast<const T*>(a.r.qkv);
+  T* out = static_cast<T*>(which ? a.k_out : a.q_out);
+  auto src = [&](int r) {
+    const int row = block_first + r, token = row / heads;
+    return qkv + (static_cast<int64_t>(token) * 3 * heads + which * heads + row % heads) * D;
+  };
+  auto dst = [&](int r) { return out + static_cast<int64_t>(block_first + r) * D; };
+  auto position = [&](int r, int& x, int& y) {
+    const int token = (block_first + r) / heads;
+    y = token % a.r.Y;
+    x = token / a.r.Y % a.r.X;
+  };
+  normalize_tokens<T, D>(count, a.r.norm, which, src, dst, position);
 }
 
 template <typename T, int D>
@@ -236,11 +226,12 @@ std::pair<at::Tensor, at::Tensor> normalize_and_rotate(const Fused& f, bool with
   at::Tensor kn = new_output({f.B, f.X, f.Y, f.heads, f.D}, f.qkv.options());
   at::Tensor qn = with_q ? new_output(kn.sizes(), kn.options()) : at::Tensor();
   const PrologueArgs args{row_pass_args(f), with_q ? qn.data_ptr() : nullptr, kn.data_ptr()};
-  const int64_t blocks = ((with_q ? 2 : 1) * args.r.rows + kRowWarps - 1) / kRowWarps;
+  TORCH_CHECK(args.r.rows < (int64_t{1} << 31), "na2d_qknorm_rope: batch * X * Y * heads must be < 2^31");
   const cudaStream_t stream = current_stream(f.qkv.device());
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {
-    prologue_kernel<decltype(tag), decltype(dim)::value>
-        <<<static_cast<unsigned>(blocks), 32 * kRowWarps, 0, stream>>>(args);
+    constexpr int kRowsPerBlock = kPrologueThreads / (decltype(dim)::value / 8);
+    const dim3 grid(static_cast<unsigned>((args.r.rows + kRowsPerBlock - 1) / kRowsPerBlock), with_q ? 2 : 1);
+    prologue_kernel<decltype(tag), decltype(dim)::value><<<grid, kPrologueThreads, 0, stream>>>(args);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {qn, kn};
