@@ -13,9 +13,10 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
 * NAD attention backends: ``cuda`` / ``triton`` / ``torch`` run the fused ``na2d_qknorm_rope`` op with
   that backend; ``natten`` runs the unfused chain the released model runs (LayerNorm + RoPE +
   ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>;
-  ``cuda-prepass`` is the CUDA fused core with a LayerNorm + RoPE row pass before a plain na2d forward
-  and ``cuda-key-prepass`` with a row pass over k only (instead of normalising q and every key row
-  while staging them); a ``+tail`` suffix also fuses every block's proj + MLP.
+  ``cuda-staged`` / ``cuda-prepass`` / ``cuda-key-prepass`` pick where the CUDA fused core's forward
+  applies LayerNorm + RoPE (q and every key row while staging them / a row pass over q and k before
+  a plain na2d forward / a row pass over k only, the default that ``cuda`` runs); a ``+tail`` suffix
+  also fuses every block's proj + MLP.
   Backends that cannot run here are listed with their reason instead of a time.
 * sizes: the output side in pixels. The decoder's output is 16x its token grid, so a size S runs the
   decoder on an (S/16) x (S/16) grid (32 x 32 at 512, as the paper's FLOP count); a ``model`` row
@@ -144,7 +145,7 @@ ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 # "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
 TAIL_SUFFIX = "+tail"
 # the CUDA fused core with a LayerNorm + RoPE row pass (over q and k, or k only) before its forward
-FORWARD_NORM_BACKENDS = {"cuda-prepass": "prepass", "cuda-key-prepass": "key-prepass"}
+FORWARD_NORM_BACKENDS = {"cuda-staged": "staged", "cuda-prepass": "prepass", "cuda-key-prepass": "key-prepass"}
 BACKENDS = ("cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
@@ -168,7 +169,7 @@ class Attention:
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
     # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS)
-    forward_norm: str = "staged"
+    forward_norm: str = "key-prepass"  # surge_ops.qknorm_rope.cuda.DEFAULT_FORWARD_NORM (no import at load)
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
@@ -1104,7 +1105,8 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: cuda, triton, torch (fused op), natten (the released unfused chain), "
-                             "unfused-<backend>, cuda-prepass / cuda-key-prepass (the CUDA core's row-pass forwards); a '+tail' suffix "
+                             "unfused-<backend>, cuda-staged / cuda-prepass / cuda-key-prepass (where the CUDA core's forward "
+                             "normalises); a '+tail' suffix "
                              "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "
                              "(default: %(default)s)")
     parser.add_argument("--encoders", nargs="+", choices=ENCODERS, default=None,

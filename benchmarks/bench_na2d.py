@@ -12,8 +12,9 @@ torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
 ``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly;
 ``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
-forward and ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile normalised
-in the kernel), against normalising q and every staged key row inside the kernel (the default).
+forward, ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile normalised
+in the kernel; the default) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
+inside the kernel.
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -47,7 +48,7 @@ NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "cuda-packed-k
               "autograd-only")
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
-               "fused-cuda-key-prepass-kernels", "unfused-natten")
+               "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "unfused-natten")
 
 
 def parse_args(argv=None):

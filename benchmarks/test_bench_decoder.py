@@ -162,23 +162,25 @@ def test_whole_nad_compiles_without_graph_breaks(attention):
 
 
 def test_prepass_names_select_the_cuda_core_with_its_row_passes():
-    """'cuda-prepass' / 'cuda-key-prepass' are the fused CUDA core with a row pass over q and k / k
-    only; the next 'cuda' row turns the staged forward back on (the switch lives on the registered
-    backend)."""
+    """'cuda-staged' / 'cuda-prepass' / 'cuda-key-prepass' pick where the fused CUDA core normalises;
+    the next 'cuda' row restores the default (the switch lives on the registered backend)."""
+    from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM
     from surge_ops.qknorm_rope.op import dispatcher
+
+    assert bench.Attention.parse("cuda").forward_norm == DEFAULT_FORWARD_NORM
 
     assert bench.Attention.parse("cuda-prepass+tail") == bench.Attention(
         fused=True, backend="cuda", tail=True, forward_norm="prepass")
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
     try:
-        for name, forward_norm in (("cuda-prepass", "prepass"), ("cuda-key-prepass", "key-prepass")):
+        for name, forward_norm in (("cuda-staged", "staged"), ("cuda-prepass", "prepass")):
             bench.set_attention(model, bench.Attention.parse(name))
             assert dispatcher.get("cuda").forward_norm == forward_norm
             assert all(m.backend == "cuda" for m in model.decoder.attention_modules())
         bench.set_attention(model, bench.Attention.parse("cuda"))
-        assert dispatcher.get("cuda").forward_norm == "staged"
+        assert dispatcher.get("cuda").forward_norm == DEFAULT_FORWARD_NORM
     finally:
-        dispatcher.get("cuda").forward_norm = "staged"
+        dispatcher.get("cuda").forward_norm = DEFAULT_FORWARD_NORM
 
 
 def test_report_lists_the_host_operations_of_a_profile(tmp_path):

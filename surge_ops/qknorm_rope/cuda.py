@@ -19,6 +19,9 @@ HEAD_DIMS = (32, 64, 128)
 # normalised q and k never reach global memory; "key-prepass" writes the normalised k with a row pass
 # and normalises only the query tile in the kernel; "prepass" writes both, then runs plain na2d.
 FORWARD_NORMS = ("staged", "key-prepass", "prepass")
+# key-prepass was the fastest of the three at every NAD stage in bf16 on an H100 (docs/kernels.md,
+# 2026-12-14: 10-25 % ahead of staged, 5-15 % ahead of prepass)
+DEFAULT_FORWARD_NORM = "key-prepass"
 
 
 @functools.lru_cache(maxsize=32)
@@ -34,7 +37,7 @@ class CudaBackend:
 
     name = "cuda"
 
-    def __init__(self, forward_norm: str = "staged"):
+    def __init__(self, forward_norm: str = DEFAULT_FORWARD_NORM):
         self.forward_norm = forward_norm
 
     @property

@@ -185,10 +185,10 @@ def test_cuda_backend_frequencies_are_the_reference_tables():
 
 def test_cuda_backend_refuses_an_unknown_forward_norm():
     """The forward's normalisation placement is checked where it is set, not deep in the launcher."""
-    from surge_ops.qknorm_rope.cuda import FORWARD_NORMS, CudaBackend
+    from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM, FORWARD_NORMS, CudaBackend
 
     backend = CudaBackend()
-    assert backend.forward_norm == FORWARD_NORMS[0]
+    assert backend.forward_norm == DEFAULT_FORWARD_NORM in FORWARD_NORMS
     with pytest.raises(ValueError, match="forward_norm"):
         CudaBackend("in-kernel")
     with pytest.raises(ValueError, match="forward_norm"):
