@@ -15,7 +15,7 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
   ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>;
   ``cuda-staged`` / ``cuda-prepass`` / ``cuda-key-prepass`` pick where the CUDA fused core's forward
   applies LayerNorm + RoPE (q and every key row while staging them / a row pass over q and k before
-  a plain na2d forward / a row pass over k only, the default that ``cuda`` runs); a ``+tail`` suffix
+  a plain na2d forward, the default that ``cuda`` runs / a row pass over k only); a ``+tail`` suffix
   also fuses every block's proj + MLP.
   Backends that cannot run here are listed with their reason instead of a time.
 * sizes: the output side in pixels. The decoder's output is 16x its token grid, so a size S runs the
@@ -169,7 +169,7 @@ class Attention:
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
     # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS)
-    forward_norm: str = "key-prepass"  # surge_ops.qknorm_rope.cuda.DEFAULT_FORWARD_NORM (no import at load)
+    forward_norm: str = "prepass"  # surge_ops.qknorm_rope.cuda.DEFAULT_FORWARD_NORM (no import at load)
 
     @classmethod
     def parse(cls, name: str) -> "Attention":

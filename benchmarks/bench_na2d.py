@@ -12,8 +12,8 @@ torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
 ``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly;
 ``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
-forward, ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile normalised
-in the kernel; the default) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
+forward (the default), ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile
+normalised in the kernel) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
 inside the kernel.
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
@@ -138,6 +138,7 @@ def flex_na2d(kernel_size: int, side: int, device):
     from torch.nn.attention.flex_attention import flex_attention
 
     mask = neighbourhood_block_mask(kernel_size, side, device)
+    harness.allow_many_compiles()
     compiled = torch.compile(flex_attention, dynamic=False)
 
     def run(q, k, v):

@@ -113,12 +113,26 @@ def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> flo
     return total_us / 1e3 / calls
 
 
+def allow_many_compiles(limit: int = 256) -> None:
+    """Lets one process compile a function for every shape and dtype it times. Dynamo recompiles
+    ``flex_attention`` for each (stage, dtype) and stops after ``recompile_limit`` (8 by default):
+    past it, flex runs unfused and materialises the N x N scores (256 GiB at 512^2), which reads as
+    an out-of-memory row that has nothing to do with the implementation being timed."""
+    import torch._dynamo
+
+    for name in ("recompile_limit", "cache_size_limit"):  # the second is the older name
+        if hasattr(torch._dynamo.config, name):
+            setattr(torch._dynamo.config, name, max(getattr(torch._dynamo.config, name), limit))
+
+
 def allow_natten_flex_compile() -> None:
     """Opts in to natten's compiled flex attention, its fastest backend where it has no compiled
     library (natten warns that it cannot vouch for it), and has surge_ops' ``natten`` backend use it."""
     import natten
 
     from surge_ops.na2d.op import dispatcher
+
+    allow_many_compiles()
 
     for name in ("allow_flex_compile", "allow_flex_compile_backprop"):
         getattr(natten, name, lambda: None)()

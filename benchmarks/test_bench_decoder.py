@@ -173,7 +173,7 @@ def test_prepass_names_select_the_cuda_core_with_its_row_passes():
         fused=True, backend="cuda", tail=True, forward_norm="prepass")
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
     try:
-        for name, forward_norm in (("cuda-staged", "staged"), ("cuda-prepass", "prepass")):
+        for name, forward_norm in (("cuda-staged", "staged"), ("cuda-key-prepass", "key-prepass")):
             bench.set_attention(model, bench.Attention.parse(name))
             assert dispatcher.get("cuda").forward_norm == forward_norm
             assert all(m.backend == "cuda" for m in model.decoder.attention_modules())

@@ -155,3 +155,13 @@ def test_flex_block_mask_from_the_geometry_holds_every_neighbour(side, kernel_si
     to_map = lambda t: t.transpose(1, 2).reshape(1, side, side, 2, 16)  # noqa: E731
     ref = surge_ops.na2d(to_map(q), to_map(k), to_map(v), kernel_size, backend="torch")
     torch.testing.assert_close(to_map(out), ref)
+
+
+def test_flex_rows_may_compile_once_per_stage_and_dtype(monkeypatch):
+    """Ten (stage, dtype) flex rows in one process recompile flex_attention ten times; dynamo's default
+    limit (8) would turn the last rows into unfused, out-of-memory ones."""
+    import torch._dynamo
+
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 8)
+    harness.allow_many_compiles()
+    assert torch._dynamo.config.recompile_limit >= 2 * len(bench.NAD_STAGES) * len(bench.DTYPES)

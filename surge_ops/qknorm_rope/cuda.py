@@ -19,9 +19,10 @@ HEAD_DIMS = (32, 64, 128)
 # normalised q and k never reach global memory; "key-prepass" writes the normalised k with a row pass
 # and normalises only the query tile in the kernel; "prepass" writes both, then runs plain na2d.
 FORWARD_NORMS = ("staged", "key-prepass", "prepass")
-# key-prepass was the fastest of the three at every NAD stage in bf16 on an H100 (docs/kernels.md,
-# 2026-12-14: 10-25 % ahead of staged, 5-15 % ahead of prepass)
-DEFAULT_FORWARD_NORM = "key-prepass"
+# With the D/8-threads-a-row pass, prepass ties key-prepass at every NAD stage and wins at 512^2 x 1
+# (0.233 against 0.241 ms bf16, H100): normalising the query tile inside the kernel costs more than the
+# q half of the row pass; staged is 1.3-1.5x slower (docs/kernels.md, 2026-12-14).
+DEFAULT_FORWARD_NORM = "prepass"
 
 
 @functools.lru_cache(maxsize=32)
