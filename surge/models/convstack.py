@@ -23,7 +23,7 @@ class ResidualConvBlock(nn.Module):
         super().__init__()
         self.act1 = nn.ReLU()
         self.conv1 = nn.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
-        self.act2 = nn.ReLU()
+        self.act2 = nn.ReLU(inplace=True)  # on conv1's output, which nothing else reads (act1's input is the residual)
         self.conv2 = nn.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
 
     def forward(self, x: Tensor) -> Tensor:

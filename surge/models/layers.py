@@ -6,6 +6,7 @@ that its checkpoints load with ``strict=True``.
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, Sequence
 
 import torch
@@ -35,7 +36,10 @@ def make_norm_layer(norm_layer: str | None, channels: int) -> nn.Module:
     return factories[norm_layer]()
 
 
-_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU}
+# ReLU in place: it follows a Linear whose output nothing else reads (the Linear's backward needs its
+# input, ReLU's its output), so eager inference keeps one hidden-size tensor alive instead of two
+# (128 MiB in bf16 at the NAD's 512^2 x 256 stage, the peak of its forward).
+_ACTIVATIONS = {"relu": functools.partial(nn.ReLU, inplace=True), "elu": nn.ELU, "gelu": nn.GELU}
 
 
 def make_activation(act_layer: str | Callable[[], nn.Module]) -> nn.Module:

@@ -47,3 +47,10 @@ def test_gradients_reach_every_parameter():
     out = conv(features(1, 3, 3))
     (out[1].square().mean() + out[2].square().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in conv.parameters())
+
+
+def test_second_relu_of_a_block_is_in_place_and_the_first_keeps_the_residual():
+    from tests.surge.test_nad import activation_storage_reuse
+
+    block = ResidualConvBlock(6)
+    assert activation_storage_reuse(block, torch.randn(1, 6, 5, 7)) == [False, True]

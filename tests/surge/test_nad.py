@@ -286,3 +286,30 @@ def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks():
     compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
     with torch.no_grad():
         torch.testing.assert_close(compiled(x), block(x), rtol=1e-5, atol=1e-5)
+
+
+def activation_storage_reuse(model: torch.nn.Module, inputs, activation_type=torch.nn.ReLU) -> list[bool]:
+    """For every ReLU of ``model``, whether its output reuses its input's storage in an inference pass."""
+    reused = []
+    hooks = [m.register_forward_hook(lambda _, args, out: reused.append(out.data_ptr() == args[0].data_ptr()))
+             for m in model.modules() if type(m) is activation_type]
+    try:
+        with torch.no_grad():
+            model(inputs)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return reused
+
+
+def test_mlp_relu_writes_over_the_hidden_instead_of_a_second_copy():
+    """The MLP's hidden is the forward's largest tensor at the last stage; an in-place ReLU keeps one
+    of it alive instead of two (eager peak memory); autograd still accepts it."""
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch")
+    inputs = random_features(1, 4, 5, tiny_nad_kwargs()["dim_in"])
+    reused = activation_storage_reuse(model, inputs)
+    assert reused and all(reused)
+    # autograd accepts it: nothing saved for the backward is overwritten
+    out = model([None if f is None else f.requires_grad_() for f in inputs])
+    sum(o.square().sum() for o in out if o is not None).backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
