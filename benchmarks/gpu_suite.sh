@@ -7,7 +7,8 @@
 #   SUITE_STEPS="build test" bash benchmarks/gpu_suite.sh
 #   SUITE_STEPS="bench" BENCH_ARGS="--quick" bash benchmarks/gpu_suite.sh
 #
-# Steps: build, test, sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset). Each step's status is recorded; a failed
+# Steps: build, test, sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
+# runs one again with other arguments). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
 set -u
@@ -64,11 +65,16 @@ if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then
 fi
 
 if has bench; then
+  # BENCHES entries: NAME runs benchmarks/bench_NAME.py into $OUT with $BENCH_ARGS_NAME; NAME@LABEL runs
+  # it again with $BENCH_ARGS_LABEL into $OUT/LABEL (e.g. BENCHES="na2d na2d@flex" with
+  # BENCH_ARGS_FLEX="--impls cuda flex --no-fused"), so one suite can run a script several ways.
   for bench in ${BENCHES:-dispatch na2d block_tail pgm decoder}; do
-    script=benchmarks/bench_$bench.py
-    args_var="BENCH_ARGS_${bench^^}"  # e.g. BENCH_ARGS_NA2D="--stages 32 512"
-    limit_var="LIMIT_BENCH_${bench^^}"
-    [ -f "$script" ] && step "bench_$bench" "${!limit_var:-${LIMIT_BENCH:-300}}" python3 "$script" --out "$OUT" ${!args_var:-${BENCH_ARGS:-}}
+    name=${bench%@*}; label=${bench#*@}
+    script=benchmarks/bench_$name.py
+    args_var="BENCH_ARGS_${label^^}"  # e.g. BENCH_ARGS_NA2D="--stages 32 512"
+    limit_var="LIMIT_BENCH_${label^^}"
+    out=$OUT; [ "$label" != "$name" ] && out=$OUT/$label && mkdir -p "$out"
+    [ -f "$script" ] && step "bench_$label" "${!limit_var:-${LIMIT_BENCH:-300}}" python3 "$script" --out "$out" ${!args_var:-${BENCH_ARGS:-}}
   done
 fi
 
