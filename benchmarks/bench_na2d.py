@@ -374,6 +374,15 @@ def add_speedups(rows):
             r["speedup_vs_natten"] = ref / r["ms"]
 
 
+def kernel_profile_table(profiles: list[dict], top: int = 4) -> str:
+    """The ``--profile-kernels`` results as one markdown table: each row's top kernels, time a call."""
+    lines = [{"stage": p["stage"], "dtype": p["dtype"], "impl": p["impl"], "pass": p["pass"],
+              "kernel": k["kernel"].split("(")[0].removeprefix("void "), "us_per_call": 1e3 * k["ms_per_call"],
+              "share": k["share"]}
+             for p in profiles for k in p["kernels"][:top]]
+    return harness.markdown_table(lines)
+
+
 def cell(value) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
@@ -395,7 +404,10 @@ def main(argv=None):
 
     def write():  # after every row: a run killed mid-way (a hung compile) keeps what it measured
         add_speedups(rows)
-        return harness.write_results("bench_na2d", rows, device=device, extra=extra, out_dir=args.out)
+        sections = {"Top kernels of each row": kernel_profile_table(extra["kernel_profiles"])} \
+            if extra["kernel_profiles"] else None
+        return harness.write_results("bench_na2d", rows, device=device, extra=extra, out_dir=args.out,
+                                     sections=sections)
 
     try:
         for side in args.stages:

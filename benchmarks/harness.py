@@ -241,8 +241,9 @@ def slug(text: str) -> str:
 
 
 def write_results(name: str, rows: Sequence[dict], *, device="cuda", extra: dict | None = None,
-                  out_dir: pathlib.Path | str | None = None) -> pathlib.Path:
-    """Writes ``{"env": ..., "rows": [...]}`` as JSON and the same rows as a markdown table beside it."""
+                  out_dir: pathlib.Path | str | None = None, sections: dict[str, str] | None = None) -> pathlib.Path:
+    """Writes ``{"env": ..., "rows": [...]}`` as JSON and the same rows as a markdown table beside it,
+    followed by ``sections`` (title -> markdown)."""
     env = environment(device)
     out_dir = pathlib.Path(out_dir) if out_dir else RESULTS
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -252,6 +253,7 @@ def write_results(name: str, rows: Sequence[dict], *, device="cuda", extra: dict
     (out_dir / f"{stem}.md").write_text(
         f"# {name} on {env['card']} ({env['date']})\n\n`{env['command']}` at commit {env['commit']}, "
         f"torch {env['torch']}, triton {env['triton']}, driver {env['driver']}\n\n{markdown_table(rows)}\n"
+        + "".join(f"\n## {title}\n\n{body}\n" for title, body in (sections or {}).items())
     )
     return path
 

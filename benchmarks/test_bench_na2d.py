@@ -123,6 +123,18 @@ def test_script_runs_end_to_end_on_the_cpu(tmp_path):
     assert result.with_suffix(".md").exists()
 
 
+def test_kernel_profiles_land_in_the_json_and_the_markdown(tmp_path):
+    import json
+
+    bench.main(["--device", "cpu", "--stages", "32", "--impls", "reference", "--dtypes", "fp32", "--no-fused",
+                "--passes", "fwd", "--iters", "1", "--head-dim", "16", "--out", str(tmp_path), "--profile-kernels"])
+    (result,) = tmp_path.glob("bench_na2d_*.json")
+    (profile,) = json.loads(result.read_text())["kernel_profiles"]
+    assert (profile["impl"], profile["pass"]) == ("reference", "fwd") and profile["kernels"]
+    markdown = result.with_suffix(".md").read_text()
+    assert "## Top kernels of each row" in markdown and profile["kernels"][0]["kernel"].split("(")[0] in markdown
+
+
 def test_fused_rows_time_each_requested_pass(tmp_path):
     """``--fused-passes fwd fwd+bwd`` gives the fused-core comparison a forward row beside its
     forward + backward row, each with its own floor (the forward moves fewer bytes)."""
