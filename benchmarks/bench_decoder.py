@@ -168,8 +168,9 @@ class Attention:
     fused: bool
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
-    # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS)
-    forward_norm: str = "prepass"  # surge_ops.qknorm_rope.cuda.DEFAULT_FORWARD_NORM (no import at load)
+    # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS);
+    # None: the backend's default
+    forward_norm: str | None = None
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
@@ -250,10 +251,11 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
         decoder.set_attention(fused=attention.fused, backend=attention.backend)
         decoder.set_block_tail(fused=attention.tail)
         if attention.fused and attention.backend == "cuda":
+            from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM
             from surge_ops.qknorm_rope.op import dispatcher
 
             # a process-wide switch of the registered backend, set before every NAD row is built or run
-            dispatcher.get("cuda").forward_norm = attention.forward_norm
+            dispatcher.get("cuda").forward_norm = attention.forward_norm or DEFAULT_FORWARD_NORM
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:

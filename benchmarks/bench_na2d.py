@@ -39,6 +39,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 import surge_ops  # noqa: E402
 from benchmarks import harness  # noqa: E402
+from surge_ops.na2d.reference import axis_window  # noqa: E402
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature  # noqa: E402
 
 # (token-map side, heads) of the NAD attention stages for a 512 x 512 image.
@@ -114,15 +115,15 @@ def neighbourhood_block_mask(kernel_size: int, side: int, device, block: int = 1
     superset of the blocks with a neighbour, so nothing is left out."""
     from torch.nn.attention.flex_attention import BlockMask
 
-    n, half = side * side, kernel_size // 2
-    start = lambda i: min(max(i - half, 0), side - kernel_size)  # noqa: E731
+    n = side * side
+    start = axis_window(side, kernel_size, 1, False)[0][:, 0].tolist()  # the reference's window rule
     lists = []
     for first in range(0, n, block):
         last = min(first + block, n) - 1
         (x0, y0), (x1, y1) = divmod(first, side), divmod(last, side)
-        c0, c1 = (start(y0), start(y1) + kernel_size) if x0 == x1 else (0, side)
+        c0, c1 = (start[y0], start[y1] + kernel_size) if x0 == x1 else (0, side)
         blocks = set()
-        for row in range(start(x0), start(x1) + kernel_size):
+        for row in range(start[x0], start[x1] + kernel_size):
             blocks.update(range((row * side + c0) // block, (row * side + c1 - 1) // block + 1))
         lists.append(sorted(blocks))
     indices = torch.zeros(1, 1, len(lists), len(lists), dtype=torch.int32)  # flex wants one slot per key block
@@ -316,7 +317,7 @@ def na2d_rows(args, side, dtype_name, device):
     gen = torch.Generator(device).manual_seed(side)
     separate = [torch.randn(args.batch, side, side, heads, D, generator=gen, device=device, dtype=dtype)
                 for _ in range(3)]
-    packed = torch.stack(separate, dim=3).unbind(3)
+    packed = torch.stack(separate, dim=3).unbind(3) if any(PACKED in i for i in args.impls) else None
     for name in (i for i in args.impls if i in NA2D_IMPLS):
         q, kk, v = packed if PACKED in name else separate
         fn, reason = na2d_impl(name, k, side, device)

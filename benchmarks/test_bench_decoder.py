@@ -167,8 +167,6 @@ def test_prepass_names_select_the_cuda_core_with_its_row_passes():
     from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM
     from surge_ops.qknorm_rope.op import dispatcher
 
-    assert bench.Attention.parse("cuda").forward_norm == DEFAULT_FORWARD_NORM
-
     assert bench.Attention.parse("cuda-prepass+tail") == bench.Attention(
         fused=True, backend="cuda", tail=True, forward_norm="prepass")
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
