@@ -66,8 +66,8 @@ class TritonBackend:
             w = [t.contiguous() for t in weights]
             tk.proj_residual_mlp_fwd[row_grid(M)](
                 a, xr, out, *w, M, a.stride(0), xr.stride(0), out.stride(0),
-                C=C, HIDDEN=weights.fc1_weight.shape[0], COMPUTE=tk.TL_DTYPES[compute_dtype],
-                OUT_DTYPE=tk.TL_DTYPES[out_dtype], PRECISION=dot_precision(compute_dtype),
+                C=C, HIDDEN=weights.fc1_weight.shape[0], PRECISION=dot_precision(compute_dtype),
+                **tk.dtype_arguments(compute_dtype, out_dtype),
             )
         return out.view(x.shape)
 
@@ -87,26 +87,25 @@ class TritonBackend:
         # without STORE_HIDDEN the kernel never touches h and d z: any tensor serves as their pointers
         h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
         w = [t.contiguous() for t in weights]
-        dtypes = dict(C=C, HIDDEN=hidden, COMPUTE=tk.TL_DTYPES[compute_dtype],
-                      PRECISION=dot_precision(compute_dtype))
+        shapes = dict(C=C, HIDDEN=hidden, PRECISION=dot_precision(compute_dtype))
         tk.proj_residual_mlp_bwd_rows[row_grid(M)](
             a, xr, g, d_a, d_y, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
-            d_y.stride(0), y_c.stride(0), h.stride(0), OUT_DTYPE=tk.TL_DTYPES[residual_dtype(x, compute_dtype)],
-            STORE_HIDDEN=store_hidden, **dtypes,
+            d_y.stride(0), y_c.stride(0), h.stride(0), STORE_HIDDEN=store_hidden,
+            **tk.dtype_arguments(compute_dtype, residual_dtype(x, compute_dtype)), **shapes,
         )
         d_y_c, g_c = d_y.to(compute_dtype), g.to(compute_dtype)
         sum_dtype = torch.promote_types(compute_dtype, torch.float32)
         if store_hidden:  # the reference's formulas on the stored hidden
             fc_grads = (d_z.T @ y_c, d_z.sum(0, dtype=sum_dtype), g_c.T @ h)
         else:
-            fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dtypes)
+            fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dict(shapes, COMPUTE=tk.TL_DTYPES[compute_dtype]))
         # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
         grads = (d_a.view(attn.shape), d_y.view(x.shape), d_y_c.T @ a.to(compute_dtype), d_y_c.sum(0, dtype=sum_dtype),
                  *fc_grads, g_c.sum(0, dtype=sum_dtype))
         return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
 
     @staticmethod
-    def _fc_weight_grads(y_c, g, w, M, C, hidden, dtypes):
+    def _fc_weight_grads(y_c, g, w, M, C, hidden, constants):
         """(d fc1_w, d fc1_b, d fc2_w) from the weight kernel: fp32 partials over row chunks, summed."""
         from . import triton_kernels as tk
 
@@ -117,7 +116,7 @@ class TritonBackend:
         partial_w2 = empty((chunks, C, hidden), torch.float32, y_c.device)
         tk.proj_residual_mlp_bwd_weights[(chunks, hidden // block_h)](
             y_c, g, w[2], w[3], w[4], partial_w1, partial_b1, partial_w2, M, rows_per_chunk, y_c.stride(0),
-            g.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **dtypes,
+            g.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **constants,
         )
         return partial_w1.sum(0), partial_b1.sum(0), partial_w2.sum(0)
 

@@ -20,6 +20,14 @@ from .._triton_math import INTERPRET, dot, to_dtype
 
 TL_DTYPES = {torch.float32: tl.float32, torch.bfloat16: tl.bfloat16, torch.float16: tl.float16}
 
+
+def dtype_arguments(compute_dtype: torch.dtype, out_dtype: torch.dtype) -> dict:
+    """COMPUTE and OUT_DTYPE for a kernel, and DTYPES naming them for its autotuning key: the tl dtypes
+    themselves cannot be the key, since Triton's on-disk cache of tuning results
+    (TRITON_CACHE_AUTOTUNING=1) writes the key as JSON."""
+    return dict(COMPUTE=TL_DTYPES[compute_dtype], OUT_DTYPE=TL_DTYPES[out_dtype],
+                DTYPES=f"{compute_dtype}->{out_dtype}".replace("torch.", ""))
+
 # (BLOCK_M, BLOCK_H, BLOCK_K, num_warps, num_stages). Every program reads all 9 C^2 weights (from L2),
 # so the weight traffic is (M / BLOCK_M) * 9 C^2 elements: a tall row tile keeps it well under the
 # activations' 3 C M, as long as the two [BLOCK_M, C] fp32 accumulators fit the registers (_prune).
@@ -79,13 +87,13 @@ def _hidden_slice(y_c, FC1_W, FC1_B, hs, C: tl.constexpr, COMPUTE: tl.constexpr,
     return to_dtype(tl.maximum(z, 0.0), COMPUTE)
 
 
-@triton.autotune(configs=_configs(), key=["C", "HIDDEN", "COMPUTE", "OUT_DTYPE", "PRECISION"],
+@triton.autotune(configs=_configs(), key=["C", "HIDDEN", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def proj_residual_mlp_fwd(
     A, X, OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, M,
     stride_a, stride_x, stride_out,
-    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
+    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, DTYPES: tl.constexpr,
     PRECISION: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
 ):
     rows = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -127,13 +135,13 @@ def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDE
     return h, tl.where(h > 0, d_h, 0.0).to(COMPUTE)
 
 
-@triton.autotune(configs=_configs(), key=["C", "HIDDEN", "COMPUTE", "OUT_DTYPE", "PRECISION"],
+@triton.autotune(configs=_configs(), key=["C", "HIDDEN", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def proj_residual_mlp_bwd_rows(
     A, X, G, D_A, D_Y, Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
     stride_a, stride_x, stride_g, stride_da, stride_dy, stride_yc, stride_hidden,
-    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
+    C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, DTYPES: tl.constexpr,
     PRECISION: tl.constexpr, STORE_HIDDEN: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
 ):

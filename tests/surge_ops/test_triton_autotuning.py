@@ -1,0 +1,78 @@
+"""Every autotuned Triton kernel of surge_ops can keep its tuning results on disk.
+
+With ``TRITON_CACHE_AUTOTUNING=1`` Triton writes each kernel's autotuning key as JSON; a key holding a
+``tl`` dtype raises ``TypeError`` on the first call, on the GPU only (the interpreter has one config and
+never tunes). The test builds each key as Triton's autotuner does, from the arguments the backends
+really pass, and encodes it."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+import torch
+
+import surge_ops
+from surge_ops.na2d import triton as na2d_triton
+
+pytestmark = pytest.mark.skipif(
+    na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
+)
+
+KERNEL_MODULES = ("surge_ops.na2d.triton_kernels", "surge_ops.proj_residual_mlp.triton_kernels")
+
+
+def autotuned_kernels() -> dict[str, object]:
+    from triton.runtime.autotuner import Autotuner
+
+    for name in KERNEL_MODULES:
+        __import__(name)
+    return {f"{module}.{attr}": value for module in KERNEL_MODULES
+            for attr, value in vars(sys.modules[module]).items() if isinstance(value, Autotuner)}
+
+
+@pytest.fixture
+def tuning_keys(monkeypatch):
+    """kernel name -> the keys its calls would tune under, each checked to encode as JSON."""
+    from triton.runtime.autotuner import Autotuner
+
+    names = {id(kernel): name for name, kernel in autotuned_kernels().items()}
+    seen: dict[str, list] = {}
+    original = Autotuner.run
+
+    def run(self, *args, **kwargs):
+        named = {**dict(zip(self.arg_names, args)), **kwargs}
+        named = {k: v for k, v in named.items() if k in self.arg_names}
+        # Triton's key: the named arguments, then the dtype of every argument that has one.
+        key = [named[k] for k in self.keys if k in named] + [str(v.dtype) for v in named.values() if hasattr(v, "dtype")]
+        try:
+            json.dumps(key)
+        except TypeError as error:
+            raise AssertionError(f"{names.get(id(self), self)}: autotuning key {key} is not JSON: {error}") from None
+        seen.setdefault(names.get(id(self), repr(self)), []).append(key)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Autotuner, "run", run)
+    return seen
+
+
+def block_tail_weights(C: int, hidden: int, dtype: torch.dtype) -> list[torch.Tensor]:
+    shapes = [(C, C), (C,), (hidden, C), (hidden,), (C, hidden), (C,)]
+    return [(torch.randn(shape) * 0.1).to(dtype).requires_grad_() for shape in shapes]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_every_autotuning_key_encodes_as_json(tuning_keys, dtype):
+    q, k, v = (torch.randn(1, 6, 7, 2, 16, dtype=dtype, requires_grad=True) for _ in range(3))
+    surge_ops.na2d(q, k, v, 3, backend="triton").sum().backward()
+
+    qkv = torch.randn(1, 6, 7, 3 * 2 * 16, dtype=dtype, requires_grad=True)
+    norms = [torch.ones(16, dtype=dtype, requires_grad=True) for _ in range(4)]
+    surge_ops.na2d_qknorm_rope(qkv, *norms, heads=2, kernel_size=3, backend="triton").sum().backward()
+
+    attn, x = (torch.randn(2, 5, 16, dtype=dtype, requires_grad=True) for _ in range(2))
+    surge_ops.proj_residual_mlp(attn, x, *block_tail_weights(16, 32, dtype), backend="triton").sum().backward()
+
+    # every autotuned kernel ran (a new one is covered by this test only once it runs here)
+    assert set(tuning_keys) == set(autotuned_kernels()), set(autotuned_kernels()) - set(tuning_keys)
