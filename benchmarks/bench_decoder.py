@@ -1081,11 +1081,14 @@ def plot_latency(rows: list[dict], path: pathlib.Path):
 
 
 def plot_ratio(rows: list[dict], path: pathlib.Path):
-    chosen = [dict(r, series=f"{r['backend']}, {ENCODER_LABEL[r['encoder']]} b{r['batch']}")
-              for r in rows if r["decoder"] == "nad" and r["mode"] != "train"]
-    return plots.panels(chosen, path, panel_key="policy", label=lambda r: r["series"], x="size", y="vs_convstack",
+    chosen = [r for r in rows if r["decoder"] == "nad" and r["mode"] != "train"]
+    setting = lambda r: "decoder alone" if r["encoder"] == "none" else f"with {ENCODER_LABEL[r['encoder']]}"  # noqa: E731
+    label = lambda r: f"{r['backend']}, {setting(r)}, batch {r['batch']}"  # noqa: E731
+    styles = plots.line_styles(chosen, label, color=lambda r: r["backend"], linestyle=setting,
+                               marker=lambda r: r["batch"])
+    return plots.panels(chosen, path, panel_key="policy", label=label, x="size", y="vs_convstack",
                         xlabel="output side (px)", ylabel="NAD / ConvStack-L time", log_y=False, reference=1.0,
-                        title="NAD / ConvStack-L latency (same policy)")
+                        title="NAD / ConvStack-L latency (same policy)", styles=styles)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -32,6 +32,26 @@ def _series(rows: Iterable[Row], label: Callable[[Row], str], x: str, y: str) ->
     return {name: sorted(points) for name, points in series.items()}
 
 
+def line_styles(rows: Iterable[Row], label: Callable[[Row], str], **encodings: Callable[[Row], object]) -> dict[str, dict]:
+    """label -> matplotlib line keywords, one visual channel per row attribute, so that many lines stay
+    readable: e.g. ``color=backend, linestyle=encoder, marker=batch`` gives every backend one color
+    across panels. Values of an attribute take the channel's choices in order of first appearance."""
+    choices = {"color": [f"C{i}" for i in range(10)], "linestyle": ["-", "--", ":", "-."],
+               "marker": ["o", "s", "^", "D", "v"]}
+    seen: dict[str, list] = {channel: [] for channel in encodings}
+    styles: dict[str, dict] = {}
+    for row in rows:
+        style = {}
+        for channel, attribute in encodings.items():
+            value = attribute(row)
+            if value not in seen[channel]:
+                seen[channel].append(value)
+            options = choices[channel]
+            style[channel] = options[seen[channel].index(value) % len(options)]
+        styles.setdefault(label(row), style)
+    return styles
+
+
 def panels(
     rows: Sequence[Row],
     path: pathlib.Path,
@@ -45,8 +65,10 @@ def panels(
     title: str,
     log_y: bool = True,
     reference: float | None = None,
+    styles: dict[str, dict] | None = None,
 ) -> pathlib.Path | None:
-    """One subplot per value of ``panel_key``, one line per ``label(row)``; ``reference`` draws a dashed level."""
+    """One subplot per value of ``panel_key``, one line per ``label(row)``; ``reference`` draws a dashed level;
+    ``styles`` (label -> line keywords, see ``line_styles``) fixes each line's look across panels."""
     groups: dict[str, list[Row]] = defaultdict(list)
     for row in rows:
         groups[str(row.get(panel_key))].append(row)
@@ -58,7 +80,7 @@ def panels(
     for ax, (name, series) in zip(axes[0], drawn.items()):
         for line, points in sorted(series.items()):
             xs, ys = zip(*points)
-            ax.plot(xs, ys, marker="o", label=line)
+            ax.plot(xs, ys, label=line, **(styles or {}).get(line, {"marker": "o"}))
         if reference is not None:
             ax.axhline(reference, color="gray", linestyle="--", linewidth=1)
         ax.set_title(f"{panel_key} {name}")
@@ -67,7 +89,11 @@ def panels(
             ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].set_ylabel(ylabel)
-    axes[0][-1].legend(fontsize=7)
+    lines = {line for series in drawn.values() for line in series}
+    if len(lines) > 6:  # beside the panels, where it hides no line
+        axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    else:
+        axes[0][-1].legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
