@@ -32,7 +32,8 @@ def _series(rows: Iterable[Row], label: Callable[[Row], str], x: str, y: str) ->
     return {name: sorted(points) for name, points in series.items()}
 
 
-def line_styles(rows: Iterable[Row], label: Callable[[Row], str], **encodings: Callable[[Row], object]) -> dict[str, dict]:
+def line_styles(rows: Iterable[Row], label: Callable[[Row], str],
+                **encodings: Callable[[Row], object]) -> dict[str, dict]:
     """label -> matplotlib line keywords, one visual channel per row attribute, so that many lines stay
     readable: e.g. ``color=backend, linestyle=encoder, marker=batch`` gives every backend one color
     across panels. Values of an attribute take the channel's choices in order of first appearance."""

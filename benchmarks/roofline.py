@@ -20,6 +20,7 @@ Examples:
   python benchmarks/roofline.py                                   # NAD and ConvStack-L, 512 px, bf16
   python benchmarks/roofline.py --size 512 --batch 8 --policy tf32
   python benchmarks/roofline.py --block-tail        # NAD blocks ending in the fused proj + MLP op
+  python benchmarks/roofline.py --training          # and what a training forward keeps for the backward
   python benchmarks/roofline.py --ceilings benchmarks/results/decoder_<card>_<date>.json
 """
 
@@ -140,20 +141,61 @@ def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench
     return run_recorded(decoder, size, batch, dtype, scale, block_tail).ops
 
 
-def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                 block_tail: bool = False) -> OpRecorder:
-    """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
-    grid = size // bench.UPSAMPLING
+def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
+                 block_tail: bool) -> tuple[torch.nn.Module, list[torch.Tensor]]:
+    """The decoder (eval mode) and its input features for a ``size`` px output, on the meta device."""
     with torch.device("meta"):
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
         bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail))
+        grid = size // bench.UPSAMPLING
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
+    return model, features
+
+
+def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
+                 block_tail: bool = False) -> OpRecorder:
+    """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
+    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail)
     recorder = OpRecorder()
     with torch.inference_mode(), recorder, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model(features)
     return recorder
+
+
+def saved_for_backward(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
+                       block_tail: bool = False) -> dict[str, int]:
+    """Bytes autograd keeps from one training forward for the backward, by the kind of module (its
+    class) that saved them; a storage saved twice (a Linear's output that the next Linear also saves)
+    counts once, for the module that saved it first; weights and input features are left out. This is
+    what a training step holds at its peak beyond weights, gradients, optimizer state, inputs and the
+    backward's own temporaries."""
+    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail)
+    model.train()
+    running = ["(outside any module)"]
+    handles = [h for m in model.modules() for h in (
+        m.register_forward_pre_hook(lambda module, args: running.append(type(module).__name__)),
+        m.register_forward_hook(lambda module, args, out: running.pop() and None))]
+    saved: dict[str, int] = collections.Counter()
+    # weights and the input features are held anyway: not counted
+    storages = {t.untyped_storage()._cdata for t in [*model.parameters(), *features]}
+
+    def pack(tensor):
+        storage = tensor.untyped_storage()
+        if storage._cdata not in storages:
+            storages.add(storage._cdata)
+            saved[running[-1]] += storage.nbytes()
+        return tensor
+
+    try:
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model(features)
+    finally:
+        for handle in handles:
+            handle.remove()
+    return dict(sorted(saved.items(), key=lambda item: -item[1]))
 
 
 def summarise(ops, ceilings: dict, rate_key: str) -> list[dict]:
@@ -180,6 +222,8 @@ def parse_args(argv=None):
     parser.add_argument("--block-tail", action="store_true",
                         help="the NAD's blocks end in the fused proj + residual + MLP + residual op "
                              "(surge_ops.proj_residual_mlp: one read of attn and x, one write)")
+    parser.add_argument("--training", action="store_true",
+                        help="also print the bytes a training forward saves for the backward, by module kind")
     parser.add_argument("--ceilings", type=pathlib.Path, default=None, metavar="RESULT.json",
                         help="a bench_decoder.py result whose measured ceilings to use (default: the H100's)")
     args = parser.parse_args(argv)
@@ -208,6 +252,13 @@ def main(argv=None) -> dict[str, list[dict]]:
         nad, conv = (peaks[d] for d in bench.DECODERS)
         print(f"\npeak of the forward's own tensors, NAD / ConvStack-L: {nad / conv:.2f} "
               "(what bench_decoder's peak memory measures, less the allocator's rounding)")
+    if args.training:
+        for decoder in args.decoders:
+            saved = saved_for_backward(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
+            report[f"{decoder} saved for backward"] = [{"module": k, "gib": v / 2**30} for k, v in saved.items()]
+            print(f"\n{decoder}: saved for the backward {sum(saved.values()) / 2**30:.3f} GiB")
+            for module, nbytes in saved.items():
+                print(f"  {module:28s} {nbytes / 2**30:8.3f} GiB")
     return report
 
 

@@ -79,3 +79,34 @@ def test_fused_block_tail_lowers_the_nad_peak():
     chain = roofline.run_recorded("nad", 64, 2, torch.float32, scale)
     fused = roofline.run_recorded("nad", 64, 2, torch.float32, scale, block_tail=True)
     assert 0 < fused.peak_bytes < chain.peak_bytes
+
+
+def relu_output_bytes(decoder: str, scale) -> int:
+    """The bytes of every ReLU output of one forward, read by forward hooks (independent of autograd)."""
+    with torch.device("meta"):
+        model = bench.Head(bench.build_decoder(decoder, scale)).train()
+        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=False))
+        features = bench.decoder_inputs(2, 64 // bench.UPSAMPLING, scale, torch.device("meta"))
+    total = []
+    for module in model.modules():
+        if isinstance(module, torch.nn.ReLU):
+            module.register_forward_hook(lambda m, a, out: total.append(out.numel() * out.element_size()))
+    model(features)
+    return sum(total)
+
+
+def test_saved_for_backward_counts_each_relu_output_once():
+    """A ReLU saves its output, and the Linear or convolution after it saves the same storage as its
+    input: the breakdown gives those bytes to the ReLU, once."""
+    scale = bench.SCALES["tiny"]
+    for decoder in bench.DECODERS:
+        saved = roofline.saved_for_backward(decoder, 64, 2, torch.float32, scale)
+        assert saved["ReLU"] == relu_output_bytes(decoder, scale), decoder
+        assert all(nbytes > 0 for nbytes in saved.values())
+
+
+def test_fused_block_tail_saves_no_hidden():
+    scale = bench.SCALES["tiny"]
+    chain = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale)
+    fused = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale, block_tail=True)
+    assert "ReLU" not in fused and sum(fused.values()) < sum(chain.values())

@@ -45,7 +45,8 @@ def tuning_keys(monkeypatch):
         named = {**dict(zip(self.arg_names, args)), **kwargs}
         named = {k: v for k, v in named.items() if k in self.arg_names}
         # Triton's key: the named arguments, then the dtype of every argument that has one.
-        key = [named[k] for k in self.keys if k in named] + [str(v.dtype) for v in named.values() if hasattr(v, "dtype")]
+        key = [named[k] for k in self.keys if k in named]
+        key += [str(v.dtype) for v in named.values() if hasattr(v, "dtype")]
         try:
             json.dumps(key)
         except TypeError as error:
