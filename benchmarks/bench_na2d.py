@@ -14,7 +14,8 @@ core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE
 ``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
 forward (the default), ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile
 normalised in the kernel) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
-inside the kernel.
+inside the kernel; ``fused-cuda-group-rows-kernels`` runs the backward's LayerNorm/RoPE gradient pass
+with D/8 threads a row instead of a warp (``CudaBackend(norm_backward="group-rows")``).
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -49,7 +50,8 @@ NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "cuda-packed-k
               "autograd-only")
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
-               "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "unfused-natten")
+               "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "fused-cuda-group-rows-kernels",
+               "unfused-natten")
 
 
 def parse_args(argv=None):
@@ -237,14 +239,16 @@ def fused_impl(name: str, heads: int, kernel_size: int):
         from surge_ops.qknorm_rope.op import dispatcher
 
         variant = name.removeprefix("fused-").removesuffix("-kernels")
-        backend, _, forward_norm = variant.partition("-")  # cuda-key-prepass: CudaBackend("key-prepass")
+        # cuda-key-prepass: CudaBackend(forward_norm="key-prepass"); cuda-group-rows: norm_backward="group-rows"
+        backend, _, cuda_variant = variant.partition("-")
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
         if reason is not None:
             return None, reason
-        if forward_norm:
-            from surge_ops.qknorm_rope.cuda import CudaBackend
+        if cuda_variant:
+            from surge_ops.qknorm_rope.cuda import NORM_BACKWARDS, CudaBackend
 
-            return FusedKernelsOnly(CudaBackend(forward_norm), heads, kernel_size), None
+            option = "norm_backward" if cuda_variant in NORM_BACKWARDS else "forward_norm"
+            return FusedKernelsOnly(CudaBackend(**{option: cuda_variant}), heads, kernel_size), None
         return FusedKernelsOnly(dispatcher.get(backend), heads, kernel_size), None
     if name.startswith("fused-"):
         backend = name.removeprefix("fused-")

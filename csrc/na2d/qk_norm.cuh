@@ -25,6 +25,19 @@ __device__ __forceinline__ float rope_angle(const float* freqs, int c, int x, in
   return pair < bands ? static_cast<float>(x) * freqs[pair] : static_cast<float>(y) * freqs[pair - bands];
 }
 
+// Mean and 1 / sqrt(var + eps) of a row whose 8-channel parts are held by `Group` consecutive threads.
+template <int Group, int D>
+__device__ __forceinline__ void group_moments(const float (&v)[8], float eps, float& mean, float& rstd) {
+  float sum = 0.f;
+#pragma unroll
+  for (int e = 0; e < 8; ++e) sum += v[e];
+  mean = group_sum<Group>(sum) / D;
+  float sq = 0.f;
+#pragma unroll
+  for (int e = 0; e < 8; ++e) sq += (v[e] - mean) * (v[e] - mean);
+  rstd = rsqrtf(group_sum<Group>(sq) / D + eps);
+}
+
 // Normalises (and rotates) `count` tokens: token r is read from `src(r)` and written to `dst(r)` (16-byte
 // aligned pointers, possibly the same place), with the q (`which` = 0) or k (1) parameters;
 // `position(r, x, y)` gives token r's map coordinates. D / 8 consecutive threads own a token, 8 channels
@@ -51,14 +64,8 @@ __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, i
     float v[8];
 #pragma unroll
     for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
-    float sum = 0.f;
-#pragma unroll
-    for (int e = 0; e < 8; ++e) sum += v[e];
-    const float mean = group_sum<kGroup>(sum) / D;
-    float sq = 0.f;
-#pragma unroll
-    for (int e = 0; e < 8; ++e) sq += (v[e] - mean) * (v[e] - mean);
-    const float rstd = rsqrtf(group_sum<kGroup>(sq) / D + n.eps);
+    float mean, rstd;
+    group_moments<kGroup, D>(v, n.eps, mean, rstd);
     int px = 0, py = 0;
     if (live) position(r, px, py);
 #pragma unroll

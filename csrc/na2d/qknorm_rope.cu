@@ -15,8 +15,14 @@
 // fixed order: deterministic).
 //
 // The forward's row pass is qk_norm.cuh's normalize_tokens (D / 8 threads a row). The gradient pass
-// uses one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32 (for D = 32 a
-// rotation pair spans two lanes). Rounding is the reference's (see qk_norm.cuh).
+// comes two ways (`norm_backward`, timed against each other in benchmarks/bench_na2d.py):
+//   "warp-rows":  one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32 (for
+//                 D = 32 a rotation pair spans two lanes); per-warp parameter partials;
+//   "group-rows": D / 8 threads a row, 8 channels (4 rotation pairs, one sincos each) per thread, 16-byte
+//                 accesses, int32 indexing, as normalize_tokens; per-block partials reduced in shared
+//                 memory in a fixed order.
+// Both fix their row-to-worker split by the row count alone, so the summation order, hence the result, is
+// the same from run to run. Rounding is the reference's (see qk_norm.cuh).
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
@@ -44,8 +50,8 @@ struct GradArgs {
   const float* dq_normed;  // [B, X, Y, H, D] fp32
   const float* dk_normed;
   void* dqkv;              // [B, X, Y, 3, H, D]
-  float* partials;         // [warps, 2 (q, k), 2 (weight, bias), D]
-  int rows_per_warp;
+  float* partials;         // [workers, 2 (q, k), 2 (weight, bias), D]; a worker is a warp or a block
+  int rows_per_worker;
 };
 
 template <int D>
@@ -126,8 +132,8 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
   const int warp = (blockIdx.x * blockDim.x + threadIdx.x) / 32;
   const int lane = threadIdx.x % 32;
   const int which = blockIdx.y;
-  const int64_t first = static_cast<int64_t>(warp) * a.rows_per_warp;
-  const int64_t last = min(first + a.rows_per_warp, a.r.rows);
+  const int64_t first = static_cast<int64_t>(warp) * a.rows_per_worker;
+  const int64_t last = min(first + a.rows_per_worker, a.r.rows);
   const int HD = a.r.heads * D;
   const float* weight = a.r.norm.params + (2 * which) * D;
   const float* grads = which ? a.dk_normed : a.dq_normed;
@@ -177,6 +183,100 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
   for (int e = 0; e < D / 32; ++e) {
     out[lane * (D / 32) + e] = dweight[e];
     out[D + lane * (D / 32) + e] = dbias[e];
+  }
+}
+
+constexpr int kGradThreads = 256;
+
+// 8 consecutive channels of a row as fp32 (16-bit types: one 16-byte load; fp32: two).
+template <typename T>
+__device__ __forceinline__ void load_eight(const T* src, float (&v)[8]) {
+  alignas(16) T raw[8];
+#pragma unroll
+  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
+    reinterpret_cast<uint4*>(raw)[c] = reinterpret_cast<const uint4*>(src)[c];
+#pragma unroll
+  for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
+}
+
+template <typename T>
+__device__ __forceinline__ void store_eight(T* dst, const float (&v)[8]) {
+  alignas(16) T raw[8];
+#pragma unroll
+  for (int e = 0; e < 8; ++e) raw[e] = from_float<T>(v[e]);
+#pragma unroll
+  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
+    reinterpret_cast<uint4*>(dst)[c] = reinterpret_cast<const uint4*>(raw)[c];
+}
+
+// "group-rows": block (b, which) owns rows [b R, b R + R) of q (which = 0) or k; R is a multiple of the
+// rows one step of the block covers, so every thread runs the same steps (full-warp shuffles).
+template <typename T, int D>
+__global__ void __launch_bounds__(kGradThreads) grad_groups_kernel(GradArgs a) {
+  constexpr int kGroup = D / 8, kRowsPerStep = kGradThreads / kGroup;
+  const int which = static_cast<int>(blockIdx.y);
+  const int part = static_cast<int>(threadIdx.x) % kGroup, slot = static_cast<int>(threadIdx.x) / kGroup;
+  const int rows = static_cast<int>(a.r.rows), heads = a.r.heads;  // rows < 2^31: checked on the host
+  const int first = static_cast<int>(blockIdx.x) * a.rows_per_worker;
+  const int last = min(first + a.rows_per_worker, rows);
+  const float* weight = a.r.norm.params + 2 * which * D + part * 8;
+  const float* grads = (which ? a.dk_normed : a.dq_normed) + part * 8;
+  float dweight[8] = {}, dbias[8] = {};
+
+  for (int base = first; base < last; base += kRowsPerStep) {
+    const int row = base + slot;
+    const bool live = row < last;  // idle groups join the shuffles with zeros, which add nothing
+    const int token = row / heads;
+    const int64_t offset = (static_cast<int64_t>(token) * 3 * heads + which * heads + row % heads) * D + part * 8;
+    float g[8] = {}, x[8] = {};
+    if (live) {
+      load_eight(grads + static_cast<int64_t>(row) * D, g);
+      load_eight(static_cast<const T*>(a.r.qkv) + offset, x);
+    }
+    if (a.r.norm.freqs != nullptr) {  // the rotation's transpose: rotate each pair by -angle
+      const int py = token % a.r.Y, px = token / a.r.Y % a.r.X;
+#pragma unroll
+      for (int e = 0; e < 8; e += 2) {
+        float s, c;
+        sincosf(rope_angle<D>(a.r.norm.freqs, part * 8 + e, px, py), &s, &c);
+        const float first_of_pair = g[e] * c + g[e + 1] * s;
+        g[e + 1] = g[e + 1] * c - g[e] * s;
+        g[e] = first_of_pair;
+      }
+    }
+    float mean, rstd;
+    group_moments<kGroup, D>(x, a.r.norm.eps, mean, rstd);
+    float normed[8], dnormed[8], sum_dn = 0.f, sum_dn_n = 0.f;
+#pragma unroll
+    for (int e = 0; e < 8; ++e) {
+      normed[e] = (x[e] - mean) * rstd;
+      dnormed[e] = g[e] * weight[e];
+      sum_dn += dnormed[e];
+      sum_dn_n += dnormed[e] * normed[e];
+      dweight[e] += g[e] * normed[e];
+      dbias[e] += g[e];
+    }
+    const float mean_dn = group_sum<kGroup>(sum_dn) / D, mean_dn_n = group_sum<kGroup>(sum_dn_n) / D;
+    if (live) {
+      float dx[8];
+#pragma unroll
+      for (int e = 0; e < 8; ++e) dx[e] = rstd * (dnormed[e] - mean_dn - normed[e] * mean_dn_n);
+      store_eight(static_cast<T*>(a.dqkv) + offset, dx);
+    }
+  }
+  // The block's parameter partials: each row slot's, then summed over the slots in slot order.
+  __shared__ float slots[2][kRowsPerStep][D];  // 16 KB for every D
+#pragma unroll
+  for (int e = 0; e < 8; ++e) {
+    slots[0][slot][part * 8 + e] = dweight[e];
+    slots[1][slot][part * 8 + e] = dbias[e];
+  }
+  __syncthreads();
+  float* out = a.partials + (static_cast<int64_t>(blockIdx.x) * 2 + which) * 2 * D;
+  for (int i = static_cast<int>(threadIdx.x); i < 2 * D; i += kGradThreads) {
+    float total = 0.f;
+    for (int s = 0; s < kRowsPerStep; ++s) total += slots[i / D][s][i % D];
+    out[i] = total;
   }
 }
 
@@ -272,7 +372,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
     const at::Tensor& grad_out, const at::Tensor& qkv, const at::Tensor& qw, const at::Tensor& qb,
     const at::Tensor& kw, const at::Tensor& kb, const c10::optional<at::Tensor>& freqs, const at::Tensor& out,
     const at::Tensor& lse, int64_t heads, at::IntArrayRef kernel_size, at::IntArrayRef dilation, double eps,
-    double scale, bool allow_tf32) {
+    double scale, bool allow_tf32, c10::string_view norm_backward) {
+  TORCH_CHECK(norm_backward == "warp-rows" || norm_backward == "group-rows",
+              "na2d_qknorm_rope_bwd: norm_backward must be 'warp-rows' or 'group-rows', got '", norm_backward, "'");
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   auto [qn, kn] = normalize_and_rotate(f);
@@ -289,17 +391,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
 
   GradArgs args{row_pass_args(f), dq_normed.data_ptr<float>(), dk_normed.data_ptr<float>(), dqkv.data_ptr(),
                 nullptr, 0};
-  const int64_t target_warps = 4096;  // enough to fill the GPU; fixed, so the summation order is too
-  args.rows_per_warp = static_cast<int>(std::max<int64_t>(1, (args.r.rows + target_warps - 1) / target_warps));
-  const int64_t warps = (args.r.rows + args.rows_per_warp - 1) / args.rows_per_warp;
-  const int64_t blocks = (warps + kRowWarps - 1) / kRowWarps;
-  // Every warp of the grid writes its slot (zeros when it has no rows), so no zero-fill is needed.
-  at::Tensor partials = new_output({blocks * kRowWarps, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
+  const bool groups = norm_backward == "group-rows";
+  // Workers (warps or blocks) enough to fill the GPU; their number is fixed, so the summation order is too.
+  const int64_t target_workers = groups ? 1024 : 4096;
+  const int64_t rows_per_step = groups ? kGradThreads / (f.D / 8) : 1;
+  const int64_t per_worker = (args.r.rows + target_workers - 1) / target_workers;
+  args.rows_per_worker = static_cast<int>((per_worker + rows_per_step - 1) / rows_per_step * rows_per_step);
+  const int64_t workers = (args.r.rows + args.rows_per_worker - 1) / args.rows_per_worker;
+  const int64_t blocks = groups ? workers : (workers + kRowWarps - 1) / kRowWarps;
+  // Every worker of the grid writes its slot (zeros when it has no rows), so no zero-fill is needed.
+  at::Tensor partials =
+      new_output({groups ? blocks : blocks * kRowWarps, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
   args.partials = partials.data_ptr<float>();
   const cudaStream_t stream = current_stream(f.qkv.device());
+  const dim3 grid(static_cast<unsigned>(blocks), 2);
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {
-    grad_kernel<decltype(tag), decltype(dim)::value>
-        <<<dim3(static_cast<unsigned>(blocks), 2), 32 * kRowWarps, 0, stream>>>(args);
+    if (groups)
+      grad_groups_kernel<decltype(tag), decltype(dim)::value><<<grid, kGradThreads, 0, stream>>>(args);
+    else
+      grad_kernel<decltype(tag), decltype(dim)::value><<<grid, 32 * kRowWarps, 0, stream>>>(args);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   const at::Tensor sums = partials.sum(0);  // [2, 2, D]
@@ -321,8 +431,8 @@ TORCH_LIBRARY_FRAGMENT(surge_ops_C, m) {
   m.def(
       "na2d_qknorm_rope_bwd(Tensor grad_out, Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, "
       "Tensor k_norm_weight, Tensor k_norm_bias, Tensor? rope_freqs, Tensor out, Tensor lse, int heads, "
-      "int[] kernel_size, int[] dilation, float eps, float scale, bool allow_tf32) -> (Tensor, Tensor, Tensor, "
-      "Tensor, Tensor)");
+      "int[] kernel_size, int[] dilation, float eps, float scale, bool allow_tf32, str norm_backward) -> (Tensor, "
+      "Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(surge_ops_C, CUDA, m) {

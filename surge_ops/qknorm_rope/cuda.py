@@ -23,6 +23,11 @@ FORWARD_NORMS = ("staged", "key-prepass", "prepass")
 # (0.233 against 0.241 ms bf16, H100): normalising the query tile inside the kernel costs more than the
 # q half of the row pass; staged is 1.3-1.5x slower (docs/kernels.md, 2026-12-14).
 DEFAULT_FORWARD_NORM = "prepass"
+# The backward's LayerNorm/RoPE gradient pass: "warp-rows" runs one warp a (token, head) row (2.3x its
+# floor at 512^2 x 1 bf16, H100); "group-rows" runs D/8 threads a row with 16-byte accesses, like the
+# forward's row pass. The default moves once the two are timed against each other on a GPU.
+NORM_BACKWARDS = ("warp-rows", "group-rows")
+DEFAULT_NORM_BACKWARD = "warp-rows"
 
 
 @functools.lru_cache(maxsize=32)
@@ -32,24 +37,36 @@ def rope_frequencies(nb: Neighborhood, head_dim: int, device: torch.device) -> t
     return band_frequencies(head_dim, neighborhood_temperature(nb.kernel_size, nb.dilation), device)
 
 
+class _Choice:
+    """An attribute that only takes one of ``choices`` (a ValueError naming it otherwise)."""
+
+    def __init__(self, choices: tuple[str, ...]):
+        self.choices = choices
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        return self if obj is None else obj.__dict__[self.name]
+
+    def __set__(self, obj, value: str) -> None:
+        if value not in self.choices:
+            raise ValueError(f"{self.name} must be one of {self.choices}, got {value!r}")
+        obj.__dict__[self.name] = value
+
+
 class CudaBackend:
-    """``forward_norm``: one of ``FORWARD_NORMS``; the three are kept so that benchmarks can compare
-    them (``bench_na2d.py --impls fused-cuda-kernels fused-cuda-key-prepass-kernels ...``)."""
+    """``forward_norm``: one of ``FORWARD_NORMS``; ``norm_backward``: one of ``NORM_BACKWARDS``. The
+    variants are kept so that benchmarks can compare them (``bench_na2d.py --impls fused-cuda-kernels
+    fused-cuda-key-prepass-kernels fused-cuda-group-rows-kernels ...``)."""
 
     name = "cuda"
+    forward_norm = _Choice(FORWARD_NORMS)
+    norm_backward = _Choice(NORM_BACKWARDS)
 
-    def __init__(self, forward_norm: str = DEFAULT_FORWARD_NORM):
+    def __init__(self, forward_norm: str = DEFAULT_FORWARD_NORM, norm_backward: str = DEFAULT_NORM_BACKWARD):
         self.forward_norm = forward_norm
-
-    @property
-    def forward_norm(self) -> str:
-        return self._forward_norm
-
-    @forward_norm.setter
-    def forward_norm(self, value: str) -> None:
-        if value not in FORWARD_NORMS:
-            raise ValueError(f"forward_norm must be one of {FORWARD_NORMS}, got {value!r}")
-        self._forward_norm = value
+        self.norm_backward = norm_backward
 
     def unavailable(self) -> str | None:
         return cuda_unavailable()
@@ -72,7 +89,7 @@ class CudaBackend:
         freqs = rope_frequencies(nb, qkv.shape[-1] // (3 * heads), qkv.device) if rope else None
         return cuda_ops().na2d_qknorm_rope_bwd(
             grad_out, aligned(qkv), *norm_params, freqs, out, lse, heads, list(nb.kernel_size), list(nb.dilation), eps,
-            scale, allow_tf32(),
+            scale, allow_tf32(), self.norm_backward,
         )
 
 

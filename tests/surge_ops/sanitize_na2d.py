@@ -3,8 +3,8 @@
     compute-sanitizer --tool memcheck  python tests/surge_ops/sanitize_na2d.py
     compute-sanitizer --tool racecheck python tests/surge_ops/sanitize_na2d.py
 
-The shapes hit borders, a partial tile, dilation, grouped kv heads and a two-chunk key row (k = 13);
-it exits non-zero if the extension is missing or a result is not finite.
+The shapes hit borders, a partial tile, dilation, grouped kv heads and a two-chunk key row (k = 13),
+and the fused core runs each of its forward and gradient-pass variants; it exits non-zero if the extension is missing or a result is not finite.
 """
 
 from __future__ import annotations
@@ -28,12 +28,12 @@ def run_na2d(dtype: torch.dtype, kernel_size, dilation, kv_heads: int) -> None:
         assert torch.isfinite(t).all()
 
 
-def run_fused(dtype: torch.dtype) -> None:
+def run_fused(dtype: torch.dtype, backend: fused_cuda.CudaBackend) -> None:
     qkv = torch.randn(1, 13, 11, 3 * 2 * 32, device="cuda", dtype=dtype)
     params = [torch.randn(32, device="cuda", dtype=dtype) for _ in range(4)]
     nb = neighborhood(5, (1, 2), False, qkv.shape[1:3])
-    out, lse = fused_cuda.BACKEND.forward(qkv, params, 2, nb, 1e-6, True, 32**-0.5)
-    grads = fused_cuda.BACKEND.backward(torch.randn_like(out), qkv, params, out, lse, 2, nb, 1e-6, True, 32**-0.5)
+    out, lse = backend.forward(qkv, params, 2, nb, 1e-6, True, 32**-0.5)
+    grads = backend.backward(torch.randn_like(out), qkv, params, out, lse, 2, nb, 1e-6, True, 32**-0.5)
     for t in (out, lse, *grads):
         assert torch.isfinite(t).all()
 
@@ -46,7 +46,9 @@ def main() -> int:
     for dtype in (torch.bfloat16, torch.float32):
         run_na2d(dtype, 9, 1, 2)
         run_na2d(dtype, (13, 5), (1, 3), 1)
-        run_fused(dtype)
+        for forward_norm in fused_cuda.FORWARD_NORMS:  # every forward and gradient pass the backend has
+            for norm_backward in fused_cuda.NORM_BACKWARDS:
+                run_fused(dtype, fused_cuda.CudaBackend(forward_norm, norm_backward))
     torch.cuda.synchronize()
     print("sanitize_na2d: ok")
     return 0

@@ -183,13 +183,25 @@ def test_cuda_backend_frequencies_are_the_reference_tables():
     torch.testing.assert_close(angles.sin(), sin, rtol=0, atol=0)
 
 
-def test_cuda_backend_refuses_an_unknown_forward_norm():
-    """The forward's normalisation placement is checked where it is set, not deep in the launcher."""
-    from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM, FORWARD_NORMS, CudaBackend
+def test_cuda_backend_refuses_an_unknown_variant():
+    """The forward's normalisation placement and the backward's gradient pass are checked where they
+    are set, not deep in the launcher; a refused value leaves the old one in place."""
+    from surge_ops.qknorm_rope.cuda import (
+        DEFAULT_FORWARD_NORM, DEFAULT_NORM_BACKWARD, FORWARD_NORMS, NORM_BACKWARDS, CudaBackend,
+    )
 
     backend = CudaBackend()
     assert backend.forward_norm == DEFAULT_FORWARD_NORM in FORWARD_NORMS
+    assert backend.norm_backward == DEFAULT_NORM_BACKWARD in NORM_BACKWARDS
     with pytest.raises(ValueError, match="forward_norm"):
         CudaBackend("in-kernel")
     with pytest.raises(ValueError, match="forward_norm"):
         backend.forward_norm = "keys"
+    with pytest.raises(ValueError, match="norm_backward"):
+        CudaBackend(norm_backward="lanes")
+    with pytest.raises(ValueError, match="norm_backward"):
+        backend.norm_backward = "block-rows"
+    assert (backend.forward_norm, backend.norm_backward) == (DEFAULT_FORWARD_NORM, DEFAULT_NORM_BACKWARD)
+    other = CudaBackend("staged", "group-rows")
+    assert (other.forward_norm, other.norm_backward) == ("staged", "group-rows")
+    assert backend.norm_backward == DEFAULT_NORM_BACKWARD  # per instance, not per class

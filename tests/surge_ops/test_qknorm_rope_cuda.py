@@ -28,14 +28,15 @@ def make_inputs(B, X, Y, H, D, dtype):
     return qkv, params
 
 
-def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, tf32=False, grad_out=None):
+def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, tf32=False, grad_out=None,
+                            backend=fused_cuda.BACKEND):
     D = qkv.shape[-1] // (3 * heads)
     nb = neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     scale = D**-0.5
     with matmul_tf32(tf32):
-        out, lse = fused_cuda.BACKEND.forward(qkv, params, heads, nb, EPS, rope, scale)
+        out, lse = backend.forward(qkv, params, heads, nb, EPS, rope, scale)
         grad_out = torch.randn_like(out) if grad_out is None else grad_out
-        grads = fused_cuda.BACKEND.backward(grad_out, qkv, params, out, lse, heads, nb, EPS, rope, scale)
+        grads = backend.backward(grad_out, qkv, params, out, lse, heads, nb, EPS, rope, scale)
     # fp32 against float64; bf16/fp16 against the reference in their own dtype, which rounds the
     # normalised and rotated q/k to it exactly where the kernels do (attention itself runs in fp32).
     ref_dtype = torch.float64 if qkv.dtype == torch.float32 else qkv.dtype
@@ -114,6 +115,36 @@ def test_deterministic(dtype):
     second = check_against_reference(qkv, params, 2, 9, grad_out=grad_out)
     for a, b in zip(first, second):
         assert torch.equal(a, b)
+
+
+GRADIENT_PASS_CASES = {
+    "nad-512x512h1": (1, 512, 512, 1, 64, 9, 1, True),
+    "nad-32x32h16": (1, 32, 32, 16, 64, 9, 1, True),
+    **ODD_CASES,
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("case", list(GRADIENT_PASS_CASES), ids=list(GRADIENT_PASS_CASES))
+def test_gradient_passes_agree(case, dtype):
+    """Both LayerNorm/RoPE gradient passes against the reference; on the same inputs they differ only in
+    the order of their fp32 sums (row sums over 32 lanes or D/8 threads, parameter sums over warps or
+    blocks), and each is deterministic."""
+    B, X, Y, H, D, kernel_size, dilation, rope = GRADIENT_PASS_CASES[case]
+    qkv, params = make_inputs(B, X, Y, H, D, dtype)
+    grad_out = torch.randn(B, X, Y, H * D, device="cuda", dtype=dtype)
+    grads = {}
+    for norm_backward in fused_cuda.NORM_BACKWARDS:
+        backend = fused_cuda.CudaBackend(norm_backward=norm_backward)
+        grads[norm_backward] = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out,
+                                                       backend=backend)
+        again = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out, backend=backend)
+        assert all(torch.equal(a, b) for a, b in zip(grads[norm_backward], again)), norm_backward
+    warp, group = grads.values()
+    assert rel_err(group[0], warp[0]) < TOLERANCE[dtype] / 4
+    for name, g, w in zip(["q_weight", "q_bias", "k_weight", "k_bias"], group[1:], warp[1:]):
+        if name != "k_bias" or rope:  # without RoPE d k_bias is 0 in exact math: only rounding is left
+            assert rel_err(g, w) < TOLERANCE[torch.float32], name
 
 
 def test_opcheck():
