@@ -58,22 +58,32 @@ def tuning_keys(monkeypatch):
     return seen
 
 
-def block_tail_weights(C: int, hidden: int, dtype: torch.dtype) -> list[torch.Tensor]:
+def block_tail_weights(C: int, hidden: int, dtype: torch.dtype, device: str) -> list[torch.Tensor]:
     shapes = [(C, C), (C,), (hidden, C), (hidden,), (C, hidden), (C,)]
-    return [(torch.randn(shape) * 0.1).to(dtype).requires_grad_() for shape in shapes]
+    return [(torch.randn(shape, device=device) * 0.1).to(dtype).requires_grad_() for shape in shapes]
 
 
+# On a GPU the autotuner really tunes (and, with TRITON_CACHE_AUTOTUNING=1, writes the key); on the CPU
+# the interpreter runs one config, and the key is still built and encoded here.
+DEVICES = ["cuda" if torch.cuda.is_available() else "cpu"]
+
+
+@pytest.mark.parametrize("device", [pytest.param(d, marks=[pytest.mark.cuda] if d == "cuda" else []) for d in DEVICES])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_every_autotuning_key_encodes_as_json(tuning_keys, dtype):
-    q, k, v = (torch.randn(1, 6, 7, 2, 16, dtype=dtype, requires_grad=True) for _ in range(3))
+def test_every_autotuning_key_encodes_as_json(tuning_keys, dtype, device):
+    def randn(*shape):
+        return torch.randn(*shape, dtype=dtype, device=device, requires_grad=True)
+
+    q, k, v = randn(1, 6, 7, 2, 16), randn(1, 6, 7, 2, 16), randn(1, 6, 7, 2, 16)
     surge_ops.na2d(q, k, v, 3, backend="triton").sum().backward()
 
-    qkv = torch.randn(1, 6, 7, 3 * 2 * 16, dtype=dtype, requires_grad=True)
-    norms = [torch.ones(16, dtype=dtype, requires_grad=True) for _ in range(4)]
+    qkv = randn(1, 6, 7, 3 * 2 * 16)
+    norms = [torch.ones(16, dtype=dtype, device=device, requires_grad=True) for _ in range(4)]
     surge_ops.na2d_qknorm_rope(qkv, *norms, heads=2, kernel_size=3, backend="triton").sum().backward()
 
-    attn, x = (torch.randn(2, 5, 16, dtype=dtype, requires_grad=True) for _ in range(2))
-    surge_ops.proj_residual_mlp(attn, x, *block_tail_weights(16, 32, dtype), backend="triton").sum().backward()
+    attn, x = randn(2, 5, 16), randn(2, 5, 16)
+    weights = block_tail_weights(16, 32, dtype, device)
+    surge_ops.proj_residual_mlp(attn, x, *weights, backend="triton").sum().backward()
 
     # every autotuned kernel ran (a new one is covered by this test only once it runs here)
     assert set(tuning_keys) == set(autotuned_kernels()), set(autotuned_kernels()) - set(tuning_keys)
