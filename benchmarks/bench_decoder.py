@@ -42,6 +42,7 @@ Examples:
   python benchmarks/bench_decoder.py --policies bf16 fp32 --sizes 512 1024 --backends cuda natten
   python benchmarks/bench_decoder.py --device cpu --quick --sizes 64     # tiny widths on the CPU
   python benchmarks/bench_decoder.py --plots-only benchmarks/results/decoder_<card>_<date>.json
+  python benchmarks/bench_decoder.py --merge benchmarks/results/decoder_a_<card>_<date>.json decoder_b_...json
 """
 
 from __future__ import annotations
@@ -988,25 +989,33 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
 
 def headline_rows(rows: list[dict]) -> list[dict]:
     """DESIGN section 7's decoder targets, from the 512 px batch-1 decoder rows."""
-    timed = {(r["decoder"], r["backend"], r["policy"]): r for r in rows
+    # A NAD row is compared with the ConvStack-L row of the same compile state (and, in a merged
+    # result, the same run).
+    timed = {(r["decoder"], r["backend"], r["policy"], bool(r.get("compiled")), r.get("run", 0)): r for r in rows
              if r["mode"] == "decoder" and r["size"] == 512 and r["batch"] == 1 and "ms" in r}
     out = []
-    nad_backends = sorted({b for d, b, _ in timed if d == "nad"}, key=lambda b: (BACKENDS + (b,)).index(b))
-    for backend in nad_backends:
+    order = lambda key: ((BACKENDS + (key[0],)).index(key[0]), key[1:])  # noqa: E731
+    nad_keys = sorted({(b, c, run) for d, b, _, c, run in timed if d == "nad"}, key=order)
+    for backend, compiled, run in nad_keys:
+        def pair(nad_policy, conv_policy):
+            return (timed.get(("nad", backend, nad_policy, compiled, run)),
+                    timed.get(("convstack-l", NO_BACKEND, conv_policy, compiled, run)))
+
+        how = {"backend": backend, "compiled": compiled, **({"run": run} if any("run" in r for r in rows) else {})}
         for policy in ("fp32-strict", "tf32", "bf16"):
-            nad, conv = timed.get(("nad", backend, policy)), timed.get(("convstack-l", NO_BACKEND, policy))
+            nad, conv = pair(policy, policy)
             if nad and conv:
-                out.append({"comparison": f"NAD ({policy}) / ConvStack-L ({policy})", "backend": backend,
+                out.append({"comparison": f"NAD ({policy}) / ConvStack-L ({policy})", **how,
                             "nad_ms": nad["ms"], "convstack_ms": conv["ms"], "ratio": nad["ms"] / conv["ms"],
                             "target": "<= 0.8 (FLOP ratio 0.76)"})
-        nad, conv = timed.get(("nad", backend, "tf32")), timed.get(("convstack-l", NO_BACKEND, PAPER_POLICY))
+        nad, conv = pair("tf32", PAPER_POLICY)
         if nad and conv:
-            out.append({"comparison": "NAD (tf32) / ConvStack-L (fp32: torch defaults)", "backend": backend,
+            out.append({"comparison": "NAD (tf32) / ConvStack-L (fp32: torch defaults)", **how,
                         "nad_ms": nad["ms"], "convstack_ms": conv["ms"], "ratio": nad["ms"] / conv["ms"],
                         "target": "<= 0.8 (paper 2.28)"})
-        nad, conv = timed.get(("nad", backend, PAPER_POLICY)), timed.get(("convstack-l", NO_BACKEND, PAPER_POLICY))
+        nad, conv = pair(PAPER_POLICY, PAPER_POLICY)
         if nad and conv and math.isfinite(nad.get("peak_gib", math.nan)):
-            out.append({"comparison": "peak memory NAD / ConvStack-L (fp32)", "backend": backend,
+            out.append({"comparison": "peak memory NAD / ConvStack-L (fp32)", **how,
                         "nad_gib": nad["peak_gib"], "convstack_gib": conv["peak_gib"],
                         "ratio": nad["peak_gib"] / conv["peak_gib"], "target": "<= 1.0 (paper 0.88 / 0.72)"})
     return out
@@ -1027,7 +1036,7 @@ def paper_table_rows(rows: list[dict]) -> list[dict]:
     return out
 
 
-TABLE_COLUMNS = ("mode", "encoder", "decoder", "backend", "policy", "size", "batch", "compiled", "ms",
+TABLE_COLUMNS = ("run", "mode", "encoder", "decoder", "backend", "policy", "size", "batch", "compiled", "ms",
                  "vs_convstack", "peak_gib", "mem_vs_convstack", "gflop", "tflops", "floor_ms",
                  "time_over_floor", "iters", "skipped", "error", "compile_note", "dispatch_note")
 
@@ -1039,7 +1048,10 @@ def _select(rows: list[dict], columns: Sequence[str]) -> list[dict]:
 
 def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     """Markdown (headline, the paper's table, all rows, quality, profiles) and plots beside the JSON."""
-    env, rows = result["env"], result["rows"]
+    env = result["env"]
+    # for the plots' labels: a merged result's rows carry their run's compile mode, a single run's is global
+    rows = [dict(row, compile_mode=row.get("compile_mode", result.get("compile_mode", "default")))
+            for row in result["rows"]]
     stem = json_path.with_suffix("")
     pictures = [p for p in (plot_latency(rows, stem.with_name(stem.name + "_latency.png")),
                             plot_ratio(rows, stem.with_name(stem.name + "_ratio.png"))) if p]
@@ -1051,6 +1063,10 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
         "## The paper's table (decoders fp32 = torch defaults, encoders bf16 autocast)\n",
         harness.markdown_table(paper_table_rows(rows)), "",
     ]
+    if env.get("merged"):
+        runs = [{"run": i, "file": e["file"], "commit": e["commit"], "date": e["date"], "compile_mode": e.get("compile_mode"),
+                 "command": f"`{e['command']}`"} for i, e in enumerate(env["merged"])]
+        parts += ["## Runs merged here\n", harness.markdown_table(runs), ""]
     parts += [f"![{p.stem}]({p.name})\n" for p in pictures]
     parts += ["## All rows\n", harness.markdown_table(_select(rows, TABLE_COLUMNS)), ""]
     if result.get("quality"):
@@ -1070,8 +1086,17 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     return md
 
 
+def _compiled(row: dict) -> str:
+    if not row.get("compiled"):
+        return ""
+    mode = row.get("compile_mode", "default")
+    return ", compiled" if mode == "default" else f", compiled {mode}"
+
+
 def _label(row: dict) -> str:
-    return DECODER_LABEL[row["decoder"]] + ("" if row["backend"] == NO_BACKEND else f" ({row['backend']})")
+    backend = "" if row["backend"] == NO_BACKEND else row["backend"]
+    details = ", ".join(filter(None, [backend, _compiled(row).removeprefix(", ")]))
+    return DECODER_LABEL[row["decoder"]] + (f" ({details})" if details else "")
 
 
 def plot_latency(rows: list[dict], path: pathlib.Path):
@@ -1083,7 +1108,7 @@ def plot_latency(rows: list[dict], path: pathlib.Path):
 def plot_ratio(rows: list[dict], path: pathlib.Path):
     chosen = [r for r in rows if r["decoder"] == "nad" and r["mode"] != "train"]
     setting = lambda r: "decoder alone" if r["encoder"] == "none" else f"with {ENCODER_LABEL[r['encoder']]}"  # noqa: E731
-    label = lambda r: f"{r['backend']}, {setting(r)}, batch {r['batch']}"  # noqa: E731
+    label = lambda r: f"{r['backend']}, {setting(r)}, batch {r['batch']}{_compiled(r)}"  # noqa: E731
     styles = plots.line_styles(chosen, label, color=lambda r: r["backend"], linestyle=setting,
                                marker=lambda r: r["batch"])
     return plots.panels(chosen, path, panel_key="policy", label=label, x="size", y="vs_convstack",
@@ -1141,6 +1166,9 @@ def parse_args(argv=None):
                              "bf16 and fp32 (torch profiler)")
     parser.add_argument("--plots-only", type=pathlib.Path, metavar="RESULT.json",
                         help="regenerate the markdown and plots of a saved result and exit")
+    parser.add_argument("--merge", type=pathlib.Path, nargs="+", metavar="RESULT.json",
+                        help="merge the results of several runs on one card into decoder_merged_<card>_<date>.json "
+                             "(in --out, default the first file's folder), with its markdown and plots, and exit")
     parser.add_argument("--verbose", action="store_true", help="print tracebacks of failing rows")
     args = parser.parse_args(argv)
     quick = args.quick
@@ -1158,6 +1186,10 @@ def parse_args(argv=None):
 
 def main(argv=None) -> pathlib.Path:
     args = parse_args(argv)
+    if args.merge:
+        path = merge_results(args.merge, args.out)
+        print(f"wrote {path} and {path.with_suffix('.md').name} with its plots")
+        return path
     if args.plots_only:
         result = json.loads(args.plots_only.read_text())
         md = write_report(result, args.plots_only)
@@ -1186,6 +1218,45 @@ def main(argv=None) -> pathlib.Path:
     path = harness.write_results(NAME, rows, device=device, extra=extra, out_dir=args.out)
     md = write_report(json.loads(path.read_text()), path)
     print(f"wrote {path} and {md} ({extra['wall_s']:.0f} s)")
+    return path
+
+
+def merge_results(paths: Sequence[pathlib.Path], out_dir: pathlib.Path | None) -> pathlib.Path:
+    """One result from several runs on one card (a matrix too long for one sitting), with its markdown
+    and plots. Rows keep the ``run`` they came from (the index into ``env["merged"]``), so that NAD is
+    only ever compared with a ConvStack-L measured beside it; a case measured in several runs keeps
+    every measurement."""
+    if len(paths) < 2:
+        raise SystemExit("--merge: give at least two result files")
+    results = [json.loads(path.read_text()) for path in paths]
+    cards = {result["env"]["card"] for result in results}
+    if len(cards) > 1:
+        raise SystemExit(f"--merge: the results come from different cards ({', '.join(sorted(cards))}); "
+                         "ratios across cards mean nothing")
+    envs = [dict(result["env"], file=path.name, compile_mode=result.get("compile_mode"))
+            for path, result in zip(paths, results)]
+    date = max(env["date"] for env in envs)
+    merged = {
+        "env": {**envs[-1], "date": date,
+                "command": "python3 benchmarks/bench_decoder.py --merge " + " ".join(env["file"] for env in envs),
+                "commit": ", ".join(dict.fromkeys(env["commit"] for env in envs)), "merged": envs},
+        "notes": " ".join(dict.fromkeys(result.get("notes", "") for result in results)),
+        "ceilings": results[-1].get("ceilings", {}),
+        "rows": [dict(row, run=run, compile_mode=result.get("compile_mode", "default"))
+                 for run, result in enumerate(results) for row in result["rows"]],
+    }
+    for key in ("quality", "profiles"):
+        items = [dict(item, run=run) for run, result in enumerate(results) for item in result.get(key, [])]
+        if items:
+            merged[key] = items
+    merged["quality_source"] = " / ".join(dict.fromkeys(r["quality_source"] for r in results if "quality_source" in r))
+    out_dir = out_dir or paths[0].parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{NAME}_merged_{harness.slug(merged['env']['card'])}_{date}.json"
+    if path in paths:
+        raise SystemExit(f"--merge: {path} is one of the inputs; name another --out folder")
+    path.write_text(json.dumps(merged, indent=1, default=str))
+    write_report(merged, path)
     return path
 
 

@@ -77,11 +77,13 @@ def panels(
     drawn = {name: series for name, series in drawn.items() if series}
     if not drawn:
         return None
+    # one look per line across every panel: the given styles, else a color per label
+    styles = styles if styles is not None else line_styles(rows, label, color=label)
     fig, axes = plt.subplots(1, len(drawn), figsize=(4.2 * len(drawn), 3.8), sharey=True, squeeze=False)
     for ax, (name, series) in zip(axes[0], drawn.items()):
         for line, points in sorted(series.items()):
             xs, ys = zip(*points)
-            ax.plot(xs, ys, label=line, **(styles or {}).get(line, {"marker": "o"}))
+            ax.plot(xs, ys, label=line, **{"marker": "o", **styles.get(line, {})})
         if reference is not None:
             ax.axhline(reference, color="gray", linestyle="--", linewidth=1)
         ax.set_title(f"{panel_key} {name}")
@@ -90,11 +92,13 @@ def panels(
             ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].set_ylabel(ylabel)
-    lines = {line for series in drawn.values() for line in series}
-    if len(lines) > 6:  # beside the panels, where it hides no line
-        axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    else:
-        axes[0][-1].legend(fontsize=7)
+    handles: dict[str, object] = {}  # every panel's lines in one legend (a line may be missing from some panels)
+    for ax in axes[0]:
+        for handle, name in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(name, handle)
+    names = sorted(handles)
+    where = dict(loc="upper left", bbox_to_anchor=(1.02, 1.0)) if len(names) > 6 else {}  # beside, hiding no line
+    axes[0][-1].legend([handles[n] for n in names], names, fontsize=7, **where)
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -196,3 +196,36 @@ def test_report_lists_the_host_operations_of_a_profile(tmp_path):
     md = path.with_suffix(".md").read_text()
     assert "## Top host operations (self CPU time): NAD (cuda), bf16, 512 px, eager" in md
     assert "aten::linear" in md and md.count("## Top kernels") == len(result["profiles"])
+
+
+def test_merge_keeps_each_comparison_inside_its_run(tmp_path):
+    """Two runs of one card merge into one result whose headline pairs each NAD row with the
+    ConvStack-L row of its own run and compile state; runs from different cards are refused."""
+    results = pathlib.Path(__file__).parent / "results"
+    sources = [results / "decoder_sweep_nvidia-h100-80gb-hbm3_2026-12-14.json",  # eager
+               results / "decoder_policies_nvidia-h100-80gb-hbm3_2026-12-14.json"]  # compiled at 512 px
+    runs = [json.loads(source.read_text()) for source in sources]
+    path = bench.main(["--merge", *map(str, sources), "--out", str(tmp_path)])
+    merged = json.loads(path.read_text())
+    assert len(merged["rows"]) == sum(len(run["rows"]) for run in runs)
+    assert [row["run"] for row in merged["rows"]] == [i for i, run in enumerate(runs) for _ in run["rows"]]
+    assert [env["file"] for env in merged["env"]["merged"]] == [source.name for source in sources]
+
+    def ms(run, decoder, policy):
+        (row,) = [r for r in runs[run]["rows"] if r["mode"] == "decoder" and r["decoder"] == decoder
+                  and r["policy"] == policy and r["size"] == 512 and r["batch"] == 1 and r.get("backend") in
+                  ("cuda", bench.NO_BACKEND) and "ms" in r]
+        return row["ms"]
+
+    headline = {(h["comparison"], h["compiled"]): h for h in bench.headline_rows(merged["rows"]) if h["backend"] == "cuda"}
+    for run, compiled in ((0, False), (1, True)):
+        h = headline[("NAD (bf16) / ConvStack-L (bf16)", compiled)]
+        assert h["ratio"] == ms(run, "nad", "bf16") / ms(run, "convstack-l", "bf16")
+    md = path.with_suffix(".md").read_text()
+    assert "--merge decoder_sweep_" in md and "## Runs merged here" in md
+    assert path.with_name(path.stem + "_ratio.png").exists()
+
+    other = tmp_path / "other_card.json"
+    other.write_text(json.dumps(dict(runs[1], env=dict(runs[1]["env"], card="NVIDIA H200"))))
+    with pytest.raises(SystemExit, match="different cards"):
+        bench.main(["--merge", str(sources[0]), str(other), "--out", str(tmp_path)])
