@@ -904,8 +904,49 @@ def encoder_features(images: Tensor, scale: Scale, grid: int, device) -> tuple[l
     return features, source
 
 
+def policy_errors(points: dict[str, Tensor]) -> list[dict]:
+    """Relative L2 and MAE_normal of each policy's points ([scenes, H, W, 3]) against fp32-strict's."""
+    ref = points["fp32-strict"]
+    rows = []
+    for name, pred in points.items():
+        if name == "fp32-strict":
+            continue
+        rel = [float((p - r).norm() / r.norm()) for p, r in zip(pred, ref)]
+        angle = [normal_angle_deg(p, r) for p, r in zip(pred, ref)]
+        rows.append({"policy": name, "scenes": len(rel), "points_rel_l2": sum(rel) / len(rel),
+                     "points_rel_l2_max": max(rel), "mae_normal_deg": sum(angle) / len(angle),
+                     "mae_normal_deg_max": max(angle)})
+    return rows
+
+
+def trained_quality_rows(args, settings: Settings) -> tuple[list[dict], str]:
+    """The policies' cost with trained weights (``--weights``, a folder in the released format): the
+    whole model on the synthetic scenes, encoder and decoder as loaded, the policy on the decoder."""
+    from surge.models.surge import SurGe
+
+    device = settings.device
+    size = 512 if 512 in args.sizes else args.sizes[0]
+    images, image_source = scene_images(args.scenes, size, device)
+    model = FullModel(SurGe.from_pretrained(args.weights, map_location=device).to(device)).eval()
+    decoder = "nad" if hasattr(model.decoder, "set_attention") else "convstack-l"
+    backend = best_backend(args.backends) if decoder == "nad" else NO_BACKEND
+    set_attention(model, None if backend in (None, NO_BACKEND) else Attention.parse(backend))
+    points = {}
+    for name in dict.fromkeys(["fp32-strict", *args.policies]):
+        policy = POLICIES[name]
+        model.decoder_autocast = policy.autocast is not None
+        with policy.flags(), policy.autocast_scope(device), torch.inference_mode(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*falling back.*")
+            points[name] = torch.cat([model(image[None], (size // UPSAMPLING) ** 2).float() for image in images])
+    rows = [{"decoder": decoder, "backend": backend, "policy": row["policy"], "size": size, **row}
+            for row in policy_errors(points)]
+    return rows, f"{image_source} at {size} px; trained weights from {pathlib.Path(args.weights).name}"
+
+
 def quality_rows(args, settings: Settings) -> tuple[list[dict], str]:
     """Relative L2 of the points and MAE_normal of each policy's output against fp32-strict's."""
+    if args.weights:
+        return trained_quality_rows(args, settings)
     device, scale = settings.device, settings.scale
     size = 512 if 512 in args.sizes else args.sizes[0]
     images, image_source = scene_images(args.scenes, size, device)
@@ -927,14 +968,8 @@ def quality_rows(args, settings: Settings) -> tuple[list[dict], str]:
                 warnings.filterwarnings("ignore", message=".*falling back.*")
                 outputs[name] = torch.cat([remap_points(model([f[i : i + 1] for f in features]))
                                            for i in range(images.shape[0])])
-        ref = outputs.pop("fp32-strict")
-        for name, points in outputs.items():
-            rel = [float((p - r).norm() / r.norm()) for p, r in zip(points, ref)]
-            angle = [normal_angle_deg(p, r) for p, r in zip(points, ref)]
-            rows.append({"decoder": decoder, "backend": backend, "policy": name, "size": size,
-                         "scenes": len(rel), "points_rel_l2": sum(rel) / len(rel),
-                         "points_rel_l2_max": max(rel), "mae_normal_deg": sum(angle) / len(angle),
-                         "mae_normal_deg_max": max(angle)})
+        rows += [{"decoder": decoder, "backend": backend, "policy": row["policy"], "size": size, **row}
+                 for row in policy_errors(outputs)]
         del model
     return rows, f"{image_source} at {size} px, {feature_source}; decoders with random weights"
 
@@ -1161,6 +1196,10 @@ def parse_args(argv=None):
                         help="time a slow row fewer times (at least 5) so it takes about this long "
                              "(default 20; --quick: 5)")
     parser.add_argument("--scenes", type=int, default=3, help="scenes for the quality comparison (0: skip it)")
+    parser.add_argument("--weights", type=pathlib.Path, default=None, metavar="DIR",
+                        help="a trained SurGe (config.json + model.safetensors, the released format) for the "
+                             "quality comparison; without it the decoders have random weights, whose point maps "
+                             "are no surfaces, so their MAE_normal says little")
     parser.add_argument("--profile", action="store_true",
                         help="add the top 15 kernels (and, on a GPU, host operations) of each decoder at 512 px, "
                              "bf16 and fp32 (torch profiler)")
@@ -1181,6 +1220,9 @@ def parse_args(argv=None):
     for backend in args.backends:
         if Attention.parse(backend).backend not in ("cuda", "triton", "torch", "natten"):
             parser.error(f"--backends: unknown backend {backend!r}")
+    if args.weights is not None and not (args.weights / "config.json").is_file():
+        parser.error(f"--weights: {args.weights} holds no config.json (expected a SurGe folder: config.json + "
+                     "model.safetensors)")
     return args
 
 

@@ -229,3 +229,25 @@ def test_merge_keeps_each_comparison_inside_its_run(tmp_path):
     other.write_text(json.dumps(dict(runs[1], env=dict(runs[1]["env"], card="NVIDIA H200"))))
     with pytest.raises(SystemExit, match="different cards"):
         bench.main(["--merge", str(sources[0]), str(other), "--out", str(tmp_path)])
+
+
+def test_quality_with_trained_weights_loads_the_saved_model(tmp_path):
+    """--weights runs the saved model itself: on a CPU, where TF32 does not exist, fp32 and tf32 equal
+    fp32-strict exactly, while bf16 autocast on the decoder moves the points; a folder without a
+    config is refused by name."""
+    from surge.models.surge import SurGe
+
+    torch.manual_seed(0)
+    SurGe.from_config(bench.model_config("dinov2-l", "nad", SCALE)).save_pretrained(tmp_path / "model")
+    args = bench.parse_args(["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--scenes", "1",
+                             "--policies", "fp32-strict", "fp32", "bf16", "--backends", "torch",
+                             "--weights", str(tmp_path / "model")])
+    settings = bench.Settings(torch.device("cpu"), "tiny", 0, 1, 1, 1.0)
+    rows, source = bench.quality_rows(args, settings)
+    by_policy = {row["policy"]: row for row in rows}
+    assert set(by_policy) == {"fp32", "bf16"} and "trained weights from model" in source
+    assert by_policy["fp32"]["points_rel_l2"] == 0.0
+    assert 0.0 < by_policy["bf16"]["points_rel_l2"] < 0.1
+    assert all(row["decoder"] == "nad" and row["backend"] == "torch" for row in rows)
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--weights", str(tmp_path)])
