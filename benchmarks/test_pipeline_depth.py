@@ -1,0 +1,29 @@
+"""pipeline_depth.py: the table it prints from each depth's bench_na2d rows, and its argument checks."""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmarks import pipeline_depth
+
+
+def rows(scale: float, stage: str = "512^2x1"):
+    return [{"stage": stage, "dtype": "bf16", "pass": "fwd", "gpu_ms": 0.154 * scale, "floor_ms": 0.0455},
+            {"stage": stage, "dtype": "bf16", "pass": "fwd+bwd", "gpu_ms": 0.9 / scale, "floor_ms": 0.136},
+            {"stage": stage, "dtype": "fp32", "pass": "fwd", "gpu_ms": None, "floor_ms": 0.105}]  # a failed row
+
+
+def test_summary_puts_every_depth_beside_the_floor_and_names_the_best():
+    table = pipeline_depth.summary({3: rows(1.0), 5: rows(0.8), 4: rows(0.9)})
+    by_pass = {row["pass"]: row for row in table}
+    assert set(by_pass) == {"fwd", "fwd+bwd"}  # the failed row has no time at any depth
+    fwd = by_pass["fwd"]
+    assert [k for k in fwd if k.startswith("depth")] == ["depth 3 ms", "depth 4 ms", "depth 5 ms"]
+    assert fwd["depth 5 ms"] == pytest.approx(0.154 * 0.8) and fwd["floor_ms"] == 0.0455
+    assert fwd["best depth"] == 5 and by_pass["fwd+bwd"]["best depth"] == 3
+    assert "| depth 3 ms |" in pipeline_depth.markdown(table)
+
+
+def test_depths_outside_the_kernels_bound_are_refused():
+    with pytest.raises(SystemExit):
+        pipeline_depth.main(["--depths", "3", "9"])
