@@ -7,7 +7,8 @@
 #   SUITE_STEPS="build test" bash benchmarks/gpu_suite.sh
 #   SUITE_STEPS="bench" BENCH_ARGS="--quick" bash benchmarks/gpu_suite.sh
 #
-# Steps: build, test, sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
+# Steps: build, test (TEST_PATHS, default tests; TEST_SPLIT=1 makes each path its own step with its own
+# LIMIT_TEST), sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
 # runs one again with other arguments). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
@@ -55,8 +56,19 @@ if has build; then
   cat "$OUT/backends.txt"
 fi
 
+cuda_tests() {  # cuda_tests NAME PATHS...: one pytest -m cuda step
+  local name=$1; shift
+  step "$name" "${LIMIT_TEST:-300}" python3 -m pytest -m cuda -v -p no:cacheprovider -rfEs --tb=short --durations=15 --junitxml="$OUT/$name.xml" "$@"
+}
+
 if has test; then
-  step pytest_cuda "${LIMIT_TEST:-300}" python3 -m pytest -m cuda -v -p no:cacheprovider -rfEs --tb=short --durations=15 --junitxml="$OUT/pytest_cuda.xml" ${TEST_PATHS:-tests}
+  if [ -n "${TEST_SPLIT:-}" ]; then  # one step (and one time limit) per path: a slow file cannot starve the rest
+    for path in ${TEST_PATHS:-tests}; do
+      name=$(basename "${path%%::*}" .py); cuda_tests "pytest_${name//[^A-Za-z0-9_]/_}" "$path"
+    done
+  else
+    cuda_tests pytest_cuda ${TEST_PATHS:-tests}
+  fi
 fi
 
 if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then
