@@ -422,13 +422,17 @@ class Case:
     policy: str
     size: int
     batch: int
+    grad_checkpointing: bool = False  # training rows: the decoder's blocks recompute in the backward
 
     @property
     def paper_row(self) -> bool:
         return self.size == 512 and self.batch == 1
 
     def key(self) -> dict:
-        return dataclasses.asdict(self)
+        key = dataclasses.asdict(self)
+        if not self.grad_checkpointing:  # only the rows that use it carry it
+            del key["grad_checkpointing"]
+        return key
 
 
 @dataclasses.dataclass
@@ -510,6 +514,7 @@ def model_workload(case: Case, scale: Scale, device, models) -> Workload:
 
 def train_workload(case: Case, scale: Scale, device, models) -> Workload:
     model = _decoder(case, scale, device, models).train()
+    model.decoder.set_grad_checkpointing(case.grad_checkpointing)  # the cached model serves both kinds of row
     inputs = decoder_inputs(case.batch, case.size // UPSAMPLING, scale, device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=device.type != "meta")
     policy = POLICIES[case.policy]
@@ -745,14 +750,15 @@ def cases(args) -> list[Case]:
                     mode = "decoder" if encoder == "none" else "model"
                     rows += rows_for(mode, encoder, policy, size, batch, args.backends)
                 if not args.no_train:
-                    rows += rows_for("train", "none", policy, size, batch, args.backends)
+                    for checkpointed in dict.fromkeys([False, args.grad_checkpointing]):
+                        rows += rows_for("train", "none", policy, size, batch, args.backends, checkpointed)
     best = best_backend(args.backends)
     return sorted(rows, key=lambda case: priority(case, best))
 
 
-def rows_for(mode, encoder, policy, size, batch, backends) -> list[Case]:
-    out = [Case(mode, encoder, "convstack-l", NO_BACKEND, policy, size, batch)]
-    out += [Case(mode, encoder, "nad", backend, policy, size, batch) for backend in backends]
+def rows_for(mode, encoder, policy, size, batch, backends, grad_checkpointing=False) -> list[Case]:
+    out = [Case(mode, encoder, "convstack-l", NO_BACKEND, policy, size, batch, grad_checkpointing)]
+    out += [Case(mode, encoder, "nad", backend, policy, size, batch, grad_checkpointing) for backend in backends]
     return out
 
 
@@ -830,6 +836,7 @@ def measure_cases(args, settings: Settings, bar, models: ModelCache, compiler: C
 
 def summary_line(row: dict) -> str:
     what = f"{row['mode']:7s} {row['encoder']:8s} {row['decoder']:11s} {row['backend']:14s} {row['policy']:11s} {row['size']:5d} b{row['batch']}"
+    what += " checkpointed" if row.get("grad_checkpointing") else ""
     if "ms" in row:
         return f"{what}  {row['ms']:9.3f} ms  {'compiled' if row.get('compiled') else 'eager':8s}"
     return f"{what}  {row.get('skipped') or row.get('error')}"
@@ -841,9 +848,10 @@ def table_order(row: dict):
 
 
 def add_ratios(rows: list[dict]) -> None:
-    """NAD / ConvStack-L time and peak memory at the same mode, encoder, policy, size and batch."""
+    """NAD / ConvStack-L time and peak memory at the same mode, encoder, policy, size, batch and
+    gradient checkpointing."""
     def group(row):
-        return row["mode"], row["encoder"], row["policy"], row["size"], row["batch"]
+        return row["mode"], row["encoder"], row["policy"], row["size"], row["batch"], row.get("grad_checkpointing")
 
     baseline = {group(r): r for r in rows if r["decoder"] == "convstack-l" and "ms" in r}
     for row in rows:
@@ -1071,7 +1079,8 @@ def paper_table_rows(rows: list[dict]) -> list[dict]:
     return out
 
 
-TABLE_COLUMNS = ("run", "mode", "encoder", "decoder", "backend", "policy", "size", "batch", "compiled", "ms",
+TABLE_COLUMNS = ("run", "mode", "encoder", "decoder", "backend", "policy", "size", "batch", "grad_checkpointing",
+                 "compiled", "ms",
                  "vs_convstack", "peak_gib", "mem_vs_convstack", "gflop", "tflops", "floor_ms",
                  "time_over_floor", "iters", "skipped", "error", "compile_note", "dispatch_note")
 
@@ -1178,6 +1187,9 @@ def parse_args(argv=None):
                         help="none = decoder alone; dinov2-l / dinov2-g = full model (random weights) "
                              "(default: all; --quick: none dinov2-l)")
     parser.add_argument("--no-train", action="store_true", help="skip the training-step rows")
+    parser.add_argument("--grad-checkpointing", action="store_true",
+                        help="add training rows where both decoders recompute their blocks in the backward "
+                             "(StagedDecoder.set_grad_checkpointing): time and peak memory of that trade")
     parser.add_argument("--scale", choices=list(SCALES), default=None,
                         help="paper widths (1024..64, 3 blocks, k=9, DINOv2 L/g) or tiny ones for a CPU "
                              "(default: paper on cuda, tiny on cpu)")

@@ -8,6 +8,7 @@ pieces in one command and check that every piece returns sane output.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -251,3 +252,28 @@ def test_quality_with_trained_weights_loads_the_saved_model(tmp_path):
     assert all(row["decoder"] == "nad" and row["backend"] == "torch" for row in rows)
     with pytest.raises(SystemExit):
         bench.parse_args(["--weights", str(tmp_path)])
+
+
+def test_grad_checkpointing_rows_sit_beside_the_plain_training_rows(tmp_path):
+    """--grad-checkpointing adds training rows of both decoders with recomputed blocks; their ratio is
+    taken against the checkpointed ConvStack-L, and two steps give the same loss either way."""
+    argv = ["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--batches", "1", "--policies", "fp32",
+            "--backends", "torch", "--encoders", "none", "--compile", "none", "--iters", "2", "--warmup", "1",
+            "--scenes", "0", "--grad-checkpointing", "--out", str(tmp_path)]
+    rows = json.loads(bench.main(argv).read_text())["rows"]
+    train = [r for r in rows if r["mode"] == "train"]
+    assert sorted((r["decoder"], bool(r.get("grad_checkpointing"))) for r in train) == [
+        ("convstack-l", False), ("convstack-l", True), ("nad", False), ("nad", True)]
+    assert all("ms" in r and "vs_convstack" in r for r in train if r["decoder"] == "nad")
+    by = {(r["decoder"], bool(r.get("grad_checkpointing"))): r for r in train}
+    assert by[("nad", True)]["vs_convstack"] == by[("nad", True)]["ms"] / by[("convstack-l", True)]["ms"]
+
+    case = bench.Case("train", "none", "nad", "torch", "fp32", 64, 1)
+    losses = []
+    for checkpointed in (False, True):
+        torch.manual_seed(0)
+        workload = bench.make_workload(dataclasses.replace(case, grad_checkpointing=checkpointed),
+                                       bench.SCALES["tiny"], torch.device("cpu"))
+        workload.once()  # the first step's gradients (through the recomputed blocks) move the weights
+        losses.append(float(workload.once()))
+    assert losses[0] == losses[1]

@@ -12,7 +12,7 @@ from typing import Sequence
 
 from torch import Tensor, nn
 
-from .layers import StagedDecoder, UpsampleBlock
+from .layers import StagedDecoder, UpsampleBlock, run_block
 from .nad import _per_stage
 
 
@@ -37,6 +37,7 @@ class ConvStackStage(nn.Module):
         self.input_projection = nn.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
         self.blocks = nn.Sequential(*(ResidualConvBlock(embed_dim, kernel_size) for _ in range(depth)))
         self.output_projection = nn.Linear(embed_dim, dim_out) if dim_out is not None else None
+        self.grad_checkpointing = False
         self.upsample = (
             UpsampleBlock(embed_dim, next_embed_dim, mode=upsample_mode, refine_kernel_size=upsample_refine_kernel_size)
             if upsample_mode is not None and next_embed_dim is not None
@@ -50,7 +51,10 @@ class ConvStackStage(nn.Module):
         if x is None:
             raise ValueError("the first ConvStack stage needs an input feature")
         # A channels-last [B, X, Y, C] tensor is a channels-last-memory NCHW tensor after this free permute.
-        x = self.blocks(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        x = x.permute(0, 3, 1, 2)
+        for block in self.blocks:
+            x = run_block(block, x, checkpointed=self.grad_checkpointing)
+        x = x.permute(0, 2, 3, 1)
         output = self.output_projection(x) if self.output_projection is not None else None
         if self.upsample is not None:
             x = self.upsample(x)

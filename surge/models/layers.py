@@ -117,12 +117,31 @@ class UpsampleBlock(nn.Module):
         return x.contiguous(memory_format=torch.channels_last).permute(0, 2, 3, 1)
 
 
+def run_block(block: nn.Module, *args, checkpointed: bool):
+    """``block(*args)``; with ``checkpointed`` (and autograd recording) its activations are not kept for
+    the backward but recomputed there (``torch.utils.checkpoint``, non-reentrant)."""
+    if checkpointed and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        return checkpoint(block, *args, use_reentrant=False)
+    return block(*args)
+
+
 class StagedDecoder(nn.Module):
     """What NAD and ConvStack-L share: a list of ``stages``, each taking its input features and the
     previous stage's upsampled running features and returning (stage output, next running features).
-    Subclasses build ``self.stages``; parameter names are theirs alone."""
+    Subclasses build ``self.stages``; parameter names are theirs alone. Each stage's blocks run through
+    ``run_block(..., checkpointed=stage.grad_checkpointing)``."""
 
     stages: nn.ModuleList
+
+    def set_grad_checkpointing(self, enable: bool = True) -> "StagedDecoder":
+        """Recompute each block's activations in the backward instead of keeping them (timm's name):
+        a training step keeps only the blocks' inputs, for about one more forward of compute. Outputs
+        and gradients are unchanged; a runtime choice, not part of the checkpoint."""
+        for stage in self.stages:
+            stage.grad_checkpointing = bool(enable)
+        return self
 
     @property
     def num_stages(self) -> int:

@@ -30,7 +30,7 @@ import surge_ops
 from surge_ops._checks import pair
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables
 
-from .layers import LayerScale, StagedDecoder, UpsampleBlock, make_activation, make_norm_layer
+from .layers import LayerScale, StagedDecoder, UpsampleBlock, make_activation, make_norm_layer, run_block
 
 DEFAULT_ROPE_TEMPERATURE_SCALE = 1.0 / math.pi
 
@@ -211,6 +211,7 @@ class NADStage(nn.Module):
             for _ in range(depth)
         ))
         self.output_projection = nn.Linear(embed_dim, dim_out) if dim_out is not None else None
+        self.grad_checkpointing = False
         self.upsample = (
             UpsampleBlock(
                 embed_dim, next_embed_dim, mode=upsample_mode, scale_factor=2,
@@ -235,7 +236,7 @@ class NADStage(nn.Module):
             raise ValueError("the first NAD stage needs an input feature")
         rope = self._rope_tables(x)
         for block in self.blocks:
-            x = block(x, rope)
+            x = run_block(block, x, rope, checkpointed=self.grad_checkpointing)
         output = self.output_projection(x) if self.output_projection is not None else None
         if self.upsample is not None:
             x = self.upsample(x)

@@ -313,3 +313,53 @@ def test_mlp_relu_writes_over_the_hidden_instead_of_a_second_copy():
     out = model([None if f is None else f.requires_grad_() for f in inputs])
     sum(o.square().sum() for o in out if o is not None).backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("decoder", ["nad", "convstack-l"])
+def test_grad_checkpointing_recomputes_blocks_and_changes_no_number(decoder):
+    """With set_grad_checkpointing every block runs again in the backward (its activations were not
+    kept), outputs and gradients stay bit-identical, and inference runs each block once."""
+    from surge.models.convstack import ConvStackL, ResidualConvBlock
+    from surge.models.nad import NADBlock
+
+    kwargs = tiny_nad_kwargs()
+    torch.manual_seed(0)
+    if decoder == "nad":
+        model, block_type = NAD(**kwargs, attention_backend="torch"), NADBlock
+    else:
+        model, block_type = ConvStackL(**{k: kwargs[k] for k in ("dim_in", "dim_out", "embed_dim", "depth")}), ResidualConvBlock
+    randomize_(model)
+    inputs = random_features(2, 4, 5, kwargs["dim_in"])
+    calls = []
+
+    def counted(forward):  # counted inside forward: the recomputation fires no forward hooks (torch 2.13)
+        def run(*args):
+            calls.append(1)
+            return forward(*args)
+        return run
+
+    for module in model.modules():
+        if isinstance(module, block_type):
+            module.forward = counted(module.forward)
+    blocks = sum(isinstance(m, block_type) for m in model.modules())
+
+    def step():
+        calls.clear()
+        model.zero_grad()
+        features = [None if f is None else f.clone().requires_grad_() for f in inputs]
+        outs = model(features)
+        sum(o.square().sum() for o in outs if o is not None).backward()
+        return [o.detach() for o in outs if o is not None], [p.grad for p in model.parameters()], len(calls)
+
+    plain_outs, plain_grads, plain_calls = step()
+    assert model.set_grad_checkpointing() is model
+    outs, grads, checkpointed_calls = step()
+    assert (plain_calls, checkpointed_calls) == (blocks, 2 * blocks)
+    assert all(torch.equal(a, b) for a, b in zip(outs, plain_outs))
+    assert all(torch.equal(a, b) for a, b in zip(grads, plain_grads))
+    calls.clear()
+    with torch.no_grad():
+        model(inputs)
+    assert len(calls) == blocks
+    model.set_grad_checkpointing(False)
+    assert step()[2] == blocks

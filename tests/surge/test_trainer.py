@@ -101,6 +101,15 @@ def test_resume_is_bit_exact(tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6]
 
 
+def test_grad_checkpointing_trains_the_same_weights(tmp_path):
+    """grad_checkpointing only moves work from memory to recomputation: bit-identical weights."""
+    plain, _ = run(tiny_config(tmp_path / "a", steps=3))
+    checkpointed, _ = run(tiny_config(tmp_path / "b", steps=3, grad_checkpointing=True))
+    assert all(stage.grad_checkpointing for stage in checkpointed.model.decoder.stages)
+    for key, value in state(plain).items():
+        assert torch.equal(value, checkpointed.model.state_dict()[key]), key
+
+
 def _write_config(path, values):
     path.write_text(yaml.safe_dump(values))
     return path
