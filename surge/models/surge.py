@@ -120,6 +120,14 @@ class SurGe(nn.Module):
     def decoder(self) -> nn.Module:
         return self.points_head
 
+    def set_grad_checkpointing(self, enable: bool = True) -> "SurGe":
+        """Every block of the ViT encoder and of the decoder recomputes its activations in the backward
+        instead of keeping them (timm's name): less memory for about one more forward a step, the same
+        numbers. A runtime choice, not part of the checkpoint."""
+        self.encoder.backbone.set_grad_checkpointing(enable)
+        self.decoder.set_grad_checkpointing(enable)
+        return self
+
     # --------------------------------------------------------------------------------------- forward
 
     def _remap_points(self, points: Tensor) -> Tensor:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .layers import LayerScale
+from .layers import LayerScale, run_block
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,12 @@ class DinoVisionTransformer(nn.Module):
         )
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.depth))
         self.norm = nn.LayerNorm(dim, eps=1e-6)
+        self.grad_checkpointing = False  # set_grad_checkpointing: blocks recomputed in the backward
         self._init_weights()
+
+    def set_grad_checkpointing(self, enable: bool = True) -> "DinoVisionTransformer":
+        self.grad_checkpointing = bool(enable)
+        return self
 
     def _init_weights(self) -> None:
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
@@ -192,7 +197,7 @@ class DinoVisionTransformer(nn.Module):
         x = self.prepare_tokens(image)
         outputs = []
         for index, block in enumerate(self.blocks):
-            x = block(x)
+            x = run_block(block, x, checkpointed=self.grad_checkpointing)
             if index in take:
                 normed = self.norm(x)
                 patches = normed[:, 1 + self.num_register_tokens:]

@@ -126,7 +126,7 @@ class TrainConfig:
     log_every: int = 10
     device: str = "auto"
     backbone_precision: str = "auto"
-    # the decoder's blocks recompute their activations in the backward (less memory, ~1 more forward)
+    # the encoder's and decoder's blocks recompute their activations in the backward (less memory, ~1 more forward)
     grad_checkpointing: bool = False
     model: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)

@@ -176,7 +176,7 @@ class Trainer:
         if precision == "auto":
             precision = "bf16" if self.device.type == "cuda" else "fp32"
         self.model.encoder.autocast_dtype = "bfloat16" if precision == "bf16" else None
-        self.model.decoder.set_grad_checkpointing(config.grad_checkpointing)
+        self.model.set_grad_checkpointing(config.grad_checkpointing)
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, config.optim), betas=tuple(config.optim.betas), eps=config.optim.eps,
             weight_decay=config.optim.weight_decay

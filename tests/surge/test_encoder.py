@@ -182,3 +182,28 @@ def test_upstream_dinov2_if_available():
     for (e, ec), (a, ac) in zip(expected, actual):
         torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(ac, ec, rtol=1e-5, atol=1e-5)
+
+
+def test_grad_checkpointing_recomputes_the_vit_blocks_and_changes_no_number():
+    from surge.models.vit import Block
+
+    torch.manual_seed(0)
+    encoder = tiny_encoder()
+    image = torch.rand(2, 3, 56, 70)
+    calls = []
+    for module in encoder.modules():
+        if isinstance(module, Block):
+            forward = module.forward
+            module.forward = lambda *args, _forward=forward: (calls.append(1), _forward(*args))[1]
+
+    def step():
+        calls.clear()
+        encoder.zero_grad()
+        encoder(image, 4, 5).square().sum().backward()
+        return [p.grad.clone() for p in encoder.parameters() if p.grad is not None], len(calls)
+
+    plain, plain_calls = step()
+    encoder.backbone.set_grad_checkpointing()
+    checkpointed, checkpointed_calls = step()
+    assert (plain_calls, checkpointed_calls) == (3, 6)  # TINY_VIT has 3 blocks, each run again in the backward
+    assert len(plain) == len(checkpointed) and all(torch.equal(a, b) for a, b in zip(plain, checkpointed))

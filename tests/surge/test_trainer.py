@@ -102,10 +102,12 @@ def test_resume_is_bit_exact(tmp_path):
 
 
 def test_grad_checkpointing_trains_the_same_weights(tmp_path):
-    """grad_checkpointing only moves work from memory to recomputation: bit-identical weights."""
+    """grad_checkpointing (encoder and decoder) only moves work from memory to recomputation:
+    bit-identical weights."""
     plain, _ = run(tiny_config(tmp_path / "a", steps=3))
     checkpointed, _ = run(tiny_config(tmp_path / "b", steps=3, grad_checkpointing=True))
     assert all(stage.grad_checkpointing for stage in checkpointed.model.decoder.stages)
+    assert checkpointed.model.encoder.backbone.grad_checkpointing
     for key, value in state(plain).items():
         assert torch.equal(value, checkpointed.model.state_dict()[key]), key
 
