@@ -395,7 +395,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
   // Workers (warps or blocks) enough to fill the GPU; their number is fixed, so the summation order is too.
   const int64_t target_workers = groups ? 1024 : 4096;
   const int64_t rows_per_step = groups ? kGradThreads / (f.D / 8) : 1;
-  const int64_t per_worker = (args.r.rows + target_workers - 1) / target_workers;
+  const int64_t per_worker = std::max<int64_t>(1, (args.r.rows + target_workers - 1) / target_workers);
   args.rows_per_worker = static_cast<int>((per_worker + rows_per_step - 1) / rows_per_step * rows_per_step);
   const int64_t workers = (args.r.rows + args.rows_per_worker - 1) / args.rows_per_worker;
   const int64_t blocks = groups ? workers : (workers + kRowWarps - 1) / kRowWarps;
