@@ -164,28 +164,39 @@ def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale:
     return recorder
 
 
+CHECKPOINTED_INPUTS = "checkpointed block inputs"
+
+
 def saved_for_backward(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                       block_tail: bool = False) -> dict[str, int]:
+                       block_tail: bool = False, grad_checkpointing: bool = False) -> dict[str, int]:
     """Bytes autograd keeps from one training forward for the backward, by the kind of module (its
     class) that saved them; a storage saved twice (a Linear's output that the next Linear also saves)
     counts once, for the module that saved it first; weights and input features are left out. This is
     what a training step holds at its peak beyond weights, gradients, optimizer state, inputs and the
-    backward's own temporaries."""
+    backward's own temporaries. With ``grad_checkpointing`` a block keeps only its inputs (counted as
+    ``CHECKPOINTED_INPUTS``); what it saves inside is recomputed in the backward."""
     model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail)
     model.train()
+    model.decoder.set_grad_checkpointing(grad_checkpointing)
+    # torch.utils.checkpoint saves a block's inputs while its stage is the innermost running module
+    stage_kinds = {type(stage).__name__ for stage in model.decoder.stages} if grad_checkpointing else set()
     running = ["(outside any module)"]
-    handles = [h for m in model.modules() for h in (
-        m.register_forward_pre_hook(lambda module, args: running.append(type(module).__name__)),
-        m.register_forward_hook(lambda module, args, out: running.pop() and None))]
     saved: dict[str, int] = collections.Counter()
     # weights and the input features are held anyway: not counted
     storages = {t.untyped_storage()._cdata for t in [*model.parameters(), *features]}
 
-    def pack(tensor):
+    def count(tensor, owner: str):
         storage = tensor.untyped_storage()
         if storage._cdata not in storages:
             storages.add(storage._cdata)
-            saved[running[-1]] += storage.nbytes()
+            saved[owner] += storage.nbytes()
+
+    handles = [h for m in model.modules() for h in (
+        m.register_forward_pre_hook(lambda module, args: running.append(type(module).__name__)),
+        m.register_forward_hook(lambda module, args, out: running.pop() and None))]
+
+    def pack(tensor):
+        count(tensor, CHECKPOINTED_INPUTS if running[-1] in stage_kinds else running[-1])
         return tensor
 
     try:
@@ -223,7 +234,8 @@ def parse_args(argv=None):
                         help="the NAD's blocks end in the fused proj + residual + MLP + residual op "
                              "(surge_ops.proj_residual_mlp: one read of attn and x, one write)")
     parser.add_argument("--training", action="store_true",
-                        help="also print the bytes a training forward saves for the backward, by module kind")
+                        help="also print the bytes a training forward saves for the backward, by module kind, "
+                             "without and with gradient checkpointing")
     parser.add_argument("--ceilings", type=pathlib.Path, default=None, metavar="RESULT.json",
                         help="a bench_decoder.py result whose measured ceilings to use (default: the H100's)")
     args = parser.parse_args(argv)
@@ -254,11 +266,14 @@ def main(argv=None) -> dict[str, list[dict]]:
               "(what bench_decoder's peak memory measures, less the allocator's rounding)")
     if args.training:
         for decoder in args.decoders:
-            saved = saved_for_backward(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
-            report[f"{decoder} saved for backward"] = [{"module": k, "gib": v / 2**30} for k, v in saved.items()]
-            print(f"\n{decoder}: saved for the backward {sum(saved.values()) / 2**30:.3f} GiB")
-            for module, nbytes in saved.items():
-                print(f"  {module:28s} {nbytes / 2**30:8.3f} GiB")
+            for checkpointing in (False, True):
+                saved = saved_for_backward(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale],
+                                           args.block_tail, checkpointing)
+                how = " with grad checkpointing" if checkpointing else ""
+                report[f"{decoder} saved for backward{how}"] = [{"module": k, "gib": v / 2**30} for k, v in saved.items()]
+                print(f"\n{decoder}: saved for the backward{how} {sum(saved.values()) / 2**30:.3f} GiB")
+                for module, nbytes in saved.items():
+                    print(f"  {module:28s} {nbytes / 2**30:8.3f} GiB")
     return report
 
 

@@ -110,3 +110,19 @@ def test_fused_block_tail_saves_no_hidden():
     chain = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale)
     fused = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale, block_tail=True)
     assert "ReLU" not in fused and sum(fused.values()) < sum(chain.values())
+
+
+def test_grad_checkpointing_keeps_only_the_block_inputs():
+    """Checkpointed, a block keeps its inputs (one C-wide map a block) instead of what it saves
+    inside (the ReLU outputs are gone); what the upsamplers save stays. NAD, whose blocks save most,
+    keeps less than half."""
+    scale = bench.SCALES["tiny"]
+    totals = {}
+    for decoder in bench.DECODERS:
+        plain = roofline.saved_for_backward(decoder, 64, 2, torch.float32, scale)
+        checkpointed = roofline.saved_for_backward(decoder, 64, 2, torch.float32, scale, grad_checkpointing=True)
+        assert checkpointed[roofline.CHECKPOINTED_INPUTS] > 0 and "ReLU" not in checkpointed
+        assert checkpointed["ConvTranspose2d"] == plain["ConvTranspose2d"]
+        totals[decoder] = sum(checkpointed.values()), sum(plain.values())
+    assert all(ckpt < plain for ckpt, plain in totals.values())
+    assert totals["nad"][0] < totals["nad"][1] / 2

@@ -48,6 +48,7 @@ class ConvStackStage(nn.Module):
         if feature is not None:
             feature = self.input_projection(feature)
             x = feature if x is None else x + feature
+            del feature  # not held while the blocks run: one activation less at the eager peak
         if x is None:
             raise ValueError("the first ConvStack stage needs an input feature")
         # A channels-last [B, X, Y, C] tensor is a channels-last-memory NCHW tensor after this free permute.

@@ -232,6 +232,7 @@ class NADStage(nn.Module):
         if feature is not None:
             feature = self.input_scale(self.input_projection(feature))
             x = feature if x is None else x + feature
+            del feature  # not held while the blocks run: one activation less at the eager peak
         if x is None:
             raise ValueError("the first NAD stage needs an input feature")
         rope = self._rope_tables(x)

@@ -363,3 +363,25 @@ def test_grad_checkpointing_recomputes_blocks_and_changes_no_number(decoder):
     assert len(calls) == blocks
     model.set_grad_checkpointing(False)
     assert step()[2] == blocks
+
+
+@pytest.mark.parametrize("decoder", ["nad", "convstack-l"])
+def test_a_stage_drops_its_projected_feature_before_its_blocks_run(decoder):
+    """Once a stage has added its projected input feature to the running features, nothing holds the
+    feature while the blocks run: one activation less at the eager inference peak."""
+    import weakref
+
+    from surge.models.convstack import ConvStackL
+
+    kwargs = tiny_nad_kwargs()
+    if decoder == "nad":
+        model = NAD(**kwargs, attention_backend="torch")
+    else:
+        model = ConvStackL(**{k: kwargs[k] for k in ("dim_in", "dim_out", "embed_dim", "depth")})
+    stage = model.stages[1]  # a stage with a running input: x + projected feature is a new tensor
+    projected, alive_in_blocks = [], []
+    stage.input_projection.register_forward_hook(lambda m, a, out: projected.append(weakref.ref(out)))
+    stage.blocks[0].register_forward_pre_hook(lambda m, a: alive_in_blocks.append(projected[-1]() is not None))
+    with torch.no_grad():
+        model(random_features(1, 4, 5, kwargs["dim_in"]))
+    assert alive_in_blocks == [False]
