@@ -7,7 +7,8 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
 * modes: ``decoder`` (the decoder alone, on random encoder-like features at the token grid),
   ``model`` (encoder + decoder on an image; the encoder always runs under bf16 autocast, the paper's
   setting, and the policy applies to the decoder) and ``train`` (one decoder training step:
-  forward + backward + AdamW).
+  forward + backward + AdamW; ``--grad-checkpointing`` adds the same step with every block recomputed
+  in the backward, for both decoders).
 * precision policies: ``fp32-strict`` (no TF32 anywhere), ``fp32`` (torch defaults: cuDNN TF32 on,
   matmul TF32 off -- the paper's decoder setting), ``tf32`` (both on), ``bf16`` (autocast).
 * NAD attention backends: ``cuda`` / ``triton`` / ``torch`` run the fused ``na2d_qknorm_rope`` op with
@@ -41,8 +42,15 @@ Examples:
   python benchmarks/bench_decoder.py --quick --profile             # + top CUDA kernels of each decoder
   python benchmarks/bench_decoder.py --policies bf16 fp32 --sizes 512 1024 --backends cuda natten
   python benchmarks/bench_decoder.py --device cpu --quick --sizes 64     # tiny widths on the CPU
+  python benchmarks/bench_decoder.py --compile all --compile-mode reduce-overhead --no-train --profile
+  python benchmarks/bench_decoder.py --quick --grad-checkpointing  # training peak with recomputed blocks
+  python benchmarks/bench_decoder.py --quick --weights runs/surge/checkpoints/step_0120000/model  # trained
   python benchmarks/bench_decoder.py --plots-only benchmarks/results/decoder_<card>_<date>.json
   python benchmarks/bench_decoder.py --merge benchmarks/results/decoder_a_<card>_<date>.json decoder_b_...json
+
+Quality: each policy's points against fp32-strict's (relative L2, MAE_normal) on synthetic scenes.
+Without ``--weights`` the decoders have random weights: the relative L2 is meaningful, the normals
+of a random point map are not.
 """
 
 from __future__ import annotations
