@@ -27,6 +27,10 @@ import sys
 import tempfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.harness import markdown_table  # noqa: E402
+
 DEFAULT_BENCH_ARGS = ["--stages", "128", "256", "512", "--dtypes", "bf16", "fp32", "--passes", "fwd", "fwd+bwd",
                       "--iters", "20"]
 # Not copied into a depth's tree: build outputs (each depth builds its own) and results.
@@ -48,13 +52,6 @@ def summary(rows_by_depth: dict[int, list[dict]]) -> list[dict]:
         times = {int(k.split()[1]): v for k, v in entry.items() if k.startswith("depth ")}
         entry["best depth"] = min(times, key=times.get)
     return list(table.values())
-
-
-def markdown(rows: list[dict]) -> str:
-    columns = list(dict.fromkeys(key for row in rows for key in row))
-    cell = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    return "\n".join(lines + ["| " + " | ".join(cell(row.get(c, "")) for c in columns) + " |" for row in rows])
 
 
 def run_depth(depth: int, work: pathlib.Path, out: pathlib.Path, bench_args: list[str]) -> list[dict]:
@@ -93,7 +90,7 @@ def main(argv=None) -> pathlib.Path:
     with tempfile.TemporaryDirectory(prefix="pipeline_depth_") as work:
         rows = {depth: run_depth(depth, pathlib.Path(work), args.out, bench_args or DEFAULT_BENCH_ARGS)
                 for depth in args.depths}
-    table = markdown(summary(rows))
+    table = markdown_table(summary(rows))
     path = args.out / "pipeline_depth.md"
     path.write_text(f"# na2d pipeline depth (CUDA kernels, device time)\n\n{table}\n")
     print(table)

@@ -21,7 +21,7 @@ def test_summary_puts_every_depth_beside_the_floor_and_names_the_best():
     assert [k for k in fwd if k.startswith("depth")] == ["depth 3 ms", "depth 4 ms", "depth 5 ms"]
     assert fwd["depth 5 ms"] == pytest.approx(0.154 * 0.8) and fwd["floor_ms"] == 0.0455
     assert fwd["best depth"] == 5 and by_pass["fwd+bwd"]["best depth"] == 3
-    assert "| depth 3 ms |" in pipeline_depth.markdown(table)
+    assert "| depth 3 ms |" in pipeline_depth.markdown_table(table)
 
 
 def test_depths_outside_the_kernels_bound_are_refused():

@@ -25,6 +25,27 @@ __device__ __forceinline__ float rope_angle(const float* freqs, int c, int x, in
   return pair < bands ? static_cast<float>(x) * freqs[pair] : static_cast<float>(y) * freqs[pair - bands];
 }
 
+// 8 consecutive channels as fp32 (16-bit types: one 16-byte access; fp32: two); 16-byte aligned.
+template <typename T>
+__device__ __forceinline__ void load_eight(const T* src, float (&v)[8]) {
+  alignas(16) T raw[8];
+#pragma unroll
+  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
+    reinterpret_cast<uint4*>(raw)[c] = reinterpret_cast<const uint4*>(src)[c];
+#pragma unroll
+  for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
+}
+
+template <typename T>
+__device__ __forceinline__ void store_eight(T* dst, const float (&v)[8]) {
+  alignas(16) T raw[8];
+#pragma unroll
+  for (int e = 0; e < 8; ++e) raw[e] = from_float<T>(v[e]);
+#pragma unroll
+  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
+    reinterpret_cast<uint4*>(dst)[c] = reinterpret_cast<const uint4*>(raw)[c];
+}
+
 // Mean and 1 / sqrt(var + eps) of a row whose 8-channel parts are held by `Group` consecutive threads.
 template <int Group, int D>
 __device__ __forceinline__ void group_moments(const float (&v)[8], float eps, float& mean, float& rstd) {
@@ -48,7 +69,6 @@ template <typename T, int D, typename Src, typename Dst, typename Position>
 __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, int which, Src&& src, Dst&& dst,
                                                  Position&& position) {
   constexpr int kGroup = D / 8;
-  constexpr int kChunks = 8 * static_cast<int>(sizeof(T)) / 16;  // 16-byte chunks of 8 channels
   static_assert(kGroup >= 2 && kGroup <= 32 && 32 % kGroup == 0, "normalize_tokens: D must be 16..256, a power of two");
   const int part = threadIdx.x % kGroup;
   const float* weight = n.params + 2 * which * D + part * 8;
@@ -56,14 +76,8 @@ __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, i
   for (int base = 0; base < count; base += static_cast<int>(blockDim.x) / kGroup) {
     const int r = base + static_cast<int>(threadIdx.x) / kGroup;
     const bool live = r < count;  // idle groups still join the shuffles, with zeros
-    alignas(16) T raw[8];
-#pragma unroll
-    for (int c = 0; c < kChunks; ++c)
-      reinterpret_cast<uint4*>(raw)[c] =
-          live ? reinterpret_cast<const uint4*>(src(r))[part * kChunks + c] : make_uint4(0, 0, 0, 0);
-    float v[8];
-#pragma unroll
-    for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
+    float v[8] = {};
+    if (live) load_eight(reinterpret_cast<const T*>(src(r)) + part * 8, v);
     float mean, rstd;
     group_moments<kGroup, D>(v, n.eps, mean, rstd);
     int px = 0, py = 0;
@@ -77,12 +91,7 @@ __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, i
       v[e] = a * c - b * s;
       v[e + 1] = b * c + a * s;
     }
-#pragma unroll
-    for (int e = 0; e < 8; ++e) raw[e] = from_float<T>(v[e]);
-    if (live)
-#pragma unroll
-      for (int c = 0; c < kChunks; ++c)
-        reinterpret_cast<uint4*>(dst(r))[part * kChunks + c] = reinterpret_cast<const uint4*>(raw)[c];
+    if (live) store_eight(reinterpret_cast<T*>(dst(r)) + part * 8, v);
   }
 }
 

@@ -54,11 +54,6 @@ struct GradArgs {
   int rows_per_worker;
 };
 
-template <int D>
-struct RowShape {
-  static constexpr int kPerLane = D / 32;
-};
-
 // The channel paired with element e of this lane (same lane for D >= 64, the neighbour lane for D = 32).
 template <int D>
 __device__ __forceinline__ float partner(const float (&v)[D / 32], int e) {
@@ -187,27 +182,6 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
 }
 
 constexpr int kGradThreads = 256;
-
-// 8 consecutive channels of a row as fp32 (16-bit types: one 16-byte load; fp32: two).
-template <typename T>
-__device__ __forceinline__ void load_eight(const T* src, float (&v)[8]) {
-  alignas(16) T raw[8];
-#pragma unroll
-  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
-    reinterpret_cast<uint4*>(raw)[c] = reinterpret_cast<const uint4*>(src)[c];
-#pragma unroll
-  for (int e = 0; e < 8; ++e) v[e] = to_float(raw[e]);
-}
-
-template <typename T>
-__device__ __forceinline__ void store_eight(T* dst, const float (&v)[8]) {
-  alignas(16) T raw[8];
-#pragma unroll
-  for (int e = 0; e < 8; ++e) raw[e] = from_float<T>(v[e]);
-#pragma unroll
-  for (int c = 0; c < 8 * static_cast<int>(sizeof(T)) / 16; ++c)
-    reinterpret_cast<uint4*>(dst)[c] = reinterpret_cast<const uint4*>(raw)[c];
-}
 
 // "group-rows": block (b, which) owns rows [b R, b R + R) of q (which = 0) or k; R is a multiple of the
 // rows one step of the block covers, so every thread runs the same steps (full-warp shuffles).
