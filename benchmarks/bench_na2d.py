@@ -15,7 +15,8 @@ core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE
 forward (the default), ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile
 normalised in the kernel) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
 inside the kernel; ``fused-cuda-group-rows-kernels`` runs the backward's LayerNorm/RoPE gradient pass
-with D/8 threads a row instead of a warp (``CudaBackend(norm_backward="group-rows")``).
+with D/8 threads a row (the default) and ``fused-cuda-warp-rows-kernels`` with a warp a row
+(``CudaBackend(norm_backward="warp-rows")``).
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -51,7 +52,7 @@ NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "cuda-packed-k
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
                "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "fused-cuda-group-rows-kernels",
-               "unfused-natten")
+               "fused-cuda-warp-rows-kernels", "unfused-natten")
 
 
 def parse_args(argv=None):

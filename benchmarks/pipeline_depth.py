@@ -54,7 +54,15 @@ def summary(rows_by_depth: dict[int, list[dict]]) -> list[dict]:
     return list(table.values())
 
 
-def run_depth(depth: int, work: pathlib.Path, out: pathlib.Path, bench_args: list[str]) -> list[dict]:
+def header(env: dict, argv: list[str]) -> str:
+    """Title and provenance of the table: card, date, this script's command, commit, versions."""
+    command = " ".join(["python3", "benchmarks/pipeline_depth.py", *argv])
+    return (f"# na2d pipeline depth on {env['card']} ({env['date']}; CUDA kernels, device time)\n\n"
+            f"`{command}` at commit {env['commit']}, torch {env['torch']}, driver {env['driver']}.\n")
+
+
+def run_depth(depth: int, work: pathlib.Path, out: pathlib.Path, bench_args: list[str]) -> dict:
+    """bench_na2d's result (env and rows) for the kernels built at ``depth``."""
     tree = work / f"depth-{depth}"
     shutil.copytree(ROOT, tree, ignore=IGNORED)
     env = dict(os.environ, SURGE_OPS_NA2D_STAGES=str(depth))
@@ -65,11 +73,13 @@ def run_depth(depth: int, work: pathlib.Path, out: pathlib.Path, bench_args: lis
         raise SystemExit(f"depth {depth}: the build failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}")
     results = out / f"depth-{depth}"
     env["PYTHONPATH"] = os.pathsep.join([str(tree), *filter(None, [os.environ.get("PYTHONPATH")])])
+    # the copy has no .git: the rows name the commit (and dirty state) of the tree it was copied from
+    env.update(GIT_DIR=str(ROOT / ".git"), GIT_WORK_TREE=str(ROOT))
     print(f"depth {depth}: timing ...", flush=True)
     subprocess.run([sys.executable, str(tree / "benchmarks" / "bench_na2d.py"), "--impls", "cuda-kernels",
                     "--no-fused", "--out", str(results), *bench_args], cwd=tree, env=env, check=True)
     (result,) = results.glob("bench_na2d_*.json")
-    return json.loads(result.read_text())["rows"]
+    return json.loads(result.read_text())
 
 
 def main(argv=None) -> pathlib.Path:
@@ -88,11 +98,11 @@ def main(argv=None) -> pathlib.Path:
         raise SystemExit("pipeline_depth: needs nvcc and a CUDA build of torch (each depth is a build)")
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="pipeline_depth_") as work:
-        rows = {depth: run_depth(depth, pathlib.Path(work), args.out, bench_args or DEFAULT_BENCH_ARGS)
-                for depth in args.depths}
-    table = markdown_table(summary(rows))
+        results = {depth: run_depth(depth, pathlib.Path(work), args.out, bench_args or DEFAULT_BENCH_ARGS)
+                   for depth in args.depths}
+    table = markdown_table(summary({depth: result["rows"] for depth, result in results.items()}))
     path = args.out / "pipeline_depth.md"
-    path.write_text(f"# na2d pipeline depth (CUDA kernels, device time)\n\n{table}\n")
+    path.write_text(header(next(iter(results.values()))["env"], argv) + f"\n{table}\n")
     print(table)
     return path
 

@@ -27,3 +27,10 @@ def test_summary_puts_every_depth_beside_the_floor_and_names_the_best():
 def test_depths_outside_the_kernels_bound_are_refused():
     with pytest.raises(SystemExit):
         pipeline_depth.main(["--depths", "3", "9"])
+
+
+def test_header_names_the_card_the_date_the_command_and_the_commit():
+    env = {"card": "NVIDIA H100 80GB HBM3", "date": "2026-12-14", "commit": "abc1234", "torch": "2.11", "driver": "580"}
+    text = pipeline_depth.header(env, ["--depths", "3", "4"])
+    assert "NVIDIA H100 80GB HBM3 (2026-12-14" in text
+    assert "`python3 benchmarks/pipeline_depth.py --depths 3 4` at commit abc1234" in text

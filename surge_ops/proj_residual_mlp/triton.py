@@ -28,6 +28,17 @@ def row_grid(M: int):
     return lambda meta: (cdiv(M, meta["BLOCK_M"]),)
 
 
+def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
+    """The weights as the kernels take them: the three matrices in the compute dtype, the biases as
+    they are (the kernels add them in fp32). The kernels would round the matrices to the compute dtype
+    as they load them, to the same values; rounding them here first (9 C^2 elements, once a call)
+    keeps every dot operand load in one dtype, the form whose backward has run clean on an H100
+    (bf16 weights), where bf16 compute on fp32 weights hit an illegal address in the row kernel's
+    autotuning (Triton 3.6, 2^18 tokens x 64 channels; docs/kernels.md)."""
+    matrices = {0, 2, 4}  # proj, fc1, fc2 weights in BlockTailWeights order
+    return [(t.to(compute_dtype) if i in matrices else t).contiguous() for i, t in enumerate(weights)]
+
+
 def rows_of(t: torch.Tensor) -> torch.Tensor:
     """``t`` as ``[M, C]`` rows with a unit last stride (a view when it already is one)."""
     flat = t.reshape(-1, t.shape[-1])
@@ -63,7 +74,7 @@ class TritonBackend:
         out_dtype = residual_dtype(x, compute_dtype)
         out = empty((M, C), out_dtype, x.device)
         if M:
-            w = [t.contiguous() for t in weights]
+            w = kernel_weights(weights, compute_dtype)
             tk.proj_residual_mlp_fwd[row_grid(M)](
                 a, xr, out, *w, M, a.stride(0), xr.stride(0), out.stride(0),
                 C=C, HIDDEN=weights.fc1_weight.shape[0], PRECISION=dot_precision(compute_dtype),
@@ -86,7 +97,7 @@ class TritonBackend:
         store_hidden = C >= STORE_HIDDEN_FROM_WIDTH
         # without STORE_HIDDEN the kernel never touches h and d z: any tensor serves as their pointers
         h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
-        w = [t.contiguous() for t in weights]
+        w = kernel_weights(weights, compute_dtype)
         shapes = dict(C=C, HIDDEN=hidden, PRECISION=dot_precision(compute_dtype))
         tk.proj_residual_mlp_bwd_rows[row_grid(M)](
             a, xr, g, d_a, d_y, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),

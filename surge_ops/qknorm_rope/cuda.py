@@ -25,9 +25,10 @@ FORWARD_NORMS = ("staged", "key-prepass", "prepass")
 DEFAULT_FORWARD_NORM = "prepass"
 # The backward's LayerNorm/RoPE gradient pass: "warp-rows" runs one warp a (token, head) row (2.3x its
 # floor at 512^2 x 1 bf16, H100); "group-rows" runs D/8 threads a row with 16-byte accesses, like the
-# forward's row pass. The default moves once the two are timed against each other on a GPU.
+# forward's row pass, and takes the fused forward + backward from 1.068 to 0.970 ms at 512^2 x 1 bf16
+# (device time, H100; 4-8 % faster at 32^2 and 128^2 too: docs/kernels.md, 2026-12-14).
 NORM_BACKWARDS = ("warp-rows", "group-rows")
-DEFAULT_NORM_BACKWARD = "warp-rows"
+DEFAULT_NORM_BACKWARD = "group-rows"
 
 
 @functools.lru_cache(maxsize=32)

@@ -16,6 +16,7 @@ from surge_ops.proj_residual_mlp.reference import (
     BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
 )
 from .kernel_checks import TOLERANCE, rel_err
+from .triton_bounds import bounds_checked, interpreter_builder
 
 ALL_BACKENDS = ["torch", "triton"]
 
@@ -379,21 +380,86 @@ def test_triton_at_the_nad_stage_shapes(side, C, dtype):
     assert_triton_backward_within(attn, x, weights, dtype, TOLERANCE[dtype] if dtype == torch.float32 else 2e-2)
 
 
+def triton_kernels():
+    import importlib
+
+    return importlib.import_module("surge_ops.proj_residual_mlp.triton_kernels")
+
+
+def gpu_tiles(C: int, hidden: int) -> list:
+    """The row kernels' autotuning space on a GPU, pruned for the widths as the GPU prunes it."""
+    import triton
+
+    tk = triton_kernels()
+    space = [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
+             for m, h, k, w, s in tk.TILES]
+    return tk._prune(space, {}, C=C, HIDDEN=hidden)
+
+
 @pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
 def test_gpu_autotune_space_only_offers_tiles_that_cover_the_widths(C, hidden):
     """The GPU's autotuning space, pruned for a shape, keeps only exact tilings that fit the registers
     (the kernel has no masks along C or the hidden width)."""
     if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
         pytest.skip("triton unavailable")
-    import importlib
-
-    import triton
-
-    tk = importlib.import_module("surge_ops.proj_residual_mlp.triton_kernels")
-    space = [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
-             for m, h, k, w, s in tk.TILES]
-    kept = tk._prune(space, {}, C=C, HIDDEN=hidden)
+    kept = gpu_tiles(C, hidden)
     assert kept
     for config in kept:
         m, h, k = (config.kwargs[name] for name in ("BLOCK_M", "BLOCK_H", "BLOCK_K"))
-        assert hidden % h == 0 and C % k == 0 and m * C <= tk.MAX_ACCUMULATOR
+        assert hidden % h == 0 and C % k == 0 and m * C <= triton_kernels().MAX_ACCUMULATOR
+
+
+GPU_TILE_CASES = {
+    # name: (leading dims, C, hidden); token counts smaller than and not divisible by every row tile
+    "narrow": ((3, 7), 32, 128),
+    "nad-stage-5": ((5, 11), 64, 256),
+    "stored-hidden": ((2, 19), 128, 512),
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16-on-fp32-weights"])
+@pytest.mark.parametrize("case", GPU_TILE_CASES)
+def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
+    """Forward and backward with each tile the GPU may autotune to (and the weight-gradient kernel's
+    GPU tile), interpreted with every load and store checked against the tensors the op was given or
+    made: an index past a tensor fails here before it is an illegal address on a GPU."""
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
+    tk = triton_kernels()
+    monkeypatch.setattr(tk, "INTERPRET", False)  # weight_grad_tiles: the GPU's tile
+    lead, C, hidden = GPU_TILE_CASES[case]
+    module, attn, x = make_exact_mask_case(lead, C, hidden, dtype)
+    weights = module.weights().to(torch.float32)
+    grad_out = torch.randn_like(x)
+    want = proj_residual_mlp_reference(attn.double(), x.double(), weights.to(torch.float64), torch.float64)
+    want_grads = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
+                                                      weights.to(torch.float64), torch.float64)
+    grad_tolerance = TOLERANCE[dtype] if dtype == torch.float32 else 2e-2
+    tiles = gpu_tiles(C, hidden)
+    assert len(tiles) > 1  # the case is there to try several
+    for tile in tiles:
+        for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
+            monkeypatch.setattr(kernel, "configs", [tile])
+        with bounds_checked(attn=attn, x=x, grad_out=grad_out, **weights._asdict()) as memory:
+            for helper in ("empty", "kernel_weights", "rows_of"):
+                monkeypatch.setattr(tail_triton, helper, memory.tracking(getattr(tail_triton, helper)))
+            out = tail_triton.BACKEND.forward(attn, x, weights, dtype)
+            grads = tail_triton.BACKEND.backward(grad_out, attn, x, weights, dtype)
+        monkeypatch.undo()  # the helpers, tracked for this tile's storages only
+        monkeypatch.setattr(tk, "INTERPRET", False)
+        assert rel_err(out, want) < TOLERANCE[dtype], tile
+        for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], grads, want_grads):
+            assert rel_err(g, w) < grad_tolerance, (tile, name)
+
+
+def test_bounds_checking_catches_an_index_past_a_tensor():
+    """The check above can fail: the forward told of more rows than its tensors hold."""
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter")
+    tk = triton_kernels()
+    module, attn, x = make_case((20,), 16, 80)
+    w, out = [t.detach().contiguous() for t in module.weights()], torch.empty_like(x)
+    with pytest.raises(Exception, match="outside every tensor"), bounds_checked(attn=attn, x=x, out=out, w0=w[0], w1=w[1],
+                                                                                 w2=w[2], w3=w[3], w4=w[4], w5=w[5]):
+        tk.proj_residual_mlp_fwd[(3,)](attn, x, out, *w, 48, 16, 16, 16, C=16, HIDDEN=80, PRECISION="ieee",
+                                       **tk.dtype_arguments(torch.float32, torch.float32))

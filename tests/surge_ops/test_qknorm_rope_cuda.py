@@ -12,8 +12,8 @@ from surge_ops._checks import neighborhood
 from surge_ops.qknorm_rope import cuda as fused_cuda
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from .kernel_checks import (  # noqa: F401
-    NAD_STAGES, TF32_EXACT_BELOW, TOLERANCE, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_and_strict,
-    rel_err,
+    NAD_STAGES, TF32_EXACT_BELOW, TOLERANCE, assert_fused_within, assert_same_sum_rounded, fused_grad_errors, matmul_tf32,
+    poisoned_and_strict, rel_err,
 )
 
 REASON = fused_cuda.BACKEND.unavailable()
@@ -144,7 +144,7 @@ def test_gradient_passes_agree(case, dtype):
     assert rel_err(group[0], warp[0]) < TOLERANCE[dtype] / 4
     for name, g, w in zip(["q_weight", "q_bias", "k_weight", "k_bias"], group[1:], warp[1:]):
         if name != "k_bias" or rope:  # without RoPE d k_bias is 0 in exact math: only rounding is left
-            assert rel_err(g, w) < TOLERANCE[torch.float32], name
+            assert_same_sum_rounded(g, w, name)
 
 
 def test_opcheck():
