@@ -9,7 +9,8 @@
 #
 # Steps: build, test (TEST_PATHS, default tests; TEST_SPLIT=1 makes each path its own step with its own
 # LIMIT_TEST), sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
-# runs one again with other arguments). Each step's status is recorded; a failed
+# runs one again with other arguments), and on request probe (tests/surge_ops/probe_tail_tiles.py: which
+# block-tail tile faults, one process a tile; LIMIT_PROBE, PROBE_ARGS). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
 set -u
@@ -69,6 +70,10 @@ if has test; then
   else
     cuda_tests pytest_cuda ${TEST_PATHS:-tests}
   fi
+fi
+
+if has probe; then  # not in the default steps: one process per Triton block-tail tile (PROBE_ARGS: see its --help)
+  step probe_tail "${LIMIT_PROBE:-400}" python3 tests/surge_ops/probe_tail_tiles.py --out "$OUT/probe_tail.md" ${PROBE_ARGS:-}
 fi
 
 if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then

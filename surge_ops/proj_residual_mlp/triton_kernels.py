@@ -48,8 +48,15 @@ def weight_grad_tiles(C: int, hidden: int) -> tuple[int, int, int]:
 def _configs() -> list[triton.Config]:
     if INTERPRET:  # one small tile keeps CPU tests quick and exercises the row and slice masks
         return [triton.Config({"BLOCK_M": 16, "BLOCK_H": 16, "BLOCK_K": 16}, num_warps=1, num_stages=1)]
-    return [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
-            for m, h, k, w, s in TILES]
+    return gpu_configs()
+
+
+def gpu_configs(C: int | None = None, hidden: int | None = None) -> list[triton.Config]:
+    """The row kernels' autotuning space on a GPU; with the widths, pruned as the GPU prunes it for them
+    (the bounds-checked CPU tests and ``tests/surge_ops/probe_tail_tiles.py`` run each of these)."""
+    space = [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
+             for m, h, k, w, s in TILES]
+    return space if C is None else _prune(space, {}, C=C, HIDDEN=hidden)
 
 
 def _prune(configs, named_args, **kwargs):

@@ -387,13 +387,7 @@ def triton_kernels():
 
 
 def gpu_tiles(C: int, hidden: int) -> list:
-    """The row kernels' autotuning space on a GPU, pruned for the widths as the GPU prunes it."""
-    import triton
-
-    tk = triton_kernels()
-    space = [triton.Config({"BLOCK_M": m, "BLOCK_H": h, "BLOCK_K": k}, num_warps=w, num_stages=s)
-             for m, h, k, w, s in tk.TILES]
-    return tk._prune(space, {}, C=C, HIDDEN=hidden)
+    return triton_kernels().gpu_configs(C, hidden)
 
 
 @pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
@@ -437,16 +431,15 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
     grad_tolerance = TOLERANCE[dtype] if dtype == torch.float32 else 2e-2
     tiles = gpu_tiles(C, hidden)
     assert len(tiles) > 1  # the case is there to try several
+    allocators = {name: getattr(tail_triton, name) for name in ("empty", "kernel_weights", "rows_of")}
     for tile in tiles:
         for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
             monkeypatch.setattr(kernel, "configs", [tile])
         with bounds_checked(attn=attn, x=x, grad_out=grad_out, **weights._asdict()) as memory:
-            for helper in ("empty", "kernel_weights", "rows_of"):
-                monkeypatch.setattr(tail_triton, helper, memory.tracking(getattr(tail_triton, helper)))
+            for name, make in allocators.items():
+                monkeypatch.setattr(tail_triton, name, memory.tracking(make))
             out = tail_triton.BACKEND.forward(attn, x, weights, dtype)
             grads = tail_triton.BACKEND.backward(grad_out, attn, x, weights, dtype)
-        monkeypatch.undo()  # the helpers, tracked for this tile's storages only
-        monkeypatch.setattr(tk, "INTERPRET", False)
         assert rel_err(out, want) < TOLERANCE[dtype], tile
         for name, g, w in zip(["attn", "x", *BlockTailWeights._fields], grads, want_grads):
             assert rel_err(g, w) < grad_tolerance, (tile, name)
@@ -463,3 +456,23 @@ def test_bounds_checking_catches_an_index_past_a_tensor():
                                                                                  w2=w[2], w3=w[3], w4=w[4], w5=w[5]):
         tk.proj_residual_mlp_fwd[(3,)](attn, x, out, *w, 48, 16, 16, 16, C=16, HIDDEN=80, PRECISION="ieee",
                                        **tk.dtype_arguments(torch.float32, torch.float32))
+
+
+@pytest.mark.parametrize("weights_form", ["bf16", "fp32", "fp32-in-kernel"])
+def test_tile_probe_runs_one_tile_in_each_weight_form(weights_form, monkeypatch):
+    """probe_tail_tiles.py (the GPU script that finds a faulting tile) on the CPU interpreter: each weight
+    form runs the chosen tile and lands near float64. Near, not within 1e-2: on random bf16 inputs some
+    ReLU units flip against float64 (see clear_the_relu_kink), a few % on the fc1 gradients; a kernel
+    that wrote nothing gives NaN (poisoned buffers) and a wrong one errors of order 1."""
+    if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter")
+    from . import probe_tail_tiles
+
+    tk = triton_kernels()
+    for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
+        monkeypatch.setattr(kernel, "configs", kernel.configs)  # restored after the probe sets them
+    monkeypatch.setattr(tail_triton, "kernel_weights", tail_triton.kernel_weights)
+    errors = probe_tail_tiles.run_one(side=5, width=32, tile_index=1, weights_form=weights_form, device="cpu")
+    assert tk.proj_residual_mlp_bwd_rows.configs == [tk.gpu_configs(32, 128)[1]]
+    assert set(errors) == {"out", "attn", "x", *BlockTailWeights._fields}
+    assert max(errors.values()) < 0.15, errors
