@@ -100,7 +100,11 @@ def test_reference_matches_loop(reduction, with_edges, dtype):
                                        weights=weights)
         tol = dict(rtol=1e-10, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(got.double(), want, **tol)
-        torch.testing.assert_close(got_grad.double(), want_grad, **tol)
+        # A gradient element sums the rounding of differences of neighbouring points over depth: in fp32
+        # its error scales with the map's largest gradient, not with its own value (seen 3e-5 of an
+        # element, 3.5e-6 of the gradient's norm, over 3000 seeds).
+        grad_tol = dict(tol, atol=max(tol["atol"], tol["rtol"] * want_grad.abs().max().item()))
+        torch.testing.assert_close(got_grad.double(), want_grad, **grad_tol)
 
 
 def test_reference_gradcheck():
