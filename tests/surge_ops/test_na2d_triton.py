@@ -45,13 +45,13 @@ def make_inputs(B, X, Y, H, D, dtype, device="cpu", kv_heads=None, seed=0):
     return q, k, v
 
 
-def check_against_reference(q, k, v, kernel_size, dilation=1, is_causal=False, scale=None, grad_out=None):
+def check_against_reference(q, k, v, kernel_size, dilation=1, is_causal=False, scale=None):
     """Forward (out, lse) and backward (dq, dk, dv) of the Triton backend vs the float64 reference."""
     nb = neighborhood(kernel_size, dilation, is_causal, q.shape[1:3])
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     tol = TOLERANCE[q.dtype]
     out, lse = na2d_triton.BACKEND.forward(q, k, v, nb, scale)
-    grad_out = torch.randn_like(out) if grad_out is None else grad_out
+    grad_out = torch.randn_like(out)
     grads = na2d_triton.BACKEND.backward(grad_out, q, k, v, out, lse, nb, scale)
 
     q64, k64, v64 = (t.double() for t in (q, k, v))
@@ -92,7 +92,7 @@ GPU_TILE_CASE = (2, 13, 11, 2, 1, 16, 5, (1, 2), False)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-fma-tiles", "bf16-tensor-core-tiles"])
 def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
     """Forward and backward with each tile the GPU may autotune to for this dtype, interpreted with every
-    load and store checked against the tensors given or allocated: an index past a tensor fails here
+    load and store checked against the kernel's tensor arguments: an index past a tensor fails here
     before it is an illegal address on a GPU."""
     if interpreter_builder() is None:
         pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
@@ -100,15 +100,11 @@ def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
 
     B, X, Y, H, kv_heads, D, kernel_size, dilation, causal = GPU_TILE_CASE
     q, k, v = make_inputs(B, X, Y, H, D, dtype, kv_heads=kv_heads)
-    grad_out = torch.randn_like(q)
-    allocators = {name: getattr(na2d_triton, name) for name in ("empty", "unit_last_dim")}
     for tile in tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES:
         for kernel, block_name in ((tk.na2d_fwd, "BLOCK_N"), (tk.na2d_bwd_dq, "BLOCK_N"), (tk.na2d_bwd_dkdv, "BLOCK_M")):
             monkeypatch.setattr(kernel, "configs", [tk._config(block_name, tile)])
-        with bounds_checked(q=q, k=k, v=v, grad_out=grad_out) as memory:
-            for name, make in allocators.items():
-                monkeypatch.setattr(na2d_triton, name, memory.tracking(make))
-            check_against_reference(q, k, v, kernel_size, dilation, causal, grad_out=grad_out)
+        with bounds_checked():
+            check_against_reference(q, k, v, kernel_size, dilation, causal)
 
 
 def test_strided_inputs_and_zero_scale():

@@ -13,6 +13,7 @@ import torch
 import surge_ops
 from surge_ops import occlusion_edges, pgm_loss
 from surge_ops.pgm.op import pgm_forward
+from .triton_bounds import bounds_checked, interpreter_builder
 
 KERNELS = ["triton", "cuda"]
 ALL_BACKENDS = ["torch", *KERNELS]
@@ -310,6 +311,27 @@ def test_compiled_kernel_loss_matches_eager(backend):
     got, got_grad = value_and_grad(compiled, pred, gt, valid, edges)
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(got_grad, want_grad, rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("with_edges", [False, True], ids=["no-edges", "edges"])
+def test_triton_stays_in_bounds_and_matches_the_loop(with_edges):
+    """The Triton kernels under the interpreter with every load and store checked against their tensor
+    arguments, on maps that split both of the 16 x 32 tiles unevenly and a batch that is not a power of
+    two (the per-sample sums' block), against the float64 loop."""
+    if interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter (the GPU runs the same tiles under -m cuda)")
+    backend_device("triton")
+    B, H, W = 3, 19, 37
+    pred, gt, valid = random_maps(B, H, W)
+    edges = random_edges(B, H, W) if with_edges else None
+    weights = torch.rand(B) + 0.5
+    with bounds_checked():
+        got, got_grad = value_and_grad(pgm_loss, pred, gt, valid, edges, reduction="none", backend="triton",
+                                       weights=weights)
+    want, want_grad = value_and_grad(loop_loss, pred.double(), gt.double(), valid, edges, reduction="none",
+                                     weights=weights)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got_grad.double(), want_grad, rtol=1e-5, atol=1e-5 * want_grad.abs().max().item())
 
 
 def test_pgm_is_listed():

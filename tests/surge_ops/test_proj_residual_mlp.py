@@ -415,8 +415,8 @@ GPU_TILE_CASES = {
 @pytest.mark.parametrize("case", GPU_TILE_CASES)
 def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
     """Forward and backward with each tile the GPU may autotune to (and the weight-gradient kernel's
-    GPU tile), interpreted with every load and store checked against the tensors the op was given or
-    made: an index past a tensor fails here before it is an illegal address on a GPU."""
+    GPU tile), interpreted with every load and store checked against the kernel's tensor arguments: an
+    index past a tensor fails here before it is an illegal address on a GPU."""
     if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None or interpreter_builder() is None:
         pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
     tk = triton_kernels()
@@ -431,13 +431,10 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
     grad_tolerance = TOLERANCE[dtype] if dtype == torch.float32 else 2e-2
     tiles = gpu_tiles(C, hidden)
     assert len(tiles) > 1  # the case is there to try several
-    allocators = {name: getattr(tail_triton, name) for name in ("empty", "kernel_weights", "rows_of")}
     for tile in tiles:
         for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
             monkeypatch.setattr(kernel, "configs", [tile])
-        with bounds_checked(attn=attn, x=x, grad_out=grad_out, **weights._asdict()) as memory:
-            for name, make in allocators.items():
-                monkeypatch.setattr(tail_triton, name, memory.tracking(make))
+        with bounds_checked():
             out = tail_triton.BACKEND.forward(attn, x, weights, dtype)
             grads = tail_triton.BACKEND.backward(grad_out, attn, x, weights, dtype)
         assert rel_err(out, want) < TOLERANCE[dtype], tile
@@ -452,10 +449,12 @@ def test_bounds_checking_catches_an_index_past_a_tensor():
     tk = triton_kernels()
     module, attn, x = make_case((20,), 16, 80)
     w, out = [t.detach().contiguous() for t in module.weights()], torch.empty_like(x)
-    with pytest.raises(Exception, match="outside every tensor"), bounds_checked(attn=attn, x=x, out=out, w0=w[0], w1=w[1],
-                                                                                 w2=w[2], w3=w[3], w4=w[4], w5=w[5]):
-        tk.proj_residual_mlp_fwd[(3,)](attn, x, out, *w, 48, 16, 16, 16, C=16, HIDDEN=80, PRECISION="ieee",
-                                       **tk.dtype_arguments(torch.float32, torch.float32))
+    launch = dict(C=16, HIDDEN=80, PRECISION="ieee", **tk.dtype_arguments(torch.float32, torch.float32))
+    with bounds_checked():
+        tk.proj_residual_mlp_fwd[(3,)](attn, x, out, *w, 20, 16, 16, 16, **launch)  # the rows there are
+    with pytest.raises(Exception, match=r"outside every argument, the first 0 bytes past the end of \\?'A"), \
+            bounds_checked():
+        tk.proj_residual_mlp_fwd[(3,)](attn, x, out, *w, 48, 16, 16, 16, **launch)
 
 
 @pytest.mark.parametrize("weights_form", ["bf16", "fp32", "fp32-in-kernel"])

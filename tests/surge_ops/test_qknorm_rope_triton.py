@@ -39,12 +39,12 @@ def make_inputs(B, X, Y, H, D, dtype, device="cpu", seed=0):
     return qkv, params
 
 
-def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, grad_out=None):
+def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True):
     nb = neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     D = qkv.shape[-1] // (3 * heads)
     args = (heads, nb, 1e-6, rope, D**-0.5)
     out, lse = fused_triton.BACKEND.forward(qkv, params, *args)
-    grad_out = torch.randn_like(out) if grad_out is None else grad_out
+    grad_out = torch.randn_like(out)
     grads = fused_triton.BACKEND.backward(grad_out, qkv, params, out, lse, *args)
 
     qkv64, params64 = qkv.double(), [p.double() for p in params]
@@ -77,24 +77,18 @@ def test_matches_reference(case):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-fma-tiles", "bf16-tensor-core-tiles"])
 def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
     """The fused forward (LayerNorm + RoPE on the key halo as it loads) and backward with each tile the
-    GPU may autotune to, every interpreted load and store checked against the tensors given or made."""
+    GPU may autotune to, every interpreted load and store checked against the kernel's tensor arguments."""
     if interpreter_builder() is None:
         pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
     from surge_ops.na2d import triton_kernels as tk
 
     B, X, Y, H, D, kernel_size = 1, 9, 11, 2, 16, 5  # borders, sizes no tile divides; batch is na2d's test
     qkv, params = make_inputs(B, X, Y, H, D, dtype)
-    grad_out = torch.randn(B, X, Y, H * D, dtype=dtype)
-    allocators = [(na2d_triton, "empty"), (na2d_triton, "unit_last_dim"), (fused_triton, "rope_tables")]
-    allocators = [(module, name, getattr(module, name)) for module, name in allocators]
     for tile in tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES:
         for kernel, block_name in ((tk.na2d_fwd, "BLOCK_N"), (tk.na2d_bwd_dq, "BLOCK_N"), (tk.na2d_bwd_dkdv, "BLOCK_M")):
             monkeypatch.setattr(kernel, "configs", [tk._config(block_name, tile)])
-        params_by_name = {f"param{i}": p for i, p in enumerate(params)}
-        with bounds_checked(qkv=qkv, grad_out=grad_out, **params_by_name) as memory:
-            for module, name, make in allocators:
-                monkeypatch.setattr(module, name, memory.tracking(make))
-            check_against_reference(qkv, params, H, kernel_size, grad_out=grad_out)
+        with bounds_checked():
+            check_against_reference(qkv, params, H, kernel_size)
 
 
 def test_public_op_autograd():

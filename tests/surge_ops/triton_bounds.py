@@ -1,8 +1,9 @@
 """Bounds-checked Triton interpreter: every load and store a kernel makes, mask applied, must fall
-inside the storage of one of the tensors it was handed. On a GPU an index past a tensor is at best a
-silent wrong read and at worst an illegal address that kills the process; the interpreter, which
-reads raw host memory, would not notice either. Run a kernel under ``bounds_checked`` with the tile
-configurations the GPU autotunes over, and an out-of-range index is a test failure naming the access."""
+inside the storage of one of the tensors that kernel was launched with. On a GPU an index past a
+tensor is at best a silent wrong read and at worst an illegal address that kills the process; the
+interpreter, which reads raw host memory, would not notice either. Run kernels under
+``bounds_checked()`` with the tile configurations the GPU autotunes over, and an out-of-range index is
+a test failure naming the access and the argument it came nearest to."""
 
 from __future__ import annotations
 
@@ -23,27 +24,18 @@ def interpreter_builder():
     return InterpreterBuilder
 
 
-class Memory:
-    """The storages a bounds-checked kernel may touch: those given, and those ``tracking`` sees made."""
+class LaunchMemory:
+    """The storages of the running kernel's tensor arguments, as (argument, start, bytes)."""
 
-    def __init__(self, tensors: dict[str, torch.Tensor]):
+    def __init__(self):
         self.ranges: list[tuple[str, int, int]] = []
-        for name, t in tensors.items():
-            self.allow(name, t)
 
-    def allow(self, name: str, t: torch.Tensor) -> None:
-        storage = t.untyped_storage()
-        self.ranges.append((name, storage.data_ptr(), storage.nbytes()))
-
-    def tracking(self, make):
-        """``make`` whose tensor results (or lists of them) are allowed as they are made."""
-        def made(*args, **kwargs):
-            result = make(*args, **kwargs)
-            for t in result if isinstance(result, (list, tuple)) else [result]:
-                if isinstance(t, torch.Tensor):
-                    self.allow(f"{make.__name__}() result", t)
-            return result
-        return made
+    def launched_with(self, names: list[str], values: list) -> None:
+        self.ranges = []
+        for name, value in zip(names, values):
+            for t in _tensors(value):
+                storage = t.untyped_storage()
+                self.ranges.append((name, storage.data_ptr(), storage.nbytes()))
 
     def check(self, kind: str, ptrs, mask, element_size: int) -> None:
         addresses = ptrs.data[np.broadcast_to(mask.data, ptrs.data.shape).astype(bool)].astype(np.uint64)
@@ -52,19 +44,40 @@ class Memory:
             inside |= (addresses >= start) & (addresses + np.uint64(element_size) <= start + size)
         if not inside.all():
             outside = addresses[~inside]
-            name, start, size = min(self.ranges, key=lambda r: abs(int(outside[0]) - r[1]))
-            raise AssertionError(f"{kind} of {outside.size} element(s) outside every tensor, the first "
-                                 f"{int(outside[0]) - start:+d} bytes from the start of {name!r} ({size} bytes)")
+            first = int(outside[0])
+            name, start, size = min(self.ranges, key=lambda r: min(abs(first - r[1]), abs(first - r[1] - r[2])))
+            where = (f"{start - first} bytes before the start of" if first < start
+                     else f"{first - start - size} bytes past the end of")
+            raise AssertionError(f"{kind} of {outside.size} element(s) outside every argument, the first "
+                                 f"{where} {name!r} ({size} bytes)")
+
+
+def _tensors(value):
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, (tuple, list)):
+        for item in value:
+            yield from _tensors(item)
+    elif hasattr(value, "base") and isinstance(getattr(value, "base"), torch.Tensor):  # a tensor descriptor
+        yield value.base
 
 
 @contextlib.contextmanager
-def bounds_checked(**tensors: torch.Tensor):
-    """Within the block, interpreted loads and stores may only touch the storages of ``tensors`` and of
-    what the yielded ``Memory`` is told about (``allow``, ``tracking``)."""
+def bounds_checked():
+    """Within the block, each interpreted kernel may only load and store inside its tensor arguments."""
     builder = interpreter_builder()
     assert builder is not None, "bounds_checked needs TRITON_INTERPRET=1"
-    memory = Memory(tensors)
+    from triton.runtime.interpreter import GridExecutor
+
+    memory = LaunchMemory()
+    host_arguments = GridExecutor._init_args_hst
     load, store = builder.create_masked_load, builder.create_masked_store
+
+    def recorded_arguments(self, args_dev, kwargs):
+        args_hst, kwargs_hst = host_arguments(self, args_dev, kwargs)
+        names = [*self.arg_names[: len(args_hst)], *kwargs_hst]
+        memory.launched_with(names, [*args_hst, *kwargs_hst.values()])
+        return args_hst, kwargs_hst
 
     def checked_load(self, ptrs, mask, other, *args):
         memory.check("load", ptrs, mask, np.dtype(_np_dtype(ptrs)).itemsize)
@@ -74,10 +87,12 @@ def bounds_checked(**tensors: torch.Tensor):
         memory.check("store", ptrs, mask, value.data.dtype.itemsize)
         return store(self, ptrs, value, mask, *args)
 
+    GridExecutor._init_args_hst = recorded_arguments
     builder.create_masked_load, builder.create_masked_store = checked_load, checked_store
     try:
         yield memory
     finally:
+        GridExecutor._init_args_hst = host_arguments
         builder.create_masked_load, builder.create_masked_store = load, store
 
 
