@@ -46,16 +46,16 @@ __device__ __forceinline__ void store_eight(T* dst, const float (&v)[8]) {
     reinterpret_cast<uint4*>(dst)[c] = reinterpret_cast<const uint4*>(raw)[c];
 }
 
-// Mean and 1 / sqrt(var + eps) of a row whose 8-channel parts are held by `Group` consecutive threads.
-template <int Group, int D>
-__device__ __forceinline__ void group_moments(const float (&v)[8], float eps, float& mean, float& rstd) {
+// Mean and 1 / sqrt(var + eps) of a D-channel row held N channels a thread by `Group` consecutive threads.
+template <int Group, int D, int N>
+__device__ __forceinline__ void group_moments(const float (&v)[N], float eps, float& mean, float& rstd) {
   float sum = 0.f;
 #pragma unroll
-  for (int e = 0; e < 8; ++e) sum += v[e];
+  for (int e = 0; e < N; ++e) sum += v[e];
   mean = group_sum<Group>(sum) / D;
   float sq = 0.f;
 #pragma unroll
-  for (int e = 0; e < 8; ++e) sq += (v[e] - mean) * (v[e] - mean);
+  for (int e = 0; e < N; ++e) sq += (v[e] - mean) * (v[e] - mean);
   rstd = rsqrtf(group_sum<Group>(sq) / D + eps);
 }
 

@@ -68,17 +68,28 @@ __device__ __forceinline__ void load_row(const T* src, float (&v)[D / 32]) {
   for (int e = 0; e < D / 32; ++e) v[e] = to_float(src[lane * (D / 32) + e]);
 }
 
-// mean and 1 / sqrt(var + eps) of a row held across the warp.
-template <int D>
-__device__ __forceinline__ void row_moments(const float (&v)[D / 32], float eps, float& mean, float& rstd) {
-  float sum = 0.f;
+// LayerNorm's backward for one row of D channels held N a thread by `Group` consecutive threads (x the
+// input, g the gradient of the normalised row, weight this thread's first channel): d x, and this
+// row's shares of the weight and bias gradients (g normed, g) added to dweight / dbias.
+template <int Group, int D, int N>
+__device__ __forceinline__ void layer_norm_backward(const float (&x)[N], const float (&g)[N], const float* weight,
+                                                    float eps, float (&dx)[N], float (&dweight)[N],
+                                                    float (&dbias)[N]) {
+  float mean, rstd;
+  group_moments<Group, D>(x, eps, mean, rstd);
+  float normed[N], dnormed[N], sum_dn = 0.f, sum_dn_n = 0.f;
 #pragma unroll
-  for (int e = 0; e < D / 32; ++e) sum += v[e];
-  mean = group_sum<32>(sum) / D;
-  float sq = 0.f;
+  for (int e = 0; e < N; ++e) {
+    normed[e] = (x[e] - mean) * rstd;
+    dnormed[e] = g[e] * weight[e];
+    sum_dn += dnormed[e];
+    sum_dn_n += dnormed[e] * normed[e];
+    dweight[e] += g[e] * normed[e];
+    dbias[e] += g[e];
+  }
+  const float mean_dn = group_sum<Group>(sum_dn) / D, mean_dn_n = group_sum<Group>(sum_dn_n) / D;
 #pragma unroll
-  for (int e = 0; e < D / 32; ++e) sq += (v[e] - mean) * (v[e] - mean);
-  rstd = rsqrtf(group_sum<32>(sq) / D + eps);
+  for (int e = 0; e < N; ++e) dx[e] = rstd * (dnormed[e] - mean_dn - normed[e] * mean_dn_n);
 }
 
 struct RowCoords {
@@ -154,24 +165,11 @@ __global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
 #pragma unroll
       for (int e = 0; e < D / 32; ++e) g[e] = rotated[e];
     }
-    float mean, rstd;
-    row_moments<D>(x, a.r.norm.eps, mean, rstd);
-    float normed[D / 32], dnormed[D / 32], sum_dn = 0.f, sum_dn_n = 0.f;
-#pragma unroll
-    for (int e = 0; e < D / 32; ++e) {
-      const int ch = lane * (D / 32) + e;
-      normed[e] = (x[e] - mean) * rstd;
-      dnormed[e] = g[e] * weight[ch];
-      sum_dn += dnormed[e];
-      sum_dn_n += dnormed[e] * normed[e];
-      dweight[e] += g[e] * normed[e];
-      dbias[e] += g[e];
-    }
-    const float mean_dn = group_sum<32>(sum_dn) / D, mean_dn_n = group_sum<32>(sum_dn_n) / D;
+    float dx[D / 32];
+    layer_norm_backward<32, D>(x, g, weight + lane * (D / 32), a.r.norm.eps, dx, dweight, dbias);
     T* dst = static_cast<T*>(a.dqkv) + c.token * 3 * HD + which * HD + c.head * D;
 #pragma unroll
-    for (int e = 0; e < D / 32; ++e)
-      dst[lane * (D / 32) + e] = from_float<T>(rstd * (dnormed[e] - mean_dn - normed[e] * mean_dn_n));
+    for (int e = 0; e < D / 32; ++e) dst[lane * (D / 32) + e] = from_float<T>(dx[e]);
   }
   float* out = a.partials + (static_cast<int64_t>(warp) * 2 + which) * 2 * D;
 #pragma unroll
@@ -218,25 +216,9 @@ __global__ void __launch_bounds__(kGradThreads) grad_groups_kernel(GradArgs a) {
         g[e] = first_of_pair;
       }
     }
-    float mean, rstd;
-    group_moments<kGroup, D>(x, a.r.norm.eps, mean, rstd);
-    float normed[8], dnormed[8], sum_dn = 0.f, sum_dn_n = 0.f;
-#pragma unroll
-    for (int e = 0; e < 8; ++e) {
-      normed[e] = (x[e] - mean) * rstd;
-      dnormed[e] = g[e] * weight[e];
-      sum_dn += dnormed[e];
-      sum_dn_n += dnormed[e] * normed[e];
-      dweight[e] += g[e] * normed[e];
-      dbias[e] += g[e];
-    }
-    const float mean_dn = group_sum<kGroup>(sum_dn) / D, mean_dn_n = group_sum<kGroup>(sum_dn_n) / D;
-    if (live) {
-      float dx[8];
-#pragma unroll
-      for (int e = 0; e < 8; ++e) dx[e] = rstd * (dnormed[e] - mean_dn - normed[e] * mean_dn_n);
-      store_eight(static_cast<T*>(a.dqkv) + offset, dx);
-    }
+    float dx[8];
+    layer_norm_backward<kGroup, D>(x, g, weight, a.r.norm.eps, dx, dweight, dbias);
+    if (live) store_eight(static_cast<T*>(a.dqkv) + offset, dx);
   }
   // The block's parameter partials: each row slot's, then summed over the slots in slot order.
   __shared__ float slots[2][kRowsPerStep][D];  // 16 KB for every D

@@ -35,8 +35,8 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
     keeps every dot operand load in one dtype, the form whose backward has run clean on an H100
     (bf16 weights), where bf16 compute on fp32 weights hit an illegal address in the row kernel's
     autotuning (Triton 3.6, 2^18 tokens x 64 channels; docs/kernels.md)."""
-    matrices = {0, 2, 4}  # proj, fc1, fc2 weights in BlockTailWeights order
-    return [(t.to(compute_dtype) if i in matrices else t).contiguous() for i, t in enumerate(weights)]
+    matrices = {name: getattr(weights, name).to(compute_dtype) for name in ("proj_weight", "fc1_weight", "fc2_weight")}
+    return [t.contiguous() for t in weights._replace(**matrices)]
 
 
 def rows_of(t: torch.Tensor) -> torch.Tensor:

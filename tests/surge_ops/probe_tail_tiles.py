@@ -38,7 +38,7 @@ def run_one(side: int, width: int, tile_index: int, weights_form: str, device: s
         BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
     )
 
-    tile = gpu_tiles(width, 4 * width)[tile_index]
+    tile = tk.gpu_configs(width, 4 * width)[tile_index]
     for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
         kernel.configs = [tile]
     if weights_form == "fp32-in-kernel":
@@ -66,12 +66,6 @@ def run_one(side: int, width: int, tile_index: int, weights_form: str, device: s
 def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     a, b = a.double(), b.double()
     return float((a - b).norm() / b.norm())
-
-
-def gpu_tiles(C: int, hidden: int) -> list:
-    from surge_ops.proj_residual_mlp import triton_kernels as tk
-
-    return tk.gpu_configs(C, hidden)
 
 
 def describe(tile) -> str:
@@ -112,7 +106,9 @@ def main(argv=None) -> int:
     if args.child is not None:
         print(json.dumps(run_one(args.side, args.width, args.child, args.weights[0])))
         return 0
-    tiles = gpu_tiles(args.width, 4 * args.width)
+    from surge_ops.proj_residual_mlp import triton_kernels as tk
+
+    tiles = tk.gpu_configs(args.width, 4 * args.width)
     lines = [f"# proj_residual_mlp tiles at {args.side}^2 x {args.width}, bf16 compute, "
              f"{torch.cuda.get_device_name()}", "",
              "| tile | weights | outcome | max rel err vs float64 |", "| --- | --- | --- | --- |"]

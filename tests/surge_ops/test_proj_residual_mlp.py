@@ -386,17 +386,13 @@ def triton_kernels():
     return importlib.import_module("surge_ops.proj_residual_mlp.triton_kernels")
 
 
-def gpu_tiles(C: int, hidden: int) -> list:
-    return triton_kernels().gpu_configs(C, hidden)
-
-
 @pytest.mark.parametrize("C, hidden", [(16, 80), (32, 144), (64, 256), (128, 512), (256, 1024)])
 def test_gpu_autotune_space_only_offers_tiles_that_cover_the_widths(C, hidden):
     """The GPU's autotuning space, pruned for a shape, keeps only exact tilings that fit the registers
     (the kernel has no masks along C or the hidden width)."""
     if surge_ops.backends()["proj_residual_mlp"]["triton"] is not None:
         pytest.skip("triton unavailable")
-    kept = gpu_tiles(C, hidden)
+    kept = triton_kernels().gpu_configs(C, hidden)
     assert kept
     for config in kept:
         m, h, k = (config.kwargs[name] for name in ("BLOCK_M", "BLOCK_H", "BLOCK_K"))
@@ -429,7 +425,7 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
     want_grads = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
                                                       weights.to(torch.float64), torch.float64)
     grad_tolerance = TOLERANCE[dtype] if dtype == torch.float32 else 2e-2
-    tiles = gpu_tiles(C, hidden)
+    tiles = tk.gpu_configs(C, hidden)
     assert len(tiles) > 1  # the case is there to try several
     for tile in tiles:
         for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
