@@ -88,6 +88,12 @@ def matmul_tf32(allowed: bool):
         torch.backends.cuda.matmul.allow_tf32 = previous
 
 
+def poison_empty(monkeypatch, module) -> None:
+    """A Triton backend module's output allocator NaN-fills, so a kernel that skips an element fails."""
+    monkeypatch.setattr(module, "empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
+                                                                                device=device))
+
+
 @pytest.fixture(autouse=True)
 def poisoned_and_strict(monkeypatch):
     """The CUDA extension NaN-fills every buffer it allocates; fp32 runs without TF32."""

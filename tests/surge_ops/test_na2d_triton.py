@@ -18,7 +18,7 @@ from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, poison_empty, rel_err  # noqa: F401
 from .triton_bounds import bounds_checked, interpreter_builder
 
 pytestmark = pytest.mark.skipif(
@@ -27,13 +27,9 @@ pytestmark = pytest.mark.skipif(
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
-
 @pytest.fixture(autouse=True)
 def poisoned_buffers(monkeypatch):
-    def nan_filled(shape, dtype, device):
-        return torch.full(shape, float("nan"), dtype=dtype, device=device)
-
-    monkeypatch.setattr(na2d_triton, "empty", nan_filled)
+    poison_empty(monkeypatch, na2d_triton)
 
 
 def make_inputs(B, X, Y, H, D, dtype, device="cpu", kv_heads=None, seed=0):

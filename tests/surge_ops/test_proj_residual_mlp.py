@@ -15,7 +15,7 @@ from surge_ops.proj_residual_mlp.op import dispatcher, proj_residual_mlp_forward
 from surge_ops.proj_residual_mlp.reference import (
     BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
 )
-from .kernel_checks import TOLERANCE, rel_err
+from .kernel_checks import TOLERANCE, poison_empty, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
 ALL_BACKENDS = ["torch", "triton"]
@@ -30,8 +30,7 @@ def backend_device(backend: str) -> str:
 
 @pytest.fixture(autouse=True)
 def poisoned_output(monkeypatch):
-    monkeypatch.setattr(tail_triton, "empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
-                                                                                        device=device))
+    poison_empty(monkeypatch, tail_triton)
 
 
 class BlockTail(nn.Module):

@@ -15,7 +15,7 @@ from surge_ops.na2d import triton as na2d_triton
 from surge_ops.qknorm_rope import triton as fused_triton
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, rel_err
+from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, poison_empty, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
 pytestmark = pytest.mark.skipif(
@@ -23,12 +23,10 @@ pytestmark = pytest.mark.skipif(
 )
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
+
 @pytest.fixture(autouse=True)
 def poisoned_buffers(monkeypatch):
-    def nan_filled(shape, dtype, device):
-        return torch.full(shape, float("nan"), dtype=dtype, device=device)
-
-    monkeypatch.setattr(na2d_triton, "empty", nan_filled)
+    poison_empty(monkeypatch, na2d_triton)
 
 
 def make_inputs(B, X, Y, H, D, dtype, device="cpu", seed=0):
