@@ -13,6 +13,8 @@
 # block-tail tile faults, one process a tile; LIMIT_PROBE, PROBE_ARGS). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
+# SUITE_DEADLINE (seconds from the start) caps them all: a step gets at most what is left of it, and
+# the steps after it are recorded as skipped.
 set -u
 cd "$(dirname "$0")/.."
 PACK=${OUT:-}
@@ -30,6 +32,14 @@ SUMMARY=$OUT/summary.txt
 step() {  # step NAME SECONDS COMMAND...: runs with a time limit, logs to $OUT/NAME.log, records status
   local name=$1 limit=$2; shift 2
   local t0=$SECONDS
+  if [ -n "${SUITE_DEADLINE:-}" ]; then  # the whole run's seconds: a step gets at most what is left
+    local left=$((SUITE_DEADLINE - SECONDS - 5))
+    if [ "$left" -lt 10 ]; then
+      printf '%-22s skipped: SUITE_DEADLINE=%ss reached\n' "$name" "$SUITE_DEADLINE" | tee -a "$SUMMARY"
+      return 124
+    fi
+    [ "$left" -lt "$limit" ] && limit=$left
+  fi
   echo "=== $name (limit ${limit}s): $*" | tee -a "$OUT/suite.log"
   # SIGINT first: pytest then prints its summary of what ran, and the benchmarks write the rows they
   # have (KeyboardInterrupt); SIGKILL 15 s later if the step is still there.
