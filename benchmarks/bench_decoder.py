@@ -155,7 +155,10 @@ ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 TAIL_SUFFIX = "+tail"
 # the CUDA fused core with a LayerNorm + RoPE row pass (over q and k, or k only) before its forward
 FORWARD_NORM_BACKENDS = {"cuda-staged": "staged", "cuda-prepass": "prepass", "cuda-key-prepass": "key-prepass"}
-BACKENDS = ("cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
+# each NAD block one surge_ops.nad_block call (the model's default on a GPU): the whole block in one
+# kernel up to its width, the split ops (cuBLAS qkv, fused core, fused tail) beyond
+BLOCK_BACKEND = "block"
+BACKENDS = (BLOCK_BACKEND, "cuda", "cuda" + TAIL_SUFFIX, "triton", "natten", "torch")
 NO_BACKEND = "-"  # ConvStack-L has no attention
 
 # The paper's Table (H100, ms, GiB); decoders in fp32, encoders under bf16 autocast.
@@ -180,9 +183,12 @@ class Attention:
     # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS);
     # None: the backend's default
     forward_norm: str | None = None
+    block: bool = False  # each block one surge_ops.nad_block call (backend=None); the rest is then unused
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
+        if name == BLOCK_BACKEND:
+            return cls(fused=True, backend="cuda", block=True)
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
         if base in FORWARD_NORM_BACKENDS:
             return cls(fused=True, backend="cuda", tail=tail, forward_norm=FORWARD_NORM_BACKENDS[base])
@@ -195,6 +201,8 @@ class Attention:
     def unavailable(self) -> str | None:
         import surge_ops
 
+        if self.block:
+            return surge_ops.backends()["nad_block"]["triton"]
         op = "na2d_qknorm_rope" if self.fused else "na2d"
         table = surge_ops.backends().get(op, {})
         if self.backend not in table:
@@ -257,6 +265,7 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
     ``FullModel`` around one (a no-op for ConvStack-L)."""
     decoder = getattr(model, "decoder", model)
     if attention is not None and hasattr(decoder, "set_attention"):
+        decoder.set_fused_block(fused=attention.block)
         decoder.set_attention(fused=attention.fused, backend=attention.backend)
         decoder.set_block_tail(fused=attention.tail)
         if attention.fused and attention.backend == "cuda":
@@ -1186,7 +1195,8 @@ def parse_args(argv=None):
                         help="output sides in px, multiples of 16 (default 256 512 768 1024; --quick: 512)")
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
-                        help="NAD attention: cuda, triton, torch (fused op), natten (the released unfused chain), "
+                        help="NAD attention: block (each block one surge_ops.nad_block call, the model's default "
+                             "on a GPU), cuda, triton, torch (fused op), natten (the released unfused chain), "
                              "unfused-<backend>, cuda-staged / cuda-prepass / cuda-key-prepass (where the CUDA core's forward "
                              "normalises); a '+tail' suffix "
                              "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "

@@ -20,6 +20,8 @@ Examples:
   python benchmarks/roofline.py                                   # NAD and ConvStack-L, 512 px, bf16
   python benchmarks/roofline.py --size 512 --batch 8 --policy tf32
   python benchmarks/roofline.py --block-tail        # NAD blocks ending in the fused proj + MLP op
+  python benchmarks/roofline.py --fused-block       # each NAD block one nad_block kernel where it applies,
+                                                    # and the fused block's floor per stage
   python benchmarks/roofline.py --training          # and what a training forward keeps for the backward
   python benchmarks/roofline.py --ceilings benchmarks/results/decoder_<card>_<date>.json
 """
@@ -49,7 +51,8 @@ POLICY_DTYPES = {"bf16": (torch.bfloat16, "bfloat16_tflops"), "tf32": (torch.flo
 NO_KERNEL = {"view", "_unsafe_view", "reshape", "permute", "transpose", "t", "expand", "unsqueeze", "squeeze",
              "select", "slice", "split", "split_with_sizes", "unbind", "alias", "detach", "as_strided",
              "empty", "empty_strided", "new_empty", "lift_fresh", "dropout"}  # dropout: identity in eval
-KINDS = (("block tail (fused)", ("proj_residual_mlp",)),
+KINDS = (("fused block", ("nad_block",)),
+         ("block tail (fused)", ("proj_residual_mlp",)),
          ("matmul", ("mm", "addmm", "bmm", "baddbmm", "linear")),
          ("convolution", ("conv",)),
          ("attention", ("na2d",)),
@@ -92,7 +95,61 @@ def flops_of(name: str, args, out) -> int:
     if name == "proj_residual_mlp_forward":
         attn, fc1_weight = args[0], args[4]
         return 2 * attn.numel() * (attn.shape[-1] + 2 * fc1_weight.shape[0])
+    if name == "nad_block_forward":
+        x, kernel_size = args[0], args[14]
+        b, sx, sy, c = x.shape
+        return b * fused_block_flops(sx, sy, c, args[9].shape[0], kernel_size)["flops"]
     return 0
+
+
+# The fused block kernel's query tile (surge_ops/nad_block/triton_kernels.py): the halo it recomputes
+# k and v for depends on it.
+FUSED_TILE = (8, 8)
+
+
+def halo_tokens(side_x: int, side_y: int, kernel: int, tile=FUSED_TILE) -> int:
+    """Tokens whose k and v the fused kernel computes for one image: the sum over its query tiles of
+    their halos (each the union of the tile's windows; windows shift inward at the borders)."""
+    def axis(length: int, t: int) -> int:
+        start_of = lambda i: min(max(i - kernel // 2, 0), length - kernel)  # noqa: E731
+        return sum(start_of(min(s + t, length) - 1) + kernel - start_of(s) for s in range(0, length, t))
+
+    return axis(side_x, tile[0]) * axis(side_y, tile[1])
+
+
+def fused_block_flops(side_x: int, side_y: int, width: int, hidden: int, kernel_size) -> dict[str, int]:
+    """FLOPs of one fused NAD block on one image: ``flops`` counts the Linears, the recomputed key/value
+    halo and the attention's k^2 products a query needs; ``kernel_flops`` also the masked products of
+    the kernel's dense tile x halo scores (what the tensor cores really do)."""
+    k = kernel_size[0] if isinstance(kernel_size, (list, tuple)) else kernel_size
+    tokens, halo = side_x * side_y, halo_tokens(side_x, side_y, k)
+    linears = tokens * (2 * width * width + 2 * width * width + 4 * width * hidden) + halo * 4 * width * width
+    useful_attention = 4 * tokens * k * k * width
+    tiles = -(-side_x // FUSED_TILE[0]) * -(-side_y // FUSED_TILE[1])
+    dense_attention = 4 * FUSED_TILE[0] * FUSED_TILE[1] * width * halo  # every tile query against its halo
+    return {"flops": linears + useful_attention, "kernel_flops": linears + dense_attention,
+            "halo_tokens": halo, "tiles": tiles}
+
+
+def fused_block_cost(side: int, width: int, head_dim: int, kernel: int, element: int, batch: int = 1,
+                     backward: bool = False) -> dict[str, float]:
+    """The fused block's floor counts for a ``side x side`` map of ``width`` channels (MLP ratio 4).
+
+    Forward: x read once, the output written once, the weights read once; FLOPs as
+    :func:`fused_block_flops`. Forward + backward (the op recomputes the block in its backward through
+    the split ops): x and the incoming gradient read, d x written, the weights read and their
+    gradients written; the forward's FLOPs, once more for the recompute, and twice the split block's
+    forward FLOPs for the backward itself."""
+    hidden = 4 * width
+    tokens = batch * side * side
+    weights = 3 * width * width + 3 * width + 4 * head_dim + width * width + width + 2 * width * hidden + hidden + width
+    counts = fused_block_flops(side, side, width, hidden, kernel)
+    flops = batch * counts["flops"]
+    bytes_moved = (2 * tokens * width + weights) * element
+    if backward:
+        split_forward = tokens * (8 * width * width + 4 * width * hidden + 4 * kernel * kernel * width)
+        flops, bytes_moved = flops + 3 * split_forward, (3 * tokens * width + 2 * weights) * element
+    return {"bytes": bytes_moved, "flops": flops, "kernel_flops": batch * counts["kernel_flops"]}
 
 
 class OpRecorder(TorchDispatchMode):
@@ -136,27 +193,36 @@ class OpRecorder(TorchDispatchMode):
 
 
 def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-           block_tail: bool = False) -> list[tuple[str, int, int]]:
-    """The ops of one forward; ``block_tail``: the NAD's blocks end in the fused proj_residual_mlp."""
-    return run_recorded(decoder, size, batch, dtype, scale, block_tail).ops
+           block_tail: bool = False, fused_block: bool = False) -> list[tuple[str, int, int]]:
+    """The ops of one forward; ``block_tail``: the NAD's blocks end in the fused proj_residual_mlp;
+    ``fused_block``: blocks up to the fused kernel's width are one nad_block op."""
+    return run_recorded(decoder, size, batch, dtype, scale, block_tail, fused_block).ops
 
 
 def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                 block_tail: bool) -> tuple[torch.nn.Module, list[torch.Tensor]]:
-    """The decoder (eval mode) and its input features for a ``size`` px output, on the meta device."""
+                 block_tail: bool, fused_block: bool = False) -> tuple[torch.nn.Module, list[torch.Tensor]]:
+    """The decoder (eval mode) and its input features for a ``size`` px output, on the meta device.
+    With ``fused_block`` the NAD's blocks up to ``FUSED_UP_TO_WIDTH`` channels are one nad_block op
+    each (as backend=None runs them on a GPU) and wider ones the per-op path with the fused tail
+    (what the split backend runs)."""
+    from surge_ops.nad_block.triton import FUSED_UP_TO_WIDTH
+
     with torch.device("meta"):
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
-        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail))
+        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail or fused_block))
+        for block in getattr(model.decoder, "blocks", list)():
+            # the meta device is not a GPU: a named backend runs the op (its fake) all the same
+            block.set_fused_block(fused_block and block.attn.embed_dim <= FUSED_UP_TO_WIDTH, "split")
         grid = size // bench.UPSAMPLING
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     return model, features
 
 
 def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                 block_tail: bool = False) -> OpRecorder:
+                 block_tail: bool = False, fused_block: bool = False) -> OpRecorder:
     """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
-    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail)
+    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail, fused_block)
     recorder = OpRecorder()
     with torch.inference_mode(), recorder, warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -223,6 +289,29 @@ def summarise(ops, ceilings: dict, rate_key: str) -> list[dict]:
     return sorted(rows, key=lambda r: -r["floor_ms"])
 
 
+def fused_block_stages(size: int, batch: int, dtype: torch.dtype, ceilings: dict, rate_key: str,
+                       head_dim: int = 64, kernel: int = 9) -> list[dict]:
+    """The fused block's floor at each NAD stage of a ``size`` px output (widths 1024 ... 64), and the
+    time its tensor cores need for the dense tile x halo scores it really computes."""
+    bandwidth, rate = ceilings["copy_gbs"] * 1e9, ceilings[rate_key] * 1e12
+    element = torch.empty((), dtype=dtype).element_size()
+    rows = []
+    print(f"\nfused NAD block (one kernel, 8 x 8 query tiles) per stage, batch {batch}: its floor "
+          "(x read + output written once; FLOPs incl. the recomputed k/v halo)")
+    print(f"{'stage':>12s} {'MB':>8s} {'GFLOP':>8s} {'bytes ms':>9s} {'FLOP ms':>9s} {'floor ms':>9s} {'dense ms':>9s}")
+    for level, width in enumerate((1024, 512, 256, 128, 64)):
+        side = size // bench.UPSAMPLING * 2**level
+        cost = fused_block_cost(side, width, head_dim, kernel, element, batch)
+        row = {"stage": f"{side}^2x{width}", "mb": cost["bytes"] / 1e6, "gflop": cost["flops"] / 1e9,
+               "bytes_ms": cost["bytes"] / bandwidth * 1e3, "flops_ms": cost["flops"] / rate * 1e3,
+               "dense_ms": cost["kernel_flops"] / rate * 1e3}
+        row["floor_ms"] = max(row["bytes_ms"], row["flops_ms"])
+        rows.append(row)
+        print(f"{row['stage']:>12s} {row['mb']:8.1f} {row['gflop']:8.2f} {row['bytes_ms']:9.4f} {row['flops_ms']:9.4f} "
+              f"{row['floor_ms']:9.4f} {row['dense_ms']:9.4f}")
+    return rows
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--decoders", nargs="+", default=list(bench.DECODERS), choices=bench.DECODERS)
@@ -233,6 +322,9 @@ def parse_args(argv=None):
     parser.add_argument("--block-tail", action="store_true",
                         help="the NAD's blocks end in the fused proj + residual + MLP + residual op "
                              "(surge_ops.proj_residual_mlp: one read of attn and x, one write)")
+    parser.add_argument("--fused-block", action="store_true",
+                        help="NAD blocks up to the fused kernel's width run as one surge_ops.nad_block op (x read, "
+                             "output written), wider ones the split ops; also prints the fused block's floor per stage")
     parser.add_argument("--training", action="store_true",
                         help="also print the bytes a training forward saves for the backward, by module kind, "
                              "without and with gradient checkpointing")
@@ -250,7 +342,8 @@ def main(argv=None) -> dict[str, list[dict]]:
     dtype, rate_key = POLICY_DTYPES[args.policy]
     report, peaks = {}, {}
     for decoder in args.decoders:
-        recorder = run_recorded(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail)
+        recorder = run_recorded(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale], args.block_tail,
+                                args.fused_block)
         ops = recorder.ops
         rows = report[decoder] = summarise(ops, ceilings, rate_key)
         peaks[decoder] = recorder.peak_bytes
@@ -264,6 +357,8 @@ def main(argv=None) -> dict[str, list[dict]]:
         nad, conv = (peaks[d] for d in bench.DECODERS)
         print(f"\npeak of the forward's own tensors, NAD / ConvStack-L: {nad / conv:.2f} "
               "(what bench_decoder's peak memory measures, less the allocator's rounding)")
+    if args.fused_block:
+        report["fused block per stage"] = fused_block_stages(args.size, args.batch, dtype, ceilings, rate_key)
     if args.training:
         for decoder in args.decoders:
             for checkpointing in (False, True):

@@ -1,5 +1,5 @@
 """SurGe operators: neighborhood attention, the fused NAD attention core, the fused NAD block tail
-(proj + residual + MLP + residual), the PGM loss.
+(proj + residual + MLP + residual), a whole NAD block in one op, the PGM loss.
 
 Each op has one signature and several backends (``cuda``, ``triton``, ``torch`` and, for
 ``na2d``, ``natten``); ``backends()`` tells which can run on this machine and why not.
@@ -8,6 +8,7 @@ Each op has one signature and several backends (``cuda``, ``triton``, ``torch`` 
 from ._dispatch import BackendUnavailableError
 from ._extension import build_info
 from .na2d import na2d
+from .nad_block import NADBlockWeights, nad_block
 from .pgm import occlusion_edges, pgm_loss
 from .proj_residual_mlp import proj_residual_mlp
 from .qknorm_rope import na2d_qknorm_rope
@@ -15,7 +16,7 @@ from .qknorm_rope import na2d_qknorm_rope
 __version__ = "0.1.0"
 
 
-_OPS = ("na2d", "qknorm_rope", "proj_residual_mlp", "pgm")
+_OPS = ("na2d", "qknorm_rope", "proj_residual_mlp", "nad_block", "pgm")
 
 
 def _dispatchers():
@@ -35,4 +36,4 @@ def backends() -> dict[str, dict[str, str | None]]:
     return {d.op: d.availability() for d in _dispatchers()}
 
 
-__all__ = ["na2d", "na2d_qknorm_rope", "proj_residual_mlp", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]
+__all__ = ["na2d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]

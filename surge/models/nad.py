@@ -11,12 +11,14 @@ upsampler's convs see a channels-last NCHW view. ``NAD.forward`` takes and retur
 the released module (permuted views, no copies for channels-last inputs);
 ``forward_channels_last`` is the same without the permutes.
 
-With :meth:`NAD.set_block_tail` a block's ``proj``, MLP and both residual sums run as one
-``surge_ops.proj_residual_mlp`` call, which keeps the MLP's 4C-wide hidden on chip.
-
-Attention runs through the fused ``surge_ops.na2d_qknorm_rope`` (``fused_attention=True``) or the
-unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``, ``surge_ops.na2d``), switchable per
-model with :meth:`NAD.set_attention`. Parameter names are the released ones.
+On a GPU each block runs as one ``surge_ops.nad_block`` call (:meth:`NAD.set_fused_block`): the whole
+block in one kernel where that pays, its component ops elsewhere, and a backward that recomputes the
+block from its input. With the fused block off (the per-op path, and the default on the CPU), the
+block is its modules: attention through the fused ``surge_ops.na2d_qknorm_rope``
+(``fused_attention=True``) or the unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``,
+``surge_ops.na2d``), switchable with :meth:`NAD.set_attention`; with :meth:`NAD.set_block_tail` a
+block's ``proj``, MLP and both residual sums run as one ``surge_ops.proj_residual_mlp`` call.
+Parameter names are the released ones.
 """
 
 from __future__ import annotations
@@ -148,6 +150,8 @@ class NADBlock(nn.Module):
         self.ls2 = LayerScale(dim, init_values) if init_values is not None else nn.Identity()
         self.fused_tail = False
         self.tail_backend: str | None = None
+        self.fused_block = True
+        self.block_backend: str | None = None
 
     @property
     def can_fuse_tail(self) -> bool:
@@ -159,7 +163,39 @@ class NADBlock(nn.Module):
         biases = all(layer.bias is not None for layer in (self.attn.proj, fc1, fc2))
         return plain and type(act) is nn.ReLU and no_dropout and biases
 
+    @property
+    def can_fuse_block(self) -> bool:
+        """``surge_ops.nad_block`` computes the released block: the fused tail's conditions, QK LayerNorm
+        with the released RoPE temperature, and a qkv bias."""
+        return self.can_fuse_tail and self.attn.can_fuse and self.attn.qkv.bias is not None
+
+    def block_weights(self) -> surge_ops.NADBlockWeights:
+        attn, (fc1, _, fc2) = self.attn, self.mlp
+        return surge_ops.NADBlockWeights(
+            attn.qkv.weight, attn.qkv.bias, attn.q_norm.weight, attn.q_norm.bias, attn.k_norm.weight,
+            attn.k_norm.bias, attn.proj.weight, attn.proj.bias, fc1.weight, fc1.bias, fc2.weight, fc2.bias,
+        )
+
+    def block_arguments(self) -> dict:
+        """``surge_ops.nad_block``'s keyword arguments for this block (all but ``backend``)."""
+        attn = self.attn
+        return dict(heads=attn.num_heads, kernel_size=attn.kernel_size, dilation=attn.dilation, eps=attn.q_norm.eps,
+                    rope=attn.rope_temperature is not None, scale=attn.scale)
+
+    def set_fused_block(self, fused: bool | None = None, backend: str | None = None) -> "NADBlock":
+        if fused is not None:
+            self.fused_block = fused
+        self.block_backend = backend
+        return self
+
+    def runs_fused_block(self, x: Tensor) -> bool:
+        """The fused block is the default where a kernel backend can run it (a GPU); on the CPU it runs
+        only when a backend is named (its backward recomputes the block, which costs a CPU forward)."""
+        return self.fused_block and self.can_fuse_block and (x.is_cuda or self.block_backend is not None)
+
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        if self.runs_fused_block(x):
+            return surge_ops.nad_block(x, self.block_weights(), backend=self.block_backend, **self.block_arguments())
         if self.fused_tail and self.can_fuse_tail:
             fc1, _, fc2 = self.mlp
             return surge_ops.proj_residual_mlp(
@@ -257,9 +293,10 @@ class NAD(StagedDecoder):
     projection (None: none). SurGe uses ``dim_in=[1026, 2, 2, 2, 2]`` (encoder features + UV, then UV
     only) and ``dim_out=[None, None, None, None, 3]``. Per-stage arguments take a value or a list.
 
-    ``fused_attention`` / ``attention_backend`` choose the attention implementation and
-    ``fused_block_tail`` whether each block's proj + MLP + residuals run as one op
-    (:meth:`set_block_tail`); runtime choices, not part of the checkpoint.
+    ``fused_block`` runs each block as one ``surge_ops.nad_block`` call on a GPU
+    (:meth:`set_fused_block`); with it off, ``fused_attention`` / ``attention_backend`` choose the
+    attention implementation and ``fused_block_tail`` whether each block's proj + MLP + residuals
+    run as one op (:meth:`set_block_tail`). Runtime choices, not part of the checkpoint.
     """
 
     def __init__(
@@ -285,6 +322,7 @@ class NAD(StagedDecoder):
         fused_attention: bool = True,
         attention_backend: str | None = None,
         fused_block_tail: bool = False,
+        fused_block: bool = True,
     ):
         super().__init__()
         n = len(embed_dim)
@@ -308,12 +346,25 @@ class NAD(StagedDecoder):
         )
         self.set_attention(fused=fused_attention, backend=attention_backend)
         self.set_block_tail(fused=fused_block_tail)
+        self.set_fused_block(fused=fused_block)
 
     def attention_modules(self) -> list[NeighborhoodAttention2d]:
         return [m for m in self.modules() if isinstance(m, NeighborhoodAttention2d)]
 
+    def blocks(self) -> list[NADBlock]:
+        return [m for m in self.modules() if isinstance(m, NADBlock)]
+
+    def set_fused_block(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
+        """Each block as one ``surge_ops.nad_block`` call (``fused``; on by default, where a GPU runs
+        it, and for blocks it can compute), and its backend (None: automatic; a name also runs it on
+        the CPU). Off: the per-op path, configured by :meth:`set_attention` and :meth:`set_block_tail`."""
+        for block in self.blocks():
+            block.set_fused_block(fused, backend)
+        return self
+
     def set_attention(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
-        """Fused op or unfused path (``fused``), and the surge_ops backend (None: automatic)."""
+        """The per-op path's attention: fused op or unfused path (``fused``), and the surge_ops backend
+        (None: automatic). Blocks running as one fused block (:meth:`set_fused_block`) ignore it."""
         for module in self.attention_modules():
             if fused is not None:
                 module.fused = fused
@@ -321,12 +372,11 @@ class NAD(StagedDecoder):
         return self
 
     def set_block_tail(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
-        """Each block's proj + residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call
+        """The per-op path's block tail: proj + residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call
         (``fused``; blocks with norms, LayerScales or another activation keep the module chain), and
         its backend (None: automatic). Off by default."""
-        for block in self.modules():
-            if isinstance(block, NADBlock):
-                if fused is not None:
-                    block.fused_tail = fused
-                block.tail_backend = backend
+        for block in self.blocks():
+            if fused is not None:
+                block.fused_tail = fused
+            block.tail_backend = backend
         return self

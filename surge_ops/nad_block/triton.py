@@ -1,0 +1,88 @@
+"""The ``triton`` backend of ``nad_block``: the whole block's forward in one kernel
+(``triton_kernels.py``, imported only when it runs); the backward recomputes the block through the
+``split`` backend's ops, whose backward kernels are fused."""
+
+from __future__ import annotations
+
+import torch
+
+from .._triton import device_refusal, dot_precision, interpreter_refusal, triton_unavailable
+from ..na2d.triton import tile_grid
+from ..proj_residual_mlp.reference import residual_dtype
+from ..qknorm_rope.triton import rope_tables
+from .backends import split_block
+
+WIDTHS = (16, 32, 64, 128, 256)
+DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+MAX_KERNEL = 13
+# backend=None runs the fused kernel up to this width. Beyond it one block is compute-bound and the
+# recomputed key/value halo (12 C^2 FLOPs a token) costs more than reading k and v back
+# (triton_kernels.py has the count): the split backend's cuBLAS Linears run those stages.
+FUSED_UP_TO_WIDTH = 128
+
+
+def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
+    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
+    """The matrices in the compute dtype (rounded once here, as the Linears round them), everything
+    else as it is (the kernel reads biases and LayerNorm parameters in fp32)."""
+    matrices = ("qkv_weight", "proj_weight", "fc1_weight", "fc2_weight")
+    rounded = weights._replace(**{name: getattr(weights, name).to(compute_dtype) for name in matrices})
+    return [t.contiguous() for t in rounded]
+
+
+class TritonBackend:
+    name = "triton"
+
+    def unavailable(self) -> str | None:
+        return triton_unavailable()
+
+    def unsupported(self, x, weights, cfg) -> str | None:
+        C = x.shape[-1]
+        head_dim, hidden = C // cfg.heads, weights.fc1_weight.shape[0]
+        if C not in WIDTHS:
+            return f"width {C} is not one of {WIDTHS}"
+        if head_dim < 16:
+            return f"head_dim {head_dim} is under 16 (the tensor-core dot's smallest side)"
+        if hidden % 16:
+            return f"hidden width {hidden} is not a multiple of 16"
+        if cfg.compute_dtype not in DTYPES or x.dtype not in DTYPES:
+            return f"dtypes {x.dtype} / {cfg.compute_dtype} are not fp32, bf16 or fp16"
+        if max(cfg.nb.kernel_size) > MAX_KERNEL:
+            return f"kernel_size {cfg.nb.kernel_size} exceeds {MAX_KERNEL}"
+        return device_refusal(x)
+
+    def auto_refusal(self, x, weights, cfg) -> str | None:
+        if x.shape[-1] > FUSED_UP_TO_WIDTH:
+            return f"width {x.shape[-1]} > {FUSED_UP_TO_WIDTH}: the block is compute-bound, the split backend's cuBLAS Linears run it"
+        if cfg.compute_dtype == torch.float32 and dot_precision(torch.float32) == "ieee" and x.device.type == "cuda":
+            return "exact fp32 Linear layers are compute-bound, and cuBLAS's SGEMM outruns Triton's FMA dot"
+        return interpreter_refusal(x)
+
+    def forward(self, x, weights, cfg):
+        from . import triton_kernels as tk
+
+        B, X, Y, C = x.shape
+        x = x if x.stride(-1) == 1 else x.contiguous()
+        out_dtype = residual_dtype(x, cfg.compute_dtype)
+        out = empty((B, X, Y, C), out_dtype, x.device)
+        if out.numel() == 0:
+            return out
+        sin, cos = rope_tables(X, Y, C // cfg.heads, cfg.nb, x.device)
+        (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
+        tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
+            x, out, *kernel_weights(weights, cfg.compute_dtype), sin, cos,
+            *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
+            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope,
+            PRECISION=dot_precision(cfg.compute_dtype), **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
+        )
+        return out
+
+    def differentiable(self, x, weights, cfg):
+        return split_block(x, weights, cfg)
+
+
+BACKEND = TritonBackend()

@@ -1,0 +1,162 @@
+"""The Triton forward of ``nad_block``: a whole NAD block in one kernel, nothing but x read and the
+block's output written.
+
+Each program owns one ``TX x TY`` query tile of one dilation group of one image (the tiling and
+the halo of ``na2d.triton_kernels``). For each head it
+
+* projects the tile's tokens to q (``x @ Wq_h^T``), LayerNorms and rotates them;
+* walks the tile's key halo in chunks of ``BLOCK_N`` tokens: loads their x, projects them to k and
+  v (the halo's k and v are recomputed from x, never read: see the count below), LayerNorms and
+  rotates k, and runs the online softmax;
+* multiplies the head's attention output into the proj accumulator (``a_h @ Wproj[:, h]^T``).
+
+Then ``y = x + proj(a)`` and the MLP, its 4C hidden walked in ``BLOCK_H`` slices as in the block
+tail kernel, and ``out = y + mlp(y)`` is written once.
+
+The count that chose recomputation (per token, one block, C channels, k = 9, an 8 x 8 tile whose
+halo is 16 x 16, 4x the tile): reading a materialised k and v instead needs a kernel that writes
+them first (x read, 2C written) and this one reading them back (2C): 5C more elements of memory
+traffic than the 2C of this kernel. Recomputing them costs (4 - 1) * 4 C^2 = 12 C^2 more FLOPs. In
+bf16 on an H100 (3.0 TB/s copy, 800 TFLOP/s dense) that is, per token, 0.21 ns of traffic against
+0.06 ns of arithmetic at C = 64 (the 512^2 stage), 0.43 against 0.25 at C = 128 (256^2) and 0.85
+against 0.98 at C = 256 (128^2): recomputation wins where the block is memory-bound and breaks even
+at C = 256. ``python benchmarks/roofline.py --fused-block`` prints the whole count per stage.
+"""
+
+from __future__ import annotations
+
+import triton
+import triton.language as tl
+
+from .._triton_math import INTERPRET, dot, to_dtype
+from ..na2d.triton_kernels import _halo_chunk, _in_window, _norm_rope, _query_tile
+from ..proj_residual_mlp.triton_kernels import TL_DTYPES, _hidden_slice, dtype_arguments  # noqa: F401
+
+# (TX, TY, BLOCK_N, BLOCK_H, num_warps, num_stages). The query tile is 8 x 8 or 8 x 16 tokens: the
+# halo a tile recomputes grows as (T + k - 1)^2 / T^2 for small tiles and the wasted (masked) products
+# of its attention as (T + k - 1)^2 / k^2 for large ones; 8 x 8 minimises their sum at k = 9.
+TILES = [(8, 8, 64, 32, 4, 2), (8, 8, 64, 64, 8, 2), (8, 8, 32, 32, 4, 2), (8, 8, 64, 32, 8, 3),
+         (8, 16, 64, 32, 8, 2)]
+# Two [tile, C] fp32 accumulators (proj, then the MLP) live in registers: keep tile * C within 64 KiB.
+MAX_ACCUMULATOR = 128 * 128
+
+
+def _config(tile) -> triton.Config:
+    tx, ty, block_n, block_h, warps, stages = tile
+    return triton.Config({"TX": tx, "TY": ty, "BLOCK_N": block_n, "BLOCK_H": block_h}, num_warps=warps,
+                         num_stages=stages)
+
+
+def _configs() -> list[triton.Config]:
+    if INTERPRET:  # one small tile keeps CPU tests quick and exercises every tile and slice mask
+        return [_config((4, 8, 16, 16, 1, 1))]
+    return gpu_configs()
+
+
+def gpu_configs(C: int | None = None, hidden: int | None = None) -> list[triton.Config]:
+    """The kernel's autotuning space on a GPU; with the widths, pruned as the GPU prunes it for them
+    (the bounds-checked CPU tests run each of these)."""
+    space = [_config(tile) for tile in TILES]
+    return space if C is None else _prune(space, {}, C=C, HIDDEN=hidden)
+
+
+def _prune(configs, named_args, **kwargs):
+    C, hidden = kwargs.get("C", named_args.get("C")), kwargs.get("HIDDEN", named_args.get("HIDDEN"))
+    fits = [c for c in configs if hidden % c.kwargs["BLOCK_H"] == 0
+            and c.kwargs["TX"] * c.kwargs["TY"] * C <= MAX_ACCUMULATOR]
+    return fits or [min(configs, key=lambda c: c.kwargs["TX"] * c.kwargs["TY"] * c.kwargs["BLOCK_H"])]
+
+
+@triton.jit
+def _tokens(base, px, py, valid, stride_x, stride_y, C: tl.constexpr):
+    """The [R, C] rows of x at map positions (px, py); zero where not valid."""
+    c = tl.arange(0, C)
+    return tl.load(base + (px * stride_x + py * stride_y)[:, None] + c[None, :], mask=valid[:, None], other=0.0)
+
+
+@triton.jit
+def _head_weight(W, row0, C: tl.constexpr, D: tl.constexpr, COMPUTE: tl.constexpr):
+    """W[row0 : row0 + D, :].T as a [C, D] operand: one head's slice of the qkv Linear."""
+    c = tl.arange(0, C)
+    d = tl.arange(0, D)
+    return to_dtype(tl.load(W + (row0 + d)[None, :] * C + c[:, None]), COMPUTE)
+
+
+@triton.jit
+def _linear_head(x_c, w, Bias, row0, D: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr):
+    """x_c @ w + bias[row0 : row0 + D], rounded to the compute dtype as a Linear's output is."""
+    d = tl.arange(0, D)
+    return to_dtype(dot(x_c, w, PRECISION) + tl.load(Bias + row0 + d).to(tl.float32)[None, :], COMPUTE)
+
+
+@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION"],
+                 prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
+@triton.jit
+def nad_block_fwd(
+    X, OUT, QKV_W, QKV_B, QN_W, QN_B, KN_W, KN_B, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, SIN, COS,
+    sxb, sxx, sxy, sob, sox, soy,
+    XS, YS, DX, DY, scale_log2, eps,
+    C: tl.constexpr, HEADS: tl.constexpr, HIDDEN: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr,
+    ROPE: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, DTYPES: tl.constexpr,
+    PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_H: tl.constexpr,
+):
+    D: tl.constexpr = C // HEADS
+    gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
+        XS, YS, DX, DY, KX, KY, False, False, TX, TY)
+    b = tl.program_id(1).to(tl.int64)
+    x_base = X + b * sxb
+    c = tl.arange(0, C)
+    d = tl.arange(0, D)
+
+    p = tl.zeros((TX * TY, C), dtype=tl.float32)  # proj(a) before its bias, summed head by head
+    for h in range(HEADS):
+        x_c = to_dtype(_tokens(x_base, qx, qy, q_valid, sxx, sxy, C), COMPUTE)
+        q = _linear_head(x_c, _head_weight(QKV_W, h * D, C, D, COMPUTE), QKV_B, h * D, D, COMPUTE, PRECISION)
+        q = to_dtype(_norm_rope(q.to(tl.float32), QN_W, QN_B, eps, qx, qy, q_valid, SIN, COS, XS, COMPUTE, D, ROPE),
+                     COMPUTE)
+        w_k = _head_weight(QKV_W, C + h * D, C, D, COMPUTE)
+        w_v = _head_weight(QKV_W, 2 * C + h * D, C, D, COMPUTE)
+
+        m_i = tl.full((TX * TY,), float("-inf"), tl.float32)
+        l_i = tl.zeros((TX * TY,), tl.float32)
+        acc = tl.zeros((TX * TY, D), tl.float32)
+        for n0 in range(0, rows * cols, BLOCK_N):
+            k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
+            x_k = to_dtype(_tokens(x_base, kx, ky, k_valid, sxx, sxy, C), COMPUTE)
+            k = _linear_head(x_k, w_k, QKV_B, C + h * D, D, COMPUTE, PRECISION)
+            k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, kx, ky, k_valid, SIN, COS, XS, COMPUTE, D,
+                                    ROPE), COMPUTE)
+            v = _linear_head(x_k, w_v, QKV_B, 2 * C + h * D, D, COMPUTE, PRECISION)
+            s = dot(q, tl.trans(k), PRECISION) * scale_log2
+            visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
+            s = tl.where(visible, s, float("-inf"))
+            m_new = tl.maximum(m_i, tl.max(s, 1))
+            # A chunk may hold none of a query's keys: keep exp2 away from (-inf) - (-inf).
+            m_use = tl.where(m_new > float("-inf"), m_new, 0.0)
+            alpha = tl.exp2(m_i - m_use)
+            prob = tl.exp2(s - m_use[:, None])
+            l_i = l_i * alpha + tl.sum(prob, 1)
+            acc = acc * alpha[:, None] + dot(to_dtype(prob, COMPUTE), v, PRECISION)
+            m_i = m_new
+
+        # Rows past the map's edge saw no keys; keep their (unstored) values finite.
+        l_i = tl.where(q_valid, l_i, 1.0)
+        a = to_dtype(acc / l_i[:, None], COMPUTE)
+        w_p = tl.load(PROJ_W + c[None, :] * C + (h * D + d)[:, None])  # [D, C] = proj_w[:, head h].T
+        p += dot(a, to_dtype(w_p, COMPUTE), PRECISION)
+
+    p = to_dtype(p + tl.load(PROJ_B + c).to(tl.float32)[None, :], COMPUTE)
+    x = _tokens(x_base, qx, qy, q_valid, sxx, sxy, C)
+    y = to_dtype(x.to(tl.float32) + p.to(tl.float32), OUT_DTYPE)
+    y_c = to_dtype(y, COMPUTE)
+
+    m = tl.zeros((TX * TY, C), dtype=tl.float32)  # fc2(relu(fc1(y))) before its bias
+    for h0 in range(0, HIDDEN, BLOCK_H):
+        hs = h0 + tl.arange(0, BLOCK_H)
+        hidden = _hidden_slice(y_c, FC1_W, FC1_B, hs, C, COMPUTE, PRECISION)
+        w2 = tl.load(FC2_W + c[None, :] * HIDDEN + hs[:, None])  # [BLOCK_H, C] = fc2_w[:, hs].T
+        m += dot(hidden, to_dtype(w2, COMPUTE), PRECISION)
+    m = to_dtype(m + tl.load(FC2_B + c).to(tl.float32)[None, :], COMPUTE)
+    out = to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
+    o_offsets = b * sob + qx * sox + qy * soy
+    tl.store(OUT + o_offsets[:, None] + c[None, :], out, mask=q_valid[:, None])
