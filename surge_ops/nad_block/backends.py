@@ -1,37 +1,69 @@
-"""The ``split`` and ``torch`` backends of ``nad_block``.
+"""The ``split`` and ``torch`` backends of ``nad_block``, and the backward every backend shares.
 
 Every backend has ``unavailable()``, ``unsupported(x, weights, cfg)``, ``forward(x, weights, cfg) -> out``
-(no autograd graph) and ``differentiable(x, weights, cfg) -> out`` (an autograd graph, built by the
-backward when it recomputes the block from its input).
+and ``backward(grad_out, x, weights, cfg) -> (d x, d weights...)``.
 
-``split`` runs the block as the ops it is made of, each through its own dispatch: the qkv Linear
-(cuBLAS on a GPU), ``na2d_qknorm_rope`` and ``proj_residual_mlp``. It is what runs where one kernel
-for the whole block does not pay (the GEMM-bound wide stages), and it is every backend's recompute
-path for the backward: its ops have fused backward kernels.
+``split`` runs the block as the ops it is made of: the qkv Linear (cuBLAS on a GPU), then
+``na2d_qknorm_rope``'s and ``proj_residual_mlp``'s own fastest backends. It is what runs where one
+kernel for the whole block does not pay (the GEMM-bound wide stages), and its backward is every
+backend's: it recomputes the block from x through those backends' forwards, then runs their fused
+backward kernels and the qkv Linear's two matmuls. The backward calls the backends directly, not
+autograd, so that it can run inside the op's custom backward under ``torch.compile``.
 """
 
 from __future__ import annotations
 
 import torch
 
-from ..proj_residual_mlp.op import proj_residual_mlp
-from ..qknorm_rope.op import na2d_qknorm_rope
+from ..proj_residual_mlp.op import dispatcher as tail_dispatcher
+from ..proj_residual_mlp.reference import residual_dtype
+from ..qknorm_rope.op import dispatcher as core_dispatcher
 from .reference import nad_block_reference, qkv_linear
 
 
-def split_block(x, weights, cfg):
-    with torch.autocast(x.device.type, enabled=False):
-        qkv = qkv_linear(x, weights, cfg.compute_dtype)
-        attn = na2d_qknorm_rope(
-            qkv, *weights.norm_params, heads=cfg.heads, kernel_size=cfg.nb.kernel_size, dilation=cfg.nb.dilation,
-            eps=cfg.eps, rope=cfg.rope, scale=cfg.scale,
-        )
-        return proj_residual_mlp(attn, x, *weights.tail)
+class Split:
+    """The block through the backends of its two fused ops (``None``: each op's automatic choice)."""
+
+    def __init__(self, core: str | None = None, tail: str | None = None):
+        self.core, self.tail = core, tail
+
+    def forward(self, x, weights, cfg):
+        """(out, what the backward needs to differentiate the ops: qkv, the core's output and lse,
+        and the two backends)."""
+        core_args = (weights.norm_params, cfg.heads, cfg.nb, cfg.eps, cfg.rope, cfg.scale)
+        with torch.autocast(x.device.type, enabled=False), torch.no_grad():
+            qkv = qkv_linear(x, weights, cfg.compute_dtype)
+            core = core_dispatcher.select(self.core, qkv, *core_args)
+            attn, lse = core.forward(qkv, *core_args)
+            tail = tail_dispatcher.select(self.tail, attn, x, weights.tail, cfg.compute_dtype)
+            out = tail.forward(attn, x, weights.tail, cfg.compute_dtype)
+        return out, (qkv, attn, lse, core, tail)
+
+    def backward(self, grad_out, x, weights, cfg):
+        if x.numel() == 0:
+            return [torch.zeros_like(t) for t in (x, *weights)]
+        cd = cfg.compute_dtype
+        _, (qkv, attn, lse, core, tail) = self.forward(x, weights, cfg)
+        with torch.autocast(x.device.type, enabled=False), torch.no_grad():
+            d_attn, d_x, *d_tail = tail.backward(grad_out, attn, x, weights.tail, cd)
+            d_qkv, *d_norm = core.backward(d_attn.contiguous(), qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb,
+                                           cfg.eps, cfg.rope, cfg.scale)
+            # the qkv Linear, as autograd differentiates F.linear on operands cast to cd
+            d_qkv = d_qkv.reshape(-1, d_qkv.shape[-1]).to(cd)
+            x_c = x.reshape(-1, x.shape[-1]).to(cd)
+            d_x = d_x + (d_qkv @ weights.qkv_weight.to(cd)).reshape(x.shape).to(d_x.dtype)
+            d_qkv_weight = d_qkv.T @ x_c
+            d_qkv_bias = d_qkv.sum(0, dtype=torch.promote_types(cd, torch.float32))
+        grads = (d_x, d_qkv_weight, d_qkv_bias, *d_norm, *d_tail)
+        return [g.to(t.dtype) for g, t in zip(grads, (x, *weights))]
 
 
 class SplitBackend:
     name = "split"
 
+    def __init__(self):
+        self.split = Split()
+
     def unavailable(self) -> str | None:
         return None
 
@@ -39,15 +71,21 @@ class SplitBackend:
         return None
 
     def forward(self, x, weights, cfg):
-        with torch.no_grad():
-            return split_block(x, weights, cfg)
+        if x.numel() == 0:
+            return x.new_empty(x.shape, dtype=residual_dtype(x, cfg.compute_dtype))
+        return self.split.forward(x, weights, cfg)[0]
 
-    def differentiable(self, x, weights, cfg):
-        return split_block(x, weights, cfg)
+    def backward(self, grad_out, x, weights, cfg):
+        return self.split.backward(grad_out, x, weights, cfg)
 
 
 class TorchBackend:
+    """The reference forward; the backward through the two fused ops' reference backwards."""
+
     name = "torch"
+
+    def __init__(self):
+        self.split = Split(core="torch", tail="torch")
 
     def unavailable(self) -> str | None:
         return None
@@ -56,8 +94,10 @@ class TorchBackend:
         return None
 
     def forward(self, x, weights, cfg):
+        if x.numel() == 0:
+            return x.new_empty(x.shape, dtype=residual_dtype(x, cfg.compute_dtype))
         with torch.no_grad():
             return nad_block_reference(x, weights, cfg)
 
-    def differentiable(self, x, weights, cfg):
-        return nad_block_reference(x, weights, cfg)
+    def backward(self, grad_out, x, weights, cfg):
+        return self.split.backward(grad_out, x, weights, cfg)

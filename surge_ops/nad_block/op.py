@@ -2,8 +2,8 @@
 attention, proj, residual, ReLU MLP, residual) as one op.
 
 The backward recomputes the block from its input: a training step keeps only ``x`` (and the
-weights) per block, and the chosen backend's ``differentiable`` path rebuilds the rest inside the
-backward, where its fused backward kernels differentiate it.
+weights) per block, and the backward rebuilds the rest through the fused attention core's and block
+tail's backends, whose backward kernels then differentiate it (``backends.Split``).
 """
 
 from __future__ import annotations
@@ -117,17 +117,6 @@ def _config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype) -> Bl
     return BlockConfig(heads, nb, eps, rope, scale, compute_dtype)
 
 
-def recomputed_grads(backend, grad_out: Tensor, x: Tensor, weights: NADBlockWeights, cfg: BlockConfig,
-                     needed: Sequence[bool]) -> list[Tensor | None]:
-    """Gradients of (x, *weights) by recomputing the block from x: None where not ``needed``."""
-    inputs = [t.detach().requires_grad_(need) for t, need in zip((x, *weights), needed)]
-    with torch.enable_grad():
-        out = backend.differentiable(inputs[0], NADBlockWeights(*inputs[1:]), cfg)
-    wanted = [t for t in inputs if t.requires_grad]
-    grads = iter(torch.autograd.grad(out, wanted, grad_out, allow_unused=True) if wanted else ())
-    return [next(grads) if t.requires_grad else None for t in inputs]
-
-
 @torch.library.custom_op("surge_ops::nad_block_forward", mutates_args=())
 def nad_block_forward(
     x: Tensor, qkv_weight: Tensor, qkv_bias: Tensor, q_norm_weight: Tensor, q_norm_bias: Tensor,
@@ -157,9 +146,7 @@ def nad_block_backward(
     tensors = (x, qkv_weight, qkv_bias, q_norm_weight, q_norm_bias, k_norm_weight, k_norm_bias, proj_weight,
                proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     cfg = _config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype)
-    grads = recomputed_grads(dispatcher.get(backend), grad_out, x, NADBlockWeights(*tensors[1:]), cfg,
-                             [True] * len(tensors))
-    return [torch.zeros_like(t) if g is None else g for g, t in zip(grads, tensors)]
+    return dispatcher.get(backend).backward(grad_out, x, NADBlockWeights(*tensors[1:]), cfg)
 
 
 @nad_block_backward.register_fake
@@ -193,6 +180,5 @@ class EagerNADBlock(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, *weights = ctx.saved_tensors
         backend, cfg = ctx.args
-        needed = [ctx.needs_input_grad[0], *ctx.needs_input_grad[3:]]
-        grads = recomputed_grads(backend, grad_out.contiguous(), x, NADBlockWeights(*weights), cfg, needed)
-        return (grads[0], None, None, *grads[1:])
+        d_x, *d_weights = backend.backward(grad_out.contiguous(), x, NADBlockWeights(*weights), cfg)
+        return (d_x, None, None, *d_weights)

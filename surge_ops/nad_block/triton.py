@@ -1,6 +1,6 @@
 """The ``triton`` backend of ``nad_block``: the whole block's forward in one kernel
-(``triton_kernels.py``, imported only when it runs); the backward recomputes the block through the
-``split`` backend's ops, whose backward kernels are fused."""
+(``triton_kernels.py``, imported only when it runs); the backward is the split backend's: it
+recomputes the block through the two fused ops' backends and runs their backward kernels."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from .._triton import device_refusal, dot_precision, interpreter_refusal, triton
 from ..na2d.triton import tile_grid
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.triton import rope_tables
-from .backends import split_block
+from .backends import Split
 
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
@@ -36,6 +36,9 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
 
 class TritonBackend:
     name = "triton"
+
+    def __init__(self):
+        self.split = Split()
 
     def unavailable(self) -> str | None:
         return triton_unavailable()
@@ -81,8 +84,8 @@ class TritonBackend:
         )
         return out
 
-    def differentiable(self, x, weights, cfg):
-        return split_block(x, weights, cfg)
+    def backward(self, grad_out, x, weights, cfg):
+        return self.split.backward(grad_out, x, weights, cfg)
 
 
 BACKEND = TritonBackend()

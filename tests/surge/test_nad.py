@@ -385,3 +385,74 @@ def test_a_stage_drops_its_projected_feature_before_its_blocks_run(decoder):
     with torch.no_grad():
         model(random_features(1, 4, 5, kwargs["dim_in"]))
     assert alive_in_blocks == [False]
+
+
+def test_fused_block_is_the_default_on_a_gpu_and_opt_in_on_the_cpu(monkeypatch):
+    calls = []
+    real = nad_module.surge_ops.nad_block
+    monkeypatch.setattr(nad_module.surge_ops, "nad_block",
+                        lambda *args, **kwargs: calls.append(kwargs["backend"]) or real(*args, **kwargs))
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch")
+    assert all(block.fused_block and block.can_fuse_block for block in model.blocks())
+    features = random_features(1, 4, 4, [12, 2, 2])
+    with torch.no_grad():
+        model(features)  # CPU tensors: the per-op path
+        assert calls == []
+        model.set_fused_block(backend="split")(features)
+        assert calls == ["split"] * 4  # one per block
+        model.set_fused_block(fused=False, backend="split")(features)
+        assert calls == ["split"] * 4
+        # LayerScale or another activation: the blocks keep the module chain
+        for overrides in (dict(init_values=0.5), dict(act_layer="gelu"), dict(qk_norm=False)):
+            NAD(**tiny_nad_kwargs(**overrides), attention_backend="torch").set_fused_block(backend="split")(features)
+            assert calls == ["split"] * 4, overrides
+
+
+@pytest.mark.parametrize("backend", ["split", "torch"])
+def test_fused_block_equals_the_per_op_path_forward_and_backward(backend):
+    """Forward and every gradient (a training step's), float64, so any difference is a wiring error."""
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch").double()
+    randomize_(model)
+    features = [f.double().requires_grad_() if f is not None else None for f in random_features(2, 5, 3, [12, 2, 2])]
+
+    def run(fused_block: bool):
+        model.set_fused_block(fused=fused_block, backend=backend if fused_block else None)
+        outputs = [o for o in model(features) if o is not None]
+        loss = sum((o * torch.cos(torch.arange(o.numel(), dtype=o.dtype).view_as(o))).sum() for o in outputs)
+        return outputs, torch.autograd.grad(loss, [*model.parameters(), features[0]])
+
+    (fused_out, fused_grads), (chain_out, chain_grads) = run(True), run(False)
+    for a, b in zip([*fused_out, *fused_grads], [*chain_out, *chain_grads]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_triton_fused_block_in_a_nad():
+    """The one-kernel block (CPU interpreter here) in a NAD, against the per-op path."""
+    import surge_ops
+
+    if surge_ops.backends()["nad_block"]["triton"] is not None:
+        pytest.skip(surge_ops.backends()["nad_block"]["triton"])
+    model = NAD(**tiny_nad_kwargs(embed_dim=[32, 16, 16], head_dim=16, depth=1), attention_backend="torch")
+    randomize_(model)
+    features = random_features(1, 3, 5, [12, 2, 2])
+    with torch.no_grad():
+        chain = model.set_fused_block(fused=False)(features)[-1]
+        fused = model.set_fused_block(fused=True, backend="triton")(features)[-1]
+    torch.testing.assert_close(fused, chain, rtol=1e-4, atol=1e-4 * chain.abs().max().item())
+
+
+def test_fused_block_compiles_without_graph_breaks():
+    from surge.models.nad import NADBlock
+
+    block = NADBlock(32, num_heads=2, qk_norm=True, kernel_size=5, rope_temperature=5 / math.pi)
+    block.set_fused_block(True, "split")
+    randomize_(block)
+    x = torch.randn(2, 7, 6, 32, requires_grad=True)
+    torch._dynamo.reset()
+    compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
+    want, got = block(x), compiled(x)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    grad = torch.randn_like(want)
+    for g, w in zip(torch.autograd.grad(got, [x, *block.parameters()], grad),
+                    torch.autograd.grad(want, [x, *block.parameters()], grad)):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-5)

@@ -88,6 +88,19 @@ def matmul_tf32(allowed: bool):
         torch.backends.cuda.matmul.allow_tf32 = previous
 
 
+def relu_kink_clearance(z: torch.Tensor, margin: float = 0.02) -> torch.Tensor:
+    """The smallest shift of each ReLU unit's bias (columns of the float64 pre-activations ``z``,
+    [tokens, units]) that puts every pre-activation at least ``margin`` from 0. ReLU's derivative jumps
+    there: two correct 16-bit computations whose pre-activations differ by a rounding (about 1e-3) can
+    put a unit on either side of it, and one flipped unit moves its token's gradient by a whole row."""
+    shifts = []
+    for column in z.T:
+        candidates = torch.cat([torch.zeros(1, dtype=z.dtype, device=z.device), -column - margin, -column + margin])
+        shifts.append(next(d for d in sorted(candidates.tolist(), key=abs)
+                           if (column + d).abs().min() >= margin * 0.999))
+    return torch.tensor(shifts, dtype=z.dtype, device=z.device)
+
+
 def poison_empty(monkeypatch, module) -> None:
     """A Triton backend module's output allocator NaN-fills, so a kernel that skips an element fails."""
     monkeypatch.setattr(module, "empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,

@@ -15,7 +15,7 @@ from surge_ops.proj_residual_mlp.op import dispatcher, proj_residual_mlp_forward
 from surge_ops.proj_residual_mlp.reference import (
     BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
 )
-from .kernel_checks import TOLERANCE, poison_empty, rel_err
+from .kernel_checks import TOLERANCE, poison_empty, rel_err, relu_kink_clearance
 from .triton_bounds import bounds_checked, interpreter_builder
 
 ALL_BACKENDS = ["torch", "triton"]
@@ -60,17 +60,12 @@ def make_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
 
 
 def clear_the_relu_kink(module: BlockTail, attn, x, margin: float = 0.02) -> None:
-    """Shifts each fc1 bias (by as little as it can) so that every pre-activation of these inputs is
-    at least ``margin`` from 0 in float64. ReLU's derivative jumps there: two correct 16-bit
-    computations whose fc1 outputs differ by a rounding (about 1e-3 here) can put a unit on either
-    side of it, and one flipped unit moves its token's gradient by a whole fc1 row."""
+    """Shifts each fc1 bias so that every pre-activation of these inputs is at least ``margin`` from 0
+    in float64 (kernel_checks.relu_kink_clearance)."""
     with torch.no_grad():
         y = x.double() + F.linear(attn.double(), module.proj.weight.double(), module.proj.bias.double())
         z = F.linear(y, module.mlp[0].weight.double(), module.mlp[0].bias.double()).reshape(-1, module.mlp[0].out_features)
-        for j, column in enumerate(z.T):
-            candidates = torch.cat([torch.zeros(1, dtype=z.dtype, device=z.device), -column - margin, -column + margin])
-            allowed = [d for d in sorted(candidates.tolist(), key=abs) if (column + d).abs().min() >= margin * 0.999]
-            module.mlp[0].bias[j] += allowed[0]
+        module.mlp[0].bias += relu_kink_clearance(z, margin).to(module.mlp[0].bias.dtype)
 
 
 def make_exact_mask_case(lead, C, hidden, dtype=torch.float32, device="cpu"):

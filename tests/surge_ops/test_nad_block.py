@@ -1,0 +1,342 @@
+"""nad_block: every backend against the released block's module chain in float64 (LayerNorm modules,
+RoPE tables, the na2d reference: nothing of the op's own code), forward and backward; the Triton
+kernel (CPU interpreter here, bounds-checked, poisoned output) at odd shapes and with every GPU tile;
+autocast, what a training step keeps, dispatch, custom op, torch.compile, errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import surge_ops
+from surge_ops.nad_block import triton as block_triton
+from surge_ops.nad_block.op import dispatcher, nad_block_forward
+from surge_ops.nad_block.reference import NADBlockWeights
+from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, neighborhood_temperature
+from .kernel_checks import TOLERANCE, poison_empty, rel_err, relu_kink_clearance
+from .triton_bounds import bounds_checked, interpreter_builder
+
+BACKENDS = ["torch", "split", "triton"]
+
+
+def backend_device(backend: str) -> str:
+    reason = surge_ops.backends()["nad_block"][backend]
+    if reason is not None:
+        pytest.skip(f"nad_block backend {backend!r} unavailable: {reason}")
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+@pytest.fixture(autouse=True)
+def poisoned_output(monkeypatch):
+    poison_empty(monkeypatch, block_triton)
+
+
+class ReleasedBlock(nn.Module):
+    """The released NAD block as modules: qkv Linear, LayerNorm(q), LayerNorm(k), RoPE, na2d, proj,
+    residual, ReLU MLP, residual."""
+
+    def __init__(self, C: int, heads: int, kernel_size, dilation=1, hidden: int | None = None):
+        super().__init__()
+        self.heads, self.kernel_size, self.dilation = heads, kernel_size, dilation
+        D = C // heads
+        self.qkv, self.proj = nn.Linear(C, 3 * C), nn.Linear(C, C)
+        self.q_norm, self.k_norm = nn.LayerNorm(D, eps=1e-6), nn.LayerNorm(D, eps=1e-6)
+        self.fc1, self.fc2 = nn.Linear(C, hidden or 4 * C), nn.Linear(hidden or 4 * C, C)
+        with torch.no_grad():  # parameters away from their init, so that each one matters
+            for p in self.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+
+    def forward(self, x):
+        B, X, Y, C = x.shape
+        q, k, v = self.qkv(x).reshape(B, X, Y, 3, self.heads, C // self.heads).unbind(3)
+        q, k = self.q_norm(q).to(v.dtype), self.k_norm(k).to(v.dtype)
+        nb = (self.kernel_size,) * 2 if isinstance(self.kernel_size, int) else self.kernel_size
+        dil = (self.dilation,) * 2 if isinstance(self.dilation, int) else self.dilation
+        sin, cos = rope_tables(X, Y, C // self.heads, neighborhood_temperature(nb, dil), x.device)
+        q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
+        a = surge_ops.na2d(q, k, v, self.kernel_size, self.dilation, backend="torch").reshape(B, X, Y, C)
+        y = x + self.proj(a)
+        return y + self.fc2(F.relu(self.fc1(y)))
+
+    def clear_the_relu_kink(self, x, margin: float = 0.02) -> "ReleasedBlock":
+        """fc1's biases shifted so that no pre-activation of x lies within ``margin`` of 0 in float64
+        (kernel_checks.relu_kink_clearance): 16-bit gradients then cannot differ by flipped units."""
+        with torch.no_grad():
+            exact = float64_chain(self)
+            captured = []
+            hook = exact.fc1.register_forward_hook(lambda m, args, out: captured.append(out))
+            exact(x.double())
+            hook.remove()
+            self.fc1.bias += relu_kink_clearance(captured[0].reshape(-1, self.fc1.out_features), margin).to(self.fc1.bias.dtype)
+        return self
+
+    def weights(self) -> NADBlockWeights:
+        return NADBlockWeights(self.qkv.weight, self.qkv.bias, self.q_norm.weight, self.q_norm.bias,
+                               self.k_norm.weight, self.k_norm.bias, self.proj.weight, self.proj.bias,
+                               self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+
+    def call(self, x, backend, weights=None):
+        return surge_ops.nad_block(x, weights or self.weights(), heads=self.heads, kernel_size=self.kernel_size,
+                                   dilation=self.dilation, backend=backend)
+
+
+def make_case(case, dtype=torch.float32, device="cpu"):
+    B, X, Y, C, heads, kernel_size, dilation = case
+    block = ReleasedBlock(C, heads, kernel_size, dilation).to(device)
+    x = torch.randn(B, X, Y, C, device=device, dtype=dtype)
+    return block, x
+
+
+def float64_chain(block: ReleasedBlock) -> ReleasedBlock:
+    exact = ReleasedBlock(block.qkv.in_features, block.heads, block.kernel_size, block.dilation,
+                          block.fc1.out_features).to(block.qkv.weight.device).double()
+    exact.load_state_dict(block.state_dict())
+    return exact
+
+
+CASES = {
+    # name: (B, X, Y, C, heads, kernel_size, dilation); the interpreter's query tile is 4 x 8
+    "small": (1, 5, 6, 32, 2, 3, 1),
+    "map-smaller-than-a-tile": (2, 3, 5, 32, 1, 3, 1),
+    "kernel-bigger-than-a-tile": pytest.param((1, 10, 12, 32, 2, 9, 1), marks=pytest.mark.slow),
+    "odd-map-batch": pytest.param((2, 11, 13, 32, 2, 5, 1), marks=pytest.mark.slow),
+    "dilated-non-square-kernel": pytest.param((1, 9, 10, 32, 1, (3, 5), (2, 1)), marks=pytest.mark.slow),
+    "head-dim-16": pytest.param((1, 7, 9, 64, 4, 5, 1), marks=pytest.mark.slow),
+    "width-128": pytest.param((1, 6, 7, 128, 2, 3, 1), marks=pytest.mark.slow),
+    "width-256": pytest.param((1, 5, 6, 256, 4, 3, 1), marks=pytest.mark.slow),
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("case", CASES.values(), ids=CASES.keys())
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_forward_matches_the_released_chain_in_float64(backend, case, dtype):
+    device = backend_device(backend)
+    block, x = make_case(case, dtype, device)
+    weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
+    with torch.no_grad():
+        got = block.call(x, backend, weights)
+        want = float64_chain(block)(x.double())
+        chain = block.to(dtype)(x)
+    assert got.shape == x.shape and got.dtype == dtype
+    assert rel_err(got, want) < TOLERANCE[dtype]
+    # the roundings of the chain: in bf16 its error against float64 is the chain's, not double it
+    assert rel_err(got, want) < 1.5 * rel_err(chain, want) + 1e-6
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradients_match_the_released_chain_in_float64(backend):
+    """The backward recomputes the block from x: every gradient (x and the 12 weights) against
+    autograd of the float64 chain."""
+    device = backend_device(backend)
+    block, x = make_case((2, 5, 7, 32, 2, 3, 1), torch.float32, device)
+    x = x.requires_grad_()
+    params = list(block.weights())
+    grad_out = torch.randn_like(x)
+    got = torch.autograd.grad(block.call(x, backend), [x, *params], grad_out)
+    exact = float64_chain(block)
+    x64 = x.detach().double().requires_grad_()
+    want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())
+    for name, g, w, p in zip(["x", *NADBlockWeights._fields], got, want, [x, *params]):
+        assert g.dtype == p.dtype, name
+        assert rel_err(g, w) < TOLERANCE[torch.float32], (name, rel_err(g, w))
+
+
+def test_a_training_step_keeps_only_the_block_input():
+    """What autograd saves for the backward: x and the weights, nothing the block computes."""
+    block, x = make_case(CASES["small"])
+    inputs = {t.untyped_storage().data_ptr() for t in (x, *block.weights())}
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        block.call(x.requires_grad_(), "split").sum()
+    assert saved and all(t.untyped_storage().data_ptr() in inputs for t in saved)
+    saved.clear()
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        block(x)  # the module chain keeps its activations
+    assert sum(t.numel() for t in saved if t.untyped_storage().data_ptr() not in inputs) > 10 * x.numel()
+
+
+@pytest.mark.parametrize("backend", ["torch", "split"])
+def test_autocast_matches_the_module_chain(backend):
+    """bf16 autocast with fp32 x and parameters: Linear operands in bf16, the fp32 stream stays fp32,
+    and the fp32 gradients are as close to float64 as the chain's own (bf16-rounded matmul gradients
+    make both up to a few % off; no ReLU unit lies near its kink)."""
+    device = backend_device(backend)
+    block, x = make_case((2, 6, 5, 32, 2, 3, 1), torch.float32, device)
+    block.clear_the_relu_kink(x)
+    x = x.requires_grad_()
+    params = list(block.weights())
+    with torch.autocast(device, dtype=torch.bfloat16):
+        chain, got = block(x), block.call(x, backend)
+    assert got.dtype == chain.dtype == torch.float32
+    assert rel_err(got, chain) < 5e-3
+    grad_out = torch.randn_like(chain)
+    exact = float64_chain(block)
+    x64 = x.detach().double().requires_grad_()
+    want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())
+    for name, g, c, w in zip(["x", *NADBlockWeights._fields], torch.autograd.grad(got, [x, *params], grad_out),
+                             torch.autograd.grad(chain, [x, *params], grad_out), want):
+        assert g.dtype == c.dtype, name
+        assert rel_err(g, w) < 2 * rel_err(c, w) + 1e-3, (name, rel_err(g, w), rel_err(c, w))
+
+
+def test_triton_under_autocast_matches_the_module_chain():
+    backend_device("triton")
+    block, x = make_case(CASES["small"])
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        chain, got = block(x), block.call(x, "triton")
+    assert got.dtype == torch.float32 and rel_err(got, chain) < 5e-3
+
+
+def triton_kernels():
+    import importlib
+
+    return importlib.import_module("surge_ops.nad_block.triton_kernels")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("case", [(1, 17, 9, 64, 1, 9, 1), (2, 10, 19, 128, 2, 5, 1)], ids=["stage-5", "stage-4"])
+def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
+    """Each tile the GPU may autotune to, interpreted with every load and store checked against the
+    kernel's tensor arguments: an index past a tensor fails here before it is an illegal address on a
+    GPU. The maps are not multiples of any tile, and k = 9 exceeds the 8-row tile."""
+    if surge_ops.backends()["nad_block"]["triton"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
+    tk = triton_kernels()
+    block, x = make_case(case, dtype)
+    weights = NADBlockWeights(*(w.detach() for w in block.weights()))
+    with torch.no_grad():
+        want = float64_chain(block)(x.double())
+    tiles = tk.gpu_configs(case[3], 4 * case[3])
+    assert len(tiles) > 1
+    for tile in tiles:
+        monkeypatch.setattr(tk.nad_block_fwd, "configs", [tile])
+        with bounds_checked(), torch.no_grad():
+            got = block.call(x, "triton", weights)
+        assert rel_err(got, want) < TOLERANCE[dtype], tile
+
+
+@pytest.mark.parametrize("C, hidden", [(16, 64), (32, 128), (64, 256), (128, 512), (256, 1024)])
+def test_gpu_autotune_space_only_offers_tiles_that_fit(C, hidden):
+    if surge_ops.backends()["nad_block"]["triton"] is not None:
+        pytest.skip("triton unavailable")
+    tk = triton_kernels()
+    kept = tk.gpu_configs(C, hidden)
+    assert kept
+    for config in kept:
+        assert hidden % config.kwargs["BLOCK_H"] == 0
+        assert config.kwargs["TX"] * config.kwargs["TY"] * C <= tk.MAX_ACCUMULATOR
+
+
+def test_empty_batch_gives_an_empty_output():
+    block, x = make_case(CASES["small"])
+    for backend in BACKENDS:
+        if surge_ops.backends()["nad_block"][backend] is None:
+            out = block.call(x[:0], backend)
+            assert out.shape == (0, *x.shape[1:])
+
+
+@pytest.mark.parametrize("backend", ["torch", "split"])
+def test_custom_op_passes_opcheck(backend):
+    block, x = make_case((1, 4, 5, 16, 1, 3, 1))
+    args = (x.requires_grad_(), *(w.detach().requires_grad_() for w in block.weights()))
+    torch.library.opcheck(nad_block_forward, (*args, 1, [3, 3], [1, 1], 1e-6, True, 0.25, torch.float32, backend))
+
+
+def test_compiled_block_matches_eager():
+    """fullgraph=True: no graph break around the custom op (aot_eager on the CPU)."""
+    block, x = make_case((1, 6, 5, 32, 2, 3, 1))
+
+    def run(x):
+        return block.call(x, "split") * 2
+
+    torch._dynamo.reset()
+    compiled = torch.compile(run, fullgraph=True, backend="aot_eager")
+    leaf = x.requires_grad_()
+    want, got = run(leaf), compiled(leaf)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    grad_out = torch.randn_like(want)
+    torch.testing.assert_close(torch.autograd.grad(got, leaf, grad_out)[0], torch.autograd.grad(want, leaf, grad_out)[0],
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_cpu_auto_selection_runs_the_split_ops():
+    block, x = make_case(CASES["small"])
+    assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name == "split"
+
+
+def config_of(block, x):
+    from surge_ops._checks import neighborhood
+    from surge_ops.nad_block.reference import BlockConfig
+
+    nb = neighborhood(block.kernel_size, block.dilation, False, x.shape[1:3])
+    return BlockConfig(block.heads, nb, 1e-6, True, (x.shape[-1] // block.heads) ** -0.5, x.dtype)
+
+
+def test_triton_says_where_it_does_not_run_and_why():
+    block, x = make_case((1, 5, 6, 256, 4, 3, 1))
+    assert "width 256 > 128" in block_triton.BACKEND.auto_refusal(x, block.weights(), config_of(block, x))
+    block, x = make_case((1, 5, 6, 48, 1, 3, 1))
+    assert "width 48" in block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
+    block, x = make_case((1, 5, 6, 32, 4, 3, 1))
+    assert "head_dim 8" in block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
+
+
+@pytest.mark.parametrize("name, shape, match", [
+    ("qkv_weight", (96, 16), r"qkv_weight must have shape \(96, 32\)"),
+    ("q_norm_bias", (32,), r"q_norm_bias must have shape \(16,\)"),
+    ("fc2_weight", (128, 32), r"fc2_weight must have shape \(32, 128\)"),
+])
+def test_wrong_weight_shapes_name_the_argument(name, shape, match):
+    block, x = make_case(CASES["small"])
+    with pytest.raises(ValueError, match=match):
+        block.call(x, "torch", block.weights()._replace(**{name: torch.zeros(shape)}))
+
+
+def test_other_bad_inputs_name_the_argument():
+    block, x = make_case(CASES["small"])
+    w = block.weights()
+    call = lambda x=x, w=w, **kw: surge_ops.nad_block(x, w, **{"heads": 2, "kernel_size": 3, **kw})  # noqa: E731
+    with pytest.raises(ValueError, match="x must be"):
+        call(x[0])
+    with pytest.raises(TypeError, match="x must be a floating-point tensor"):
+        call(x.long())
+    with pytest.raises(ValueError, match="not divisible by heads = 3"):
+        call(heads=3)
+    with pytest.raises(ValueError, match="eps must be a positive finite float"):
+        call(eps=-1.0)
+    with pytest.raises(TypeError, match="rope must be a bool"):
+        call(rope="no")
+    with pytest.raises(TypeError, match="weights must be a NADBlockWeights"):
+        call(w=list(w)[:5])
+    with pytest.raises(ValueError, match="exceeds the map's axis"):
+        call(kernel_size=7)
+    with pytest.raises(ValueError, match="unknown backend='cudnn'"):
+        call(backend="cudnn")
+
+
+def test_is_listed():
+    assert set(surge_ops.backends()["nad_block"]) == {"triton", "split", "torch"}
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype, tf32", [(torch.bfloat16, False), (torch.float32, True), (torch.float32, False)],
+                         ids=["bf16", "tf32", "fp32"])
+@pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
+def test_triton_at_the_nad_stage_shapes(side, C, dtype, tf32):
+    """The stages the fused block runs at in a 512 x 512 NAD (batch 1), forward against the float64
+    chain; the backward (through the split ops' kernels) against the chain's autograd."""
+    from .kernel_checks import TF32_TOLERANCE, matmul_tf32
+
+    backend_device("triton")
+    torch.manual_seed(side + C)
+    block, x = make_case((1, side, side, C, C // 64, 9, 1), dtype, "cuda")
+    weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
+    with matmul_tf32(tf32), torch.no_grad():
+        got = block.call(x, "triton", weights)
+    with torch.no_grad():
+        want = float64_chain(block)(x.double())
+    assert rel_err(got, want) < (TF32_TOLERANCE if tf32 else TOLERANCE[dtype])
