@@ -202,10 +202,10 @@ def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench
 def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
                  block_tail: bool, fused_block: bool = False) -> tuple[torch.nn.Module, list[torch.Tensor]]:
     """The decoder (eval mode) and its input features for a ``size`` px output, on the meta device.
-    With ``fused_block`` the NAD's blocks up to ``FUSED_UP_TO_WIDTH`` channels are one nad_block op
-    each (as backend=None runs them on a GPU) and wider ones the per-op path with the fused tail
-    (what the split backend runs)."""
-    from surge_ops.nad_block.triton import FUSED_UP_TO_WIDTH
+    With ``fused_block`` the NAD's blocks up to ``FUSED_BLOCK_MAX_WIDTH`` channels are one nad_block op
+    each, charged as the one-kernel block (x read, output written), and wider ones the per-op path
+    with the fused tail."""
+    from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
 
     with torch.device("meta"):
         torch.manual_seed(0)
@@ -213,7 +213,7 @@ def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale:
         bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail or fused_block))
         for block in getattr(model.decoder, "blocks", list)():
             # the meta device is not a GPU: a named backend runs the op (its fake) all the same
-            block.set_fused_block(fused_block and block.attn.embed_dim <= FUSED_UP_TO_WIDTH, "split")
+            block.set_fused_block(fused_block and block.attn.embed_dim <= FUSED_BLOCK_MAX_WIDTH, "split")
         grid = size // bench.UPSAMPLING
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     return model, features

@@ -11,9 +11,10 @@ upsampler's convs see a channels-last NCHW view. ``NAD.forward`` takes and retur
 the released module (permuted views, no copies for channels-last inputs);
 ``forward_channels_last`` is the same without the permutes.
 
-On a GPU each block runs as one ``surge_ops.nad_block`` call (:meth:`NAD.set_fused_block`): the whole
-block in one kernel where that pays, its component ops elsewhere, and a backward that recomputes the
-block from its input. With the fused block off (the per-op path, and the default on the CPU), the
+On a GPU the blocks of the wide-map stages (up to ``FUSED_BLOCK_MAX_WIDTH`` channels) run as one
+``surge_ops.nad_block`` call each (:meth:`NAD.set_fused_block`): cuBLAS's qkv Linear, the fused
+attention core and the fused block tail, and a backward that recomputes the block from its input, so
+that training keeps one tensor per block there. With the fused block off (the per-op path, and the default on the CPU), the
 block is its modules: attention through the fused ``surge_ops.na2d_qknorm_rope``
 (``fused_attention=True``) or the unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``,
 ``surge_ops.na2d``), switchable with :meth:`NAD.set_attention`; with :meth:`NAD.set_block_tail` a
@@ -35,6 +36,12 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables
 from .layers import LayerScale, StagedDecoder, UpsampleBlock, make_activation, make_norm_layer, run_block
 
 DEFAULT_ROPE_TEMPERATURE_SCALE = 1.0 / math.pi
+# Blocks up to this width run as one surge_ops.nad_block call by default on a GPU: on an H100 (bf16,
+# batch 1, device time, benchmarks/results/nad_block_*) it beat the module chain there, forward
+# (0.35 against 0.61 ms at 512^2 x 64, 0.22 against 0.33 at 256^2 x 128) and forward + backward with
+# its recomputing backward (2.31 against 2.82, 1.46 against 1.53 ms); at 128^2 x 256 and 64^2 x 512 the
+# recompute made training slower (0.93 against 0.81, 0.60 against 0.48 ms) for no forward gain.
+FUSED_BLOCK_MAX_WIDTH = 128
 
 
 def effective_rope_temperature(kernel_size, dilation, temperature_scale: float) -> float:
@@ -189,9 +196,12 @@ class NADBlock(nn.Module):
         return self
 
     def runs_fused_block(self, x: Tensor) -> bool:
-        """The fused block is the default where a kernel backend can run it (a GPU); on the CPU it runs
-        only when a backend is named (its backward recomputes the block, which costs a CPU forward)."""
-        return self.fused_block and self.can_fuse_block and (x.is_cuda or self.block_backend is not None)
+        """The fused block is the default on a GPU up to ``FUSED_BLOCK_MAX_WIDTH`` channels, where it
+        measured faster; elsewhere it runs only when a backend is named (on the CPU its recomputing
+        backward would cost a forward for nothing)."""
+        if not (self.fused_block and self.can_fuse_block):
+            return False
+        return self.block_backend is not None or (x.is_cuda and self.attn.embed_dim <= FUSED_BLOCK_MAX_WIDTH)
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         if self.runs_fused_block(x):

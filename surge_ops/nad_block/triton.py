@@ -15,10 +15,12 @@ from .backends import Split
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 MAX_KERNEL = 13
-# backend=None runs the fused kernel up to this width. Beyond it one block is compute-bound and the
-# recomputed key/value halo (12 C^2 FLOPs a token) costs more than reading k and v back
-# (triton_kernels.py has the count): the split backend's cuBLAS Linears run those stages.
-FUSED_UP_TO_WIDTH = 128
+# backend=None never picks this kernel yet: on an H100 (bf16, batch 1, device time) the split
+# backend's ops ran every NAD stage faster -- 0.348 against 0.420 ms at 512^2 x 64, 0.223 against
+# 0.343 at 256^2 x 128, 0.150 against 0.509 at 128^2 x 256 (benchmarks/results/nad_block_*,
+# docs/kernels.md) -- so it runs only when asked for by name.
+MEASURED_SLOWER = ("the one-kernel block measured slower than the split ops at every NAD stage on an H100 "
+                   "(0.42 against 0.35 ms at 512^2 x 64, bf16): it runs only when backend='triton' is asked for")
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
@@ -59,11 +61,7 @@ class TritonBackend:
         return device_refusal(x)
 
     def auto_refusal(self, x, weights, cfg) -> str | None:
-        if x.shape[-1] > FUSED_UP_TO_WIDTH:
-            return f"width {x.shape[-1]} > {FUSED_UP_TO_WIDTH}: the block is compute-bound, the split backend's cuBLAS Linears run it"
-        if cfg.compute_dtype == torch.float32 and dot_precision(torch.float32) == "ieee" and x.device.type == "cuda":
-            return "exact fp32 Linear layers are compute-bound, and cuBLAS's SGEMM outruns Triton's FMA dot"
-        return interpreter_refusal(x)
+        return MEASURED_SLOWER if x.device.type == "cuda" else interpreter_refusal(x)
 
     def forward(self, x, weights, cfg):
         from . import triton_kernels as tk

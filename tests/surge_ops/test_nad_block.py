@@ -263,6 +263,15 @@ def test_compiled_block_matches_eager():
                                rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.cuda
+def test_gpu_auto_selection_runs_the_split_ops():
+    """Until the one-kernel block beats the split ops on a GPU it runs only by name."""
+    backend_device("triton")
+    block, x = make_case(CASES["small"], device="cuda")
+    assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name == "split"
+    assert "measured slower" in block_triton.BACKEND.auto_refusal(x, block.weights(), config_of(block, x))
+
+
 def test_cpu_auto_selection_runs_the_split_ops():
     block, x = make_case(CASES["small"])
     assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name == "split"
@@ -277,8 +286,8 @@ def config_of(block, x):
 
 
 def test_triton_says_where_it_does_not_run_and_why():
-    block, x = make_case((1, 5, 6, 256, 4, 3, 1))
-    assert "width 256 > 128" in block_triton.BACKEND.auto_refusal(x, block.weights(), config_of(block, x))
+    block, x = make_case((1, 5, 6, 32, 2, 3, 1))
+    assert "interpreter" in block_triton.BACKEND.auto_refusal(x, block.weights(), config_of(block, x))
     block, x = make_case((1, 5, 6, 48, 1, 3, 1))
     assert "width 48" in block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
     block, x = make_case((1, 5, 6, 32, 4, 3, 1))

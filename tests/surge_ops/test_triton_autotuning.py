@@ -20,7 +20,8 @@ pytestmark = pytest.mark.skipif(
     na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
 )
 
-KERNEL_MODULES = ("surge_ops.na2d.triton_kernels", "surge_ops.proj_residual_mlp.triton_kernels")
+KERNEL_MODULES = ("surge_ops.na2d.triton_kernels", "surge_ops.proj_residual_mlp.triton_kernels",
+                  "surge_ops.nad_block.triton_kernels")
 
 
 def autotuned_kernels() -> dict[str, object]:
@@ -84,6 +85,11 @@ def test_every_autotuning_key_encodes_as_json(tuning_keys, dtype, device):
     attn, x = randn(2, 5, 16), randn(2, 5, 16)
     weights = block_tail_weights(16, 32, dtype, device)
     surge_ops.proj_residual_mlp(attn, x, *weights, backend="triton").sum().backward()
+
+    block_in = randn(1, 5, 6, 32)
+    block = block_tail_weights(32, 128, dtype, device)
+    block = [randn(96, 32), randn(96), *norms, *block]
+    surge_ops.nad_block(block_in, block, heads=2, kernel_size=3, backend="triton").sum().backward()
 
     # every autotuned kernel ran (a new one is covered by this test only once it runs here)
     assert set(tuning_keys) == set(autotuned_kernels()), set(autotuned_kernels()) - set(tuning_keys)
