@@ -202,7 +202,7 @@ class Attention:
         import surge_ops
 
         if self.block:
-            return surge_ops.backends()["nad_block"]["triton"]
+            return surge_ops.backends()["nad_block"]["split"]
         op = "na2d_qknorm_rope" if self.fused else "na2d"
         table = surge_ops.backends().get(op, {})
         if self.backend not in table:

@@ -7,7 +7,10 @@ Variants:
   Linear, the fused attention core ``na2d_qknorm_rope`` (fastest backend), cuBLAS proj and MLP,
   elementwise ReLU and residual adds;
 * ``compile``: that chain under ``torch.compile`` (the paper's protocol);
-* ``triton``: ``surge_ops.nad_block(backend="triton")``, the whole block in one kernel;
+* ``triton``: ``surge_ops.nad_block(backend="triton")``: a row kernel writes every token's normalised,
+  rotated k and v once, and one kernel runs the rest of the block on them (``kv_source="read"``);
+* ``triton-recompute``: the whole block in one kernel, the key/value halo recomputed from x
+  (``kv_source="recompute"``);
 * ``split``: ``nad_block(backend="split")``: qkv Linear + ``na2d_qknorm_rope`` + ``proj_residual_mlp``;
 * ``torch``: the op's reference backend (CPU smoke runs only; O(N k^2) gathers on a GPU are slow).
 
@@ -38,9 +41,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from benchmarks import harness  # noqa: E402
 from benchmarks.roofline import fused_block_cost  # noqa: E402
 import surge_ops  # noqa: E402
+from surge_ops.nad_block.op import dispatcher as block_dispatcher  # noqa: E402
 from surge.models.nad import DEFAULT_ROPE_TEMPERATURE_SCALE, NADBlock, effective_rope_temperature  # noqa: E402
 
-VARIANTS = ("chain", "compile", "triton", "split", "torch")
+VARIANTS = ("chain", "compile", "triton", "triton-recompute", "split", "torch")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 STAGES = {"32^2x1024": (32, 1024), "64^2x512": (64, 512), "128^2x256": (128, 256), "256^2x128": (256, 128),
           "512^2x64": (512, 64)}
@@ -75,14 +79,25 @@ def variant_fn(variant: str, block: NADBlock):
         return block
     if variant == "compile":
         return torch.compile(block, dynamic=False)
-    return lambda x: surge_ops.nad_block(x, block.block_weights(), backend=variant, **block.block_arguments())
+    backend, _, kv_source = variant.partition("-")
+
+    def run(x):
+        triton_backend = block_dispatcher.get("triton")
+        previous = triton_backend.kv_source
+        triton_backend.kv_source = kv_source or "read"
+        try:
+            return surge_ops.nad_block(x, block.block_weights(), backend=backend, **block.block_arguments())
+        finally:
+            triton_backend.kv_source = previous
+
+    return run
 
 
 def unavailable(variant: str, device: torch.device) -> str | None:
     if variant == "compile" and device.type != "cuda":
         return "torch.compile is timed on GPUs only"
-    if variant in ("triton", "split", "torch"):
-        return surge_ops.backends()["nad_block"][variant]
+    if variant.partition("-")[0] in ("triton", "split", "torch"):
+        return surge_ops.backends()["nad_block"][variant.partition("-")[0]]
     return None
 
 
@@ -145,7 +160,8 @@ def parse_args(argv=None):
     parser.add_argument("--stages", nargs="+", type=parse_stage, default=list(STAGES.values()),
                         help=f"SIDExWIDTH maps (default: the NAD stages {list(STAGES)})")
     parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=["bf16"])
-    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=["chain", "compile", "triton", "split"])
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS,
+                        default=["chain", "compile", "triton", "triton-recompute", "split"])
     parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"],
                         help="forward only, and forward + backward to x and every weight")
     parser.add_argument("--batch", type=int, default=1)

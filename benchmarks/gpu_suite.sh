@@ -8,7 +8,7 @@
 #   SUITE_STEPS="bench" BENCH_ARGS="--quick" bash benchmarks/gpu_suite.sh
 #
 # Steps: build, test (TEST_PATHS, default tests; TEST_SPLIT=1 makes each path its own step with its own
-# LIMIT_TEST), sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
+# LIMIT_TEST), sanitize, bench (dispatch, na2d, block_tail, nad_block, pgm, decoder; BENCHES picks a subset, NAME@LABEL
 # runs one again with other arguments), and on request probe (tests/surge_ops/probe_tail_tiles.py: which
 # block-tail tile faults, one process a tile; LIMIT_PROBE, PROBE_ARGS). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
@@ -95,7 +95,7 @@ if has bench; then
   # BENCHES entries: NAME runs benchmarks/bench_NAME.py into $OUT with $BENCH_ARGS_NAME; NAME@LABEL runs
   # it again with $BENCH_ARGS_LABEL into $OUT/LABEL (e.g. BENCHES="na2d na2d@flex" with
   # BENCH_ARGS_FLEX="--impls cuda flex --no-fused"), so one suite can run a script several ways.
-  for bench in ${BENCHES:-dispatch na2d block_tail pgm decoder}; do
+  for bench in ${BENCHES:-dispatch na2d block_tail nad_block pgm decoder}; do
     name=${bench%@*}; label=${bench#*@}
     script=benchmarks/bench_$name.py
     args_var="BENCH_ARGS_${label^^}"  # e.g. BENCH_ARGS_NA2D="--stages 32 512"

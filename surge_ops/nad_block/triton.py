@@ -1,12 +1,18 @@
 """The ``triton`` backend of ``nad_block``: the whole block's forward in one kernel
 (``triton_kernels.py``, imported only when it runs); the backward is the split backend's: it
-recomputes the block through the two fused ops' backends and runs their backward kernels."""
+recomputes the block through the two fused ops' backends and runs their backward kernels.
+
+``kv_source`` says where the attention's keys and values come from: ``"recompute"`` projects,
+normalises and rotates each query tile's key halo from x inside the kernel (x read once, the output
+written once: the one-kernel block); ``"read"`` has a row kernel write every token's normalised,
+rotated k and v once (2C a token) for the block kernel to read back, so that the halo is never
+projected four times."""
 
 from __future__ import annotations
 
 import torch
 
-from .._triton import device_refusal, dot_precision, interpreter_refusal, triton_unavailable
+from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from ..na2d.triton import tile_grid
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.triton import rope_tables
@@ -15,6 +21,7 @@ from .backends import Split
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 MAX_KERNEL = 13
+KV_SOURCES = ("recompute", "read")
 # backend=None never picks this kernel yet: on an H100 (bf16, batch 1, device time) the split
 # backend's ops ran every NAD stage faster -- 0.348 against 0.420 ms at 512^2 x 64, 0.223 against
 # 0.343 at 256^2 x 128, 0.150 against 0.509 at 128^2 x 256 (benchmarks/results/nad_block_*,
@@ -39,8 +46,19 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
 class TritonBackend:
     name = "triton"
 
-    def __init__(self):
+    def __init__(self, kv_source: str = "read"):
         self.split = Split()
+        self.kv_source = kv_source
+
+    @property
+    def kv_source(self) -> str:
+        return self._kv_source
+
+    @kv_source.setter
+    def kv_source(self, value: str) -> None:
+        if value not in KV_SOURCES:
+            raise ValueError(f"kv_source must be one of {KV_SOURCES}, got {value!r}")
+        self._kv_source = value
 
     def unavailable(self) -> str | None:
         return triton_unavailable()
@@ -73,12 +91,22 @@ class TritonBackend:
         if out.numel() == 0:
             return out
         sin, cos = rope_tables(X, Y, C // cfg.heads, cfg.nb, x.device)
+        w = kernel_weights(weights, cfg.compute_dtype)
+        precision = dot_precision(cfg.compute_dtype)
+        kv_read = self.kv_source == "read"
+        kv = empty((B, X, Y, 2 * C), cfg.compute_dtype, x.device) if kv_read else x
+        if kv_read:
+            tk.nad_block_kv[(cdiv(B * X * Y, tk.KV_BLOCK_M),)](
+                x, kv, w[0], w[1], w[4], w[5], sin, cos, B * X * Y, X, Y, *x.stride()[:3], cfg.eps,
+                C=C, HEADS=cfg.heads, ROPE=cfg.rope, COMPUTE=tk.TL_DTYPES[cfg.compute_dtype], PRECISION=precision,
+                BLOCK_M=tk.KV_BLOCK_M,
+            )
         (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
-            x, out, *kernel_weights(weights, cfg.compute_dtype), sin, cos,
+            x, out, kv, *w, sin, cos,
             *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
-            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope,
-            PRECISION=dot_precision(cfg.compute_dtype), **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
+            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope, KV_READ=kv_read,
+            PRECISION=precision, **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
         )
         return out
 

@@ -89,22 +89,27 @@ def _linear_head(x_c, w, Bias, row0, D: tl.constexpr, COMPUTE: tl.constexpr, PRE
     return to_dtype(dot(x_c, w, PRECISION) + tl.load(Bias + row0 + d).to(tl.float32)[None, :], COMPUTE)
 
 
-@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION"],
+@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "KV_READ", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def nad_block_fwd(
-    X, OUT, QKV_W, QKV_B, QN_W, QN_B, KN_W, KN_B, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, SIN, COS,
+    X, OUT, KV, QKV_W, QKV_B, QN_W, QN_B, KN_W, KN_B, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, SIN, COS,
     sxb, sxx, sxy, sob, sox, soy,
     XS, YS, DX, DY, scale_log2, eps,
     C: tl.constexpr, HEADS: tl.constexpr, HIDDEN: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr,
-    ROPE: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, DTYPES: tl.constexpr,
-    PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_H: tl.constexpr,
+    ROPE: tl.constexpr, KV_READ: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
+    DTYPES: tl.constexpr, PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr,
+    BLOCK_H: tl.constexpr,
 ):
+    """One query tile of one image through the whole block. ``KV_READ``: the halo's normalised,
+    rotated k and v come from ``KV`` (written by ``nad_block_kv``, contiguous ``[B, X, Y, 2C]``),
+    else they are recomputed from x (``KV`` unused)."""
     D: tl.constexpr = C // HEADS
     gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
         XS, YS, DX, DY, KX, KY, False, False, TX, TY)
     b = tl.program_id(1).to(tl.int64)
     x_base = X + b * sxb
+    kv_base = KV + b * XS * YS * 2 * C
     c = tl.arange(0, C)
     d = tl.arange(0, D)
 
@@ -114,19 +119,25 @@ def nad_block_fwd(
         q = _linear_head(x_c, _head_weight(QKV_W, h * D, C, D, COMPUTE), QKV_B, h * D, D, COMPUTE, PRECISION)
         q = to_dtype(_norm_rope(q.to(tl.float32), QN_W, QN_B, eps, qx, qy, q_valid, SIN, COS, XS, COMPUTE, D, ROPE),
                      COMPUTE)
-        w_k = _head_weight(QKV_W, C + h * D, C, D, COMPUTE)
-        w_v = _head_weight(QKV_W, 2 * C + h * D, C, D, COMPUTE)
+        if not KV_READ:
+            w_k = _head_weight(QKV_W, C + h * D, C, D, COMPUTE)
+            w_v = _head_weight(QKV_W, 2 * C + h * D, C, D, COMPUTE)
 
         m_i = tl.full((TX * TY,), float("-inf"), tl.float32)
         l_i = tl.zeros((TX * TY,), tl.float32)
         acc = tl.zeros((TX * TY, D), tl.float32)
         for n0 in range(0, rows * cols, BLOCK_N):
             k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
-            x_k = to_dtype(_tokens(x_base, kx, ky, k_valid, sxx, sxy, C), COMPUTE)
-            k = _linear_head(x_k, w_k, QKV_B, C + h * D, D, COMPUTE, PRECISION)
-            k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, kx, ky, k_valid, SIN, COS, XS, COMPUTE, D,
-                                    ROPE), COMPUTE)
-            v = _linear_head(x_k, w_v, QKV_B, 2 * C + h * D, D, COMPUTE, PRECISION)
+            if KV_READ:
+                kv_rows = kv_base + ((kx * YS + ky) * 2 * C + h * D)[:, None] + d[None, :]
+                k = tl.load(kv_rows, mask=k_valid[:, None], other=0.0)
+                v = tl.load(kv_rows + C, mask=k_valid[:, None], other=0.0)
+            else:
+                x_k = to_dtype(_tokens(x_base, kx, ky, k_valid, sxx, sxy, C), COMPUTE)
+                k = _linear_head(x_k, w_k, QKV_B, C + h * D, D, COMPUTE, PRECISION)
+                k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, kx, ky, k_valid, SIN, COS, XS, COMPUTE,
+                                        D, ROPE), COMPUTE)
+                v = _linear_head(x_k, w_v, QKV_B, 2 * C + h * D, D, COMPUTE, PRECISION)
             s = dot(q, tl.trans(k), PRECISION) * scale_log2
             visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
             s = tl.where(visible, s, float("-inf"))
@@ -160,3 +171,31 @@ def nad_block_fwd(
     out = to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
     o_offsets = b * sob + qx * sox + qy * soy
     tl.store(OUT + o_offsets[:, None] + c[None, :], out, mask=q_valid[:, None])
+
+
+KV_BLOCK_M = 64
+
+
+@triton.jit
+def nad_block_kv(
+    X, KV, QKV_W, QKV_B, KN_W, KN_B, SIN, COS, M, XS, YS, sxb, sxx, sxy, eps,
+    C: tl.constexpr, HEADS: tl.constexpr, ROPE: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr,
+    BLOCK_M: tl.constexpr,
+):
+    """k = RoPE(LayerNorm(x @ Wk^T + bk)) and v = x @ Wv^T + bv of BLOCK_M tokens, written once as the
+    contiguous ``[B, X, Y, 2C]`` (k's heads, then v's) that ``nad_block_fwd`` reads with KV_READ."""
+    D: tl.constexpr = C // HEADS
+    token = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
+    valid = token < M
+    b, px, py = token // (XS * YS), (token // YS) % XS, token % YS
+    x_c = to_dtype(_tokens(X + b[:, None] * sxb, px, py, valid, sxx, sxy, C), COMPUTE)
+    d = tl.arange(0, D)
+    for h in range(HEADS):
+        k = _linear_head(x_c, _head_weight(QKV_W, C + h * D, C, D, COMPUTE), QKV_B, C + h * D, D, COMPUTE, PRECISION)
+        k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, px, py, valid, SIN, COS, XS, COMPUTE, D, ROPE),
+                     COMPUTE)
+        v = _linear_head(x_c, _head_weight(QKV_W, 2 * C + h * D, C, D, COMPUTE), QKV_B, 2 * C + h * D, D, COMPUTE,
+                         PRECISION)
+        rows = KV + (token * 2 * C + h * D)[:, None] + d[None, :]
+        tl.store(rows, k, mask=valid[:, None])
+        tl.store(rows + C, v, mask=valid[:, None])

@@ -190,6 +190,31 @@ def test_triton_under_autocast_matches_the_module_chain():
     assert got.dtype == torch.float32 and rel_err(got, chain) < 5e-3
 
 
+@pytest.fixture
+def kv_source():
+    """Sets the Triton backend's key/value source for one test, restored after it."""
+    previous = block_triton.BACKEND.kv_source
+    yield lambda source: setattr(block_triton.BACKEND, "kv_source", source)
+    block_triton.BACKEND.kv_source = previous
+
+
+def test_both_key_value_sources_compute_the_same_block(kv_source):
+    """k and v recomputed from x in the block kernel, or written once by the row kernel and read back:
+    the same roundings in the same order, so the same numbers, and both at float64's."""
+    backend_device("triton")
+    block, x = make_case((2, 5, 9, 32, 2, 3, 1))
+    with torch.no_grad():
+        want = float64_chain(block)(x.double())
+        outputs = {}
+        for source in block_triton.KV_SOURCES:
+            kv_source(source)
+            outputs[source] = block.call(x, "triton")
+    assert torch.equal(outputs["read"], outputs["recompute"])
+    assert rel_err(outputs["read"], want) < TOLERANCE[torch.float32]
+    with pytest.raises(ValueError, match="kv_source must be one of"):
+        kv_source("cached")
+
+
 def triton_kernels():
     import importlib
 
@@ -199,13 +224,15 @@ def triton_kernels():
 @pytest.mark.slow
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("case", [(1, 17, 9, 64, 1, 9, 1), (2, 10, 19, 128, 2, 5, 1)], ids=["stage-5", "stage-4"])
-def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
+@pytest.mark.parametrize("source", ["read", "recompute"])
+def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, source, monkeypatch, kv_source):
     """Each tile the GPU may autotune to, interpreted with every load and store checked against the
     kernel's tensor arguments: an index past a tensor fails here before it is an illegal address on a
     GPU. The maps are not multiples of any tile, and k = 9 exceeds the 8-row tile."""
     if surge_ops.backends()["nad_block"]["triton"] is not None or interpreter_builder() is None:
         pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
     tk = triton_kernels()
+    kv_source(source)
     block, x = make_case(case, dtype)
     weights = NADBlockWeights(*(w.detach() for w in block.weights()))
     with torch.no_grad():
@@ -332,15 +359,17 @@ def test_is_listed():
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("source", ["read", "recompute"])
 @pytest.mark.parametrize("dtype, tf32", [(torch.bfloat16, False), (torch.float32, True), (torch.float32, False)],
                          ids=["bf16", "tf32", "fp32"])
 @pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
-def test_triton_at_the_nad_stage_shapes(side, C, dtype, tf32):
+def test_triton_at_the_nad_stage_shapes(side, C, dtype, tf32, source, kv_source):
     """The stages the fused block runs at in a 512 x 512 NAD (batch 1), forward against the float64
     chain; the backward (through the split ops' kernels) against the chain's autograd."""
     from .kernel_checks import TF32_TOLERANCE, matmul_tf32
 
     backend_device("triton")
+    kv_source(source)
     torch.manual_seed(side + C)
     block, x = make_case((1, side, side, C, C // 64, 9, 1), dtype, "cuda")
     weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
