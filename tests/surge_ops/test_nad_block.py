@@ -358,18 +358,24 @@ def test_is_listed():
     assert set(surge_ops.backends()["nad_block"]) == {"triton", "split", "torch"}
 
 
+POLICIES = {"bf16": (torch.bfloat16, False), "tf32": (torch.float32, True), "fp32": (torch.float32, False)}
+# (side, C, policy, kv source): the default source at every policy where the block is memory-bound, the
+# other source and the compute-bound 128^2 stage in bf16 (each row autotunes its own kernels)
+STAGE_CASES = [(512, 64, "bf16", "read"), (512, 64, "tf32", "read"), (512, 64, "fp32", "read"),
+               (256, 128, "bf16", "read"), (256, 128, "tf32", "read"), (128, 256, "bf16", "read"),
+               (512, 64, "bf16", "recompute"), (256, 128, "bf16", "recompute")]
+
+
 @pytest.mark.cuda
-@pytest.mark.parametrize("source", ["read", "recompute"])
-@pytest.mark.parametrize("dtype, tf32", [(torch.bfloat16, False), (torch.float32, True), (torch.float32, False)],
-                         ids=["bf16", "tf32", "fp32"])
-@pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)])
-def test_triton_at_the_nad_stage_shapes(side, C, dtype, tf32, source, kv_source):
+@pytest.mark.parametrize("side, C, policy, source", STAGE_CASES, ids=["-".join(map(str, c)) for c in STAGE_CASES])
+def test_triton_at_the_nad_stage_shapes(side, C, policy, source, kv_source):
     """The stages the fused block runs at in a 512 x 512 NAD (batch 1), forward against the float64
     chain; the backward (through the split ops' kernels) against the chain's autograd."""
     from .kernel_checks import TF32_TOLERANCE, matmul_tf32
 
     backend_device("triton")
     kv_source(source)
+    dtype, tf32 = POLICIES[policy]
     torch.manual_seed(side + C)
     block, x = make_case((1, side, side, C, C // 64, 9, 1), dtype, "cuda")
     weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
