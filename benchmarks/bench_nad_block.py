@@ -45,21 +45,10 @@ from surge_ops.nad_block.op import dispatcher as block_dispatcher  # noqa: E402
 from surge.models.nad import DEFAULT_ROPE_TEMPERATURE_SCALE, NADBlock, effective_rope_temperature  # noqa: E402
 
 VARIANTS = ("chain", "compile", "triton", "triton-recompute", "split", "torch")
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+DTYPES = harness.OP_DTYPES
 STAGES = {"32^2x1024": (32, 1024), "64^2x512": (64, 512), "128^2x256": (128, 256), "256^2x128": (256, 128),
           "512^2x64": (512, 64)}
 HEAD_DIM, KERNEL = 64, 9
-
-
-def parse_stage(text: str) -> tuple[int, int]:
-    if text in STAGES:
-        return STAGES[text]
-    try:
-        side, width = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a stage is SIDExWIDTH (e.g. 512x64) or one of {list(STAGES)}, "
-                                         f"got {text!r}") from None
-    return side, width
 
 
 def make_block(width: int, head_dim: int, kernel: int) -> NADBlock:
@@ -123,56 +112,26 @@ def bench_stage(side: int, width: int, dtype_name: str, pass_name: str, args, de
     floors = {"bytes_floor_ms": harness.floor_ms(bytes_moved=cost["bytes"], device=device),
               "flops_floor_ms": harness.floor_ms(flops=cost["flops"], dtype=dtype, tf32=args.tf32, device=device)}
     floor = max(floors.values())
-    rows, chain_ms = [], None
     block.set_fused_block(False)
     with torch.no_grad():
         reference = block(x)
-    for variant in args.variants:
-        row = {"stage": f"{side}^2x{width}", "dtype": dtype_name, "tf32": args.tf32, "pass": pass_name,
-               "variant": variant, **floors, "floor_ms": floor}
-        reason = unavailable(variant, device)
-        if reason is not None:
-            rows.append({**row, "skipped": reason})
-            continue
+
+    def prepare(variant):
         fn = variant_fn(variant, block)
-        try:
-            with torch.no_grad():
-                out = fn(x)
-            step = make_step(fn, x, list(block.parameters()), backward)
-            ms = harness.time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
-            gpu_ms = harness.device_ms(step, device=device)
-        except Exception as exc:  # a failing variant is a row, not the end of the run
-            rows.append({**row, "failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"})
-            continue
-        chain_ms = ms if variant == "chain" else chain_ms
-        row.update(ms=ms, gpu_ms=gpu_ms, x_floor=ms / floor, gpu_x_floor=gpu_ms / floor,
-                   speedup_vs_chain=(chain_ms / ms) if chain_ms else None,
-                   rel_err_vs_chain=((out.double() - reference.double()).norm() / reference.double().norm()).item(),
-                   peak_mib=harness.peak_memory_mib(step, device=device))
-        print(f"  {row['stage']:>11} {dtype_name:>4} {pass_name:>7} {variant:>8}: {ms:8.4f} ms wall, "
-              f"{gpu_ms:8.4f} ms device ({gpu_ms / floor:5.2f}x floor {floor:.4f} ms)", flush=True)
-        rows.append(row)
-    return rows
+        with torch.no_grad():
+            out = fn(x)
+        return out, make_step(fn, x, list(block.parameters()), backward)
+
+    base = {"stage": f"{side}^2x{width}", "dtype": dtype_name, "tf32": args.tf32, "pass": pass_name, **floors,
+            "floor_ms": floor}
+    return harness.time_variants(base, args, device, prepare, unavailable, reference, floor)
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--stages", nargs="+", type=parse_stage, default=list(STAGES.values()),
-                        help=f"SIDExWIDTH maps (default: the NAD stages {list(STAGES)})")
-    parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=["bf16"])
-    parser.add_argument("--variants", nargs="+", choices=VARIANTS,
-                        default=["chain", "compile", "triton", "triton-recompute", "split"])
-    parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"],
-                        help="forward only, and forward + backward to x and every weight")
-    parser.add_argument("--batch", type=int, default=1)
+    harness.add_stage_arguments(parser, STAGES, VARIANTS, ["chain", "compile", "triton", "triton-recompute", "split"])
     parser.add_argument("--head-dim", type=int, default=HEAD_DIM, help="head dim (heads = width / head dim)")
     parser.add_argument("--kernel", type=int, default=KERNEL, help="neighbourhood size k (k x k)")
-    parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32 (torch.backends.cuda.matmul)")
-    parser.add_argument("--warmup", type=int, default=10)
-    parser.add_argument("--iters", type=int, default=50, help="timed calls; the median is reported")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else None,
-                        help="cuda (default when present) or cpu (a smoke run: timings of the interpreter)")
-    parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
     args = parser.parse_args(argv)
     if args.device is None:
         parser.error("no CUDA GPU here: pass --device cpu for a smoke run")
@@ -180,25 +139,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> pathlib.Path:
-    args = parse_args(argv)
-    device = torch.device(args.device)
-    torch.backends.cuda.matmul.allow_tf32 = args.tf32
-    print(f"nad_block on {harness.card_name(device)}, copy bandwidth "
-          f"{harness.copy_bandwidth_gbs(device.type):.0f} GB/s", flush=True)
-    rows, interrupted = [], False
-    try:
-        for pass_name in args.passes:
-            for dtype_name in args.dtypes:
-                for side, width in args.stages:
-                    rows.extend(bench_stage(side, width, dtype_name, pass_name, args, device))
-    except KeyboardInterrupt:  # e.g. `timeout -s INT`: keep what was measured
-        interrupted = True
-        print("interrupted: writing the rows measured so far", flush=True)
-    extra = {"copy_bandwidth_gbs": harness.copy_bandwidth_gbs(device.type), "interrupted": interrupted}
-    path = harness.write_results("nad_block", rows, device=device, extra=extra, out_dir=args.out)
-    print(harness.markdown_table(rows))
-    print(f"wrote {path}")
-    return path
+    return harness.run_stages("nad_block", "nad_block", parse_args(argv), bench_stage)
 
 
 if __name__ == "__main__":

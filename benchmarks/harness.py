@@ -272,3 +272,97 @@ def markdown_table(rows: Iterable[dict]) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(_cell(row.get(c, "")) for c in columns) + " |" for row in rows]
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# per-op scripts timed over the NAD's stage shapes (bench_block_tail.py, bench_nad_block.py)
+# ---------------------------------------------------------------------------------------------
+
+OP_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def stage_type(stages: dict[str, tuple[int, int]]) -> Callable[[str], tuple[int, int]]:
+    """An argparse type for a stage: one of ``stages``' names, or SIDExWIDTH."""
+    import argparse
+
+    def parse(text: str) -> tuple[int, int]:
+        if text in stages:
+            return stages[text]
+        try:
+            side, width = (int(v) for v in text.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"a stage is SIDExWIDTH (e.g. 512x64) or one of {list(stages)}, "
+                                             f"got {text!r}") from None
+        return side, width
+
+    return parse
+
+
+def add_stage_arguments(parser, stages: dict[str, tuple[int, int]], variants: Sequence[str],
+                        default_variants: Sequence[str]) -> None:
+    """The arguments every per-op stage script takes."""
+    parser.add_argument("--stages", nargs="+", type=stage_type(stages), default=list(stages.values()),
+                        help=f"SIDExWIDTH maps (default: the NAD stages {list(stages)})")
+    parser.add_argument("--dtypes", nargs="+", choices=sorted(OP_DTYPES), default=["bf16"])
+    parser.add_argument("--variants", nargs="+", choices=variants, default=list(default_variants))
+    parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"],
+                        help="forward only, and forward + backward to every input and weight")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32 (torch.backends.cuda.matmul)")
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--iters", type=int, default=50, help="timed calls; the median is reported")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else None,
+                        help="cuda (default when present) or cpu (a smoke run: timings of the interpreter)")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
+
+
+def run_stages(name: str, title: str, args, bench_stage: Callable[..., list[dict]]) -> pathlib.Path:
+    """Every (pass, dtype, stage) row of a per-op script, written as ``name``'s result; an interrupt
+    (``timeout -s INT``) keeps the rows measured so far."""
+    device = torch.device(args.device)
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    print(f"{title} on {card_name(device)}, copy bandwidth {copy_bandwidth_gbs(device.type):.0f} GB/s", flush=True)
+    rows, interrupted = [], False
+    try:
+        for pass_name in args.passes:
+            for dtype_name in args.dtypes:
+                for side, width in args.stages:
+                    rows.extend(bench_stage(side, width, dtype_name, pass_name, args, device))
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: writing the rows measured so far", flush=True)
+    extra = {"copy_bandwidth_gbs": copy_bandwidth_gbs(device.type), "interrupted": interrupted}
+    path = write_results(name, rows, device=device, extra=extra, out_dir=args.out)
+    print(markdown_table(rows))
+    print(f"wrote {path}")
+    return path
+
+
+def time_variants(base: dict, args, device, prepare: Callable[[str], tuple], unavailable: Callable, reference,
+                  floor: float) -> list[dict]:
+    """One row per ``args.variants`` entry: ``base`` plus its wall and device time beside ``floor``, its
+    speed-up over the ``chain`` variant and its error against ``reference``. ``prepare(variant)`` returns
+    (its output, the step to time); a variant that fails is a row saying why, not the end of the run."""
+    rows, chain_ms = [], None
+    for variant in args.variants:
+        row = {**base, "variant": variant}
+        reason = unavailable(variant, device)
+        if reason is not None:
+            rows.append({**row, "skipped": reason})
+            continue
+        try:
+            out, step = prepare(variant)
+            ms = time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
+            gpu_ms = device_ms(step, device=device)
+        except Exception as exc:  # noqa: BLE001
+            rows.append({**row, "failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"})
+            continue
+        chain_ms = ms if variant == "chain" else chain_ms
+        row.update(ms=ms, gpu_ms=gpu_ms, x_floor=ms / floor, gpu_x_floor=gpu_ms / floor,
+                   speedup_vs_chain=(chain_ms / ms) if chain_ms else None,
+                   rel_err_vs_chain=((out.double() - reference.double()).norm() / reference.double().norm()).item(),
+                   peak_mib=peak_memory_mib(step, device=device))
+        print(f"  {row['stage']:>11} {row['dtype']:>4} {row['pass']:>7} {variant:>8}: {ms:8.4f} ms wall, "
+              f"{gpu_ms:8.4f} ms device ({gpu_ms / floor:5.2f}x floor {floor:.4f} ms)", flush=True)
+        rows.append(row)
+    return rows

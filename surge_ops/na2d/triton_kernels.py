@@ -213,6 +213,19 @@ def _rotate(y, rows, cols, valid, SIN, COS, X, direction, D: tl.constexpr):
 
 
 @triton.jit
+def _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, dtype: tl.constexpr, PRECISION: tl.constexpr):
+    """One chunk of keys of the online softmax (base 2, fp32): the running max, sum and output of
+    every query after it, with P rounded to ``dtype`` for the P V product."""
+    s = tl.where(visible, _dot(q, tl.trans(k), PRECISION) * scale_log2, float("-inf"))
+    m_new = tl.maximum(m_i, tl.max(s, 1))
+    # A chunk may hold none of a query's keys: keep exp2 away from (-inf) - (-inf).
+    m_use = tl.where(m_new > float("-inf"), m_new, 0.0)
+    alpha = tl.exp2(m_i - m_use)
+    p = tl.exp2(s - m_use[:, None])
+    return m_new, l_i * alpha + tl.sum(p, 1), acc * alpha[:, None] + _dot(_to(p, dtype), v, PRECISION)
+
+
+@triton.jit
 def _load_rows(ptr, offsets, mask, D: tl.constexpr):
     d = tl.arange(0, D)
     return tl.load(ptr + offsets[:, None] + d[None, :], mask=mask[:, None], other=0.0)
@@ -252,17 +265,8 @@ def _na2d_fwd_kernel(
         if NORM:
             k = _to(_norm_rope(k.to(tl.float32), KW, KB, eps, kx, ky, k_valid, SIN, COS, X, dtype, D, ROPE), dtype)
         v = _load_rows(v_base, kx * svx + ky * svy, k_valid, D)
-        s = _dot(q, tl.trans(k), PRECISION) * scale_log2
         visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, CX, CY) & k_valid[None, :]
-        s = tl.where(visible, s, float("-inf"))
-        m_new = tl.maximum(m_i, tl.max(s, 1))
-        # A chunk may hold none of a query's keys: keep exp2 away from (-inf) - (-inf).
-        m_use = tl.where(m_new > float("-inf"), m_new, 0.0)
-        alpha = tl.exp2(m_i - m_use)
-        p = tl.exp2(s - m_use[:, None])
-        l_i = l_i * alpha + tl.sum(p, 1)
-        acc = acc * alpha[:, None] + _dot(_to(p, dtype), v, PRECISION)
-        m_i = m_new
+        m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, dtype, PRECISION)
 
     # Rows past the map's edge saw no keys; keep their (unstored) values finite.
     l_i = tl.where(q_valid, l_i, 1.0)

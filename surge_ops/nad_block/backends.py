@@ -61,8 +61,8 @@ class Split:
 class SplitBackend:
     name = "split"
 
-    def __init__(self):
-        self.split = Split()
+    def __init__(self, split: Split | None = None):
+        self.split = split or Split()
 
     def unavailable(self) -> str | None:
         return None
@@ -73,31 +73,23 @@ class SplitBackend:
     def forward(self, x, weights, cfg):
         if x.numel() == 0:
             return x.new_empty(x.shape, dtype=residual_dtype(x, cfg.compute_dtype))
+        return self._forward(x, weights, cfg)
+
+    def _forward(self, x, weights, cfg):
         return self.split.forward(x, weights, cfg)[0]
 
     def backward(self, grad_out, x, weights, cfg):
         return self.split.backward(grad_out, x, weights, cfg)
 
 
-class TorchBackend:
+class TorchBackend(SplitBackend):
     """The reference forward; the backward through the two fused ops' reference backwards."""
 
     name = "torch"
 
     def __init__(self):
-        self.split = Split(core="torch", tail="torch")
+        super().__init__(Split(core="torch", tail="torch"))
 
-    def unavailable(self) -> str | None:
-        return None
-
-    def unsupported(self, *args) -> str | None:
-        return None
-
-    def forward(self, x, weights, cfg):
-        if x.numel() == 0:
-            return x.new_empty(x.shape, dtype=residual_dtype(x, cfg.compute_dtype))
+    def _forward(self, x, weights, cfg):
         with torch.no_grad():
             return nad_block_reference(x, weights, cfg)
-
-    def backward(self, grad_out, x, weights, cfg):
-        return self.split.backward(grad_out, x, weights, cfg)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .._checks import Neighborhood
-from ..proj_residual_mlp.reference import BlockTailWeights, proj_residual_mlp_reference, residual_dtype
+from ..proj_residual_mlp.reference import BlockTailWeights, proj_residual_mlp_reference
 from ..qknorm_rope.reference import na2d_qknorm_rope_reference
 
 

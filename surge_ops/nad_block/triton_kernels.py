@@ -29,8 +29,8 @@ import triton
 import triton.language as tl
 
 from .._triton_math import INTERPRET, dot, to_dtype
-from ..na2d.triton_kernels import _halo_chunk, _in_window, _norm_rope, _query_tile
-from ..proj_residual_mlp.triton_kernels import TL_DTYPES, _hidden_slice, dtype_arguments  # noqa: F401
+from ..na2d.triton_kernels import _attend_chunk, _halo_chunk, _in_window, _norm_rope, _query_tile
+from ..proj_residual_mlp.triton_kernels import TL_DTYPES, _plus_mlp, dtype_arguments  # noqa: F401
 
 # (TX, TY, BLOCK_N, BLOCK_H, num_warps, num_stages). The query tile is 8 x 8 or 8 x 16 tokens: the
 # halo a tile recomputes grows as (T + k - 1)^2 / T^2 for small tiles and the wasted (masked) products
@@ -138,17 +138,8 @@ def nad_block_fwd(
                 k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, kx, ky, k_valid, SIN, COS, XS, COMPUTE,
                                         D, ROPE), COMPUTE)
                 v = _linear_head(x_k, w_v, QKV_B, 2 * C + h * D, D, COMPUTE, PRECISION)
-            s = dot(q, tl.trans(k), PRECISION) * scale_log2
             visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
-            s = tl.where(visible, s, float("-inf"))
-            m_new = tl.maximum(m_i, tl.max(s, 1))
-            # A chunk may hold none of a query's keys: keep exp2 away from (-inf) - (-inf).
-            m_use = tl.where(m_new > float("-inf"), m_new, 0.0)
-            alpha = tl.exp2(m_i - m_use)
-            prob = tl.exp2(s - m_use[:, None])
-            l_i = l_i * alpha + tl.sum(prob, 1)
-            acc = acc * alpha[:, None] + dot(to_dtype(prob, COMPUTE), v, PRECISION)
-            m_i = m_new
+            m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, COMPUTE, PRECISION)
 
         # Rows past the map's edge saw no keys; keep their (unstored) values finite.
         l_i = tl.where(q_valid, l_i, 1.0)
@@ -159,16 +150,7 @@ def nad_block_fwd(
     p = to_dtype(p + tl.load(PROJ_B + c).to(tl.float32)[None, :], COMPUTE)
     x = _tokens(x_base, qx, qy, q_valid, sxx, sxy, C)
     y = to_dtype(x.to(tl.float32) + p.to(tl.float32), OUT_DTYPE)
-    y_c = to_dtype(y, COMPUTE)
-
-    m = tl.zeros((TX * TY, C), dtype=tl.float32)  # fc2(relu(fc1(y))) before its bias
-    for h0 in range(0, HIDDEN, BLOCK_H):
-        hs = h0 + tl.arange(0, BLOCK_H)
-        hidden = _hidden_slice(y_c, FC1_W, FC1_B, hs, C, COMPUTE, PRECISION)
-        w2 = tl.load(FC2_W + c[None, :] * HIDDEN + hs[:, None])  # [BLOCK_H, C] = fc2_w[:, hs].T
-        m += dot(hidden, to_dtype(w2, COMPUTE), PRECISION)
-    m = to_dtype(m + tl.load(FC2_B + c).to(tl.float32)[None, :], COMPUTE)
-    out = to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
+    out = _plus_mlp(y, FC1_W, FC1_B, FC2_W, FC2_B, C, HIDDEN, COMPUTE, OUT_DTYPE, PRECISION, TX * TY, BLOCK_H)
     o_offsets = b * sob + qx * sox + qy * soy
     tl.store(OUT + o_offsets[:, None] + c[None, :], out, mask=q_valid[:, None])
 

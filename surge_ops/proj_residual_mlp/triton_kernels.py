@@ -108,9 +108,17 @@ def proj_residual_mlp_fwd(
     cols = tl.arange(0, C)
     y = _residual_stream(A, X, PROJ_W, PROJ_B, rows, row_ok, stride_a, stride_x, C, COMPUTE, OUT_DTYPE, PRECISION,
                          BLOCK_M, BLOCK_K)
-    y_c = to_dtype(y, COMPUTE)
+    out = _plus_mlp(y, FC1_W, FC1_B, FC2_W, FC2_B, C, HIDDEN, COMPUTE, OUT_DTYPE, PRECISION, BLOCK_M, BLOCK_H)
+    tl.store(OUT + rows[:, None] * stride_out + cols[None, :], out, mask=row_ok)
 
-    # m = fc2(relu(fc1(y))), hidden slice by hidden slice
+
+@triton.jit
+def _plus_mlp(y, FC1_W, FC1_B, FC2_W, FC2_B, C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr,
+              OUT_DTYPE: tl.constexpr, PRECISION: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr):
+    """y + fc2(relu(fc1(y))) for a [BLOCK_M, C] tile, the hidden walked in BLOCK_H slices that never
+    leave the registers; rounded as the eager chain rounds it."""
+    cols = tl.arange(0, C)
+    y_c = to_dtype(y, COMPUTE)
     m = tl.zeros((BLOCK_M, C), dtype=tl.float32)
     for h0 in range(0, HIDDEN, BLOCK_H):
         hs = h0 + tl.arange(0, BLOCK_H)
@@ -118,8 +126,7 @@ def proj_residual_mlp_fwd(
         w2 = tl.load(FC2_W + cols[None, :] * HIDDEN + hs[:, None])  # [BLOCK_H, C] = fc2_w[:, hs].T
         m += dot(h, to_dtype(w2, COMPUTE), PRECISION)
     m = to_dtype(m + tl.load(FC2_B + cols).to(tl.float32)[None, :], COMPUTE)
-    out = to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
-    tl.store(OUT + rows[:, None] * stride_out + cols[None, :], out, mask=row_ok)
+    return to_dtype(y.to(tl.float32) + m.to(tl.float32), OUT_DTYPE)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -241,15 +241,25 @@ def test_block_tail_is_off_by_default_and_follows_the_flag(monkeypatch):
             assert calls == ["torch"] * 4 + [None] * 4, overrides
 
 
-@pytest.mark.parametrize("fused_attention", [True, False])
-def test_fused_block_tail_equals_the_module_chain(fused_attention):
-    """Forward and every gradient, float64, so any difference is a wiring error, not rounding."""
-    model = NAD(**tiny_nad_kwargs(), attention_backend="torch", fused_attention=fused_attention).double()
-    randomize_(model)
+FUSED_PATHS = {  # name: (constructor arguments, how the fused run switches the path on)
+    "tail-after-fused-attention": (dict(fused_attention=True), lambda m: m.set_block_tail(fused=True, backend="torch")),
+    "tail-after-unfused-attention": (dict(fused_attention=False), lambda m: m.set_block_tail(fused=True, backend="torch")),
+    "block-split": (dict(), lambda m: m.set_fused_block(fused=True, backend="split")),
+    "block-torch": (dict(), lambda m: m.set_fused_block(fused=True, backend="torch")),
+}
+
+
+@pytest.mark.parametrize("path", FUSED_PATHS)
+def test_fused_paths_equal_the_module_chain(path):
+    """Forward and every gradient (a training step's), float64, so any difference is a wiring error."""
+    options, switch_on = FUSED_PATHS[path]
     features = [f.double().requires_grad_() if f is not None else None for f in random_features(2, 5, 3, [12, 2, 2])]
 
-    def run(fused_tail: bool):
-        model.set_block_tail(fused=fused_tail, backend="torch")
+    def run(fused: bool):
+        torch.manual_seed(0)
+        model = NAD(**tiny_nad_kwargs(), attention_backend="torch", **options).double()
+        randomize_(model)
+        model = switch_on(model) if fused else model.set_fused_block(fused=False)
         outputs = [o for o in model(features) if o is not None]
         loss = sum((o * torch.cos(torch.arange(o.numel(), dtype=o.dtype).view_as(o))).sum() for o in outputs)
         return outputs, torch.autograd.grad(loss, [*model.parameters(), features[0]])
@@ -406,24 +416,6 @@ def test_fused_block_is_the_default_on_a_gpu_and_opt_in_on_the_cpu(monkeypatch):
         for overrides in (dict(init_values=0.5), dict(act_layer="gelu"), dict(qk_norm=False)):
             NAD(**tiny_nad_kwargs(**overrides), attention_backend="torch").set_fused_block(backend="split")(features)
             assert calls == ["split"] * 4, overrides
-
-
-@pytest.mark.parametrize("backend", ["split", "torch"])
-def test_fused_block_equals_the_per_op_path_forward_and_backward(backend):
-    """Forward and every gradient (a training step's), float64, so any difference is a wiring error."""
-    model = NAD(**tiny_nad_kwargs(), attention_backend="torch").double()
-    randomize_(model)
-    features = [f.double().requires_grad_() if f is not None else None for f in random_features(2, 5, 3, [12, 2, 2])]
-
-    def run(fused_block: bool):
-        model.set_fused_block(fused=fused_block, backend=backend if fused_block else None)
-        outputs = [o for o in model(features) if o is not None]
-        loss = sum((o * torch.cos(torch.arange(o.numel(), dtype=o.dtype).view_as(o))).sum() for o in outputs)
-        return outputs, torch.autograd.grad(loss, [*model.parameters(), features[0]])
-
-    (fused_out, fused_grads), (chain_out, chain_grads) = run(True), run(False)
-    for a, b in zip([*fused_out, *fused_grads], [*chain_out, *chain_grads]):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
 def test_triton_fused_block_in_a_nad():
