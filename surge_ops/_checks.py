@@ -1,10 +1,14 @@
-"""Argument checks shared by the ops: every error names the argument it is about."""
+"""Argument checks shared by the ops: every error names the argument it is about, shows the value and
+says what is allowed (scalar checks are the shared ones of ``_validation``)."""
 
 from __future__ import annotations
 
 from typing import NamedTuple, Sequence
 
 import torch
+
+from . import _validation as check
+from ._validation import InvalidType, InvalidValue
 
 
 class Neighborhood(NamedTuple):
@@ -16,18 +20,19 @@ class Neighborhood(NamedTuple):
 
 
 def pair(value, name: str, kind: type) -> tuple:
-    """An int/bool or a per-axis pair of them, as a 2-tuple."""
+    """An int/bool or a per-axis pair of them, as a 2-tuple of Python ints/bools."""
+    item_check = check.boolean if kind is bool else check.integer
+    what = "a bool or a pair of bools" if kind is bool else "an int or a pair of ints"
     if isinstance(value, (list, tuple)):
         if len(value) != 2:
-            raise ValueError(f"{name} must be a {kind.__name__} or a pair of them, got {value!r}")
-        items = tuple(value)
+            raise InvalidValue(name, f"must be {what}", value)
+        items = value
     else:
         items = (value, value)
-    for item in items:
-        ok = isinstance(item, bool) if kind is bool else (isinstance(item, int) and not isinstance(item, bool))
-        if not ok:
-            raise TypeError(f"{name} must be a {kind.__name__} or a pair of them, got {value!r}")
-    return items
+    try:
+        return tuple(item_check(name, item) for item in items)
+    except InvalidType:
+        raise InvalidType(name, f"must be {what}", value) from None
 
 
 def neighborhood(kernel_size, dilation, is_causal, spatial: Sequence[int]) -> Neighborhood:
@@ -36,36 +41,45 @@ def neighborhood(kernel_size, dilation, is_causal, spatial: Sequence[int]) -> Ne
     causal = pair(is_causal, "is_causal", bool)
     for axis, (k, d, length) in enumerate(zip(kernel, dil, spatial)):
         if k < 2:
-            raise ValueError(f"kernel_size must be >= 2 on every axis, got {kernel_size!r}")
+            raise InvalidValue("kernel_size", "must be >= 2 on every axis", kernel_size)
         if d < 1:
-            raise ValueError(f"dilation must be >= 1 on every axis, got {dilation!r}")
+            raise InvalidValue("dilation", "must be >= 1 on every axis", dilation)
         if k * d > length:
-            raise ValueError(
-                f"kernel_size * dilation = {k} * {d} = {k * d} exceeds the map's axis {axis} "
-                f"of length {length}"
-            )
+            raise InvalidValue("kernel_size * dilation", f"must fit the map's axis {axis} of length {length}",
+                               shown=f"{k} * {d} = {k * d}")
     return Neighborhood(kernel, dil, causal)
 
 
 def floating(tensor: torch.Tensor, name: str) -> None:
     if not isinstance(tensor, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
+        raise InvalidType(name, "must be a torch.Tensor", tensor, shown=type(tensor).__name__)
     if not tensor.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {tensor.dtype}")
+        raise InvalidType(name, "must be a floating-point tensor", tensor, shown=f"dtype {tensor.dtype}")
+
+
+def at_least_one(name: str, size: int, what: str, shape) -> None:
+    """A dimension that must not be empty (heads, head dim, channels): 0 has no meaning there."""
+    if size < 1:
+        raise InvalidValue(name, f"must have {what} >= 1", shape, shown=f"shape {tuple(shape)}")
 
 
 def same_device_dtype(tensors: dict[str, torch.Tensor]) -> None:
     (first_name, first), *rest = tensors.items()
     for name, t in rest:
         if t.device != first.device:
-            raise ValueError(f"{name} is on {t.device} but {first_name} is on {first.device}")
+            raise InvalidValue(name, f"must be on {first_name}'s device {first.device}", t, shown=f"{t.device}")
         if t.dtype != first.dtype:
-            raise TypeError(f"{name} has dtype {t.dtype} but {first_name} has dtype {first.dtype}")
+            raise InvalidType(name, f"must have {first_name}'s dtype {first.dtype}", t, shown=f"{t.dtype}")
 
 
 def resolve_scale(scale, head_dim: int) -> float:
+    """``None`` means ``head_dim ** -0.5``; otherwise any finite number (0 is honoured)."""
     if scale is None:
         return head_dim**-0.5
-    if not isinstance(scale, (int, float)) or isinstance(scale, bool):
-        raise TypeError(f"scale must be a float or None, got {scale!r}")
-    return float(scale)
+    return check.real("scale", scale)
+
+
+def empty_batch(tensor: torch.Tensor) -> bool:
+    """A batch of no samples: every op answers it with an empty result through its reference backend
+    (the kernels cannot launch an empty grid, and there is nothing to compute)."""
+    return tensor.shape[0] == 0

@@ -61,6 +61,13 @@ class Dispatcher:
                 f"{self.op}: unknown backend={name!r}; choose one of {self.names} or None"
             ) from None
 
+    def reference(self, requested: str | None) -> Backend:
+        """The ``torch`` reference, once ``requested`` is known to name a backend: what an empty batch
+        runs whatever was asked for (nothing to compute, and the kernels cannot launch an empty grid)."""
+        if requested is not None:
+            self.get(requested)
+        return self.get("torch")
+
     def availability(self) -> dict[str, str | None]:
         """Backend name -> None if it can run on this machine, else the reason it cannot."""
         return {name: b.unavailable() for name, b in self._backends.items()}

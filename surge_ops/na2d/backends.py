@@ -18,6 +18,8 @@ from .._checks import Neighborhood
 from .._dispatch import cached
 from .reference import na2d_reference, na2d_reference_backward
 
+NATTEN_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
 
 class TorchBackend:
     name = "torch"
@@ -42,11 +44,24 @@ def _natten_missing() -> str | None:
     return None
 
 
+def natten_backends(q, k, v) -> list[str]:
+    """natten's own backends that can run this call, most preferred first (``"flex-fna"`` is torch's
+    flex attention, run eagerly; the others are natten's compiled kernels)."""
+    from natten.backends import get_compatible_backends
+
+    return get_compatible_backends(q, k, v, torch_compile=False)
+
+
 class NattenBackend:
     """Delegates to ``natten.na2d`` (natten's own fastest backend for the device, its own autograd).
 
     It is called directly rather than through our custom op: natten registers its own ops, and its
     autograd would not run inside ours.
+
+    Automatic selection skips it where natten has no compiled kernel for the call (always on the CPU)
+    and would run torch's flex attention eagerly: that materialises the N x N scores, is about 75x
+    slower than the torch reference at 128^2 on a CPU, and spreads one non-finite value to every
+    query of its (batch, head), where the reference keeps it in the windows that hold it.
     """
 
     name = "natten"
@@ -63,6 +78,16 @@ class NattenBackend:
     def unsupported(self, q, k, v, nb, scale) -> str | None:
         if q.device.type == "cpu" and torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
             return "natten has no backward pass on the CPU"
+        if q.dtype not in NATTEN_DTYPES:
+            return f"natten runs float32, bfloat16 and float16 only, got {q.dtype}"
+        if not natten_backends(q, k, v):
+            return "natten has no backend for this call (device, dtype or head dim)"
+        return None
+
+    def auto_refusal(self, q, k, v, nb, scale) -> str | None:
+        if natten_backends(q, k, v)[0] == "flex-fna":
+            return ("natten would run torch's flex attention eagerly here (N x N scores, non-finite values "
+                    "spread over the whole head); it runs only when backend='natten' is requested")
         return None
 
     def delegate(self, q, k, v, nb: Neighborhood, scale: float):

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._checks import Neighborhood
+from .._validation import InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import NattenBackend, TorchBackend
 
@@ -25,17 +26,20 @@ def check_inputs(query: Tensor, key: Tensor, value: Tensor) -> None:
     for name, t in tensors.items():
         _checks.floating(t, name)
         if t.dim() != 5:
-            raise ValueError(f"{name} must be [batch, X, Y, heads, head_dim] (5-D), got shape {tuple(t.shape)}")
+            raise InvalidValue(name, "must be [batch, X, Y, heads, head_dim] (5-D)", t, shown=f"shape {tuple(t.shape)}")
     _checks.same_device_dtype(tensors)
     if key.shape != value.shape:
-        raise ValueError(f"key and value must have the same shape, got {tuple(key.shape)} and {tuple(value.shape)}")
+        raise InvalidValue("value", f"must have key's shape {tuple(key.shape)}", value, shown=f"shape {tuple(value.shape)}")
     B, X, Y, H, D = query.shape
     if key.shape[:3] != (B, X, Y) or key.shape[4] != D:
-        raise ValueError(
-            f"key must match query in batch, X, Y and head_dim: query {tuple(query.shape)}, key {tuple(key.shape)}"
-        )
+        raise InvalidValue("key", f"must match query {tuple(query.shape)} in batch, X, Y and head_dim", key,
+                           shown=f"shape {tuple(key.shape)}")
+    _checks.at_least_one("query", H, "heads", query.shape)
+    _checks.at_least_one("query", D, "head_dim", query.shape)
+    _checks.at_least_one("key", key.shape[3], "heads", key.shape)
     if H % key.shape[3]:
-        raise ValueError(f"heads of key/value ({key.shape[3]}) must divide heads of query ({H})")
+        raise InvalidValue("key", f"must have a number of heads that divides query's {H}", key,
+                           shown=f"{key.shape[3]} heads")
 
 
 def na2d(
@@ -56,11 +60,16 @@ def na2d(
     NATTEN's rule); ``dilation`` and ``is_causal`` take an int/bool or a per-axis pair; ``scale=None``
     means ``D ** -0.5``. ``backend`` is one of ``"cuda"``, ``"triton"``, ``"natten"``, ``"torch"`` or
     ``None`` for the fastest that supports the call (``surge_ops.backends()`` lists them).
+    An empty batch (``B = 0``) gives an empty output (and empty gradients); docs/ops.md lists what each
+    argument accepts and where backends differ on non-finite inputs.
     """
     check_inputs(query, key, value)
     nb = _checks.neighborhood(kernel_size, dilation, is_causal, query.shape[1:3])
     scale = _checks.resolve_scale(scale, query.shape[-1])
-    chosen = dispatcher.select(backend, query, key, value, nb, scale)
+    if _checks.empty_batch(query):
+        chosen = dispatcher.reference(backend)
+    else:
+        chosen = dispatcher.select(backend, query, key, value, nb, scale)
     if hasattr(chosen, "delegate"):
         return chosen.delegate(query, key, value, nb, scale)
     if plain_eager(query, key, value):

@@ -67,7 +67,7 @@ def gather_windows(t: torch.Tensor, flat_index: torch.Tensor, rows: int) -> torc
     """[B, X, Y, H, D] -> the windows of ``rows`` query rows, [B, R, Y, k*k, H, D], at least fp32."""
     B, X, Y, H, D = t.shape
     windows = t.reshape(B, X * Y, H, D)[:, flat_index].to(accumulation_dtype(t.dtype))
-    return windows.view(B, rows, Y, -1, H, D)
+    return windows.view(B, rows, Y, flat_index.numel() // (rows * Y), H, D)  # explicit: B may be 0
 
 
 def softmax_weights(q: torch.Tensor, k_windows: torch.Tensor, valid: torch.Tensor, scale: float):

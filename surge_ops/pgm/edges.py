@@ -13,10 +13,14 @@ Non-positive or non-finite depths are treated as invalid (a ratio of them means 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from .. import _checks
+from .. import _validation as check
+from .._validation import InvalidType, InvalidValue
 
 DEFAULT_THRESHOLD = 1.04
 
@@ -32,7 +36,8 @@ def occlusion_edges(gt: Tensor, valid: Tensor, threshold: float = DEFAULT_THRESH
     """Bool ``[B, H, W]``: valid pixels with a valid 4-neighbour more than ``threshold`` times deeper or nearer.
 
     ``gt`` is a point map ``[B, H, W, 3]`` (its z channel is the depth) or a depth map ``[B, H, W]``;
-    ``valid`` is bool ``[B, H, W]``; ``threshold`` > 1 is the depth ratio (1.04 = MoGe's rtol 0.04).
+    ``valid`` is bool ``[B, H, W]``; ``threshold``, a finite number > 1, is the depth ratio (1.04 = MoGe's
+    rtol 0.04).
     """
     _checks.floating(gt, "gt")
     if gt.dim() == 4 and gt.shape[-1] == 3:
@@ -40,14 +45,13 @@ def occlusion_edges(gt: Tensor, valid: Tensor, threshold: float = DEFAULT_THRESH
     elif gt.dim() == 3:
         depth = gt
     else:
-        raise ValueError(f"gt must be a point map [B, H, W, 3] or a depth map [B, H, W], got shape {tuple(gt.shape)}")
+        raise InvalidValue("gt", "must be a point map [B, H, W, 3] or a depth map [B, H, W]", shown=f"shape {tuple(gt.shape)}")
     if not isinstance(valid, Tensor) or valid.dtype != torch.bool:
-        raise TypeError(f"valid must be a bool tensor, got {getattr(valid, 'dtype', type(valid).__name__)}")
+        raise InvalidType("valid", "must be a bool tensor", shown=f"{getattr(valid, 'dtype', type(valid).__name__)}")
     if valid.shape != depth.shape or valid.device != depth.device:
-        raise ValueError(f"valid must be [B, H, W] = {tuple(depth.shape)} on {depth.device}, got "
-                         f"{tuple(valid.shape)} on {valid.device}")
-    if not isinstance(threshold, (int, float)) or isinstance(threshold, bool) or not threshold > 1:
-        raise ValueError(f"threshold must be a depth ratio > 1, got {threshold!r}")
+        raise InvalidValue("valid", f"must be [B, H, W] = {tuple(depth.shape)} on {depth.device}",
+                           shown=f"{tuple(valid.shape)} on {valid.device}")
+    threshold = check.in_range("threshold", threshold, 1, math.inf, inclusive=False)
     depth = depth.float()
     ok = valid & torch.isfinite(depth) & (depth > 0)
     depth = torch.where(ok, depth, 1.0)

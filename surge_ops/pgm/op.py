@@ -10,6 +10,8 @@ import torch
 from torch import Tensor
 
 from .. import _checks
+from .. import _validation as check
+from .._validation import InvalidType, InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 
@@ -22,34 +24,32 @@ REDUCTIONS = ("mean", "none")
 POINT_DTYPES = (torch.float32, torch.bfloat16, torch.float16, torch.float64)
 
 
-def check_inputs(pred: Tensor, gt: Tensor, valid: Tensor, edge_mask: Tensor | None, eps, reduction) -> None:
+def check_inputs(pred: Tensor, gt: Tensor, valid: Tensor, edge_mask: Tensor | None, eps, reduction) -> float:
+    """Checks every argument; returns ``eps`` as a float."""
     for name, t in (("pred", pred), ("gt", gt)):
         _checks.floating(t, name)
         if t.dim() != 4 or t.shape[-1] != 3:
-            raise ValueError(f"{name} must be a point map [batch, H, W, 3], got shape {tuple(t.shape)}")
+            raise InvalidValue(name, "must be a point map [batch, H, W, 3]", shown=f"shape {tuple(t.shape)}")
         if t.dtype not in POINT_DTYPES:
-            raise TypeError(f"{name} must be float32, bfloat16, float16 or float64, got {t.dtype}")
+            raise InvalidType(name, "must be float32, bfloat16, float16 or float64", shown=f"{t.dtype}")
     _checks.same_device_dtype({"pred": pred, "gt": gt})
     if gt.shape != pred.shape:
-        raise ValueError(f"gt must have pred's shape {tuple(pred.shape)}, got {tuple(gt.shape)}")
+        raise InvalidValue("gt", f"must have pred's shape {tuple(pred.shape)}", shown=f"{tuple(gt.shape)}")
     masks = {"valid": valid} if edge_mask is None else {"valid": valid, "edge_mask": edge_mask}
     for name, m in masks.items():
         if not isinstance(m, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(m).__name__}")
+            raise InvalidType(name, "must be a torch.Tensor", shown=type(m).__name__)
         if m.dtype != torch.bool:
-            raise TypeError(f"{name} must be a bool tensor, got dtype {m.dtype}")
+            raise InvalidType(name, "must be a bool tensor", shown=f"dtype {m.dtype}")
         if m.shape != pred.shape[:3]:
-            raise ValueError(f"{name} must be [batch, H, W] = {tuple(pred.shape[:3])}, got {tuple(m.shape)}")
+            raise InvalidValue(name, f"must be [batch, H, W] = {tuple(pred.shape[:3])}", shown=f"{tuple(m.shape)}")
         if m.device != pred.device:
-            raise ValueError(f"{name} is on {m.device} but pred is on {pred.device}")
+            raise InvalidValue(name, f"must be on pred's device {pred.device}", shown=f"{m.device}")
     if torch.is_grad_enabled() and gt.requires_grad:
-        raise ValueError(
-            "gt requires grad, but pgm_loss treats gt as a label and gives it no gradient; pass gt.detach()"
-        )
-    if not isinstance(eps, (int, float)) or isinstance(eps, bool) or not eps > 0:
-        raise ValueError(f"eps must be a positive float, got {eps!r}")
-    if reduction not in REDUCTIONS:
-        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        raise InvalidValue("gt", "must not require grad: pgm_loss treats gt as a label and gives it no gradient; "
+                                 "pass gt.detach()", shown="requires_grad=True")
+    check.choice("reduction", reduction, REDUCTIONS)
+    return check.positive("eps", eps)
 
 
 def pgm_loss(
@@ -76,11 +76,15 @@ def pgm_loss(
     ignored, NaN included. A NaN/inf point in a counted pair raises ``ValueError`` in the ``torch``
     backend (outside ``torch.compile``); the kernels propagate it into the loss and gradient.
     ``backend``: ``"cuda"``, ``"triton"``, ``"torch"`` or ``None`` (the fastest that supports the call).
+    ``eps`` is a finite number > 0. An empty batch gives 0 (``"mean"``) or an empty ``[0]`` (``"none"``).
     """
-    check_inputs(pred, gt, valid, edge_mask, eps, reduction)
-    chosen = dispatcher.select(backend, pred, gt, valid, edge_mask)
+    eps = check_inputs(pred, gt, valid, edge_mask, eps, reduction)
+    if _checks.empty_batch(pred):
+        chosen = dispatcher.reference(backend)
+    else:
+        chosen = dispatcher.select(backend, pred, gt, valid, edge_mask)
     if hasattr(chosen, "delegate"):
-        return chosen.delegate(pred, gt, valid, edge_mask, float(eps), reduction)
+        return chosen.delegate(pred, gt, valid, edge_mask, eps, reduction)
     edge = None if edge_mask is None else edge_mask.contiguous()
     inputs = (pred.contiguous(), gt.contiguous(), valid.contiguous(), edge)
     compute_grad = records_grad(pred)

@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from .. import _checks
+from .._validation import InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 from .reference import BlockTailWeights, residual_dtype
@@ -25,23 +26,25 @@ def check_inputs(attn: Tensor, x: Tensor, weights: BlockTailWeights) -> None:
     _checks.floating(attn, "attn")
     _checks.floating(x, "x")
     if attn.shape != x.shape or x.dim() < 2:
-        raise ValueError(f"attn and x must have one shape [..., C], got {tuple(attn.shape)} and {tuple(x.shape)}")
+        raise InvalidValue("attn and x", "must have one shape [..., C]", shown=f"{tuple(attn.shape)} and {tuple(x.shape)}")
+    C = x.shape[-1]
+    _checks.at_least_one("x", C, "channels C", x.shape)
     for name, w in weights._asdict().items():
         _checks.floating(w, name)
-    C = x.shape[-1]
     if weights.fc1_weight.dim() != 2:
-        raise ValueError(f"fc1_weight must be [hidden, C = {C}] (2-D), got shape {tuple(weights.fc1_weight.shape)}")
+        raise InvalidValue("fc1_weight", f"must be [hidden, C = {C}] (2-D)", shown=f"shape {tuple(weights.fc1_weight.shape)}")
     hidden = weights.fc1_weight.shape[0]
+    _checks.at_least_one("fc1_weight", hidden, "hidden = fc1_weight.shape[0]", weights.fc1_weight.shape)
     expected = {"proj_weight": (C, C), "proj_bias": (C,), "fc1_weight": (hidden, C), "fc1_bias": (hidden,),
                 "fc2_weight": (C, hidden), "fc2_bias": (C,)}
     for name, w in weights._asdict().items():
         if tuple(w.shape) != expected[name]:
-            raise ValueError(f"{name} must have shape {expected[name]} (C = {C}, hidden = fc1_weight.shape[0]), "
-                             f"got {tuple(w.shape)}")
+            raise InvalidValue(name, f"must have shape {expected[name]} (C = {C}, hidden = fc1_weight.shape[0])",
+                               shown=f"{tuple(w.shape)}")
         if w.device != x.device:
-            raise ValueError(f"{name} is on {w.device} but x is on {x.device}")
+            raise InvalidValue(name, f"must be on x's device {x.device}", shown=f"{w.device}")
     if attn.device != x.device:
-        raise ValueError(f"attn is on {attn.device} but x is on {x.device}")
+        raise InvalidValue("attn", f"must be on x's device {x.device}", shown=f"{attn.device}")
 
 
 def compute_dtype_of(attn: Tensor) -> torch.dtype:

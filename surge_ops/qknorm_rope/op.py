@@ -8,7 +8,9 @@ import torch
 from torch import Tensor
 
 from .. import _checks
+from .. import _validation as check
 from .._checks import Neighborhood
+from .._validation import InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 
@@ -17,22 +19,27 @@ for _backend in (*kernel_backends(__package__), TorchBackend()):
     dispatcher.register(_backend)
 
 
-def check_inputs(qkv: Tensor, norm_params: dict[str, Tensor], heads: int) -> int:
-    """Checks the packed input and the LayerNorm parameters; returns the head dim."""
+def check_inputs(qkv: Tensor, norm_params: dict[str, Tensor], heads: int, rope: bool) -> int:
+    """Checks the packed input, the LayerNorm parameters and ``heads``; returns the head dim."""
     _checks.floating(qkv, "qkv")
     if qkv.dim() != 4:
-        raise ValueError(f"qkv must be [batch, X, Y, 3 * heads * head_dim] (4-D), got shape {tuple(qkv.shape)}")
-    if not isinstance(heads, int) or isinstance(heads, bool) or heads < 1:
-        raise ValueError(f"heads must be a positive int, got {heads!r}")
+        raise InvalidValue("qkv", "must be [batch, X, Y, 3 * heads * head_dim] (4-D)", qkv,
+                           shown=f"shape {tuple(qkv.shape)}")
+    heads = check.integer_at_least("heads", heads, 1)
     if qkv.shape[-1] % (3 * heads):
-        raise ValueError(f"qkv's last dim {qkv.shape[-1]} is not divisible by 3 * heads = {3 * heads}")
+        raise InvalidValue("qkv", f"must have a last dim divisible by 3 * heads = {3 * heads}", qkv,
+                           shown=f"shape {tuple(qkv.shape)}")
     head_dim = qkv.shape[-1] // (3 * heads)
+    _checks.at_least_one("qkv", head_dim, "head_dim = last dim / (3 * heads)", qkv.shape)
+    if rope and head_dim % 4:
+        raise InvalidValue("qkv", "must have a head_dim divisible by 4 for 2-D RoPE (or pass rope=False)", qkv,
+                           shown=f"head_dim {head_dim}")
     for name, p in norm_params.items():
         _checks.floating(p, name)
         if p.shape != (head_dim,):
-            raise ValueError(f"{name} must have shape ({head_dim},) (the head dim), got {tuple(p.shape)}")
+            raise InvalidValue(name, f"must have shape ({head_dim},) (the head dim)", p, shown=f"shape {tuple(p.shape)}")
         if p.device != qkv.device:
-            raise ValueError(f"{name} is on {p.device} but qkv is on {qkv.device}")
+            raise InvalidValue(name, f"must be on qkv's device {qkv.device}", p, shown=f"{p.device}")
     return head_dim
 
 
@@ -57,16 +64,24 @@ def na2d_qknorm_rope(
     LayerNormed per head over D (affine parameters of shape ``[D]``), rotated by axial 2-D RoPE
     (timm's ``RotaryEmbeddingCat``, temperature ``max(1, (dilation * (kernel_size - 1) + 1) / pi)``),
     and attend to their neighbourhood as :func:`surge_ops.na2d`. Returns ``[B, X, Y, heads * D]``.
+    The LayerNorm parameters may have another floating dtype than ``qkv``: LayerNorm runs in fp32 (at
+    least) with them as they are, its output rounded to ``qkv``'s dtype, their gradients in their own
+    dtypes. ``eps`` > 0 (finite), ``rope`` a bool; an empty batch gives an empty output.
     """
     norm_params = {
         "q_norm_weight": q_norm_weight, "q_norm_bias": q_norm_bias,
         "k_norm_weight": k_norm_weight, "k_norm_bias": k_norm_bias,
     }
-    head_dim = check_inputs(qkv, norm_params, heads)
+    rope = check.boolean("rope", rope)
+    head_dim = check_inputs(qkv, norm_params, heads, rope)
+    eps = check.positive("eps", eps)
     nb = _checks.neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     scale = _checks.resolve_scale(scale, head_dim)
     params = list(norm_params.values())
-    chosen = dispatcher.select(backend, qkv, params, heads, nb, eps, rope, scale)
+    if _checks.empty_batch(qkv):
+        chosen = dispatcher.reference(backend)
+    else:
+        chosen = dispatcher.select(backend, qkv, params, heads, nb, eps, rope, scale)
     if plain_eager(qkv, *params):
         if records_grad(qkv, *params):
             return EagerQkNormRope.apply(qkv, *params, chosen, heads, nb, eps, rope, scale)

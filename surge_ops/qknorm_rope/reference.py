@@ -6,6 +6,8 @@ packed qkv [B, X, Y, 3 * heads * D] -> q, k, v -> LayerNorm(q), LayerNorm(k) per
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
@@ -19,12 +21,21 @@ def split_qkv(qkv: torch.Tensor, heads: int):
     return qkv.view(B, X, Y, 3, heads, C // (3 * heads)).unbind(3)
 
 
+def layer_norm(x, weight, bias, eps: float):
+    """LayerNorm over the last dim. Parameters of x's dtype: torch's own; of another dtype: computed in
+    fp32 (float64 if anything is) with the parameters as they are, rounded to x's dtype."""
+    if weight.dtype == bias.dtype == x.dtype:
+        return F.layer_norm(x, x.shape[-1:], weight, bias, eps)
+    compute = functools.reduce(torch.promote_types, (x.dtype, weight.dtype, bias.dtype, torch.float32))
+    return F.layer_norm(x.to(compute), x.shape[-1:], weight.to(compute), bias.to(compute), eps).to(x.dtype)
+
+
 def normalize_and_rotate(q, k, norm_params, nb: Neighborhood, eps: float, rope: bool):
     """LayerNorm (affine, per head over D) and then RoPE, applied to q and k."""
     q_weight, q_bias, k_weight, k_bias = norm_params
     D = q.shape[-1]
-    q = F.layer_norm(q, (D,), q_weight, q_bias, eps)
-    k = F.layer_norm(k, (D,), k_weight, k_bias, eps)
+    q = layer_norm(q, q_weight, q_bias, eps)
+    k = layer_norm(k, k_weight, k_bias, eps)
     if rope:
         temperature = neighborhood_temperature(nb.kernel_size, nb.dilation)
         sin, cos = rope_tables(q.shape[1], q.shape[2], D, temperature, q.device)
@@ -43,9 +54,9 @@ def na2d_qknorm_rope_reference(qkv, norm_params, heads: int, nb: Neighborhood, e
 def _layer_norm_backward(grad, x, weight, eps):
     """d LayerNorm(x) over the last dim, in grad's dtype (at least fp32): (dx, dweight, dbias)."""
     x = x.to(grad.dtype)
-    mean = x.mean(-1, keepdim=True)
-    rstd = torch.rsqrt(x.var(-1, unbiased=False, keepdim=True) + eps)
-    normed = (x - mean) * rstd
+    centered = x - x.mean(-1, keepdim=True)
+    rstd = torch.rsqrt(centered.square().mean(-1, keepdim=True) + eps)  # (not var(): it warns on an empty batch)
+    normed = centered * rstd
     dnormed = grad * weight.to(grad.dtype)
     dx = rstd * (dnormed - dnormed.mean(-1, keepdim=True) - normed * (dnormed * normed).mean(-1, keepdim=True))
     reduce_dims = tuple(range(grad.dim() - 1))

@@ -264,7 +264,7 @@ def test_error_wrong_rank():
 
 def test_error_key_value_shape_mismatch():
     q, k, v = qkv()
-    with pytest.raises(ValueError, match="key and value"):
+    with pytest.raises(ValueError, match="value must have key's shape"):
         na2d(q, k, v[..., :4], 3)
 
 
@@ -276,20 +276,20 @@ def test_error_query_key_shape_mismatch():
 
 def test_error_dtype_mismatch():
     q, k, v = qkv()
-    with pytest.raises(TypeError, match="key has dtype"):
+    with pytest.raises(TypeError, match="key must have query's dtype"):
         na2d(q, k.double(), v, 3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device")
 def test_error_device_mismatch():
     q, k, v = qkv()
-    with pytest.raises(ValueError, match="key is on"):
+    with pytest.raises(ValueError, match="key must be on query's device"):
         na2d(q, k.cuda(), v, 3)
 
 
 def test_error_device_mismatch_meta():
     q, k, v = qkv()
-    with pytest.raises(ValueError, match="key is on meta"):
+    with pytest.raises(ValueError, match="key must be on query's device cpu, got meta"):
         na2d(q, k.to("meta"), v, 3)
 
 
@@ -301,7 +301,7 @@ def test_error_kernel_size_below_two():
 
 def test_error_kernel_times_dilation_exceeds_map():
     q, k, v = qkv((1, 10, 20, 1, 8))
-    with pytest.raises(ValueError, match=r"kernel_size \* dilation = 5 \* 3 = 15 exceeds the map's axis 0"):
+    with pytest.raises(ValueError, match=r"kernel_size \* dilation must fit the map's axis 0 of length 10, got 5 \* 3 = 15"):
         na2d(q, k, v, 5, dilation=3)
 
 
@@ -314,15 +314,15 @@ def test_error_non_floating_dtype():
 def test_error_kv_heads_do_not_divide_q_heads():
     q = torch.randn(1, 10, 10, 3, 8)
     k = torch.randn(1, 10, 10, 2, 8)
-    with pytest.raises(ValueError, match=r"heads of key/value \(2\) must divide heads of query \(3\)"):
+    with pytest.raises(ValueError, match="key must have a number of heads that divides query's 3, got 2 heads"):
         na2d(q, k, k, 3)
 
 
 def test_error_bad_kernel_size_type():
     q, k, v = qkv()
-    with pytest.raises(TypeError, match="kernel_size must be a int"):
+    with pytest.raises(TypeError, match="kernel_size must be an int or a pair of ints, got 3.0"):
         na2d(q, k, v, 3.0)
-    with pytest.raises(ValueError, match="kernel_size must be a int or a pair"):
+    with pytest.raises(ValueError, match=r"kernel_size must be an int or a pair of ints, got \(3, 3, 3\)"):
         na2d(q, k, v, (3, 3, 3))
 
 

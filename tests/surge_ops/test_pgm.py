@@ -349,15 +349,15 @@ def _bad_cases():
         (dict(pred=p[0]), ValueError, "pred must be a point map"),
         (dict(gt=g[:, :2]), ValueError, "gt must have pred's shape"),
         (dict(pred=p.to(torch.int32)), TypeError, "pred must be a floating-point"),
-        (dict(gt=g.double()), TypeError, "gt has dtype"),
+        (dict(gt=g.double()), TypeError, "gt must have pred's dtype torch.float32, got torch.float64"),
         (dict(pred=p.numpy()), TypeError, "pred must be a torch.Tensor"),
         (dict(valid=v.float()), TypeError, "valid must be a bool tensor"),
         (dict(valid=v[:, :2]), ValueError, r"valid must be \[batch, H, W\]"),
         (dict(edge_mask=v.int()), TypeError, "edge_mask must be a bool tensor"),
         (dict(edge_mask=v[..., None]), ValueError, r"edge_mask must be \[batch, H, W\]"),
-        (dict(gt=g.requires_grad_()), ValueError, "gt requires grad"),
-        (dict(eps=0.0), ValueError, "eps must be a positive float"),
-        (dict(eps="1e-6"), ValueError, "eps must be a positive float"),
+        (dict(gt=g.requires_grad_()), ValueError, "gt must not require grad"),
+        (dict(eps=0.0), ValueError, "eps must be a finite number > 0, got 0.0"),
+        (dict(eps="1e-6"), TypeError, "eps must be a number"),
         (dict(reduction="sum"), ValueError, "reduction must be one of"),
         (dict(backend="nope"), ValueError, "unknown backend='nope'"),
     ]
@@ -377,9 +377,9 @@ def test_bad_inputs_raise(index):
 @pytest.mark.cuda
 def test_mixed_devices_raise():
     p, g, v = random_maps(1, 3, 4)
-    with pytest.raises(ValueError, match="valid is on"):
+    with pytest.raises(ValueError, match="valid must be on pred's device"):
         pgm_loss(p.cuda(), g.cuda(), v)
-    with pytest.raises(ValueError, match="gt is on"):
+    with pytest.raises(ValueError, match="gt must be on pred's device"):
         pgm_loss(p.cuda(), g, v.cuda())
 
 
@@ -437,8 +437,8 @@ def test_occlusion_edges_feed_pgm_loss():
 @pytest.mark.parametrize(
     "kwargs, error, message",
     [
-        (dict(threshold=1.0), ValueError, "threshold must be a depth ratio > 1"),
-        (dict(threshold=0.04), ValueError, "threshold must be a depth ratio > 1"),
+        (dict(threshold=1.0), ValueError, r"threshold must be a number in \(1, inf\), got 1.0"),
+        (dict(threshold=0.04), ValueError, r"threshold must be a number in \(1, inf\)"),
         (dict(valid="x"), TypeError, "valid must be a bool tensor"),
         (dict(gt=torch.ones(1, 3, 4, 2)), ValueError, "gt must be a point map"),
     ],
