@@ -13,14 +13,15 @@ the trainer and the CLI; ``surge.validation`` is the same module for ``surge``'s
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from typing import Any, Callable, Iterable
 
 __all__ = [
     "InvalidArgument", "InvalidValue", "InvalidType", "show",
-    "real", "positive", "non_negative", "in_range", "integer", "integer_at_least", "boolean", "choice",
-    "string", "optional", "sequence", "mapping", "interval", "argument_type",
+    "real", "positive", "non_negative", "in_range", "integer", "integer_at_least", "at_least", "boolean", "choice",
+    "string", "optional", "sequence", "mapping", "interval", "keywords", "argument_type",
 ]
 
 
@@ -126,6 +127,11 @@ def integer_at_least(name: str, value, minimum: int) -> int:
     return value
 
 
+def at_least(minimum: int) -> Callable[[str, Any], int]:
+    """``integer_at_least`` with its bound fixed: an item checker for ``sequence`` and ``interval``."""
+    return functools.partial(integer_at_least, minimum=minimum)
+
+
 def boolean(name: str, value) -> bool:
     """True or False (numpy bools too). Strings such as "no" and numbers such as 0 are refused."""
     if not _is_bool(value):
@@ -184,6 +190,27 @@ def interval(name: str, value, check: Callable[[str, Any], Any]) -> tuple:
     if low > high:
         raise InvalidValue(name, "must be [low, high] with low <= high", value)
     return low, high
+
+
+def keywords(name: str, values: dict, target: Callable) -> dict:
+    """``values`` as keyword arguments of ``target`` (a function or class): every key one of its
+    parameters, every required parameter given. The errors name ``name.key``."""
+    import inspect
+
+    parameters = inspect.signature(target).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        return values
+    accepted = [n for n, p in parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    title = getattr(target, "__name__", "it")
+    for key, value in values.items():
+        if key not in accepted:
+            raise InvalidValue(f"{name}.{key}" if name else key,
+                               f"is not an argument of {title} (its arguments: {', '.join(accepted)})", value)
+    missing = [n for n in accepted if parameters[n].default is parameters[n].empty and n not in values]
+    if missing:
+        raise InvalidValue(name or title, f"must give {', '.join(map(repr, missing))} ({title} needs them)",
+                           shown=f"only {sorted(values)}")
+    return values
 
 
 def argument_type(check: Callable, *args, parse: Callable[[str], Any] = int, **kwargs) -> Callable[[str], Any]:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
+from .. import validation as check
+
 PAPER_WIDTHS = (1024, 512, 256, 128, 64)
 
 
@@ -23,7 +25,11 @@ def surge_config(
     **decoder_options: Any,
 ) -> dict[str, Any]:
     """Encoder features (``widths[0]`` channels) + UV feed stage 1; UV alone feeds later stages; the
-    last stage outputs the 3 point channels. ``backbone_weights``: a local DINOv2 state dict."""
+    last stage outputs the 3 point channels. ``backbone_weights``: a local DINOv2 state dict. The other
+    arguments are checked where the model is built (``SurGe.from_config``)."""
+    check.choice("decoder", decoder, ("NAD", "ConvStackL"))
+    widths = check.sequence("widths", widths, check.at_least(1), min_length=1)
+    backbone_weights = check.optional(check.string, "backbone_weights", backbone_weights)
     stages = len(widths)
     encoder = {"type": "DINOv2Encoder", "backbone": backbone, "intermediate_layers": intermediate_layers,
                "dim_out": widths[0], "pretrained": backbone_weights is not None}
@@ -37,6 +43,7 @@ def surge_config(
 
 def tiny_config(decoder: str = "NAD", width: int = 16) -> dict[str, Any]:
     """A few-thousand-parameter model for CPU tests: 2-block ViT, 5 narrow decoder stages, k = 3."""
+    check.integer_at_least("width", width, 1)
     backbone = {"embed_dim": 24, "depth": 2, "num_heads": 2, "img_size": 56}
     options = {"head_dim": 4, "kernel_size": 3} if decoder == "NAD" else {}
     return surge_config(backbone=backbone, decoder=decoder, widths=(width, 8, 8, 8, 4), depth=1,

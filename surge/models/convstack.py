@@ -12,8 +12,8 @@ from typing import Sequence
 
 from torch import Tensor, nn
 
-from .layers import StagedDecoder, UpsampleBlock, run_block
-from .nad import _per_stage
+from .. import validation as check
+from .layers import StagedDecoder, UpsampleBlock, check_decoder_widths, check_upsampling, odd_kernel, per_stage, run_block
 
 
 class ResidualConvBlock(nn.Module):
@@ -76,10 +76,12 @@ class ConvStackL(StagedDecoder):
         upsample_refine_kernel_size: int | None | Sequence = 3,
     ):
         super().__init__()
+        dim_in, dim_out, embed_dim = check_decoder_widths(dim_in, dim_out, embed_dim)
         n = len(embed_dim)
-        dim_in, dim_out, depth = (_per_stage(v, n, name) for v, name in ((dim_in, "dim_in"), (dim_out, "dim_out"), (depth, "depth")))
-        modes = _per_stage(upsample_mode, n - 1, "upsample_mode") + [None]
-        refine = _per_stage(upsample_refine_kernel_size, n - 1, "upsample_refine_kernel_size") + [None]
+        depth = per_stage("depth", depth, n, check.at_least(0))
+        kernel_size = odd_kernel("kernel_size", kernel_size)
+        upsampling = check_upsampling(n, upsample_mode, upsample_refine_kernel_size)
+        modes, refine = upsampling["upsample_mode"], upsampling["upsample_refine_kernel_size"]
         self.stages = nn.ModuleList(
             ConvStackStage(dim_in[i], dim_out[i], embed_dim[i], embed_dim[i + 1] if i + 1 < n else None, depth[i],
                            kernel_size, modes[i], refine[i])

@@ -12,7 +12,6 @@ DINOv2's released state dict through ``weights=``. Nothing is downloaded.
 
 from __future__ import annotations
 
-import itertools
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Literal, Sequence
@@ -21,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .. import validation as check
+from .layers import optional_width, per_stage
 from .vit import DinoVisionTransformer, remap_dinov2_state_dict, vit_config
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -47,6 +48,27 @@ def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
     return state.get("model", state) if isinstance(state, dict) else state
 
 
+def block_selection(layers, depth: int) -> int | list[int]:
+    """``intermediate_layers``: the last n blocks (an int in [1, depth]) or increasing block indices."""
+
+    def block_index(name: str, value) -> int:
+        index = check.integer(name, value)
+        if not 0 <= index < depth:
+            raise check.InvalidValue(name, f"must be a block index of this {depth}-block ViT, in [0, {depth - 1}]", value)
+        return index
+
+    if isinstance(layers, (list, tuple)):
+        indices = list(check.sequence("intermediate_layers", layers, block_index, min_length=1))
+        if indices != sorted(set(indices)):
+            raise check.InvalidValue("intermediate_layers", "must list distinct block indices in increasing order", layers)
+        return indices
+    count = check.integer("intermediate_layers", layers)
+    if not 1 <= count <= depth:
+        raise check.InvalidValue("intermediate_layers", f"must be a count of last blocks in [1, {depth}] or a list of block indices",
+                                 layers)
+    return count
+
+
 class DINOv2Encoder(nn.Module):
     """Config keys as the released ``DINOv2Encoder``: ``backbone`` (``dinov2_vitl14``, ... or a dict of
     :class:`~surge.models.vit.ViTConfig` fields), ``intermediate_layers``, ``dim_out``, ``reduction``,
@@ -69,18 +91,22 @@ class DINOv2Encoder(nn.Module):
         image_std: Sequence[float] = IMAGENET_STD,
     ):
         super().__init__()
-        if reduction not in ("sum", "mean", None):
-            raise ValueError(f"reduction must be 'sum', 'mean' or None, got {reduction!r}")
-        if autocast_dtype is not None and autocast_dtype not in _DTYPES:
-            raise ValueError(f"autocast_dtype must be one of {sorted(_DTYPES)} or None, got {autocast_dtype!r}")
+        reduction = check.choice("reduction", reduction, ("sum", "mean", None))
+        autocast_dtype = check.choice("autocast_dtype", autocast_dtype, (*_DTYPES, None))
+        pretrained, frozen = check.boolean("pretrained", pretrained), check.boolean("frozen", frozen)
+        weights = check.optional(check.string, "weights", weights)
+        image_mean = check.sequence("image_mean", image_mean, check.real, length=3)
+        image_std = check.sequence("image_std", image_std, check.positive, length=3)
         self.backbone = DinoVisionTransformer(vit_config(backbone))
         self.num_features = self.backbone.config.embed_dim
-        self.intermediate_layers = intermediate_layers
+        self.intermediate_layers = intermediate_layers = block_selection(intermediate_layers, self.backbone.config.depth)
         count = intermediate_layers if isinstance(intermediate_layers, int) else len(intermediate_layers)
-        dims = dim_out if isinstance(dim_out, Sequence) else itertools.repeat(dim_out)
+        dims = per_stage("dim_out", dim_out, count, optional_width, unit="intermediate layer")
+        if reduction is not None and len(set(d or self.num_features for d in dims)) > 1:
+            raise check.InvalidValue("dim_out", f"must give every layer one width to {reduction} them", dim_out)
         self.output_projections = nn.ModuleList(
             nn.Conv2d(self.num_features, d, kernel_size=1).to(memory_format=torch.channels_last) if d is not None else nn.Identity()
-            for _, d in zip(range(count), dims)
+            for d in dims
         )
         self.reduction = reduction
         self.autocast_dtype = autocast_dtype

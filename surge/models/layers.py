@@ -12,6 +12,60 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from .. import validation as check
+
+UPSAMPLE_MODES = ("conv_transpose", "pixel_shuffle", "nearest", "bilinear")
+PADDING_MODES = ("zeros", "reflect", "replicate", "circular")
+NORM_LAYERS = (None, "layer_norm", "rms_norm")
+
+
+def per_stage(name: str, value, count: int, item: Callable[[str, object], object], unit: str = "stage") -> list:
+    """A per-stage argument: one value for every stage, or a list of ``count`` (``name[i]`` each)."""
+    if isinstance(value, (list, tuple)):
+        if len(value) != count:
+            raise check.InvalidValue(name, f"must be one value or a list of one per {unit} ({count})", value)
+        return [item(f"{name}[{i}]", v) for i, v in enumerate(value)]
+    return [item(name, value)] * count
+
+
+def optional_width(name: str, value) -> int | None:
+    """A channel count (int >= 1) or None (no such layer)."""
+    return check.optional(check.integer_at_least, name, value, 1)
+
+
+def odd_kernel(name: str, value) -> int:
+    """A 'same'-padded conv kernel: an odd int >= 1 (padding k // 2 keeps the size only for odd k)."""
+    value = check.integer_at_least(name, value, 1)
+    if value % 2 == 0:
+        raise check.InvalidValue(name, "must be an odd int (the conv pads k // 2 to keep the map's size)", value)
+    return value
+
+
+def check_decoder_widths(dim_in, dim_out, embed_dim) -> tuple[list, list, tuple]:
+    """The widths every staged decoder takes: ``embed_dim`` per stage, ``dim_in``/``dim_out`` per stage
+    (None: no input feature / no output projection; the first stage needs an input)."""
+    embed_dim = check.sequence("embed_dim", embed_dim, check.at_least(1), min_length=1)
+    count = len(embed_dim)
+    dim_in = per_stage("dim_in", dim_in, count, optional_width)
+    dim_out = per_stage("dim_out", dim_out, count, optional_width)
+    if dim_in[0] is None:
+        raise check.InvalidValue("dim_in[0]", "must be an int >= 1: the first stage needs an input feature", None)
+    return dim_in, dim_out, embed_dim
+
+
+def check_upsampling(count: int, mode, refine_kernel_size, padding_mode="zeros") -> dict[str, list]:
+    """The upsampler's per-transition arguments (one between each pair of stages), checked, plus None
+    for the last stage."""
+    transitions = count - 1
+    return {
+        "upsample_mode": per_stage("upsample_mode", mode, transitions,
+                                   lambda n, v: check.choice(n, v, UPSAMPLE_MODES)) + [None],
+        "upsample_refine_kernel_size": per_stage("upsample_refine_kernel_size", refine_kernel_size, transitions,
+                                                 lambda n, v: check.optional(odd_kernel, n, v)) + [None],
+        "upsample_refine_padding_mode": per_stage("upsample_refine_padding_mode", padding_mode, transitions,
+                                                  lambda n, v: check.choice(n, v, PADDING_MODES)) + [None],
+    }
+
 
 class LayerScale(nn.Module):
     """Per-channel scale on the last dim (timm's LayerScale, parameter ``gamma``)."""
@@ -31,23 +85,19 @@ def make_norm_layer(norm_layer: str | None, channels: int) -> nn.Module:
         "layer_norm": lambda: nn.LayerNorm(channels, eps=1e-6),
         "rms_norm": lambda: nn.RMSNorm(channels, eps=1e-6),
     }
-    if norm_layer not in factories:
-        raise ValueError(f"norm_layer must be one of {list(factories)}, got {norm_layer!r}")
-    return factories[norm_layer]()
+    return factories[check.choice("norm_layer", norm_layer, NORM_LAYERS)]()
 
 
 # ReLU in place: it follows a Linear whose output nothing else reads (the Linear's backward needs its
 # input, ReLU's its output), so eager inference keeps one hidden-size tensor alive instead of two
 # (128 MiB in bf16 at the NAD's 512^2 x 256 stage, the peak of its forward).
-_ACTIVATIONS = {"relu": functools.partial(nn.ReLU, inplace=True), "elu": nn.ELU, "gelu": nn.GELU}
+ACTIVATIONS = {"relu": functools.partial(nn.ReLU, inplace=True), "elu": nn.ELU, "gelu": nn.GELU}
 
 
 def make_activation(act_layer: str | Callable[[], nn.Module]) -> nn.Module:
     if callable(act_layer):
         return act_layer()
-    if act_layer not in _ACTIVATIONS:
-        raise ValueError(f"act_layer must be one of {list(_ACTIVATIONS)} or a module factory, got {act_layer!r}")
-    return _ACTIVATIONS[act_layer]()
+    return ACTIVATIONS[check.choice("act_layer", act_layer, ACTIVATIONS)]()
 
 
 class PixelShuffle2d(nn.Module):
@@ -101,10 +151,12 @@ class UpsampleBlock(nn.Module):
             self.resample = nn.Upsample(scale_factor=scale_factor, mode=mode, align_corners=align)
             resampled_channels = in_channels
         else:
-            raise ValueError(f"upsample mode must be conv_transpose, pixel_shuffle, nearest or bilinear, got {mode!r}")
+            raise check.InvalidValue("upsample_mode", f"must be one of {', '.join(map(repr, UPSAMPLE_MODES))}", mode)
         if refine_kernel_size is None:
             if resampled_channels != out_channels:
-                raise ValueError(f"mode={mode!r} keeps {resampled_channels} channels: it needs a refine conv to reach {out_channels}")
+                raise check.InvalidValue(
+                    "upsample_refine_kernel_size", f"must be an odd int: upsample_mode {mode!r} keeps {resampled_channels} "
+                    f"channels and needs a refine conv to reach {out_channels}", None)
             self.refine = nn.Identity()
         else:
             self.refine = nn.Conv2d(
@@ -139,8 +191,9 @@ class StagedDecoder(nn.Module):
         """Recompute each block's activations in the backward instead of keeping them (timm's name):
         a training step keeps only the blocks' inputs, for about one more forward of compute. Outputs
         and gradients are unchanged; a runtime choice, not part of the checkpoint."""
+        enable = check.boolean("enable", enable)
         for stage in self.stages:
-            stage.grad_checkpointing = bool(enable)
+            stage.grad_checkpointing = enable
         return self
 
     @property

@@ -30,7 +30,20 @@ import surge_ops
 from surge_ops._checks import pair
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables
 
-from .layers import LayerScale, StagedDecoder, UpsampleBlock, make_activation, make_norm_layer, run_block
+from .. import validation as check
+from .layers import (
+    ACTIVATIONS,
+    NORM_LAYERS,
+    LayerScale,
+    StagedDecoder,
+    UpsampleBlock,
+    check_decoder_widths,
+    check_upsampling,
+    make_activation,
+    make_norm_layer,
+    per_stage,
+    run_block,
+)
 
 DEFAULT_ROPE_TEMPERATURE_SCALE = 1.0 / math.pi
 
@@ -194,12 +207,8 @@ class NADStage(nn.Module):
         upsample_refine_padding_mode: str | None,
     ):
         super().__init__()
-        if embed_dim % head_dim:
-            raise ValueError(f"embed_dim {embed_dim} is not divisible by head_dim {head_dim}")
-        self.head_dim = head_dim
+        self.head_dim = head_dim  # NAD checked that it divides embed_dim (and by 4 with RoPE)
         self.rope_temperature = effective_rope_temperature(kernel_size, dilation, rope_temperature_scale) if rope else None
-        if rope and head_dim % 4:
-            raise ValueError(f"2-D RoPE needs head_dim divisible by 4, got {head_dim}")
         self.input_projection = nn.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
         self.input_scale = LayerScale(embed_dim, input_init_values) if input_init_values is not None else nn.Identity()
         self.blocks = nn.Sequential(*(
@@ -244,12 +253,31 @@ class NADStage(nn.Module):
         return output, x
 
 
-def _per_stage(value, count: int, name: str) -> list:
-    if isinstance(value, (list, tuple)):
-        if len(value) != count:
-            raise ValueError(f"{name} has {len(value)} entries, expected one per stage ({count})")
-        return list(value)
-    return [value] * count
+def kernel_pair(name: str, value) -> tuple[int, int]:
+    """A window: an int or a per-axis pair, each >= 2."""
+    kernel = pair(value, name, int)
+    if min(kernel) < 2:
+        raise check.InvalidValue(name, "must be >= 2 on every axis", value)
+    return kernel
+
+
+def dilation_pair(name: str, value) -> tuple[int, int]:
+    dilation = pair(value, name, int)
+    if min(dilation) < 1:
+        raise check.InvalidValue(name, "must be >= 1 on every axis", value)
+    return dilation
+
+
+def optional_number(name: str, value) -> float | None:
+    return check.optional(check.real, name, value)
+
+
+def check_heads(embed_dim, head_dim, rope: bool) -> None:
+    for i, (width, dim) in enumerate(zip(embed_dim, head_dim)):
+        if width % dim:
+            raise check.InvalidValue(f"head_dim[{i}]", f"must divide embed_dim[{i}] = {width}", dim)
+        if rope and dim % 4:
+            raise check.InvalidValue(f"head_dim[{i}]", "must be divisible by 4 for 2-D RoPE (or rope=False)", dim)
 
 
 class NAD(StagedDecoder):
@@ -287,15 +315,32 @@ class NAD(StagedDecoder):
         fused_block_tail: bool = False,
     ):
         super().__init__()
+        dim_in, dim_out, embed_dim = check_decoder_widths(dim_in, dim_out, embed_dim)
         n = len(embed_dim)
-        per = {name: _per_stage(value, n, name) for name, value in dict(
-            dim_in=dim_in, dim_out=dim_out, depth=depth, head_dim=head_dim, kernel_size=kernel_size,
-            dilation=dilation, qk_norm=qk_norm, init_values=init_values, input_init_values=input_init_values,
-        ).items()}
-        between = {name: _per_stage(value, n - 1, name) + [None] for name, value in dict(
-            upsample_mode=upsample_mode, upsample_refine_kernel_size=upsample_refine_kernel_size,
-            upsample_refine_padding_mode=upsample_refine_padding_mode,
-        ).items()}
+        per = {
+            "dim_in": dim_in, "dim_out": dim_out,
+            "depth": per_stage("depth", depth, n, check.at_least(0)),
+            "head_dim": per_stage("head_dim", head_dim, n, check.at_least(1)),
+            "kernel_size": per_stage("kernel_size", kernel_size, n, kernel_pair),
+            "dilation": per_stage("dilation", dilation, n, dilation_pair),
+            "qk_norm": per_stage("qk_norm", qk_norm, n, check.boolean),
+            "init_values": per_stage("init_values", init_values, n, optional_number),
+            "input_init_values": per_stage("input_init_values", input_init_values, n, optional_number),
+        }
+        rope = check.boolean("rope", rope)
+        check_heads(embed_dim, per["head_dim"], rope)
+        mlp_ratio = check.positive("mlp_ratio", mlp_ratio)
+        if min(int(width * mlp_ratio) for width in embed_dim) < 1:
+            raise check.InvalidValue("mlp_ratio", "must give every stage an MLP of >= 1 channel (int(width * ratio))",
+                                     mlp_ratio)
+        rope_temperature_scale = check.positive("rope_temperature_scale", rope_temperature_scale)
+        norm_layer = check.choice("norm_layer", norm_layer, NORM_LAYERS)
+        if not callable(act_layer):
+            check.choice("act_layer", act_layer, ACTIVATIONS)
+        between = check_upsampling(n, upsample_mode, upsample_refine_kernel_size, upsample_refine_padding_mode)
+        fused_attention = check.boolean("fused_attention", fused_attention)
+        attention_backend = check.optional(check.string, "attention_backend", attention_backend)
+        fused_block_tail = check.boolean("fused_block_tail", fused_block_tail)
         self.stages = nn.ModuleList(
             NADStage(
                 embed_dim=embed_dim[i], next_embed_dim=embed_dim[i + 1] if i + 1 < n else None,
@@ -314,6 +359,8 @@ class NAD(StagedDecoder):
 
     def set_attention(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
         """Fused op or unfused path (``fused``), and the surge_ops backend (None: automatic)."""
+        fused = check.optional(check.boolean, "fused", fused)
+        backend = check.optional(check.string, "backend", backend)
         for module in self.attention_modules():
             if fused is not None:
                 module.fused = fused
@@ -324,6 +371,8 @@ class NAD(StagedDecoder):
         """Each block's proj + residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call
         (``fused``; blocks with norms, LayerScales or another activation keep the module chain), and
         its backend (None: automatic). Off by default."""
+        fused = check.optional(check.boolean, "fused", fused)
+        backend = check.optional(check.string, "backend", backend)
         for block in self.modules():
             if isinstance(block, NADBlock):
                 if fused is not None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import copy
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
@@ -31,8 +30,10 @@ from ..geometry.camera import (
     normalized_view_plane_uv,
     recover_focal_shift,
 )
+from .. import validation as check
 from .convstack import ConvStackL
 from .encoder import DINOv2Encoder, token_grid
+from .layers import StagedDecoder
 from .nad import NAD
 
 CONFIG_NAME = "config.json"
@@ -46,14 +47,24 @@ class CheckpointError(RuntimeError):
     """A checkpoint folder that cannot be loaded: the message names the file and the first bad key."""
 
 
-def build_module(spec: dict[str, Any] | nn.Module) -> nn.Module:
+def build_module(spec: dict[str, Any] | nn.Module, name: str = "module") -> nn.Module:
+    """An ``nn.Module`` as given, or built from ``{"type": ..., **arguments}``; errors name ``name.key``."""
     if isinstance(spec, nn.Module):
         return spec
-    spec = dict(spec)
-    kind = spec.pop("type", None)
-    if kind not in MODULE_TYPES:
-        raise ValueError(f"module config needs 'type' in {sorted(MODULE_TYPES)}, got {kind!r}")
-    return MODULE_TYPES[kind](**spec)
+    spec = dict(check.mapping(name, spec))
+    kind = MODULE_TYPES[check.choice(f"{name}.type", spec.pop("type", None), sorted(MODULE_TYPES))]
+    check.keywords(name, spec, kind)
+    try:
+        return kind(**spec)
+    except check.InvalidArgument as error:
+        raise error.within(name) from None
+
+
+def uv_flags(concat_uv, stages: int | None) -> bool | list[bool]:
+    """``concat_uv``: one bool for every decoder stage or a list of one per stage (never a string)."""
+    if isinstance(concat_uv, (list, tuple)):
+        return list(check.sequence("concat_uv", concat_uv, check.boolean, length=stages))
+    return check.boolean("concat_uv", concat_uv)
 
 
 class SurGe(nn.Module):
@@ -65,19 +76,26 @@ class SurGe(nn.Module):
         concat_uv: bool | Sequence[bool] = True,
         num_tokens_range: Sequence[int] = (1024, 2802),
     ):
+        """Arguments as the released ``config.json``: ``encoder`` and ``points_head`` are ``{"type": ...,
+        **arguments}`` mappings (or modules), ``remap_output`` ``"exp"`` or ``"linear"``, ``concat_uv``
+        a bool or one per decoder stage, ``num_tokens_range`` ``[low, high]`` ints >= 1. Every error
+        names the argument (``points_head.depth``), shows the value and says what is allowed."""
         super().__init__()
-        if remap_output not in ("linear", "exp"):
-            raise ValueError(f"remap_output must be 'linear' or 'exp', got {remap_output!r}")
+        remap_output = check.choice("remap_output", remap_output, ("linear", "exp"))
+        num_tokens_range = check.interval("num_tokens_range", num_tokens_range, check.at_least(1))
+        encoder_module = build_module(encoder, "encoder")
+        head = build_module(points_head, "points_head") if points_head is not None else None
+        concat_uv = uv_flags(concat_uv, head.num_stages if isinstance(head, StagedDecoder) else None)
         self.config = {
             "encoder": copy.deepcopy(encoder), "points_head": copy.deepcopy(points_head),
             "remap_output": remap_output, "concat_uv": concat_uv, "num_tokens_range": list(num_tokens_range),
         }
-        self.encoder = build_module(encoder)
-        if points_head is not None:
-            self.points_head = build_module(points_head)
+        self.encoder = encoder_module
+        if head is not None:
+            self.points_head = head
         self.remap_output = remap_output
         self.concat_uv = concat_uv
-        self.num_tokens_range = tuple(num_tokens_range)
+        self.num_tokens_range = num_tokens_range
 
     # ----------------------------------------------------------------------------------------- build
 
@@ -89,12 +107,14 @@ class SurGe(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike, *, strict: bool = True, map_location: str | torch.device = "cpu") -> "SurGe":
         """Loads ``config.json`` + ``model.safetensors`` from a local folder (released format)."""
+        strict = check.boolean("strict", strict)
         directory = Path(directory).expanduser()
         config = read_config(directory / CONFIG_NAME)
-        # The checkpoint holds the backbone's weights: never load DINOv2's on top.
-        config["encoder"] = {**{k: v for k, v in config["encoder"].items() if k != "weights"}, "pretrained": False}
         try:
-            model = cls.from_config(config)
+            # The checkpoint holds the backbone's weights: never load DINOv2's on top.
+            encoder = check.mapping("encoder", config["encoder"])
+            config["encoder"] = {**{k: v for k, v in encoder.items() if k != "weights"}, "pretrained": False}
+            model = cls.from_config(check.keywords("", config, cls))
         except (TypeError, ValueError) as error:
             raise CheckpointError(f"{directory / CONFIG_NAME}: cannot build the model: {error}") from error
         state = read_weights(directory / WEIGHTS_NAME, map_location)
@@ -103,18 +123,24 @@ class SurGe(nn.Module):
         return model
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        """Writes ``config.json`` and ``model.safetensors`` (each atomically: temp file, then rename)."""
+        """Writes ``config.json`` and ``model.safetensors`` as one folder, atomically: both into a hidden
+        staging folder, then one rename (an atomic exchange onto an existing folder). A kill at any
+        point leaves the previous checkpoint or the new one, never a mix; the next save removes what an
+        interrupted one left. An existing folder holding other files is refused (they would be lost)."""
         from safetensors.torch import save_file
 
-        directory = Path(directory).expanduser()
-        directory.mkdir(parents=True, exist_ok=True)
+        from ..atomic import write_folder
+
         config = copy.deepcopy(self.config)
         config["encoder"].pop("weights", None)
         config["encoder"]["pretrained"] = False
         state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        _write_atomically(directory / WEIGHTS_NAME, lambda path: save_file(state, str(path), metadata={"format": "pt"}))
-        _write_atomically(directory / CONFIG_NAME, lambda path: path.write_text(json.dumps(config, indent=2) + "\n"))
-        return directory
+
+        def write(folder: Path) -> None:
+            save_file(state, str(folder / WEIGHTS_NAME), metadata={"format": "pt"})
+            (folder / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
+
+        return write_folder(Path(directory).expanduser(), write, owned=(CONFIG_NAME, WEIGHTS_NAME))
 
     @property
     def decoder(self) -> nn.Module:
@@ -124,6 +150,7 @@ class SurGe(nn.Module):
         """Every block of the ViT encoder and of the decoder recomputes its activations in the backward
         instead of keeping them (timm's name): less memory for about one more forward a step, the same
         numbers. A runtime choice, not part of the checkpoint."""
+        enable = check.boolean("enable", enable)
         self.encoder.backbone.set_grad_checkpointing(enable)
         self.decoder.set_grad_checkpointing(enable)
         return self
@@ -138,9 +165,7 @@ class SurGe(nn.Module):
         return torch.cat([xy * z, z], dim=-1)
 
     def _uv_flags(self, levels: int) -> list[bool]:
-        if isinstance(self.concat_uv, Sequence):
-            return list(self.concat_uv)[:levels] + [False] * max(0, levels - len(self.concat_uv))
-        return [bool(self.concat_uv)] * levels
+        return list(self.concat_uv) if isinstance(self.concat_uv, list) else [self.concat_uv] * levels
 
     def decoder_features(self, image: Tensor, num_tokens: int) -> list[Tensor | None]:
         """The decoder's channels-last inputs: encoder features (+ UV) at stage 1, UV at later stages."""
@@ -271,8 +296,17 @@ def read_weights(path: Path, map_location) -> dict[str, Tensor]:
         raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupt?): {error}") from error
 
 
+def _dtype_kind(dtype: torch.dtype) -> str:
+    if dtype.is_complex:
+        return "complex"
+    if dtype.is_floating_point:
+        return "floating point"
+    return "bool" if dtype == torch.bool else "integer"
+
+
 def check_state_dict(model: nn.Module, state: dict[str, Tensor], path: Path, strict: bool) -> None:
-    """Raises CheckpointError naming the first missing, unexpected or mis-shaped key."""
+    """Raises CheckpointError naming the first missing, unexpected, mis-shaped or wrong-kind key (an int32
+    tensor where the model has a float weight; fp16 for fp32 is a precision change and loads)."""
     expected = model.state_dict()
     for key, value in expected.items():
         if key not in state:
@@ -283,18 +317,12 @@ def check_state_dict(model: nn.Module, state: dict[str, Tensor], path: Path, str
             raise CheckpointError(
                 f"{path}: key {key!r} has shape {tuple(state[key].shape)}, the config builds {tuple(value.shape)}"
             )
+        if _dtype_kind(state[key].dtype) != _dtype_kind(value.dtype):
+            raise CheckpointError(
+                f"{path}: key {key!r} holds {state[key].dtype} values, the model's tensor is {value.dtype} "
+                f"({_dtype_kind(value.dtype)}: a checkpoint may change a tensor's precision, not its kind)"
+            )
     if strict:
         unexpected = [k for k in state if k not in expected]
         if unexpected:
             raise CheckpointError(f"{path}: unexpected key {unexpected[0]!r} ({len(unexpected)} keys the config does not build)")
-
-
-def _write_atomically(path: Path, write) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    temporary = Path(temporary)
-    try:
-        write(temporary)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .. import validation as check
 from .layers import LayerScale, run_block
 
 
@@ -34,6 +35,19 @@ class ViTConfig:
     interpolate_antialias: bool = False
     interpolate_offset: float = 0.1
     init_values: float = 1.0
+
+    def __post_init__(self):
+        for name in ("embed_dim", "depth", "num_heads", "patch_size"):
+            check.integer_at_least(name, getattr(self, name), 1)
+        if self.embed_dim % self.num_heads:
+            raise check.InvalidValue("num_heads", f"must divide embed_dim = {self.embed_dim}", self.num_heads)
+        check.integer_at_least("img_size", self.img_size, self.patch_size)
+        check.positive("mlp_ratio", self.mlp_ratio)
+        check.choice("ffn", self.ffn, ("mlp", "swiglu"))
+        check.integer_at_least("num_register_tokens", self.num_register_tokens, 0)
+        check.boolean("interpolate_antialias", self.interpolate_antialias)
+        check.real("interpolate_offset", self.interpolate_offset)
+        check.real("init_values", self.init_values)
 
 
 _SIZES = {
@@ -53,10 +67,14 @@ VIT_CONFIGS: dict[str, ViTConfig] = {
 def vit_config(backbone: str | dict) -> ViTConfig:
     """A named DINOv2 model (``dinov2_vitl14``, ``dinov2_vits14_reg``, ...) or a dict of ViTConfig fields."""
     if isinstance(backbone, dict):
-        return ViTConfig(**backbone)
-    if backbone not in VIT_CONFIGS:
-        raise ValueError(f"unknown backbone {backbone!r}; choose one of {sorted(VIT_CONFIGS)} or pass a dict of ViTConfig fields")
-    return VIT_CONFIGS[backbone]
+        check.keywords("backbone", backbone, ViTConfig)
+        try:
+            return ViTConfig(**backbone)
+        except check.InvalidArgument as error:
+            raise error.within("backbone") from None
+    if not isinstance(backbone, str):
+        raise check.InvalidType("backbone", "must be a DINOv2 name or a mapping of ViTConfig fields", backbone)
+    return VIT_CONFIGS[check.choice("backbone", backbone, sorted(VIT_CONFIGS))]
 
 
 class PatchEmbed(nn.Module):

@@ -137,8 +137,8 @@ def test_listed_intermediate_layers_and_no_reduction():
     encoder = tiny_encoder(intermediate_layers=[0, 2], reduction=None, dim_out=[8, None])
     features = encoder(torch.rand(1, 3, 28, 28), 2, 3)
     assert [f.shape for f in features] == [(1, 8, 2, 3), (1, 24, 2, 3)]
-    with pytest.raises(ValueError, match="intermediate layers"):
-        tiny_encoder(intermediate_layers=[5])(torch.rand(1, 3, 28, 28), 2, 2)
+    with pytest.raises(ValueError, match=r"intermediate_layers\[0\] must be a block index of this 3-block ViT"):
+        tiny_encoder(intermediate_layers=[5])
 
 
 def test_bfloat16_autocast_option():

@@ -215,7 +215,7 @@ def test_bad_arguments_name_the_argument():
         NAD(**tiny_nad_kwargs(depth=[1, 1]))
     with pytest.raises(ValueError, match="head_dim"):
         NAD(**tiny_nad_kwargs(head_dim=6))
-    with pytest.raises(ValueError, match="upsample mode"):
+    with pytest.raises(ValueError, match="upsample_mode must be one of"):
         NAD(**tiny_nad_kwargs(upsample_mode="cubic"))
 
 
