@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 import surge_ops
+from surge import validation as check
 from surge.geometry.alignment import align_points_scale_xyz_shift, align_points_scale_z_shift, masked_nearest_resize
 
 __all__ = [
@@ -249,6 +250,9 @@ def gradient_matching_loss(pred: Tensor, gt: Tensor, mask: Tensor, eps: float = 
     return 0.5 * _pair_mean(dx, valid_x) + 0.5 * _pair_mean(dy, valid_y)
 
 
+_KINDS = ("glob", "loc", "pgm", "normal", "gm")
+
+
 @dataclass
 class LossTerm:
     """One loss term's kind and parameters. ``kind``: glob, loc, pgm, normal or gm."""
@@ -258,6 +262,12 @@ class LossTerm:
     align_resolution: int = 16
     num_patches: int = 16
     trunc: float = 1.0
+
+    def __post_init__(self):
+        check.choice("kind", self.kind, _KINDS)
+        for name in ("level", "align_resolution", "num_patches"):
+            check.integer_at_least(name, getattr(self, name), 1)
+        check.positive("trunc", self.trunc)
 
 
 # MoGe's v1 training parameters for the terms (alignment grids and patch counts per level).
@@ -278,9 +288,6 @@ DEFAULT_LABEL_WEIGHTS: dict[str, dict[str, float]] = {
     "lidar": {"glob": 1.0, "loc4": 1.0},
 }
 
-_KINDS = ("glob", "loc", "pgm", "normal", "gm")
-
-
 @dataclass
 class LossSet:
     """Weighted loss terms per label type. ``__call__`` returns the per-sample total ``[B]`` and the
@@ -291,8 +298,8 @@ class LossSet:
 
     def __post_init__(self):
         for name, term in self.terms.items():
-            if term.kind not in _KINDS:
-                raise ValueError(f"loss term {name!r} has unknown kind {term.kind!r}; expected one of {_KINDS}")
+            if not isinstance(term, LossTerm):
+                raise check.InvalidType(f"terms[{name!r}]", "must be a LossTerm", term)
         for label, weights in self.label_weights.items():
             for name in weights:
                 if name not in self.terms:

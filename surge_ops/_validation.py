@@ -35,7 +35,7 @@ class InvalidArgument(Exception):
 
     def within(self, prefix: str) -> "InvalidArgument":
         """The same error with ``prefix.`` in front of the name (a list index joins without the dot)."""
-        joined = f"{prefix}{self.name}" if self.name.startswith("[") else f"{prefix}.{self.name}"
+        joined = f"{prefix}{self.name}" if not self.name or self.name.startswith("[") else f"{prefix}.{self.name}"
         return type(self)(joined, self.requirement, shown=self.shown)
 
     def __reduce__(self):  # picklable (multiprocessing, DDP workers) despite the keyword-only argument

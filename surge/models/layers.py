@@ -200,6 +200,12 @@ class StagedDecoder(nn.Module):
     def num_stages(self) -> int:
         return len(self.stages)
 
+    @property
+    def smallest_grid(self) -> tuple[int, int]:
+        """The smallest stage-1 grid (rows, cols) the decoder can run on; 1 x 1 unless a subclass's
+        stages need more (NAD: its neighbourhoods)."""
+        return 1, 1
+
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor | None]:
         """features[l]: [B, X_l, Y_l, dim_in[l]] or None -> outputs[l]: [B, X_l, Y_l, dim_out[l]] or None."""
         if len(features) != self.num_stages:

@@ -10,15 +10,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
+
+from surge import validation as check
 
 __all__ = ["register_commands", "main", "add_train_arguments", "add_eval_arguments", "run_train", "run_eval"]
 
 TRAIN_DESCRIPTION = (
     "Trains SurGe from a YAML config (every key: docs/training.md). A run whose output folder holds "
-    "checkpoints resumes from the latest one. Runs on one process, or data-parallel under torchrun "
-    "(NCCL on GPUs, gloo on the CPU); the CSV log reports steps/s, images/s and peak memory per process."
+    "checkpoints resumes from the newest valid one (damaged ones are skipped, with the reason). The "
+    "overrides below replace config keys before the config is checked. Runs on one process, or "
+    "data-parallel under torchrun (NCCL on GPUs, gloo on the CPU); the CSV log reports steps/s, images/s "
+    "and peak memory per process."
 )
 TRAIN_EPILOG = """examples:
   surge train --config configs/small.yaml
@@ -40,58 +45,95 @@ class _Failure(Exception):
     pass
 
 
+POSITIVE_INT = check.argument_type(check.integer_at_least, 1)
+COUNT = check.argument_type(check.integer_at_least, 0)
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, type=Path, metavar="FILE.yaml", help="training config")
-    parser.add_argument("--output-dir", metavar="DIR", help="override the config's output_dir")
-    parser.add_argument("--steps", type=int, metavar="N", help="override the config's steps")
-    parser.add_argument("--batch-size", type=int, metavar="N", help="override the config's (global) batch_size")
+    parser.add_argument("--output-dir", type=check.argument_type(check.string, parse=str), metavar="DIR",
+                        help="override the config's output_dir")
+    parser.add_argument("--steps", type=POSITIVE_INT, metavar="N", help="override the config's steps (>= 1)")
+    parser.add_argument("--batch-size", type=POSITIVE_INT, metavar="N",
+                        help="override the config's (global) batch_size (>= 1)")
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, type=Path, metavar="DIR",
-                        help="a training output folder (its latest checkpoint), a checkpoint folder or a model folder")
+                        help="a training output folder (its newest valid checkpoint), a checkpoint folder or a model folder")
     parser.add_argument("--data", required=True, type=Path, metavar="DIR",
                         help="a benchmark folder, or a folder of benchmark folders")
-    parser.add_argument("--num-tokens", type=int, default=1800, metavar="N", help="encoder token budget (default 1800)")
-    parser.add_argument("--max-samples", type=int, metavar="N", help="at most N samples per data set")
-    parser.add_argument("--align-resolution", type=int, default=64, metavar="N", help="alignment grid side (MoGe: 64)")
-    parser.add_argument("--min-instance-area", type=int, default=1000, metavar="PIXELS",
-                        help="smallest instance region counted by AbsRel_loc (MoGe: 1000)")
-    parser.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="resample every sample to H x W first")
-    parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+    parser.add_argument("--num-tokens", type=POSITIVE_INT, default=1800, metavar="N",
+                        help="encoder token budget (default 1800)")
+    parser.add_argument("--max-samples", type=POSITIVE_INT, metavar="N", help="at most N samples per data set")
+    parser.add_argument("--align-resolution", type=POSITIVE_INT, default=64, metavar="N",
+                        help="alignment grid side (MoGe: 64)")
+    parser.add_argument("--min-instance-area", type=COUNT, default=1000, metavar="PIXELS",
+                        help="smallest instance region counted by AbsRel_loc (MoGe: 1000; >= 0)")
+    parser.add_argument("--size", type=POSITIVE_INT, nargs=2, metavar=("H", "W"), help="resample every sample to H x W first")
+    parser.add_argument("--device", default=None, help="torch device: cpu, cuda, cuda:1, ... (default: cuda if present, else cpu)")
     parser.add_argument("--output", type=Path, metavar="FILE.json", help="also write the report as JSON")
 
 
+def train_overrides(args: argparse.Namespace) -> dict:
+    """The command line's config overrides, applied before the config is checked."""
+    given = {"output_dir": args.output_dir, "steps": args.steps, "batch_size": args.batch_size}
+    return {key: value for key, value in given.items() if value is not None}
+
+
 def run_train(args: argparse.Namespace) -> int:
+    from surge.models.surge import CheckpointError
+
     from .config import ConfigError, load_config
     from .trainer import train
 
     try:
-        config = load_config(args.config)
-    except ConfigError as error:
+        config = load_config(args.config, train_overrides(args))
+        rows = train(config)
+    except (ConfigError, CheckpointError, check.InvalidArgument) as error:
         raise _Failure(str(error)) from None
-    if args.output_dir:
-        config.output_dir = args.output_dir
-    if args.steps:
-        config.steps = args.steps
-    if args.batch_size:
-        config.batch_size = args.batch_size
-    rows = train(config)
+    except FileNotFoundError as error:  # a data source folder that is not there (named by its reader)
+        raise _Failure(str(error)) from None
     if rows:
         print(f"finished at step {rows[-1]['step']}; logs and checkpoints in {config.output_dir}")
     return 0
 
 
-def run_eval(args: argparse.Namespace) -> int:
+def resolve_device(name: str | None):
     import torch
 
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as error:
+        raise _Failure(f"--device {name!r} is not a torch device (cpu, cuda, cuda:1, ...): {error}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise _Failure(f"--device {name}: torch sees no CUDA device (try --device cpu)")
+    return device
+
+
+def writable_output(path: Path | None) -> None:
+    """Fails before an evaluation that could take hours if its report could not be written afterwards."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise _Failure(f"--output {path} is a folder; give a file name such as report.json")
+    if not path.parent.is_dir():
+        raise _Failure(f"--output {path}: its folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise _Failure(f"--output {path}: cannot write into {path.parent}")
+
+
+def run_eval(args: argparse.Namespace) -> int:
     from surge.metrics import MetricAccumulator
     from surge.models.surge import CheckpointError
 
     from .evaluate import evaluate_model, find_benchmarks
     from .trainer import CheckpointMissing, load_checkpoint_model
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    device = resolve_device(args.device)
+    writable_output(args.output)
     try:
         model = load_checkpoint_model(args.checkpoint, map_location=device)
         datasets = find_benchmarks(args.data, min_instance_area=args.min_instance_area)
@@ -104,7 +146,9 @@ def run_eval(args: argparse.Namespace) -> int:
     if skipped:
         print(f"skipped unreadable samples: {json.dumps(skipped)}")
     if args.output:
-        args.output.write_text(json.dumps(report, indent=2))
+        from surge.atomic import write_text
+
+        write_text(args.output, json.dumps(report, indent=2))
         print(f"wrote {args.output}")
     return 0
 

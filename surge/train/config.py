@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from surge import validation as check
+from surge.losses import DEFAULT_LABEL_WEIGHTS, DEFAULT_TERMS, LossTerm
+
 __all__ = [
     "ConfigError",
     "DataSource",
@@ -24,6 +27,7 @@ __all__ = [
     "EvalConfig",
     "TrainConfig",
     "load_config",
+    "apply_overrides",
     "config_from_dict",
     "config_to_dict",
 ]
@@ -31,6 +35,18 @@ __all__ = [
 
 class ConfigError(ValueError):
     """A configuration problem; the message names the dotted key."""
+
+
+def _checked(prefix: str, validate) -> None:
+    """Runs ``validate()``; a checker's error becomes a ConfigError naming ``prefix.key``."""
+    try:
+        validate()
+    except check.InvalidArgument as error:
+        raise ConfigError(str(error.within(prefix) if prefix else error)) from None
+
+
+def _count(minimum: int):
+    return check.at_least(minimum)
 
 
 @dataclass
@@ -47,6 +63,18 @@ class DataSource:
     weight: float = 1.0
     label_type: str = "synthetic"
     cooldown: bool = True
+
+    def validate(self) -> None:
+        check.string("name", self.name)
+        check.choice("kind", self.kind, ("synthetic", "moge"))
+        check.optional(check.string, "path", self.path)
+        if self.kind == "moge" and not self.path:
+            raise check.InvalidValue("path", "is required for kind 'moge' (a benchmark-format folder)", self.path)
+        check.integer_at_least("num_scenes", self.num_scenes, 1)
+        check.integer_at_least("seed", self.seed, 0)
+        check.non_negative("weight", self.weight)
+        check.string("label_type", self.label_type)
+        check.boolean("cooldown", self.cooldown)
 
 
 @dataclass
@@ -66,6 +94,37 @@ class DataConfig:
     size_multiple: int = 2
     num_workers: int = 0
 
+    def validate(self) -> None:
+        check.sequence("sources", self.sources, min_length=1)
+        if not any(source.weight > 0 for source in self.sources):
+            raise check.InvalidValue("sources", "needs at least one source with weight > 0",
+                                     shown=str([source.weight for source in self.sources]))
+        check.integer_at_least("image_area", self.image_area, 1)
+        check.integer_at_least("num_tokens", self.num_tokens, 1)
+        check.in_range("high_res_fraction", self.high_res_fraction, 0, 1)
+        check.interval("high_res_area", self.high_res_area, _count(1))
+        check.interval("high_res_tokens", self.high_res_tokens, _count(1))
+        low, high = check.interval("aspect_ratio_range", self.aspect_ratio_range, check.positive)
+        check.integer_at_least("size_multiple", self.size_multiple, 1)
+        check.integer_at_least("num_workers", self.num_workers, 0)
+
+    def check_token_budgets(self, smallest_grid: tuple[int, int]) -> None:
+        """Every token budget in use gives, at every aspect ratio drawn, a grid of at least
+        ``smallest_grid`` (what the decoder can run on)."""
+        from surge.models.encoder import token_grid
+
+        low, high = self.aspect_ratio_range
+        budgets = [("num_tokens", self.num_tokens)]
+        if self.high_res_fraction > 0:
+            budgets.append(("high_res_tokens[0]", self.high_res_tokens[0]))
+        for name, tokens in budgets:
+            rows, cols = token_grid(tokens, high)[0], token_grid(tokens, low)[1]  # the narrowest grids drawn
+            if rows < smallest_grid[0] or cols < smallest_grid[1]:
+                raise check.InvalidValue(
+                    name, f"must give a token grid of at least {smallest_grid[0]} x {smallest_grid[1]} (what the "
+                    f"decoder runs on) at every aspect ratio in [{low:g}, {high:g}]; it gives {rows} rows at {high:g} "
+                    f"and {cols} columns at {low:g}", tokens)
+
 
 @dataclass
 class OptimConfig:
@@ -75,6 +134,14 @@ class OptimConfig:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     eps: float = 1e-8
     grad_clip: float = 1.0
+
+    def validate(self) -> None:
+        check.positive("decoder_lr", self.decoder_lr)
+        check.positive("backbone_lr", self.backbone_lr)
+        check.non_negative("weight_decay", self.weight_decay)
+        check.sequence("betas", self.betas, lambda n, v: check.in_range(n, v, 0, 1, inclusive=(True, False)), length=2)
+        check.positive("eps", self.eps)
+        check.non_negative("grad_clip", self.grad_clip)
 
 
 @dataclass
@@ -88,6 +155,13 @@ class ScheduleConfig:
     cooldown_fraction: float = 0.1
     lr_min_factor: float = 0.01
 
+    def validate(self) -> None:
+        for name in ("warmup_steps", "backbone_frozen_steps", "backbone_warmup_steps"):
+            check.integer_at_least(name, getattr(self, name), 0)
+        check.integer_at_least("timescale", self.timescale, 1)
+        check.in_range("cooldown_fraction", self.cooldown_fraction, 0, 1, inclusive=(True, False))
+        check.in_range("lr_min_factor", self.lr_min_factor, 0, 1)
+
 
 @dataclass
 class LossConfig:
@@ -95,7 +169,25 @@ class LossConfig:
     (``kind``, ``level``, ``align_resolution``, ``num_patches``, ``trunc``). Empty: the paper's."""
 
     label_weights: dict[str, dict[str, float]] = field(default_factory=dict)
-    terms: dict[str, dict[str, Any]] = field(default_factory=dict)
+    terms: dict[str, LossTerm] = field(default_factory=dict)
+
+    def effective_terms(self) -> dict[str, LossTerm]:
+        return {**DEFAULT_TERMS, **self.terms}
+
+    def effective_label_weights(self) -> dict[str, dict[str, float]]:
+        return self.label_weights or {label: dict(weights) for label, weights in DEFAULT_LABEL_WEIGHTS.items()}
+
+    def validate(self) -> None:
+        for name, term in check.mapping("terms", self.terms).items():
+            if not isinstance(term, LossTerm):
+                raise check.InvalidType(f"terms.{name}", "must be a LossTerm (kind, level, align_resolution, ...)", term)
+        terms = self.effective_terms()
+        for label, weights in check.mapping("label_weights", self.label_weights).items():
+            for name, weight in check.mapping(f"label_weights.{label}", weights).items():
+                check.non_negative(f"label_weights.{label}.{name}", weight)
+                if name not in terms:
+                    raise check.InvalidValue(f"label_weights.{label}.{name}", f"names no loss term (terms: {', '.join(terms)})",
+                                             weight)
 
 
 @dataclass
@@ -109,6 +201,18 @@ class EvalConfig:
     min_instance_area: int = 1000
     height: int | None = None
     width: int | None = None
+
+    def validate(self) -> None:
+        check.integer_at_least("every", self.every, 0)
+        check.sequence("sources", self.sources, min_length=1 if self.every else 0)
+        check.integer_at_least("max_samples", self.max_samples, 1)
+        check.integer_at_least("align_resolution", self.align_resolution, 1)
+        check.integer_at_least("min_instance_area", self.min_instance_area, 0)
+        check.optional(check.integer_at_least, "height", self.height, 1)
+        check.optional(check.integer_at_least, "width", self.width, 1)
+        if (self.height is None) != (self.width is None):
+            raise check.InvalidValue("height and width", "must be given together (or neither)",
+                                     shown=f"height={self.height!r}, width={self.width!r}")
 
 
 @dataclass
@@ -136,38 +240,69 @@ class TrainConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def validate(self) -> "TrainConfig":
-        checks = [
-            ("steps", self.steps >= 1, "must be >= 1"),
-            ("batch_size", self.batch_size >= 1, "must be >= 1"),
-            ("micro_batch_size", self.micro_batch_size >= 0, "must be >= 0 (0: batch_size / world size)"),
-            ("checkpoint_every", self.checkpoint_every >= 0, "must be >= 0 (0: only at the end)"),
-            ("log_every", self.log_every >= 1, "must be >= 1"),
-            ("device", self.device in ("auto", "cpu", "cuda"), "must be auto, cpu or cuda"),
-            ("backbone_precision", self.backbone_precision in ("auto", "bf16", "fp32"), "must be auto, bf16 or fp32"),
-            ("data.sources", len(self.data.sources) > 0, "needs at least one source"),
-            ("data.high_res_fraction", 0 <= self.data.high_res_fraction <= 1, "must be in [0, 1]"),
-            ("schedule.cooldown_fraction", 0 <= self.schedule.cooldown_fraction < 1, "must be in [0, 1)"),
-            ("schedule.timescale", self.schedule.timescale >= 1, "must be >= 1"),
-            ("optim.grad_clip", self.optim.grad_clip >= 0, "must be >= 0 (0: no clipping)"),
-        ]
-        for key, ok, message in checks:
-            if not ok:
-                raise ConfigError(f"{key} {message}, got {_lookup(self, key)!r}")
-        for pair in ("data.high_res_area", "data.high_res_tokens", "data.aspect_ratio_range", "optim.betas"):
-            value = _lookup(self, pair)
-            if len(value) != 2 or value[0] > value[1]:
-                raise ConfigError(f"{pair} must be [low, high] with low <= high, got {value!r}")
-        for i, source in enumerate([*self.data.sources, *self.eval.sources]):
-            where = f"data.sources[{i}]" if i < len(self.data.sources) else f"eval.sources[{i - len(self.data.sources)}]"
-            if source.kind not in ("synthetic", "moge"):
-                raise ConfigError(f"{where}.kind must be 'synthetic' or 'moge', got {source.kind!r}")
-            if source.kind == "moge" and not source.path:
-                raise ConfigError(f"{where}.path is required for kind 'moge' (a benchmark-format folder)")
-            if source.weight < 0:
-                raise ConfigError(f"{where}.weight must be >= 0, got {source.weight!r}")
-        if not self.model:
-            raise ConfigError("model is required: the SurGe constructor arguments (encoder, points_head, ...)")
+        """Checks every key (types, ranges, how keys fit together); raises ConfigError naming the first bad one."""
+        _checked("", self._validate_top_level)
+        for prefix, section in (("data", self.data), ("optim", self.optim), ("schedule", self.schedule),
+                                ("loss", self.loss), ("eval", self.eval)):
+            _checked(prefix, section.validate)
+        for prefix, sources in (("data.sources", self.data.sources), ("eval.sources", self.eval.sources)):
+            for i, source in enumerate(sources):
+                _checked(f"{prefix}[{i}]", source.validate)
+        _checked("", self._validate_label_types)
+        _checked("model", self._validate_model)
         return self
+
+    def _validate_top_level(self) -> None:
+        check.string("output_dir", self.output_dir)
+        check.integer_at_least("seed", self.seed, 0)
+        check.integer_at_least("steps", self.steps, 1)
+        check.integer_at_least("batch_size", self.batch_size, 1)
+        check.integer_at_least("micro_batch_size", self.micro_batch_size, 0)
+        if self.micro_batch_size and self.batch_size % self.micro_batch_size:
+            raise check.InvalidValue("micro_batch_size", f"must divide batch_size = {self.batch_size} (0: batch_size / processes)",
+                                     self.micro_batch_size)
+        check.integer_at_least("checkpoint_every", self.checkpoint_every, 0)
+        check.integer_at_least("keep_checkpoints", self.keep_checkpoints, 0)
+        check.integer_at_least("log_every", self.log_every, 1)
+        check.choice("device", self.device, ("auto", "cpu", "cuda"))
+        check.choice("backbone_precision", self.backbone_precision, ("auto", "bf16", "fp32"))
+        check.boolean("grad_checkpointing", self.grad_checkpointing)
+
+    def _validate_label_types(self) -> None:
+        weights = self.loss.effective_label_weights()
+        for i, source in enumerate(self.data.sources):
+            name = f"data.sources[{i}].label_type"
+            if source.label_type not in weights:
+                raise check.InvalidValue(name, f"must be a label type of loss.label_weights ({', '.join(weights)})",
+                                         source.label_type)
+            if not any(w > 0 for w in weights[source.label_type].values()):
+                raise check.InvalidValue(name, "must have at least one loss term of weight > 0 in loss.label_weights",
+                                         source.label_type)
+
+    def _validate_model(self) -> None:
+        """Builds the model on the meta device (no memory, no weights read): every constructor check runs."""
+        import torch
+
+        from surge.models.surge import SurGe
+
+        if not self.model:
+            raise check.InvalidValue("", "is required: the SurGe constructor arguments (encoder, points_head, ...)",
+                                     self.model)
+        model = check.mapping("", self.model)
+        encoder = check.mapping("encoder", model.get("encoder"))
+        if check.boolean("encoder.pretrained", encoder.get("pretrained", False)):
+            weights = encoder.get("weights")
+            if weights is None:
+                raise check.InvalidValue("encoder.weights", "is required with pretrained: true (a local DINOv2 weights file)",
+                                         weights)
+            if not Path(check.string("encoder.weights", weights)).expanduser().is_file():
+                raise check.InvalidValue("encoder.weights", "must be an existing DINOv2 weights file (pretrained: true)",
+                                         weights)
+        with torch.device("meta"):
+            built = SurGe(**check.keywords("", {**model, "encoder": {**encoder, "pretrained": False}}, SurGe))
+        decoder = getattr(built, "points_head", None)
+        if decoder is not None and hasattr(decoder, "smallest_grid"):
+            _checked("data", lambda: self.data.check_token_budgets(decoder.smallest_grid))
 
 
 def _lookup(config, dotted: str):
@@ -177,13 +312,19 @@ def _lookup(config, dotted: str):
     return value
 
 
+_SCALARS = {
+    int: check.integer,
+    float: lambda key, value: check.real(key, value, finite=False),  # NaN and inf reach the range checks
+    str: lambda key, value: check.string(key, value, empty=True),
+    bool: check.boolean,
+}
+
+
 def _convert(value: Any, annotation: Any, key: str) -> Any:
     """Checks ``value`` against a (string-free) type annotation, building nested dataclasses."""
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key} must be a mapping, got {type(value).__name__}")
-        return _build(annotation, value, key)
+        return _build(annotation, _checked_value(check.mapping, key, value), key)
     if origin in (typing.Union, types.UnionType):
         options = typing.get_args(annotation)
         if value is None and type(None) in options:
@@ -198,22 +339,21 @@ def _convert(value: Any, annotation: Any, key: str) -> Any:
                 errors.append(str(error))
         raise ConfigError(errors[0] if errors else f"{key}: unexpected value {value!r}")
     if origin is list:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key} must be a list, got {type(value).__name__}")
         (item,) = typing.get_args(annotation)
-        return [_convert(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+        return [_convert(v, item, f"{key}[{i}]") for i, v in enumerate(_checked_value(check.sequence, key, value))]
     if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key} must be a mapping, got {type(value).__name__}")
         _, item = typing.get_args(annotation)
-        return {str(k): _convert(v, item, f"{key}.{k}") for k, v in value.items()}
+        return {str(k): _convert(v, item, f"{key}.{k}") for k, v in _checked_value(check.mapping, key, value).items()}
     if annotation is Any:
         return value
-    if annotation is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if annotation in (int, str, bool) and isinstance(value, annotation) and not (annotation is int and isinstance(value, bool)):
-        return value
-    raise ConfigError(f"{key} must be {getattr(annotation, '__name__', annotation)}, got {value!r}")
+    return _checked_value(_SCALARS[annotation], key, value)
+
+
+def _checked_value(checker, key: str, value):
+    try:
+        return checker(key, value)
+    except check.InvalidArgument as error:
+        raise ConfigError(str(error)) from None
 
 
 def _build(cls, values: dict, prefix: str):
@@ -223,10 +363,16 @@ def _build(cls, values: dict, prefix: str):
         if key not in known:
             where = f"{prefix}.{key}" if prefix else key
             raise ConfigError(f"unknown config key {where!r}; known keys here: {', '.join(sorted(known))}")
+    for f in dataclasses.fields(cls):
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING and f.name not in values:
+            raise ConfigError(f"{prefix}.{f.name} is required ({cls.__name__} has no default for it)")
     kwargs = {
         name: _convert(value, hints[name], f"{prefix}.{name}" if prefix else name) for name, value in values.items()
     }
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except check.InvalidArgument as error:  # a class that checks itself (LossTerm)
+        raise ConfigError(str(error.within(prefix) if prefix else error)) from None
 
 
 def config_from_dict(values: dict) -> TrainConfig:
@@ -236,21 +382,44 @@ def config_from_dict(values: dict) -> TrainConfig:
     return _build(TrainConfig, values, "").validate()
 
 
-def load_config(path: str | Path) -> TrainConfig:
-    """Reads a YAML training config; errors name the file and the key."""
+def apply_overrides(values: dict, overrides: dict[str, Any]) -> dict:
+    """``values`` with each dotted key of ``overrides`` set (``{"optim.decoder_lr": 1e-3}``), before any check."""
+    values = dict(values)
+    for dotted, value in overrides.items():
+        target = values
+        *parents, last = dotted.split(".")
+        for part in parents:
+            target[part] = dict(target.get(part) or {})
+            target = target[part]
+        target[last] = value
+    return values
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Reads a YAML training config, applies ``overrides`` (dotted keys, e.g. the command line's
+    ``--steps``) and only then checks everything; errors name the file, the overrides and the key."""
     import yaml
 
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
+        raise ConfigError(f"config file {path} does not exist" if not path.exists() else f"config {path} is not a file")
     try:
-        values = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        values = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read it as UTF-8 text: {error}") from error
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML: {error}") from error
+    values = {} if values is None else values
+    where = str(path)
+    if overrides:
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path}: a training config is a mapping at the top level, got {type(values).__name__}")
+        values = apply_overrides(values, overrides)
+        where += " with " + ", ".join(f"{key}={value!r}" for key, value in overrides.items())
     try:
         return config_from_dict(values)
     except ConfigError as error:
-        raise ConfigError(f"{path}: {error}") from error
+        raise ConfigError(f"{where}: {error}") from error
 
 
 def config_to_dict(config: TrainConfig) -> dict:

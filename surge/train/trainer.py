@@ -13,10 +13,14 @@ decoder, the output remapping and the losses in fp32. While the backbone is froz
 first steps) it computes no gradients; DDP is rebuilt once when it unfreezes.
 
 Checkpoints (``output_dir/checkpoints/step_XXXXXXX``) hold the model in the released format
-(``model/config.json`` + ``model/model.safetensors``) and ``trainer_state.pt`` (optimizer, next step,
-RNG states, the config). Each is written into a temporary folder that is renamed into place, then the
-``latest`` pointer file is replaced atomically: a crash mid-write leaves the previous checkpoint
-intact and pointed to. Starting a run whose output folder has checkpoints resumes from the latest.
+(``model/config.json`` + ``model/model.safetensors``), ``trainer_state.pt`` (optimizer, next step,
+RNG states, the config) and ``manifest.json`` (every file's size and SHA-256). Each is written into a
+hidden staging folder and committed with one rename (``surge.atomic.write_folder``), then the
+``latest`` pointer file is replaced atomically: a crash at any point leaves every committed checkpoint
+intact. Starting a run whose output folder has checkpoints resumes from the newest *valid* one: its
+files match their manifest, its trainer state and weights load and fit the model; checkpoints that
+fail are skipped with a warning saying why. A checkpoint of another model config or global batch size
+is an error naming the key, never resumed from.
 
 Logs (process 0): ``output_dir/train_log.csv`` (loss terms, rates, gradient norm, steps/s, images/s,
 peak memory per process), ``eval_log.csv`` for held-out metrics, TensorBoard events when
@@ -35,7 +39,6 @@ import random
 import resource
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,40 +47,86 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from surge.losses import DEFAULT_LABEL_WEIGHTS, DEFAULT_TERMS, LossSet, LossTerm
+from surge.losses import LossSet
 
-from .config import TrainConfig, config_to_dict
+from surge import atomic
+from surge.models.surge import CheckpointError
+
+from .config import ConfigError, TrainConfig, config_to_dict
 from .data import build_source, load_micro_batch, plan_step
 from .schedule import LRSchedule, is_backbone_parameter, parameter_groups
 
-__all__ = ["Trainer", "latest_checkpoint", "load_checkpoint_model", "CheckpointMissing"]
+__all__ = ["Trainer", "latest_checkpoint", "load_checkpoint_model", "checkpoint_problem", "CheckpointMissing"]
 
 log = logging.getLogger(__name__)
 
 STATE_FILE = "trainer_state.pt"
 MODEL_DIR = "model"
 LATEST = "latest"
+MANIFEST = "manifest.json"
+STATE_KEYS = ("step", "optimizer", "batch_size", "config", "rng")
 
 
 class CheckpointMissing(FileNotFoundError):
-    """No complete checkpoint where one was expected."""
+    """No valid checkpoint where one was expected."""
 
 
-def _is_complete(folder: Path) -> bool:
-    return (folder / STATE_FILE).is_file() and (folder / MODEL_DIR / "model.safetensors").is_file()
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_manifest(folder: Path) -> None:
+    """``manifest.json``: the size and SHA-256 of every other file of a checkpoint folder."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != MANIFEST)
+    entries = {p.relative_to(folder).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files}
+    (folder / MANIFEST).write_text(json.dumps({"files": entries}, indent=1) + "\n")
+
+
+def checkpoint_problem(folder: Path) -> str | None:
+    """Why a checkpoint folder is not whole (None: its files are there and match its manifest). Folders
+    written before manifests existed are judged by their files alone."""
+    for name in (STATE_FILE, f"{MODEL_DIR}/config.json", f"{MODEL_DIR}/model.safetensors"):
+        if not (folder / name).is_file():
+            return f"{name} is missing"
+    if not (folder / MANIFEST).is_file():
+        return None
+    try:
+        entries = json.loads((folder / MANIFEST).read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        return f"{MANIFEST} is unreadable ({error})"
+    for name, expected in entries.items():
+        path = folder / name
+        if not path.is_file():
+            return f"{name} is missing (listed in {MANIFEST})"
+        if path.stat().st_size != expected.get("bytes"):
+            return f"{name} has {path.stat().st_size} bytes, {MANIFEST} says {expected.get('bytes')} (truncated?)"
+        if _sha256(path) != expected.get("sha256"):
+            return f"{name} does not match its SHA-256 in {MANIFEST} (corrupt)"
+    return None
+
+
+def checkpoint_folders(output_dir: str | Path) -> list[Path]:
+    """The committed checkpoint folders of a run, newest first."""
+    root = Path(output_dir) / "checkpoints"
+    folders = [p for p in root.glob("step_*") if p.is_dir() and p.name[5:].isdigit()] if root.is_dir() else []
+    return sorted(folders, key=lambda p: int(p.name[5:]), reverse=True)
 
 
 def latest_checkpoint(output_dir: str | Path) -> Path | None:
-    """The checkpoint ``latest`` points to, else the newest complete one, else None."""
-    root = Path(output_dir) / "checkpoints"
-    pointer = root / LATEST
-    if pointer.is_file():
-        candidate = root / pointer.read_text().strip()
-        if _is_complete(candidate):
-            return candidate
-        log.warning("checkpoint pointer %s names an incomplete checkpoint; looking for another", pointer)
-    complete = sorted(p for p in root.glob("step_*") if p.is_dir() and _is_complete(p)) if root.is_dir() else []
-    return complete[-1] if complete else None
+    """The newest checkpoint whose files are whole (see :func:`checkpoint_problem`), else None; each
+    newer one that is not is logged with the reason."""
+    for folder in checkpoint_folders(output_dir):
+        problem = checkpoint_problem(folder)
+        if problem is None:
+            return folder
+        log.warning("skipping checkpoint %s: %s", folder, problem)
+    return None
 
 
 def load_checkpoint_model(path: str | Path, map_location="cpu"):
@@ -88,19 +137,31 @@ def load_checkpoint_model(path: str | Path, map_location="cpu"):
     if (path / "checkpoints").is_dir():
         found = latest_checkpoint(path)
         if found is None:
-            raise CheckpointMissing(f"{path / 'checkpoints'} holds no complete checkpoint")
+            raise CheckpointMissing(f"{path / 'checkpoints'} holds no valid checkpoint")
         path = found
     model_dir = path / MODEL_DIR if (path / MODEL_DIR).is_dir() else path
     return SurGe.from_pretrained(model_dir, map_location=map_location)
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(handle, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
+def first_difference(saved, current, prefix: str) -> tuple[str, object, object] | None:
+    """The first dotted key where two JSON-like values differ: (key, saved value, current value)."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        for key in sorted(set(saved) | set(current)):
+            found = first_difference(saved.get(key), current.get(key), f"{prefix}.{key}")
+            if found:
+                return found
+        return None
+    if isinstance(saved, list) and isinstance(current, list) and len(saved) == len(current):
+        for i, (a, b) in enumerate(zip(saved, current)):
+            found = first_difference(a, b, f"{prefix}[{i}]")
+            if found:
+                return found
+        return None
+    return None if saved == current else (prefix, saved, current)
+
+
+def _json_like(value):
+    return json.loads(json.dumps(value))
 
 
 class _Distributed:
@@ -113,7 +174,7 @@ class _Distributed:
         if device_kind == "auto":
             device_kind = "cuda" if torch.cuda.is_available() else "cpu"
         if device_kind == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("device: cuda was asked for, but torch sees no CUDA device")
+            raise ConfigError("device is 'cuda', but torch sees no CUDA device (use 'auto' or 'cpu')")
         self.device = torch.device(f"cuda:{self.local_rank}" if device_kind == "cuda" else "cpu")
         if device_kind == "cuda":
             torch.cuda.set_device(self.device)
@@ -162,13 +223,13 @@ class Trainer:
         self.is_main = self.dist.rank == 0
         world, batch = self.dist.world, config.batch_size
         if batch % world:
-            raise ValueError(f"batch_size {batch} must be divisible by the number of processes {world}")
+            raise ConfigError(f"batch_size must be divisible by the number of processes ({world}), got {batch}")
         self.local_batch = batch // world
         self.micro = config.micro_batch_size or self.local_batch
         if self.local_batch % self.micro:
-            raise ValueError(
-                f"micro_batch_size {self.micro} must divide the per-process batch {self.local_batch} "
-                f"(batch_size {batch} / {world} processes)"
+            raise ConfigError(
+                f"micro_batch_size must divide the per-process batch {self.local_batch} "
+                f"(batch_size {batch} / {world} processes), got {self.micro}"
             )
         torch.manual_seed(config.seed)
         self.model = SurGe.from_config(config.model).to(self.device)
@@ -182,8 +243,7 @@ class Trainer:
             weight_decay=config.optim.weight_decay
         )
         self.schedule = LRSchedule(config.schedule, config.steps)
-        terms = {**DEFAULT_TERMS, **{name: LossTerm(**values) for name, values in config.loss.terms.items()}}
-        self.losses = LossSet(label_weights=config.loss.label_weights or {k: dict(v) for k, v in DEFAULT_LABEL_WEIGHTS.items()}, terms=terms)
+        self.losses = LossSet(label_weights=config.loss.effective_label_weights(), terms=config.loss.effective_terms())
         self.sources = [build_source(s) for s in config.data.sources]
         self.step = 0
         self._wrapped = None
@@ -200,23 +260,82 @@ class Trainer:
     # ------------------------------------------------------------------------------ checkpoints
 
     def _resume(self) -> None:
+        """Restores the newest valid checkpoint of ``output_dir`` (see the module docstring)."""
         root = self.output_dir / "checkpoints"
         if self.is_main and root.is_dir():
-            for stale in root.glob(".step_*"):  # staging folders of a write that was interrupted
-                shutil.rmtree(stale, ignore_errors=True)
-        found = latest_checkpoint(self.output_dir)
-        if found is None:
+            for stale in [*root.glob(".step_*"), *root.glob(f".{LATEST}.*.tmp")]:  # interrupted writes
+                if stale.is_dir():
+                    shutil.rmtree(stale, ignore_errors=True)
+                else:
+                    stale.unlink(missing_ok=True)
+        folders = checkpoint_folders(self.output_dir)
+        skipped = []
+        for folder in folders:
+            problem = checkpoint_problem(folder)
+            if problem is None:
+                try:
+                    state, weights = self._read_checkpoint(folder)
+                except CheckpointError as error:
+                    problem = str(error)
+            if problem is not None:
+                skipped.append(f"{folder.name}: {problem}")
+                if self.is_main:
+                    log.warning("skipping checkpoint %s: %s", folder, problem)
+                continue
+            self._check_same_run(folder, state)
+            self._restore(folder, state, weights)
+            if self.is_main:
+                log.info("resumed from %s at step %d%s", folder, self.step,
+                         f" (skipped {len(skipped)} newer: {'; '.join(skipped)})" if skipped else "")
             return
-        state = torch.load(found / STATE_FILE, map_location="cpu", weights_only=False)
-        if state.get("batch_size") != self.config.batch_size:
-            raise ValueError(
-                f"{found}: saved with batch_size {state.get('batch_size')}, this config has {self.config.batch_size}; "
-                "resuming with another global batch would not continue the same run"
+        if folders:
+            raise CheckpointError(
+                f"{root}: no valid checkpoint to resume from ({'; '.join(skipped)}); move these folders "
+                "away to start afresh"
             )
-        from safetensors.torch import load_file
 
-        self.model.load_state_dict(load_file(str(found / MODEL_DIR / "model.safetensors"), device=str(self.device)))
-        self.optimizer.load_state_dict(state["optimizer"])
+    def _read_checkpoint(self, folder: Path) -> tuple[dict, dict]:
+        """The trainer state and the weights of a checkpoint; CheckpointError naming the file and key."""
+        from surge.models.surge import WEIGHTS_NAME, check_state_dict, read_weights
+
+        path = folder / STATE_FILE
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as error:  # torch.load raises many types for a truncated or foreign file
+            raise CheckpointError(f"{path}: not a readable trainer state (truncated or corrupt?): {error}") from error
+        missing = [key for key in STATE_KEYS if not isinstance(state, dict) or key not in state]
+        if missing:
+            raise CheckpointError(f"{path}: missing key {missing[0]!r} (a trainer state holds {', '.join(STATE_KEYS)})")
+        if state["step"] != int(folder.name[5:]):
+            raise CheckpointError(f"{path}: holds step {state['step']!r}, its folder is {folder.name}")
+        weights_path = folder / MODEL_DIR / WEIGHTS_NAME
+        weights = read_weights(weights_path, "cpu")
+        check_state_dict(self.model, weights, weights_path, strict=True)
+        return state, weights
+
+    def _check_same_run(self, folder: Path, state: dict) -> None:
+        """Refuses a checkpoint of another model or global batch: resuming it would not continue that run."""
+        path = folder / STATE_FILE
+        if state["batch_size"] != self.config.batch_size:
+            raise CheckpointError(
+                f"{path}: saved with batch_size {state['batch_size']}, this config has {self.config.batch_size}; "
+                "resuming with another global batch would not continue the same run (use another output_dir)"
+            )
+        saved_model = _json_like(state["config"].get("model") if isinstance(state["config"], dict) else None)
+        change = first_difference(saved_model, _json_like(self.config.model), "model")
+        if change is not None:
+            key, saved, current = change
+            raise CheckpointError(
+                f"{path}: saved with {key} = {saved!r}, this config has {current!r}; resuming would load the "
+                "weights into another model (use another output_dir, or the saved model config)"
+            )
+
+    def _restore(self, folder: Path, state: dict, weights: dict) -> None:
+        self.model.load_state_dict({k: v.to(self.device) for k, v in weights.items()})
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as error:
+            raise CheckpointError(f"{folder / STATE_FILE}: key 'optimizer' does not fit this model's optimizer: {error}") from error
         self.step = state["step"]
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
@@ -224,49 +343,45 @@ class Trainer:
             torch.cuda.set_rng_state(rng["cuda"], self.device)
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
-        if self.is_main:
-            log.info("resumed from %s at step %d", found, self.step)
 
     def save_checkpoint(self) -> Path | None:
-        """Writes the checkpoint for the current step (process 0), atomically; prunes old ones."""
+        """Writes the checkpoint for the current step (process 0) as one atomic folder commit; prunes old ones."""
         self.dist.barrier()
         final = None
         if self.is_main:
             root = self.output_dir / "checkpoints"
-            root.mkdir(parents=True, exist_ok=True)
             final = root / f"step_{self.step:07d}"
-            staging = Path(tempfile.mkdtemp(dir=root, prefix=f".{final.name}."))
-            try:
+            state = {
+                "step": self.step,
+                "optimizer": self.optimizer.state_dict(),
+                "batch_size": self.config.batch_size,
+                "world_size": self.dist.world,
+                "config": config_to_dict(self.config),
+                "rng": {
+                    "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
+                    "numpy": np.random.get_state(),
+                    "python": random.getstate(),
+                },
+            }
+
+            def write(staging: Path) -> None:
                 self.model.save_pretrained(staging / MODEL_DIR)
-                state = {
-                    "step": self.step,
-                    "optimizer": self.optimizer.state_dict(),
-                    "batch_size": self.config.batch_size,
-                    "world_size": self.dist.world,
-                    "config": config_to_dict(self.config),
-                    "rng": {
-                        "torch": torch.get_rng_state(),
-                        "cuda": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
-                        "numpy": np.random.get_state(),
-                        "python": random.getstate(),
-                    },
-                }
                 torch.save(state, staging / STATE_FILE)
-                if final.exists():
-                    shutil.rmtree(final)
-                os.replace(staging, final)
-            finally:
-                if staging.exists():
-                    shutil.rmtree(staging, ignore_errors=True)
-            _write_atomically(root / LATEST, final.name + "\n")
-            self._prune(root)
+                write_manifest(staging)
+
+            atomic.write_folder(final, write)
+            atomic.write_text(root / LATEST, final.name + "\n")
+            self._prune()
         self.dist.barrier()
         return final
 
-    def _prune(self, root: Path) -> None:
+    def _prune(self) -> None:
+        """Keeps the newest ``keep_checkpoints`` up to this step (newer ones, skipped at resume, stay
+        until this run overwrites them)."""
         keep = self.config.keep_checkpoints
-        complete = sorted(p for p in root.glob("step_*") if p.is_dir())
-        for old in complete[:-keep] if keep > 0 else []:
+        reached = [p for p in checkpoint_folders(self.output_dir) if int(p.name[5:]) <= self.step]
+        for old in reached[keep:] if keep > 0 else []:
             shutil.rmtree(old, ignore_errors=True)
 
     # ----------------------------------------------------------------------------------- model
@@ -373,7 +488,7 @@ class Trainer:
         config = self.config
         if self.is_main:
             self.output_dir.mkdir(parents=True, exist_ok=True)
-            (self.output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+            atomic.write_text(self.output_dir / "config.json", json.dumps(config_to_dict(config), indent=2))
         end = config.steps if stop_after is None else min(config.steps, self.step + stop_after)
         logger = _CsvLog(self.output_dir / "train_log.csv", self.step) if self.is_main else None
         bar = tqdm(total=config.steps, initial=self.step, disable=not self.is_main, desc="train", dynamic_ncols=True)

@@ -157,8 +157,12 @@ def test_gradients_are_finite_and_nan_labels_are_ignored():
 def test_configuration_errors_are_named():
     with pytest.raises(ValueError, match="unknown loss term 'loc8'"):
         LossSet(label_weights={"synthetic": {"loc8": 1.0}})
-    with pytest.raises(ValueError, match="unknown kind"):
-        LossSet(terms={"x": LossTerm("laplace")}, label_weights={})
+    with pytest.raises(ValueError, match="kind must be one of 'glob', 'loc', 'pgm', 'normal', 'gm', got 'laplace'"):
+        LossTerm("laplace")
+    with pytest.raises(ValueError, match="num_patches must be an int >= 1, got 0"):
+        LossTerm("loc", num_patches=0)
+    with pytest.raises(TypeError, match="level must be an int, got '4'"):
+        LossTerm("loc", level="4")
     gt, mask, K = batch(seeds=(1,))
     with pytest.raises(ValueError, match="unknown label type 'stereo'"):
         LossSet()(gt, gt, mask, K, ["stereo"])
