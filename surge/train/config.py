@@ -242,12 +242,16 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         """Checks every key (types, ranges, how keys fit together); raises ConfigError naming the first bad one."""
         _checked("", self._validate_top_level)
+        for prefix, sources in (("data.sources", self.data.sources), ("eval.sources", self.eval.sources)):
+            if not isinstance(sources, (list, tuple)):
+                raise ConfigError(f"{prefix} must be a list, got {check.show(sources)}")
+            for i, source in enumerate(sources):
+                if not isinstance(source, DataSource):
+                    raise ConfigError(f"{prefix}[{i}] must be a DataSource (a mapping in YAML), got {check.show(source)}")
+                _checked(f"{prefix}[{i}]", source.validate)
         for prefix, section in (("data", self.data), ("optim", self.optim), ("schedule", self.schedule),
                                 ("loss", self.loss), ("eval", self.eval)):
             _checked(prefix, section.validate)
-        for prefix, sources in (("data.sources", self.data.sources), ("eval.sources", self.eval.sources)):
-            for i, source in enumerate(sources):
-                _checked(f"{prefix}[{i}]", source.validate)
         _checked("", self._validate_label_types)
         _checked("model", self._validate_model)
         return self

@@ -71,6 +71,10 @@ class CheckpointMissing(FileNotFoundError):
     """No valid checkpoint where one was expected."""
 
 
+class RunMismatch(CheckpointError):
+    """A checkpoint of another run (model config, global batch): resuming would not continue it."""
+
+
 def _sha256(path: Path) -> str:
     import hashlib
 
@@ -271,18 +275,21 @@ class Trainer:
         folders = checkpoint_folders(self.output_dir)
         skipped = []
         for folder in folders:
-            problem = checkpoint_problem(folder)
-            if problem is None:
-                try:
-                    state, weights = self._read_checkpoint(folder)
-                except CheckpointError as error:
-                    problem = str(error)
+            try:
+                problem = checkpoint_problem(folder)
+                if problem is None:
+                    state = self._read_state(folder)
+                    self._check_same_run(folder, state)  # another run's checkpoint is an error, not skipped
+                    weights = self._read_weights(folder)
+            except RunMismatch:
+                raise
+            except CheckpointError as error:
+                problem = str(error)
             if problem is not None:
                 skipped.append(f"{folder.name}: {problem}")
                 if self.is_main:
                     log.warning("skipping checkpoint %s: %s", folder, problem)
                 continue
-            self._check_same_run(folder, state)
             self._restore(folder, state, weights)
             if self.is_main:
                 log.info("resumed from %s at step %d%s", folder, self.step,
@@ -294,10 +301,8 @@ class Trainer:
                 "away to start afresh"
             )
 
-    def _read_checkpoint(self, folder: Path) -> tuple[dict, dict]:
-        """The trainer state and the weights of a checkpoint; CheckpointError naming the file and key."""
-        from surge.models.surge import WEIGHTS_NAME, check_state_dict, read_weights
-
+    def _read_state(self, folder: Path) -> dict:
+        """A checkpoint's trainer state; CheckpointError naming the file and the key."""
         path = folder / STATE_FILE
         try:
             state = torch.load(path, map_location="cpu", weights_only=False)
@@ -308,16 +313,22 @@ class Trainer:
             raise CheckpointError(f"{path}: missing key {missing[0]!r} (a trainer state holds {', '.join(STATE_KEYS)})")
         if state["step"] != int(folder.name[5:]):
             raise CheckpointError(f"{path}: holds step {state['step']!r}, its folder is {folder.name}")
-        weights_path = folder / MODEL_DIR / WEIGHTS_NAME
-        weights = read_weights(weights_path, "cpu")
-        check_state_dict(self.model, weights, weights_path, strict=True)
-        return state, weights
+        return state
+
+    def _read_weights(self, folder: Path) -> dict:
+        """A checkpoint's model weights, checked against the model; CheckpointError naming the file and key."""
+        from surge.models.surge import WEIGHTS_NAME, check_state_dict, read_weights
+
+        path = folder / MODEL_DIR / WEIGHTS_NAME
+        weights = read_weights(path, "cpu")
+        check_state_dict(self.model, weights, path, strict=True)
+        return weights
 
     def _check_same_run(self, folder: Path, state: dict) -> None:
         """Refuses a checkpoint of another model or global batch: resuming it would not continue that run."""
         path = folder / STATE_FILE
         if state["batch_size"] != self.config.batch_size:
-            raise CheckpointError(
+            raise RunMismatch(
                 f"{path}: saved with batch_size {state['batch_size']}, this config has {self.config.batch_size}; "
                 "resuming with another global batch would not continue the same run (use another output_dir)"
             )
@@ -325,7 +336,7 @@ class Trainer:
         change = first_difference(saved_model, _json_like(self.config.model), "model")
         if change is not None:
             key, saved, current = change
-            raise CheckpointError(
+            raise RunMismatch(
                 f"{path}: saved with {key} = {saved!r}, this config has {current!r}; resuming would load the "
                 "weights into another model (use another output_dir, or the saved model config)"
             )

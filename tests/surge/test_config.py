@@ -95,3 +95,141 @@ def test_parameter_groups_and_rates():
     rates = schedule.apply(optimizer, 1500)
     assert rates["decoder"] == pytest.approx(3e-4 / math.sqrt(1 + 500 / 2400))
     assert rates["backbone"] == pytest.approx(3e-5 * 501 / 1000 / math.sqrt(1 + 1000 / 2400))
+
+
+# ---- every key, by class ---------------------------------------------------------------------------
+
+SOURCE = {"name": "s", "num_scenes": 4}
+
+# (class, values merged over {"model": MODEL}, message): the message names the dotted key and the value.
+KEY_CASES = [
+    ("type", {"seed": 1.5}, "seed must be an int, got 1.5"),
+    ("type", {"batch_size": "8"}, "batch_size must be an int, got '8'"),
+    ("type", {"grad_checkpointing": "yes"}, r"grad_checkpointing must be a bool \(true or false\), got 'yes'"),
+    ("type", {"output_dir": 3}, "output_dir must be a string, got 3"),
+    ("type", {"model": [1]}, r"model must be a mapping, got list \[1\]"),
+    ("type", {"data": []}, r"data must be a mapping, got list \[\]"),
+    ("type", {"data": {"sources": {"name": "a"}}}, "data.sources must be a list"),
+    ("type", {"data": {"sources": [{"cooldown": "no"}]}}, r"data.sources\[0\].cooldown must be a bool"),
+    ("type", {"data": {"high_res_area": "big"}}, "data.high_res_area must be a list, got 'big'"),
+    ("type", {"optim": {"decoder_lr": "fast"}}, "optim.decoder_lr must be a number, got 'fast'"),
+    ("type", {"loss": {"terms": {"loc4": "loc"}}}, "loss.terms.loc4 must be a mapping"),
+    ("type", {"loss": {"terms": {"loc4": {"kind": "loc", "level": "4"}}}}, "loss.terms.loc4.level must be an int, got '4'"),
+    ("type", {"eval": {"height": 32.0, "width": 32}}, "eval.height must be an int, got 32.0"),
+    ("type", {"model": {**MODEL, "points_head": {**MODEL["points_head"], "depth": "three"}}}, "model.points_head.depth must be an int, got 'three'"),
+    ("type", {"model": {**MODEL, "encoder": "DINOv2Encoder"}}, "model.encoder must be a mapping, got str 'DINOv2Encoder'"),
+    ("key", {"loss": {"terms": {"loc4": {"kind": "loc", "patches": 4}}}}, r"unknown config key 'loss.terms.loc4.patches'; known keys here: align_resolution"),
+    ("key", {"loss": {"terms": {"loc4": {"level": 4}}}}, r"loss.terms.loc4.kind is required"),
+    ("key", {"loss": {"label_weights": {"synthetic": {"loc8": 1.0}}}}, r"loss.label_weights.synthetic.loc8 names no loss term"),
+    ("key", {"model": {**MODEL, "decoder": "NAD"}}, "model.decoder is not an argument of SurGe"),
+    ("key", {"model": {**MODEL, "points_head": {**MODEL["points_head"], "layers": 2}}}, "model.points_head.layers is not an argument of NAD"),
+    ("choice", {"backbone_precision": "fp16"}, "backbone_precision must be one of 'auto', 'bf16', 'fp32', got 'fp16'"),
+    ("choice", {"loss": {"terms": {"x": {"kind": "laplace"}}}}, "loss.terms.x.kind must be one of 'glob', 'loc'"),
+    ("choice", {"data": {"sources": [{"label_type": "stereo"}]}}, r"data.sources\[0\].label_type must be a label type of loss.label_weights \(synthetic, sfm, lidar\), got 'stereo'"),
+    ("range", {"steps": 0}, "steps must be an int >= 1, got 0"),
+    ("range", {"steps": -5}, "steps must be an int >= 1, got -5"),
+    ("range", {"batch_size": 0}, "batch_size must be an int >= 1, got 0"),
+    ("range", {"batch_size": -4}, "batch_size must be an int >= 1, got -4"),
+    ("range", {"seed": -1}, "seed must be an int >= 0, got -1"),
+    ("range", {"micro_batch_size": -1}, "micro_batch_size must be an int >= 0, got -1"),
+    ("range", {"batch_size": 8, "micro_batch_size": 3}, "micro_batch_size must divide batch_size = 8"),
+    ("range", {"checkpoint_every": -1}, "checkpoint_every must be an int >= 0, got -1"),
+    ("range", {"keep_checkpoints": -2}, "keep_checkpoints must be an int >= 0, got -2"),
+    ("range", {"log_every": 0}, "log_every must be an int >= 1, got 0"),
+    ("range", {"output_dir": ""}, "output_dir must be a non-empty string"),
+    ("range", {"optim": {"decoder_lr": -3e-4}}, "optim.decoder_lr must be a finite number > 0, got -0.0003"),
+    ("range", {"optim": {"backbone_lr": 0}}, "optim.backbone_lr must be a finite number > 0, got 0.0"),
+    ("range", {"optim": {"decoder_lr": float("nan")}}, "optim.decoder_lr must be a finite number > 0, got nan"),
+    ("range", {"optim": {"weight_decay": -0.01}}, "optim.weight_decay must be a finite number >= 0"),
+    ("range", {"optim": {"betas": [0.9, 1.0]}}, r"optim.betas\[1\] must be a number in \[0, 1\), got 1.0"),
+    ("range", {"optim": {"eps": 0}}, "optim.eps must be a finite number > 0"),
+    ("range", {"optim": {"grad_clip": -1}}, "optim.grad_clip must be a finite number >= 0"),
+    ("range", {"schedule": {"warmup_steps": -1}}, "schedule.warmup_steps must be an int >= 0"),
+    ("range", {"schedule": {"backbone_frozen_steps": -1}}, "schedule.backbone_frozen_steps must be an int >= 0"),
+    ("range", {"schedule": {"backbone_warmup_steps": -1}}, "schedule.backbone_warmup_steps must be an int >= 0"),
+    ("range", {"schedule": {"timescale": 0}}, "schedule.timescale must be an int >= 1, got 0"),
+    ("range", {"schedule": {"cooldown_fraction": 1.0}}, r"schedule.cooldown_fraction must be a number in \[0, 1\), got 1.0"),
+    ("range", {"schedule": {"lr_min_factor": -0.1}}, r"schedule.lr_min_factor must be a number in \[0, 1\]"),
+    ("range", {"data": {"image_area": 0}}, "data.image_area must be an int >= 1, got 0"),
+    ("range", {"data": {"num_tokens": 0}}, "data.num_tokens must be an int >= 1, got 0"),
+    ("range", {"data": {"num_tokens": 4}}, r"data.num_tokens must give a token grid of at least 3 x 3 \(what the decoder runs on\)"),
+    ("range", {"data": {"high_res_fraction": 0.5, "high_res_tokens": [2, 9]}}, r"data.high_res_tokens\[0\] must give a token grid of at least 3 x 3"),
+    ("range", {"data": {"high_res_fraction": -0.1}}, r"data.high_res_fraction must be a number in \[0, 1\]"),
+    ("range", {"data": {"high_res_area": [100, 0]}}, r"data.high_res_area\[1\] must be an int >= 1, got 0"),
+    ("range", {"data": {"high_res_area": [900, 100]}}, r"data.high_res_area must be \[low, high\] with low <= high"),
+    ("range", {"data": {"high_res_tokens": [0, 10]}}, r"data.high_res_tokens\[0\] must be an int >= 1"),
+    ("range", {"data": {"aspect_ratio_range": [0, 2]}}, r"data.aspect_ratio_range\[0\] must be a finite number > 0, got 0"),
+    ("range", {"data": {"aspect_ratio_range": [2, 0.5]}}, r"data.aspect_ratio_range must be \[low, high\] with low <= high"),
+    ("range", {"data": {"size_multiple": 0}}, "data.size_multiple must be an int >= 1"),
+    ("range", {"data": {"num_workers": -1}}, "data.num_workers must be an int >= 0"),
+    ("range", {"data": {"sources": []}}, "data.sources must have at least 1 entry"),
+    ("range", {"data": {"sources": [{**SOURCE, "weight": 0}, {**SOURCE, "weight": 0.0}]}}, r"data.sources needs at least one source with weight > 0, got \[0.0, 0.0\]"),
+    ("range", {"data": {"sources": [{**SOURCE, "weight": -1}]}}, r"data.sources\[0\].weight must be a finite number >= 0"),
+    ("range", {"data": {"sources": [{**SOURCE, "num_scenes": 0}]}}, r"data.sources\[0\].num_scenes must be an int >= 1"),
+    ("range", {"data": {"sources": [{**SOURCE, "seed": -3}]}}, r"data.sources\[0\].seed must be an int >= 0"),
+    ("range", {"data": {"sources": [{**SOURCE, "name": ""}]}}, r"data.sources\[0\].name must be a non-empty string"),
+    ("range", {"loss": {"terms": {"loc4": {"kind": "loc", "num_patches": 0}}}}, "loss.terms.loc4.num_patches must be an int >= 1, got 0"),
+    ("range", {"loss": {"terms": {"loc4": {"kind": "loc", "trunc": 0.0}}}}, "loss.terms.loc4.trunc must be a finite number > 0"),
+    ("range", {"loss": {"label_weights": {"synthetic": {"glob": -1.0}}}}, "loss.label_weights.synthetic.glob must be a finite number >= 0, got -1.0"),
+    ("range", {"loss": {"label_weights": {"synthetic": {"glob": 0.0}}}}, r"data.sources\[0\].label_type must have at least one loss term of weight > 0"),
+    ("range", {"eval": {"every": -1}}, "eval.every must be an int >= 0"),
+    ("range", {"eval": {"every": 10}}, "eval.sources must have at least 1 entry"),
+    ("range", {"eval": {"max_samples": 0}}, "eval.max_samples must be an int >= 1"),
+    ("range", {"eval": {"align_resolution": 0}}, "eval.align_resolution must be an int >= 1"),
+    ("range", {"eval": {"min_instance_area": -1}}, "eval.min_instance_area must be an int >= 0"),
+    ("range", {"eval": {"height": 0, "width": 8}}, "eval.height must be an int >= 1, got 0"),
+    ("range", {"eval": {"height": 32}}, "eval.height and width must be given together"),
+    ("range", {"eval": {"sources": [{"kind": "moge"}]}}, r"eval.sources\[0\].path is required for kind 'moge'"),
+    ("range", {"model": {**MODEL, "num_tokens_range": "ab"}}, "model.num_tokens_range must be a list of 2, got 'ab'"),
+    ("range", {"model": {**MODEL, "concat_uv": "no"}}, "model.concat_uv must be a bool"),
+    ("file", {"model": {**MODEL, "encoder": {**MODEL["encoder"], "pretrained": True}}}, "model.encoder.weights is required with pretrained: true"),
+    ("file", {"model": {**MODEL, "encoder": {**MODEL["encoder"], "pretrained": True, "weights": "/nowhere/dinov2.pth"}}}, "model.encoder.weights must be an existing DINOv2 weights file"),
+]
+
+
+@pytest.mark.parametrize("kind, values, message", KEY_CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(KEY_CASES)])
+def test_every_key_is_checked(kind, values, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict({"model": MODEL, **values})
+
+
+def test_python_built_configs_are_checked_too():
+    """validate() does not trust the YAML reader: a TrainConfig built in code goes through the same checks."""
+    from surge.train.config import OptimConfig, TrainConfig
+
+    with pytest.raises(ConfigError, match="optim.decoder_lr must be a finite number > 0, got -1"):
+        TrainConfig(model=MODEL, optim=OptimConfig(decoder_lr=-1)).validate()
+    with pytest.raises(ConfigError, match="steps must be an int, got '10'"):
+        TrainConfig(model=MODEL, steps="10").validate()
+
+
+def test_loss_terms_check_themselves():
+    from surge.losses import LossTerm
+
+    with pytest.raises(ValueError, match="num_patches must be an int >= 1, got -2"):
+        LossTerm("loc", num_patches=-2)
+    config = config_from_dict({"model": MODEL, "loss": {"terms": {"loc4": {"kind": "loc", "num_patches": 8}}}})
+    assert config.loss.terms["loc4"] == LossTerm("loc", num_patches=8)
+
+
+def test_overrides_are_applied_before_the_checks(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"model": MODEL, "batch_size": 8, "micro_batch_size": 4}))
+    assert load_config(path, {"steps": 7, "optim.decoder_lr": 1e-3}).steps == 7
+    with pytest.raises(ConfigError, match=r"c.yaml with steps=0: steps must be an int >= 1, got 0"):
+        load_config(path, {"steps": 0})
+    with pytest.raises(ConfigError, match=r"with batch_size=6: micro_batch_size must divide batch_size = 6 .*, got 4"):
+        load_config(path, {"batch_size": 6})
+
+
+def test_unreadable_files_are_named(tmp_path):
+    binary = tmp_path / "weights.yaml"
+    binary.write_bytes(b"\xff\xfe\x00\x80")
+    with pytest.raises(ConfigError, match="weights.yaml: cannot read it as UTF-8 text"):
+        load_config(binary)
+    with pytest.raises(ConfigError, match="is not a file"):
+        load_config(tmp_path)
+    listed = tmp_path / "list.yaml"
+    listed.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="list.yaml: a training config is a mapping at the top level, got list"):
+        load_config(listed)

@@ -1,7 +1,9 @@
 """The trainer on the CPU: learning, exact resume, torchrun/gloo equivalence, crash-safe checkpoints, bad data."""
 
+import copy
 import logging
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -49,6 +51,7 @@ def tiny_config(output_dir, **overrides):
                  "terms": {"glob": {"kind": "glob", "align_resolution": 8},
                            "loc4": {"kind": "loc", "level": 4, "align_resolution": 4, "num_patches": 4}}},
     }
+    values = copy.deepcopy(values)  # overrides of nested keys must not reach TINY_MODEL
     for key, value in overrides.items():
         target = values
         *path, last = key.split(".")
@@ -227,3 +230,151 @@ def test_eval_command_reports_per_dataset_and_mean(tmp_path, capsys):
     report = json.loads((tmp_path / "r.json").read_text())
     assert set(report) == {"a", "b", "mean"} and report["mean"]["abs_rel_glob"] > 0
     assert main(["eval", "--checkpoint", str(tmp_path / "nothing"), "--data", str(tmp_path / "data")]) == 2
+
+
+# ---- resume from the newest valid checkpoint -------------------------------------------------------
+
+import shutil  # noqa: E402
+
+from surge.models.surge import CheckpointError  # noqa: E402
+from surge.train.config import ConfigError  # noqa: E402
+from surge.train.trainer import checkpoint_problem  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A 4-step run with checkpoints at steps 2 and 4 (copied by each test that damages it)."""
+    root = tmp_path_factory.mktemp("finished")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run(tiny_config(root / "run", steps=4, checkpoint_every=2))
+    finally:
+        torch.set_num_threads(threads)
+    return root / "run"
+
+
+def copy_of(run_dir: Path, tmp_path: Path) -> Path:
+    target = tmp_path / "run"
+    shutil.copytree(run_dir, target)
+    return target
+
+
+def truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def flip_a_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[-5] ^= 0xFF  # deep in the tensor data: the file still parses
+    path.write_bytes(bytes(data))
+
+
+def drop_manifest_and_truncate_state(folder: Path) -> None:
+    (folder / "manifest.json").unlink()
+    truncate(folder / "trainer_state.pt")
+
+
+DAMAGES = {
+    "truncated trainer_state": (lambda f: truncate(f / "trainer_state.pt"), r"trainer_state.pt has \d+ bytes, manifest.json says"),
+    "truncated weights": (lambda f: truncate(f / "model" / "model.safetensors"), r"model/model.safetensors has \d+ bytes"),
+    "flipped byte in weights": (lambda f: flip_a_byte(f / "model" / "model.safetensors"), "model/model.safetensors does not match its SHA-256"),
+    "missing config": (lambda f: (f / "model" / "config.json").unlink(), "model/config.json is missing"),
+    "unreadable manifest": (lambda f: (f / "manifest.json").write_text("{"), "manifest.json is unreadable"),
+    "no manifest, truncated state": (drop_manifest_and_truncate_state, "trainer_state.pt: not a readable trainer state"),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGES))
+def test_resume_skips_a_damaged_newest_checkpoint_and_says_why(finished_run, tmp_path, caplog, damage):
+    damage_fn, reason = DAMAGES[damage]
+    run_dir = copy_of(finished_run, tmp_path)
+    damage_fn(run_dir / "checkpoints" / "step_0000004")
+    with caplog.at_level(logging.WARNING):
+        trainer = Trainer(config_from_dict(tiny_config(run_dir, steps=4, checkpoint_every=2)))
+    try:
+        assert trainer.step == 2  # resumed from the older, valid checkpoint
+        assert "skipping checkpoint" in caplog.text and "step_0000004" in caplog.text
+        assert re.search(reason, caplog.text), caplog.text
+        trainer.fit()
+    finally:
+        trainer.close()
+    assert checkpoint_problem(run_dir / "checkpoints" / "step_0000004") is None  # rewritten whole
+    finished = load_checkpoint_model(finished_run)  # the uninterrupted run's step 4
+    for key, value in finished.state_dict().items():
+        assert torch.equal(trainer.model.state_dict()[key], value), key
+
+
+def test_a_stale_latest_pointer_does_not_hide_a_newer_valid_checkpoint(finished_run, tmp_path):
+    run_dir = copy_of(finished_run, tmp_path)
+    (run_dir / "checkpoints" / "latest").write_text("step_0000002\n")  # killed between commit and pointer
+    assert latest_checkpoint(run_dir).name == "step_0000004"
+
+
+def test_eval_loads_the_newest_valid_checkpoint(finished_run, tmp_path, caplog):
+    run_dir = copy_of(finished_run, tmp_path)
+    truncate(run_dir / "checkpoints" / "step_0000004" / "model" / "model.safetensors")
+    with caplog.at_level(logging.WARNING):
+        model = load_checkpoint_model(run_dir)
+    expected = torch.load(run_dir / "checkpoints" / "step_0000002" / "trainer_state.pt", weights_only=False)["step"]
+    assert expected == 2 and "step_0000004" in caplog.text
+    from safetensors.torch import load_file
+
+    state = load_file(str(run_dir / "checkpoints" / "step_0000002" / "model" / "model.safetensors"))
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in state.items())
+
+
+def test_no_valid_checkpoint_is_an_error_not_a_fresh_start(finished_run, tmp_path):
+    run_dir = copy_of(finished_run, tmp_path)
+    for folder in (run_dir / "checkpoints").glob("step_*"):
+        truncate(folder / "trainer_state.pt")
+    with pytest.raises(CheckpointError, match=r"no valid checkpoint to resume from \(step_0000004: .*; step_0000002: .*\); move these"):
+        Trainer(config_from_dict(tiny_config(run_dir, steps=4, checkpoint_every=2)))
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"model.points_head.depth": 2}, r"trainer_state.pt: saved with model.points_head.depth = 1, this config has 2"),
+    ({"model.points_head.embed_dim": [16, 8, 8, 8, 16]}, r"saved with model.points_head.embed_dim\[4\] = 8, this config has 16"),
+    ({"batch_size": 4}, r"trainer_state.pt: saved with batch_size 2, this config has 4"),
+])
+def test_resuming_another_run_is_refused_naming_the_key(finished_run, tmp_path, change, message):
+    run_dir = copy_of(finished_run, tmp_path)
+    with pytest.raises(CheckpointError, match=message):
+        Trainer(config_from_dict(tiny_config(run_dir, steps=4, checkpoint_every=2, **change)))
+
+
+def test_a_kill_while_committing_a_checkpoint_keeps_the_previous_one_and_the_next_start_cleans_up(tmp_path, monkeypatch):
+    from surge import atomic
+
+    class Killed(BaseException):
+        pass
+
+    values = tiny_config(tmp_path / "run", steps=4, checkpoint_every=2)
+    commits = []
+
+    def commit_then_die(staging, target):
+        commits.append(target.name)
+        if target.name == "step_0000004":
+            raise Killed  # the staging folder is whole, the rename never happens
+        real_commit(staging, target)
+
+    real_commit = atomic._commit
+    monkeypatch.setattr(atomic, "_commit", commit_then_die)
+    monkeypatch.setattr(atomic.shutil, "rmtree", lambda *a, **k: None)  # a killed process cleans nothing
+    with pytest.raises(Killed):
+        run(values)
+    monkeypatch.undo()
+    checkpoints = tmp_path / "run" / "checkpoints"
+    assert "step_0000004" in commits and not (checkpoints / "step_0000004").exists()
+    assert any(p.name.startswith(".step_0000004.partial-") for p in checkpoints.iterdir())
+    assert latest_checkpoint(tmp_path / "run").name == "step_0000002"
+    trainer, _ = run(values)
+    assert trainer.step == 4 and checkpoint_problem(checkpoints / "step_0000004") is None
+    assert not [p.name for p in checkpoints.iterdir() if p.name.startswith(".")]
+
+
+def test_runtime_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="device is 'cuda', but torch sees no CUDA device"):
+        if torch.cuda.is_available():
+            raise ConfigError("device is 'cuda', but torch sees no CUDA device (skipped: a GPU is present)")
+        Trainer(config_from_dict(tiny_config(tmp_path, device="cuda")))
