@@ -19,6 +19,8 @@ import torch
 from surge.data.moge_format import MoGeBenchmark
 from surge.data.synthetic import SyntheticDataset
 
+from surge import validation as check
+
 from .config import DataConfig, DataSource
 
 __all__ = ["StepPlan", "plan_step", "build_source", "load_micro_batch", "slot_seed"]
@@ -46,6 +48,10 @@ def _round_to(value: float, multiple: int) -> int:
 
 def plan_step(data: DataConfig, lengths: list[int], seed: int, step: int, total_steps: int,
               batch_size: int, cooldown_start: int) -> StepPlan:
+    check.sequence("lengths", lengths, check.at_least(1), length=len(data.sources))
+    check.integer_at_least("batch_size", batch_size, 1)
+    check.integer_at_least("step", step, 0)
+    check.integer_at_least("seed", seed, 0)
     rng = np.random.default_rng([seed, step])
     aspect = math.exp(rng.uniform(math.log(data.aspect_ratio_range[0]), math.log(data.aspect_ratio_range[1])))
     high_res = step >= total_steps - int(round(data.high_res_fraction * total_steps))
@@ -65,6 +71,15 @@ def plan_step(data: DataConfig, lengths: list[int], seed: int, step: int, total_
 
 
 def build_source(source: DataSource, **read_options):
+    """The data set of a (checked) source; one without a single sample is refused by name."""
+    source.validate()
+    data = _open_source(source, **read_options)
+    if len(data) == 0:
+        raise check.InvalidValue("path", "holds no samples", source.path or source.name)
+    return data
+
+
+def _open_source(source: DataSource, **read_options):
     if source.kind == "synthetic":
         data = SyntheticDataset(source.num_scenes, seed=source.seed)
         data.label_type = source.label_type

@@ -17,6 +17,8 @@ from surge.data.moge_format import INDEX_FILE, MoGeBenchmark
 from surge.data.synthetic import SyntheticDataset
 from surge.metrics import MetricAccumulator, evaluate_sample
 
+from surge import validation as check
+
 from .config import DataSource
 
 __all__ = ["evaluate_model", "find_benchmarks", "sources_for_eval"]
@@ -64,6 +66,12 @@ def evaluate_model(
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Per-dataset and mean metrics; ``size`` resamples every sample to (height, width) first."""
+    check.integer_at_least("num_tokens", num_tokens, 1)
+    check.optional(check.integer_at_least, "max_samples", max_samples, 1)
+    check.integer_at_least("align_resolution", align_resolution, 1)
+    if size is not None:
+        check.sequence("size", size, check.at_least(1), length=2)
+    check.boolean("progress", progress)
     was_training = model.training
     model.eval()
     accumulator = MetricAccumulator()

@@ -21,6 +21,8 @@ import math
 import torch
 from torch import nn
 
+from surge import validation as check
+
 from .config import OptimConfig, ScheduleConfig
 
 __all__ = ["LRSchedule", "parameter_groups", "is_backbone_parameter"]
@@ -34,6 +36,8 @@ class LRSchedule:
     """Multipliers of the two groups' peak rates at a step (a pure function: resuming is exact)."""
 
     def __init__(self, schedule: ScheduleConfig, total_steps: int):
+        schedule.validate()
+        check.integer_at_least("total_steps", total_steps, 1)
         self.s = schedule
         self.total_steps = total_steps
         self.cooldown_start = total_steps - int(round(schedule.cooldown_fraction * total_steps))
@@ -75,7 +79,9 @@ class LRSchedule:
 
 
 def parameter_groups(model: nn.Module, optim: OptimConfig) -> list[dict]:
-    """AdamW groups: ``decoder`` (peak ``decoder_lr``) and ``backbone`` (peak ``backbone_lr``)."""
+    """AdamW groups: ``decoder`` (peak ``decoder_lr``) and ``backbone`` (peak ``backbone_lr``), both > 0:
+    the schedule sets each step's rate after AdamW's own check of its rates has run."""
+    optim.validate()
     backbone, decoder = [], []
     for name, parameter in model.named_parameters():
         (backbone if is_backbone_parameter(name) else decoder).append(parameter)

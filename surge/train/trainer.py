@@ -50,6 +50,7 @@ from torch import nn
 from surge.losses import LossSet
 
 from surge import atomic
+from surge import validation as check
 from surge.models.surge import CheckpointError
 
 from .config import ConfigError, TrainConfig, config_to_dict
@@ -220,7 +221,9 @@ class Trainer:
     def __init__(self, config: TrainConfig):
         from surge.models.surge import SurGe
 
-        self.config = config
+        if not isinstance(config, TrainConfig):
+            raise check.InvalidType("config", "must be a TrainConfig (load_config, config_from_dict)", config)
+        self.config = config.validate()
         self.dist = _Distributed(config.device)
         self.device = self.dist.device
         self.output_dir = Path(config.output_dir)
@@ -248,7 +251,7 @@ class Trainer:
         )
         self.schedule = LRSchedule(config.schedule, config.steps)
         self.losses = LossSet(label_weights=config.loss.effective_label_weights(), terms=config.loss.effective_terms())
-        self.sources = [build_source(s) for s in config.data.sources]
+        self.sources = [_source(f"data.sources[{i}]", s) for i, s in enumerate(config.data.sources)]
         self.step = 0
         self._wrapped = None
         self._frozen = None
@@ -496,6 +499,8 @@ class Trainer:
         """Trains to ``config.steps`` (or until ``stop_after`` steps of this call); returns the logged rows."""
         from tqdm import tqdm
 
+        check.optional(check.integer_at_least, "stop_after", stop_after, 1)
+
         config = self.config
         if self.is_main:
             self.output_dir.mkdir(parents=True, exist_ok=True)
@@ -572,6 +577,13 @@ class Trainer:
         if self._tensorboard:
             self._tensorboard.close()
         self.dist.close()
+
+
+def _source(where: str, source):
+    try:
+        return build_source(source)
+    except check.InvalidArgument as error:
+        raise ConfigError(str(error.within(where))) from None
 
 
 class _CsvLog:

@@ -12,15 +12,7 @@ from surge.data.moge_format import write_benchmark
 from surge.data.synthetic import render_scene
 from surge.train.commands import main as train_main
 
-from .test_trainer import run, tiny_config
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from .test_trainer import one_thread, run, single_thread, tiny_config  # noqa: F401  (one_thread: autouse)
 
 
 def write_config(tmp_path, **overrides):
@@ -92,12 +84,8 @@ def test_resuming_another_run_is_a_one_line_error(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("trained")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         run(tiny_config(root / "run", steps=1))
-    finally:
-        torch.set_num_threads(threads)
     write_benchmark(root / "data" / "a", [render_scene(0, 30, 40)])
     return root
 

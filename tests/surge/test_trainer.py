@@ -1,5 +1,6 @@
 """The trainer on the CPU: learning, exact resume, torchrun/gloo equivalence, crash-safe checkpoints, bad data."""
 
+import contextlib
 import copy
 import logging
 import os
@@ -21,13 +22,21 @@ from surge.train import Trainer, config_from_dict, latest_checkpoint, load_check
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
+@contextlib.contextmanager
+def single_thread():
     # A tiny model's ops are far too small to share between threads: one thread is many times faster.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    with single_thread():
+        yield
 
 TINY_MODEL = {
     "encoder": {"type": "DINOv2Encoder", "backbone": {"embed_dim": 24, "depth": 1, "num_heads": 2},
@@ -245,12 +254,8 @@ from surge.train.trainer import checkpoint_problem  # noqa: E402
 def finished_run(tmp_path_factory):
     """A 4-step run with checkpoints at steps 2 and 4 (copied by each test that damages it)."""
     root = tmp_path_factory.mktemp("finished")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         run(tiny_config(root / "run", steps=4, checkpoint_every=2))
-    finally:
-        torch.set_num_threads(threads)
     return root / "run"
 
 
