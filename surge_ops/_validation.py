@@ -56,9 +56,10 @@ class InvalidType(InvalidArgument, TypeError):
 
 def show(value: Any, limit: int = 80) -> str:
     """A short description of a value for an error message (tensors and arrays by shape and dtype)."""
-    shape, dtype = getattr(value, "shape", None), getattr(value, "dtype", None)
-    if shape is not None and dtype is not None and len(shape) > 0:
-        return f"{type(value).__name__} of shape {tuple(shape)} and dtype {dtype}"
+    if not isinstance(value, (numbers.Number, str)):
+        shape, dtype = getattr(value, "shape", None), getattr(value, "dtype", None)
+        if shape is not None and dtype is not None and len(shape) > 0:
+            return f"{type(value).__name__} of shape {tuple(shape)} and dtype {dtype}"
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -72,25 +73,31 @@ def _is_bool(value) -> bool:
     return isinstance(value, bool) or (kind.__module__ == "numpy" and kind.__name__ in ("bool_", "bool"))
 
 
+def _finite(value) -> bool:
+    # Comparisons rather than math.isfinite: torch.compile traces them on symbolic floats (a guard),
+    # where math.isfinite would break the graph.
+    return value == value and value != math.inf and value != -math.inf
+
+
 def real(name: str, value, *, finite: bool = True) -> float:
     """A real number (int or float, numpy scalars too; not a bool), finite unless ``finite=False``."""
     if not _is_real(value):
         raise InvalidType(name, "must be a number", value)
-    if finite and not math.isfinite(value):
+    if finite and not _finite(value):
         raise InvalidValue(name, "must be a finite number", value)
     return float(value)
 
 
 def positive(name: str, value) -> float:
     """A finite real > 0."""
-    if not real(name, value, finite=False) > 0 or not math.isfinite(value):
+    if not (real(name, value, finite=False) > 0 and _finite(value)):
         raise InvalidValue(name, "must be a finite number > 0", value)
     return float(value)
 
 
 def non_negative(name: str, value) -> float:
     """A finite real >= 0."""
-    if not real(name, value, finite=False) >= 0 or not math.isfinite(value):
+    if not (real(name, value, finite=False) >= 0 and _finite(value)):
         raise InvalidValue(name, "must be a finite number >= 0", value)
     return float(value)
 

@@ -47,10 +47,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from surge.losses import LossSet
-
 from surge import atomic
 from surge import validation as check
+from surge.losses import LossSet
 from surge.models.surge import CheckpointError
 
 from .config import ConfigError, TrainConfig, config_to_dict
@@ -65,6 +64,7 @@ STATE_FILE = "trainer_state.pt"
 MODEL_DIR = "model"
 LATEST = "latest"
 MANIFEST = "manifest.json"
+CHECKPOINT_PREFIX = "step_"
 STATE_KEYS = ("step", "optimizer", "batch_size", "config", "rng")
 
 
@@ -116,11 +116,17 @@ def checkpoint_problem(folder: Path) -> str | None:
     return None
 
 
+def step_of(folder: Path) -> int | None:
+    """The step of a checkpoint folder name (``step_0001000`` -> 1000), None for other names."""
+    digits = folder.name.removeprefix(CHECKPOINT_PREFIX)
+    return int(digits) if folder.name.startswith(CHECKPOINT_PREFIX) and digits.isdigit() else None
+
+
 def checkpoint_folders(output_dir: str | Path) -> list[Path]:
     """The committed checkpoint folders of a run, newest first."""
     root = Path(output_dir) / "checkpoints"
-    folders = [p for p in root.glob("step_*") if p.is_dir() and p.name[5:].isdigit()] if root.is_dir() else []
-    return sorted(folders, key=lambda p: int(p.name[5:]), reverse=True)
+    folders = [p for p in root.iterdir() if p.is_dir() and step_of(p) is not None] if root.is_dir() else []
+    return sorted(folders, key=step_of, reverse=True)
 
 
 def latest_checkpoint(output_dir: str | Path) -> Path | None:
@@ -270,7 +276,7 @@ class Trainer:
         """Restores the newest valid checkpoint of ``output_dir`` (see the module docstring)."""
         root = self.output_dir / "checkpoints"
         if self.is_main and root.is_dir():
-            for stale in [*root.glob(".step_*"), *root.glob(f".{LATEST}.*.tmp")]:  # interrupted writes
+            for stale in [*root.glob(f".{CHECKPOINT_PREFIX}*"), *root.glob(f".{LATEST}.*.tmp")]:  # interrupted writes
                 if stale.is_dir():
                     shutil.rmtree(stale, ignore_errors=True)
                 else:
@@ -314,7 +320,7 @@ class Trainer:
         missing = [key for key in STATE_KEYS if not isinstance(state, dict) or key not in state]
         if missing:
             raise CheckpointError(f"{path}: missing key {missing[0]!r} (a trainer state holds {', '.join(STATE_KEYS)})")
-        if state["step"] != int(folder.name[5:]):
+        if state["step"] != step_of(folder):
             raise CheckpointError(f"{path}: holds step {state['step']!r}, its folder is {folder.name}")
         return state
 
@@ -364,7 +370,7 @@ class Trainer:
         final = None
         if self.is_main:
             root = self.output_dir / "checkpoints"
-            final = root / f"step_{self.step:07d}"
+            final = root / f"{CHECKPOINT_PREFIX}{self.step:07d}"
             state = {
                 "step": self.step,
                 "optimizer": self.optimizer.state_dict(),
@@ -394,7 +400,7 @@ class Trainer:
         """Keeps the newest ``keep_checkpoints`` up to this step (newer ones, skipped at resume, stay
         until this run overwrites them)."""
         keep = self.config.keep_checkpoints
-        reached = [p for p in checkpoint_folders(self.output_dir) if int(p.name[5:]) <= self.step]
+        reached = [p for p in checkpoint_folders(self.output_dir) if step_of(p) <= self.step]
         for old in reached[keep:] if keep > 0 else []:
             shutil.rmtree(old, ignore_errors=True)
 

@@ -141,3 +141,19 @@ def test_argument_type_gives_argparse_one_line_errors(capsys):
 def test_surge_validation_is_the_same_module():
     assert surge.validation.positive is v.positive and surge.validation.InvalidArgument is v.InvalidArgument
     assert set(surge.validation.__all__) == set(v.__all__)
+
+
+def test_checks_trace_under_torch_compile_with_symbolic_numbers():
+    """The ops check their scalars on every call, compiled too: with dynamic=True torch.compile passes
+    floats and ints as symbols, and the checks must not break the graph."""
+
+    def scaled(x, eps, k):
+        return x * v.positive("eps", eps) * v.in_range("eps", eps, 0, 1) * v.integer_at_least("k", k, 1)
+
+    compiled = torch.compile(scaled, fullgraph=True, dynamic=True, backend="eager")
+    for eps, k in ((0.5, 2), (0.25, 3)):
+        torch.testing.assert_close(compiled(torch.ones(3), eps, k), torch.full((3,), eps * eps * k))
+    # A bad value is still refused: dynamo cannot trace the message of a symbolic float, so it runs
+    # that frame eagerly and the checker's own error comes out (under fullgraph=True, dynamo's error).
+    with pytest.raises(v.InvalidValue, match="eps must be a finite number > 0, got -0.5"):
+        torch.compile(scaled, dynamic=True, backend="eager")(torch.ones(3), -0.5, 2)
