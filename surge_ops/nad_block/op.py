@@ -8,13 +8,14 @@ tail's backends, whose backward kernels then differentiate it (``backends.Split`
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
 from .. import _checks
+from .. import _validation as check
+from .._validation import InvalidType, InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from ..proj_residual_mlp.op import compute_dtype_of
 from ..proj_residual_mlp.reference import residual_dtype
@@ -39,39 +40,37 @@ def as_weights(weights) -> NADBlockWeights:
     if isinstance(weights, NADBlockWeights):
         return weights
     if not isinstance(weights, Sequence) or len(weights) != len(NADBlockWeights._fields):
-        raise TypeError(f"weights must be a NADBlockWeights (or a sequence of its {len(NADBlockWeights._fields)} "
-                        f"tensors: {', '.join(NADBlockWeights._fields)}), got {type(weights).__name__}")
+        raise InvalidType("weights", f"must be a NADBlockWeights (or a sequence of its {len(NADBlockWeights._fields)} "
+                          f"tensors: {', '.join(NADBlockWeights._fields)})", weights, shown=type(weights).__name__)
     return NADBlockWeights(*weights)
 
 
-def check_inputs(x: Tensor, weights: NADBlockWeights, heads, eps, rope) -> int:
-    """Checks the block input, the parameters and the scalars; returns the head dim."""
+def check_inputs(x: Tensor, weights: NADBlockWeights, heads, rope: bool) -> int:
+    """Checks the block input, the parameters and ``heads``; returns the head dim."""
     _checks.floating(x, "x")
     if x.dim() != 4:
-        raise ValueError(f"x must be [batch, X, Y, C] (4-D, channels last), got shape {tuple(x.shape)}")
-    if not isinstance(heads, int) or isinstance(heads, bool) or heads < 1:
-        raise ValueError(f"heads must be a positive int, got {heads!r}")
+        raise InvalidValue("x", "must be [batch, X, Y, C] (4-D, channels last)", x, shown=f"shape {tuple(x.shape)}")
+    heads = check.integer_at_least("heads", heads, 1)
     C = x.shape[-1]
     if C % heads:
-        raise ValueError(f"x's width C = {C} is not divisible by heads = {heads}")
-    if not isinstance(rope, bool):
-        raise TypeError(f"rope must be a bool, got {rope!r}")
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (math.isfinite(eps) and eps > 0):
-        raise ValueError(f"eps must be a positive finite float, got {eps!r}")
+        raise InvalidValue("x", f"must have a width C divisible by heads = {heads}", x, shown=f"C = {C}")
+    head_dim = C // heads
+    _checks.at_least_one("x", head_dim, "head_dim = C / heads", x.shape)
+    if rope and head_dim % 4:
+        raise InvalidValue("x", "must have a head_dim = C / heads divisible by 4 for 2-D RoPE (or pass rope=False)", x,
+                           shown=f"head_dim {head_dim}")
     for name, w in weights._asdict().items():
         _checks.floating(w, name)
     if weights.fc1_weight.dim() != 2:
-        raise ValueError(f"fc1_weight must be [hidden, C = {C}] (2-D), got shape {tuple(weights.fc1_weight.shape)}")
-    head_dim = C // heads
+        raise InvalidValue("fc1_weight", f"must be [hidden, C = {C}] (2-D)", weights.fc1_weight,
+                           shown=f"shape {tuple(weights.fc1_weight.shape)}")
     for name, shape in expected_shapes(C, weights.fc1_weight.shape[0], head_dim).items():
         w = getattr(weights, name)
         if tuple(w.shape) != shape:
-            raise ValueError(f"{name} must have shape {shape} (C = {C}, heads = {heads}, hidden = fc1_weight.shape[0]), "
-                             f"got {tuple(w.shape)}")
+            raise InvalidValue(name, f"must have shape {shape} (C = {C}, heads = {heads}, hidden = fc1_weight.shape[0])",
+                               w, shown=f"shape {tuple(w.shape)}")
         if w.device != x.device:
-            raise ValueError(f"{name} is on {w.device} but x is on {x.device}")
-    if rope and head_dim % 4:
-        raise ValueError(f"2-D RoPE needs head_dim = C / heads divisible by 4, got {head_dim}")
+            raise InvalidValue(name, f"must be on x's device {x.device}", w, shown=f"{w.device}")
     return head_dim
 
 
@@ -99,7 +98,9 @@ def nad_block(
     of), ``"torch"`` (reference) or ``None``.
     """
     weights = as_weights(weights)
-    head_dim = check_inputs(x, weights, heads, eps, rope)
+    rope = check.boolean("rope", rope)
+    head_dim = check_inputs(x, weights, heads, rope)
+    eps = check.positive("eps", eps)
     nb = _checks.neighborhood(kernel_size, dilation, False, x.shape[1:3])
     scale = _checks.resolve_scale(scale, head_dim)
     cfg = BlockConfig(heads, nb, float(eps), rope, scale, compute_dtype_of(x))

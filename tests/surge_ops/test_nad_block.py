@@ -340,15 +340,21 @@ def test_other_bad_inputs_name_the_argument():
         call(x[0])
     with pytest.raises(TypeError, match="x must be a floating-point tensor"):
         call(x.long())
-    with pytest.raises(ValueError, match="not divisible by heads = 3"):
+    with pytest.raises(ValueError, match="x must have a width C divisible by heads = 3, got C = 32"):
         call(heads=3)
-    with pytest.raises(ValueError, match="eps must be a positive finite float"):
+    with pytest.raises(ValueError, match="heads must be an int >= 1, got 0"):
+        call(heads=0)
+    with pytest.raises(ValueError, match="eps must be a finite number > 0, got -1.0"):
         call(eps=-1.0)
+    with pytest.raises(ValueError, match="eps must be a finite number > 0, got nan"):
+        call(eps=float("nan"))
+    with pytest.raises(ValueError, match="scale must be"):
+        call(scale=float("nan"))
     with pytest.raises(TypeError, match="rope must be a bool"):
         call(rope="no")
     with pytest.raises(TypeError, match="weights must be a NADBlockWeights"):
         call(w=list(w)[:5])
-    with pytest.raises(ValueError, match="exceeds the map's axis"):
+    with pytest.raises(ValueError, match="kernel_size \* dilation must fit the map's axis 0 of length 5"):
         call(kernel_size=7)
     with pytest.raises(ValueError, match="unknown backend='cudnn'"):
         call(backend="cudnn")
