@@ -354,7 +354,7 @@ def test_other_bad_inputs_name_the_argument():
         call(rope="no")
     with pytest.raises(TypeError, match="weights must be a NADBlockWeights"):
         call(w=list(w)[:5])
-    with pytest.raises(ValueError, match="kernel_size \* dilation must fit the map's axis 0 of length 5"):
+    with pytest.raises(ValueError, match=r"kernel_size \* dilation must fit the map's axis 0 of length 5"):
         call(kernel_size=7)
     with pytest.raises(ValueError, match="unknown backend='cudnn'"):
         call(backend="cudnn")
