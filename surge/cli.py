@@ -9,11 +9,10 @@ code). Errors the user can fix raise :class:`CLIError`: one line on stderr, exit
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
+import math
 import os
 import platform
-import shutil
 import sys
 import tempfile
 import textwrap
@@ -22,6 +21,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from .inference.checks import MIN_IMAGE_SIDE
+from .inference.precision import DECODER_PRECISIONS, DEFAULT_DECODER_PRECISION
+from .result_folders import (CreatedFolders, ResultFolderError, is_complete, plan_result_folders, remove_leftovers_below,
+                             write_atomically)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 # Point maps and normal maps are in OpenCV camera space (RDF); PLY and GLB in the glTF/trimesh
@@ -58,17 +62,27 @@ def add_infer_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True, metavar="DIR",
                         help="checkpoint folder holding config.json and model.safetensors (SurGe.save_pretrained)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
-                        help="output folder; each image gets its own sub-folder named after it")
+                        help="output folder; each image gets its own sub-folder named after it (its file name "
+                             "where the stem is taken, e.g. x.jpg beside x.png)")
     parser.add_argument("--tokens", default="max", type=_tokens, metavar="N",
                         help="encoder token budget: an int (the paper uses 1024..2802), 'min' or 'max' "
-                             "(the checkpoint's range; default: max). More tokens: finer detail, slower")
-    parser.add_argument("--fov-x", type=float, default=None, metavar="DEG",
-                        help="known horizontal field of view in degrees; default: recovered from the prediction")
+                             "(the checkpoint's range; default: max). More tokens: finer detail, slower. The "
+                             "token grid must hold the decoder's window and fit in memory: a wrong budget is "
+                             "refused with the range allowed for the image")
+    parser.add_argument("--fov-x", type=_fov_degrees, default=None, metavar="DEG",
+                        help="known horizontal field of view in degrees, in (0, 180); default: recovered from the prediction")
     parser.add_argument("--device", default="auto", help="torch device: auto (cuda if present, else cpu), cpu, cuda, cuda:1, ...")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16", "fp16"),
-                        help="encoder precision (autocast); the decoder and the geometry always run in fp32")
-    parser.add_argument("--mesh-edge-tolerance", type=float, default=0.04, metavar="R",
-                        help="GLB mesh: drop triangles whose depths differ by more than this ratio (occlusion edges)")
+                        help="encoder precision (autocast; default fp32)")
+    parser.add_argument("--decoder-precision", default="auto", choices=("auto", *DECODER_PRECISIONS),
+                        help="decoder precision policy (default auto: "
+                             + ", ".join(f"{name} on {device}" for device, name in DEFAULT_DECODER_PRECISION.items())
+                             + "; docs/cli.md has each policy's measured cost)")
+    parser.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
+                        help="on a GPU, replay encoder and decoder as one CUDA graph per token grid (default on; "
+                             "the grid snaps to its aspect-ratio bucket; no effect on a CPU)")
+    parser.add_argument("--mesh-edge-tolerance", type=_non_negative, default=0.04, metavar="R",
+                        help="GLB mesh: drop triangles whose depths differ by more than this ratio (occlusion edges; >= 0)")
 
 
 def _tokens(value: str) -> int | str:
@@ -83,33 +97,107 @@ def _tokens(value: str) -> int | str:
     return tokens
 
 
+def _number(value: str) -> float:
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {value!r}")
+    return number
+
+
+def _fov_degrees(value: str) -> float:
+    degrees = _number(value)
+    if not 0 < degrees < 180:
+        raise argparse.ArgumentTypeError(f"a field of view must be in (0, 180) degrees, got {value}")
+    return degrees
+
+
+def _non_negative(value: str) -> float:
+    number = _number(value)
+    if number < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return number
+
+
 def run_infer(args: argparse.Namespace) -> int:
     images = collect_images(args.input)
-    for path in images:
-        check_image(path)
+    sizes = {path: inspect_image(path) for path in images}
     check_checkpoint_files(args.checkpoint)
     device = resolve_device(args.device)
-    created = ensure_writable(args.out)
+    base = args.input if args.input.is_dir() else args.input.parent
+    created = CreatedFolders()
+    ensure_writable(args.out, created)
     try:
+        plan = plan_result_folders(images, base, args.out)
         model = load_model(args.checkpoint, device)
-    except CLIError:
-        if created:
-            with contextlib.suppress(OSError):
-                args.out.rmdir()  # created above and still empty: leave no trace
+        options = infer_options(args)
+        check_token_grids(model, sizes, args, options)
+        infer_images(model, plan, args, options, created)
+    except ResultFolderError as error:
+        created.remove_empty()
+        raise CLIError(str(error)) from None
+    except BaseException:
+        created.remove_empty()  # nothing written: leave no empty folder behind
         raise
+    remove_leftovers_below(args.out)  # of earlier runs that were interrupted
+    written = sum(is_complete(target) for target in plan.values())
+    print(f"wrote {written} result folder(s) to {args.out}")
+    return 0
+
+
+def infer_options(args: argparse.Namespace) -> dict:
     import torch
+
+    return {
+        "num_tokens": args.tokens, "fov_x": args.fov_x, "cuda_graphs": args.cuda_graphs,
+        "autocast_dtype": {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype],
+        "decoder_precision": None if args.decoder_precision == "auto" else args.decoder_precision,
+    }
+
+
+def check_token_grids(model, sizes: dict[Path, tuple[int, int]], args, options: dict) -> None:
+    """Every image's size and token grid, before any work: the first that cannot run is named."""
+    for path, (height, width) in sizes.items():
+        try:
+            model.token_grid_for(height, width, options["num_tokens"], decoder_precision=options["decoder_precision"],
+                                 cuda_graphs=options["cuda_graphs"])
+        except (ValueError, TypeError) as error:
+            raise CLIError(f"{path}: {error}") from None
+
+
+def infer_images(model, plan: dict[Path, Path], args, options: dict, created: CreatedFolders) -> None:
     from tqdm import tqdm
 
-    autocast = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
-    base = args.input if args.input.is_dir() else args.input.parent
-    for path in tqdm(images, desc="surge infer", unit="image", disable=len(images) < 2):
-        image = read_image(path)
-        tensor = torch.from_numpy(image).permute(2, 0, 1).float().div(255)
-        result = model.infer(tensor, num_tokens=args.tokens, fov_x=args.fov_x, autocast_dtype=autocast)
-        target = args.out / path.relative_to(base).parent / path.stem
-        write_atomically(target, lambda folder: write_outputs(folder, image, result, args.mesh_edge_tolerance))
-    print(f"wrote {len(images)} result folder(s) to {args.out}")
-    return 0
+    with tqdm(plan.items(), desc="surge infer", unit="image", disable=len(plan) < 2) as progress:  # closed before any error
+        for done, (path, target) in enumerate(progress):
+            infer_image(model, path, target, done, args, options, created)
+
+
+def infer_image(model, path: Path, target: Path, done: int, args, options: dict, created: CreatedFolders) -> None:
+    import torch
+
+    colors, pixels = read_image(path)
+    try:
+        result = model.infer(torch.from_numpy(pixels).permute(2, 0, 1), **options)
+        if not bool(result["mask"].any()):
+            raise ValueError("the prediction has no valid point (every depth is non-finite or <= 0)")
+        write_atomically(target, lambda folder: write_outputs(folder, colors, result, args.mesh_edge_tolerance), created)
+    except CLIError:
+        raise
+    except Exception as error:  # noqa: BLE001 -- one line for the user, whatever the cause
+        kept = f"; the {done} result(s) before it are in {args.out}" if done else ""
+        raise CLIError(f"{path}: {_one_line(error)}{kept}") from None
+
+
+def _one_line(error: BaseException) -> str:
+    import torch
+
+    if isinstance(error, torch.OutOfMemoryError):
+        return "out of memory (try fewer --tokens, --decoder-precision bf16 or --device cpu)"
+    text = " ".join(str(error).split())
+    return text if isinstance(error, (ValueError, TypeError, OSError)) else f"{type(error).__name__}: {text}"
 
 
 def collect_images(path: Path) -> list[Path]:
@@ -123,16 +211,15 @@ def collect_images(path: Path) -> list[Path]:
     return [path]
 
 
-def ensure_writable(folder: Path) -> bool:
-    """Fails before any work if the output folder cannot be created or written; True if it was created."""
-    existed = folder.is_dir()
+def ensure_writable(folder: Path, created: CreatedFolders) -> None:
+    """Fails before any work if the output folder cannot be created or written."""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        created.make(folder)
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
+        created.remove_empty()
         raise CLIError(f"cannot write to the output folder {folder}: {error.strerror or error}") from None
-    return not existed
 
 
 def check_checkpoint_files(checkpoint: Path) -> None:
@@ -145,25 +232,53 @@ def check_checkpoint_files(checkpoint: Path) -> None:
             raise CLIError(f"checkpoint {checkpoint} has no {name} (expected {CONFIG_NAME} and {WEIGHTS_NAME})")
 
 
-def check_image(path: Path) -> None:
+# EXIF orientations 5-8 turn the image by 90 degrees: height and width swap.
+_TRANSPOSING_ORIENTATIONS = {5, 6, 7, 8}
+
+
+def inspect_image(path: Path) -> tuple[int, int]:
+    """(height, width) as the image will be read (EXIF orientation applied); CLIError if it is unreadable."""
     from PIL import Image
 
     try:
         with Image.open(path) as image:
-            image.verify()
+            image.verify()  # must come first: a verified image cannot be read further
+        with Image.open(path) as image:
+            width, height = image.size
+            if image.getexif().get(0x0112) in _TRANSPOSING_ORIENTATIONS:
+                width, height = height, width
     except Exception as error:  # PIL raises many types for broken files
-        raise CLIError(f"cannot read image {path}: {error}") from None
+        raise CLIError(f"cannot read image {path}: {_one_line(error)}") from None
+    if min(height, width) < MIN_IMAGE_SIDE:
+        raise CLIError(f"{path}: the image is {height} x {width} pixels; each side must be >= {MIN_IMAGE_SIDE}")
+    return height, width
 
 
-def read_image(path: Path) -> np.ndarray:
-    """uint8 RGB [H, W, 3], EXIF orientation applied."""
+def read_image(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 RGB [H, W, 3] for the outputs' colours, RGB [H, W, 3] for the model: uint8, or float32 in
+    [0, 1] for 16-bit and float images), EXIF orientation applied. Grey images become RGB."""
     from PIL import Image, ImageOps
 
     try:
         with Image.open(path) as image:
-            return np.asarray(ImageOps.exif_transpose(image).convert("RGB")).copy()
+            image = ImageOps.exif_transpose(image)
+            if image.mode not in _WIDE_MODES:
+                rgb = np.asarray(image.convert("RGB")).copy()
+                return rgb, rgb
+            values = np.asarray(image).astype(np.float32)
     except Exception as error:
-        raise CLIError(f"cannot read image {path}: {error}") from None
+        raise CLIError(f"cannot read image {path}: {_one_line(error)}") from None
+    scale = 1.0 if image.mode == "F" else 65535.0
+    if not (np.isfinite(values).all() and values.min() >= 0 and values.max() <= scale):
+        raise CLIError(f"{path}: a {image.mode}-mode image must hold values in [0, {scale:g}], "
+                       f"got {np.nanmin(values):g} .. {np.nanmax(values):g}")
+    grey = np.repeat(values[..., None] / scale, 3, axis=-1)
+    return (grey * 255).round().astype(np.uint8), grey
+
+
+# Pillow modes that convert("RGB") would clip or zero: 16-bit and 32-bit integer grey (read as 16-bit
+# values), and float grey (values in [0, 1]).
+_WIDE_MODES = {"I;16", "I;16L", "I;16B", "I;16N", "I", "F"}
 
 
 def resolve_device(name: str):
@@ -177,6 +292,10 @@ def resolve_device(name: str):
         raise CLIError(f"unknown device {name!r}: {error}") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise CLIError(f"--device {name}: torch sees no CUDA device (try --device cpu)")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise CLIError(f"--device {name}: torch sees {torch.cuda.device_count()} CUDA device(s) (cuda:0 ..)")
+    if device.type not in ("cpu", "cuda"):
+        raise CLIError(f"--device {name}: surge infer runs on cpu or cuda")
     return device
 
 
@@ -187,31 +306,6 @@ def load_model(checkpoint: Path, device):
         return SurGe.from_pretrained(checkpoint).eval().to(device)
     except CheckpointError as error:
         raise CLIError(str(error)) from None
-
-
-def write_atomically(target: Path, write: Callable[[Path], None]) -> None:
-    """Writes a result folder under a temporary name and renames it into place, so an interrupted or
-    failed run never leaves a partial folder (an older result is replaced only once the new one is whole)."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.partial-"))
-    staging.chmod(0o777 & ~_umask())  # mkdtemp makes it private; the result folder should not be
-    try:
-        write(staging)
-        if target.exists():
-            retired = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
-            os.replace(target, retired / target.name)
-            os.replace(staging, target)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, target)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_tolerance: float) -> None:
@@ -358,10 +452,13 @@ INFER = Command(
           surge infer photo.jpg --checkpoint checkpoints/surge-large --out results
           surge infer photos/ --checkpoint ckpt --out results --tokens 1024 --dtype bf16
           surge infer street.png --checkpoint ckpt --out results --fov-x 60 --device cpu
+          surge infer photos/ --checkpoint ckpt --out results --decoder-precision fp32 --no-cuda-graphs
 
         Depth and points are relative (scale-invariant); camera.json holds normalised intrinsics
-        (fx, cx in image widths; fy, cy in image heights). A result folder appears only once it is
-        complete; nothing is written when the checkpoint, an image or the output folder is unusable."""),
+        (fx, cx in image widths; fy, cy in image heights). Images: 8-bit, 16-bit or float (0..1)
+        grey, RGB or RGBA, each side >= 2 pixels. A result folder appears only once it is complete and
+        never replaces another image's result; every image, the token budget and the output folder
+        are checked before any work, and a problem is one line on stderr with exit code 2."""),
     add_arguments=add_infer_arguments,
     run=run_infer,
 )
@@ -426,23 +523,33 @@ register_commands(register, Command, CLIError)
 # ----------------------------------------------------------------------------------------- main
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Usage mistakes as one line on stderr (exit code 2), like every other error of the CLI."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="surge",
         description="SurGe: monocular point maps with the Neighborhood Attention Decoder.",
         epilog="run 'surge COMMAND --help' for a command's options and examples",
     )
-    subparsers = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
+    subparsers = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True,
+                                       parser_class=OneLineErrorParser)
     for name, command in COMMANDS.items():
         sub = subparsers.add_parser(name, help=command.help, description=command.description, epilog=command.epilog,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         command.add_arguments(sub)
-        sub.set_defaults(command=command)
+        sub.set_defaults(command=command, command_parser=sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:  # reported by the subcommand, whose --help lists what it takes
+        args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return args.command.run(args) or 0
     except CLIError as error:

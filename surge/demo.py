@@ -62,7 +62,7 @@ def demo_config(output_dir: Path, steps: int, seed: int) -> dict:
     }
 
 
-def _train(out: Path, seconds: float, seed: int) -> tuple[Trainer, list[dict]]:
+def train_demo_model(out: Path, seconds: float, seed: int) -> tuple[Trainer, list[dict]]:
     """Times a few steps, then sizes the run (and its schedule, cooldown included) to the budget."""
     trainer = Trainer(config_from_dict(demo_config(out, steps=10_000, seed=seed)))
     start = time.perf_counter()
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
           f"on {'the GPU' if torch.cuda.is_available() else 'the CPU'}")
     eval_options = dict(num_tokens=NUM_TOKENS, align_resolution=32, progress=False)
     torch.manual_seed(args.seed)
-    trainer, rows = _train(out, args.train_seconds, args.seed)
+    trainer, rows = train_demo_model(out, args.train_seconds, args.seed)
     model = trainer.model.eval()
     print("[3/3] evaluating on the held-out scenes")
     from surge.models.surge import SurGe

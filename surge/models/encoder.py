@@ -126,11 +126,18 @@ class DINOv2Encoder(nn.Module):
             return nullcontext()
         return torch.autocast(device_type=device.type, dtype=_DTYPES[self.autocast_dtype])
 
+    def resize_input(self, image: Tensor, token_rows: int, token_cols: int) -> Tensor:
+        """The image at the ViT's input size, ``14 token_rows x 14 token_cols`` (bilinear, antialiased);
+        unchanged when it is that size already (the resize would be the identity)."""
+        size = (token_rows * self.patch_size, token_cols * self.patch_size)
+        if tuple(image.shape[-2:]) == size:
+            return image
+        return F.interpolate(image, size, mode="bilinear", align_corners=False, antialias=True)
+
     def forward(self, image: Tensor, token_rows: int, token_cols: int, return_class_token: bool = False):
         """image [B, 3, H, W] in [0, 1] -> features [B, dim_out, token_rows, token_cols] (channels-last
         memory), or a list of them for ``reduction=None``; plus the last class token [B, C] if asked."""
-        size = (token_rows * self.patch_size, token_cols * self.patch_size)
-        image = F.interpolate(image, size, mode="bilinear", align_corners=False, antialias=True)
+        image = self.resize_input(image, token_rows, token_cols)
         image = (image - self.image_mean) / self.image_std
         with self._precision(image.device), (torch.no_grad() if self.frozen else nullcontext()):
             layers = self.backbone.get_intermediate_layers(image, self.intermediate_layers)

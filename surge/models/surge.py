@@ -31,6 +31,11 @@ from ..geometry.camera import (
     normalized_view_plane_uv,
     recover_focal_shift,
 )
+from ..inference import checks
+from ..inference.buckets import grid_aspect_ratio
+from ..inference.graphs import GraphCache
+from ..inference.precision import DecoderPrecision
+from ..inference.precision import decoder_precision as resolve_decoder_precision
 from .convstack import ConvStackL
 from .encoder import DINOv2Encoder, token_grid
 from .nad import NAD
@@ -144,44 +149,123 @@ class SurGe(nn.Module):
 
     def decoder_features(self, image: Tensor, num_tokens: int) -> list[Tensor | None]:
         """The decoder's channels-last inputs: encoder features (+ UV) at stage 1, UV at later stages."""
-        batch, _, height, width = image.shape
-        aspect_ratio = width / height
+        aspect_ratio = image.shape[-1] / image.shape[-2]
         rows, cols = token_grid(num_tokens, aspect_ratio)
-        encoded = self.encoder(image, rows, cols)
+        return self._stage_inputs(self.encoder(image, rows, cols), self.view_plane_uv(rows, cols, aspect_ratio, image.device))
+
+    def view_plane_uv(self, rows: int, cols: int, aspect_ratio: float, device) -> list[Tensor | None]:
+        """Per decoder stage, the [X, Y, 2] view-plane UV of its grid (``rows 2^l x cols 2^l``) for an
+        image of ``aspect_ratio``, or None where the stage takes no UV (``concat_uv``)."""
+        return [
+            normalized_view_plane_uv(cols * 2**level, rows * 2**level, aspect_ratio, torch.float32, device) if with_uv else None
+            for level, with_uv in enumerate(self._uv_flags(self.points_head.num_stages))
+        ]
+
+    def _stage_inputs(self, encoded: Tensor | Sequence[Tensor], uv: Sequence[Tensor | None]) -> list[Tensor | None]:
         levels = self.points_head.num_stages
         if isinstance(encoded, (list, tuple)):
             features = [f.float().permute(0, 2, 3, 1) for f in encoded] + [None] * (levels - len(encoded))
         else:
             features = [encoded.float().permute(0, 2, 3, 1)] + [None] * (levels - 1)
-        for level, with_uv in enumerate(self._uv_flags(levels)):
-            if not with_uv:
+        batch = features[0].shape[0]
+        for level, stage_uv in enumerate(uv):
+            if stage_uv is None:
                 continue
-            uv = normalized_view_plane_uv(cols * 2**level, rows * 2**level, aspect_ratio, torch.float32, image.device)
-            uv = uv.expand(batch, -1, -1, -1)
-            features[level] = uv.contiguous() if features[level] is None else torch.cat([features[level], uv], dim=-1)
+            stage_uv = stage_uv.expand(batch, -1, -1, -1)
+            features[level] = stage_uv.contiguous() if features[level] is None else torch.cat([features[level], stage_uv], dim=-1)
         return features
+
+    def _output_points(self, raw: Tensor, size: tuple[int, int] | None) -> Tensor:
+        """The decoder's raw output [B, X, Y, 3] resized bilinearly to ``size`` (None: kept), then remapped."""
+        with torch.autocast(device_type=raw.device.type, enabled=False):
+            if size is not None:
+                raw = F.interpolate(raw.permute(0, 3, 1, 2), tuple(size), mode="bilinear",
+                                    align_corners=False, antialias=False).permute(0, 2, 3, 1)
+            return self._remap_points(raw)
 
     def forward(self, image: Tensor, num_tokens: int, resize_output: bool = True) -> dict[str, Tensor]:
         """image [B, 3, H, W] RGB in [0, 1] (no normalisation) -> {"points": [B, H, W, 3] fp32}, affine-invariant
         (unknown scale and z shift). With ``resize_output=False`` the map stays at 16x the token grid."""
         _check_image(image)
-        height, width = image.shape[-2:]
         features = self.decoder_features(image, num_tokens)
         with torch.autocast(device_type=image.device.type, enabled=False):
-            points = self.points_head.forward_channels_last(features)[-1]
-            if resize_output:
-                points = F.interpolate(points.permute(0, 3, 1, 2), (height, width), mode="bilinear",
-                                       align_corners=False, antialias=False).permute(0, 2, 3, 1)
-            return {"points": self._remap_points(points)}
+            raw = self.points_head.forward_channels_last(features)[-1]
+        return {"points": self._output_points(raw, image.shape[-2:] if resize_output else None)}
 
     # ----------------------------------------------------------------------------------------- infer
 
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @property
+    def graph_cache(self) -> GraphCache:
+        """The CUDA graphs ``infer`` captured (one per input signature); ``graph_cache.clear()`` drops them.
+        Moving or casting the model (``.to``, ``.half``, ...) and ``load_state_dict`` clear it."""
+        cache = self.__dict__.get("_graph_cache")
+        if cache is None:
+            cache = self.__dict__["_graph_cache"] = GraphCache()
+            self.register_load_state_dict_post_hook(lambda module, _: module.graph_cache.clear())
+        return cache
+
+    @graph_cache.setter
+    def graph_cache(self, cache: GraphCache) -> None:
+        if not isinstance(cache, GraphCache):
+            raise TypeError(f"graph_cache must be a surge.inference.GraphCache, got {type(cache).__name__}")
+        self.graph_cache  # registers the clearing hook once
+        self.__dict__["_graph_cache"] = cache
+
+    def _apply(self, fn, recurse: bool = True):
+        if "_graph_cache" in self.__dict__:
+            self.__dict__["_graph_cache"].clear()  # captures point at the tensors being replaced
+        return super()._apply(fn, recurse)
+
     def resolve_num_tokens(self, num_tokens: int | Literal["min", "max"]) -> int:
-        if num_tokens in ("min", "max"):
-            return self.num_tokens_range[0 if num_tokens == "min" else 1]
-        if not isinstance(num_tokens, int) or isinstance(num_tokens, bool) or num_tokens < 1:
-            raise ValueError(f"num_tokens must be a positive int, 'min' or 'max', got {num_tokens!r}")
-        return num_tokens
+        return checks.num_tokens(num_tokens, self.num_tokens_range)
+
+    def token_grid_for(
+        self,
+        height: int,
+        width: int,
+        num_tokens: int | Literal["min", "max"] = "max",
+        *,
+        batch: int = 1,
+        decoder_precision: str | None = None,
+        cuda_graphs: bool = False,
+    ) -> tuple[int, int]:
+        """The (rows, cols) token grid ``infer`` runs an H x W image on, given the same arguments (with
+        CUDA graphs in use, the grid of the image's aspect-ratio bucket). ValueError when ``num_tokens``
+        gives a grid smaller than the decoder's window or needs more memory than the device has; the
+        message names the range allowed for this image."""
+        height, width = checks.image_size(height, width)
+        budget = self.resolve_num_tokens(num_tokens)
+        precision = resolve_decoder_precision(decoder_precision, self.device)
+        aspect_ratio = grid_aspect_ratio(width / height, self._graphs_for(cuda_graphs) is not None)
+        min_grid, widths = self._decoder_limits()
+        memory = checks.memory_bytes(self.device)
+
+        def fits(n: int) -> bool:
+            return checks.needed_bytes(widths, *token_grid(n, aspect_ratio), batch, precision.element_size, height * width) <= memory
+
+        rows, cols = token_grid(budget, aspect_ratio)
+        checks.check_token_grid(rows, cols, min_grid, budget, aspect_ratio, (height, width),
+                                checks.largest_budget(fits) if memory else None)
+        return rows, cols
+
+    def _graphs_for(self, cuda_graphs: bool) -> GraphCache | None:
+        """The graph cache when ``cuda_graphs`` asks for it and it can capture on the model's device."""
+        return self.graph_cache if cuda_graphs and self.graph_cache.supports(self.device) else None
+
+    def _decoder_limits(self) -> tuple[tuple[int, int], list[int]]:
+        """(smallest token grid the decoder runs on, activation elements a token per stage) -- counted
+        once per encoder/decoder pair, since walking the modules costs host time at every call."""
+        key = (id(self.encoder), id(self.points_head))
+        cached = self.__dict__.get("_limits")
+        if cached is None or cached[0] != key:
+            widths = [checks.activation_elements_per_token(stage) for stage in self.points_head.stages]
+            widths[0] = max(widths[0], checks.activation_elements_per_token(self.encoder))
+            cached = self.__dict__["_limits"] = (key, (checks.minimum_token_grid(self.points_head), widths))
+        return cached[1]
 
     @torch.inference_mode()
     def infer(
@@ -192,8 +276,12 @@ class SurGe(nn.Module):
         force_projection: bool = True,
         fov_x: float | Tensor | None = None,
         autocast_dtype: torch.dtype | None = None,
+        *,
+        decoder_precision: str | None = None,
+        cuda_graphs: bool = True,
     ) -> dict[str, Tensor]:
-        """Camera-space geometry from images [B, 3, H, W] (or [3, H, W]) in [0, 1].
+        """Camera-space geometry from images [B, 3, H, W] (or [3, H, W]): uint8 (0..255) or floating
+        point in [0, 1]; each side >= 2 pixels.
 
         Returns float32 tensors on the model's device (batch dim dropped for a 3-D input):
 
@@ -203,27 +291,67 @@ class SurGe(nn.Module):
         * ``intrinsics`` [B, 3, 3]: normalised (fx, cx in image widths, fy, cy in image heights; cx = cy = 0.5);
         * ``mask`` [B, H, W] bool: finite points with positive depth.
 
+        ``num_tokens``: the encoder's budget (an int, or the checkpoint's ``"min"``/``"max"``); the token
+        grid must hold the decoder's attention window and fit in memory (:meth:`token_grid_for`).
         Focal and z shift are recovered from the predicted map (:func:`recover_focal_shift`), or only
-        the shift when ``fov_x`` (degrees, horizontal) is given. ``force_projection`` recomputes the
-        points from depth and intrinsics (exactly pinhole). ``autocast_dtype`` runs the encoder under
-        autocast (the decoder and the geometry stay fp32).
+        the shift when ``fov_x`` (degrees, horizontal, in (0, 180); a number or one per image) is given.
+        ``force_projection`` recomputes the points from depth and intrinsics (exactly pinhole).
+        ``autocast_dtype`` (None, ``torch.bfloat16``, ``torch.float16``) runs the encoder under autocast.
+        ``decoder_precision``: ``"fp32-strict"``, ``"fp32"``, ``"tf32"`` or ``"bf16"``
+        (:mod:`surge.inference.precision`); None picks the device's default (bf16 on CUDA, fp32 on the
+        CPU). ``cuda_graphs``: on a CUDA device, run encoder and decoder as one CUDA graph per token
+        grid and batch size, captured on the first call (:attr:`graph_cache`); the token grid then
+        snaps to its aspect-ratio bucket (:mod:`surge.inference.buckets`). No effect on a CPU.
         """
-        squeeze = image.dim() == 3
-        if squeeze:
-            image = image[None]
-        device = next(self.parameters()).device
-        image = image.to(device=device, dtype=torch.float32)
-        height, width = image.shape[-2:]
-        aspect_ratio = width / height
-        with torch.autocast(device_type=device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None):
-            points = self(image, num_tokens=self.resolve_num_tokens(num_tokens), resize_output=resize_output)["points"]
-        points = points.float()
-        with torch.autocast(device_type=device.type, enabled=False):
-            if fov_x is None:
+        device = self.device
+        images, squeeze = checks.image_batch(image)
+        for name, value in (("resize_output", resize_output), ("force_projection", force_projection), ("cuda_graphs", cuda_graphs)):
+            checks.flag(value, name)
+        encoder_dtype = checks.autocast_dtype(autocast_dtype)
+        precision = resolve_decoder_precision(decoder_precision, device)
+        batch, _, height, width = images.shape
+        fov = checks.fov_x(fov_x, batch)
+        rows, cols = self.token_grid_for(height, width, num_tokens, batch=batch, decoder_precision=precision.name,
+                                         cuda_graphs=cuda_graphs)
+        checks.image_range(images)
+        images = images.to(device)
+        images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
+        raw = self._grid_points(images, rows, cols, encoder_dtype, precision, self._graphs_for(cuda_graphs))
+        points = self._output_points(raw, (height, width) if resize_output else None)
+        result = self._camera_geometry(points, fov, force_projection, width / height)
+        return {k: v[0] for k, v in result.items()} if squeeze else result
+
+    def _grid_points(self, image: Tensor, rows: int, cols: int, encoder_dtype: torch.dtype | None,
+                     precision: DecoderPrecision, graphs: GraphCache | None) -> Tensor:
+        """The decoder's raw output [B, 16 rows, 16 cols, 3] (fp32, before resize and remap): the image
+        resampled to the encoder's input size, then encoder and decoder -- as one captured call where
+        ``graphs`` is given (its inputs: the resampled image and the UV of the stages that take it)."""
+        resized = self.encoder.resize_input(image, rows, cols)
+        uv = self.view_plane_uv(rows, cols, image.shape[-1] / image.shape[-2], image.device)
+        uv_levels = [level for level, u in enumerate(uv) if u is not None]
+
+        def encode_decode(resized: Tensor, *stage_uv: Tensor) -> Tensor:
+            by_level = dict(zip(uv_levels, stage_uv))
+            with torch.autocast(image.device.type, dtype=encoder_dtype or torch.bfloat16,
+                                enabled=encoder_dtype is not None, cache_enabled=False):
+                encoded = self.encoder(resized, rows, cols)
+            features = self._stage_inputs(encoded, [by_level.get(level) for level in range(len(uv))])
+            with precision.scope(image.device):
+                return self.points_head.forward_channels_last(features)[-1].float()
+
+        inputs = [resized, *(uv[level] for level in uv_levels)]
+        if graphs is None:
+            return encode_decode(*inputs)
+        return graphs.run(encode_decode, inputs, settings=(rows, cols, encoder_dtype, precision.name, self.training))
+
+    def _camera_geometry(self, points: Tensor, fov: Tensor | None, force_projection: bool,
+                         aspect_ratio: float) -> dict[str, Tensor]:
+        """Focal and shift from the (fp32) point map, or the shift alone for a known ``fov`` [B] (degrees)."""
+        with torch.autocast(device_type=points.device.type, enabled=False):
+            if fov is None:
                 focal, shift = recover_focal_shift(points)
             else:
-                focal = fov_x_to_focal(fov_x, aspect_ratio, like=points)
-                focal = focal.expand(points.shape[0]) if focal.dim() == 0 else focal
+                focal = fov_x_to_focal(fov, aspect_ratio, like=points)
                 _, shift = recover_focal_shift(points, focal=focal)
             intrinsics = focal_to_intrinsics(focal, aspect_ratio)
             points[..., 2] += shift[..., None, None]
@@ -231,8 +359,7 @@ class SurGe(nn.Module):
             if force_projection:
                 points = depth_to_points(depth.double(), intrinsics.double()).to(points.dtype)
             mask = torch.isfinite(points).all(-1) & (depth > 0)
-        result = {"points": points, "depth": depth, "intrinsics": intrinsics, "mask": mask}
-        return {k: v[0] for k, v in result.items()} if squeeze else result
+        return {"points": points, "depth": depth, "intrinsics": intrinsics, "mask": mask}
 
 
 def _check_image(image: Tensor) -> None:

@@ -1,0 +1,175 @@
+"""The result folders of ``surge infer``: one per input image, written whole or not at all, and never
+in the place of another input's result.
+
+* Names (:func:`plan_result_folders`): an image's result folder keeps its path relative to the input
+  folder and is named after its stem (``sub/photo.jpg`` -> ``OUT/sub/photo``), unless that name is
+  taken: by another image of the same stem (``x.jpg`` and ``x.png``), by a folder that holds other
+  inputs' results (``a.png`` beside ``a/b.png``), or by something in ``OUT`` that is not a result.
+  Then it is named after the whole file name (``OUT/x.jpg``, ``OUT/a.png``).
+* Writes (:func:`write_atomically`): into a hidden ``.NAME.partial-PID-*`` folder beside the target,
+  renamed into place when complete; an older result of the same name is set aside as
+  ``.NAME.old-PID-*`` and deleted only once the new one is in place.
+* Leftovers of an interrupted run (:func:`remove_leftovers`): a later run removes the ``.partial-``
+  folders of processes that no longer run, and puts back an ``.old-`` result whose replacement never
+  arrived.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterable
+
+# Every file a result folder may hold (what write_outputs writes, with or without OpenCV / trimesh).
+RESULT_FILES = frozenset({"depth_map_colorized.png", "point_map.npy", "point_map.exr", "point_normals_map.png",
+                          "point_cloud.ply", "mesh.glb", "camera.json"})
+COMPLETE_MARKER = "camera.json"  # written last
+_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[^/]*$")
+
+
+class ResultFolderError(Exception):
+    """A result folder that cannot be named or written without touching what is not ours."""
+
+
+def _key(path: Path) -> tuple[str, ...]:
+    return tuple(part.casefold() for part in path.parts)  # case-insensitive file systems merge these
+
+
+def is_result_folder(folder: Path) -> bool:
+    """A folder that holds nothing but result files (an earlier result, or nothing at all)."""
+    try:
+        return folder.is_dir() and all(entry.name in RESULT_FILES for entry in folder.iterdir())
+    except OSError:
+        return False
+
+
+def _free(target: Path) -> bool:
+    return not target.exists() and not target.is_symlink() or is_result_folder(target)
+
+
+def plan_result_folders(images: Iterable[Path], base: Path, out: Path) -> dict[Path, Path]:
+    """image -> its result folder under ``out`` (see the module docstring); ResultFolderError when two
+    images would still share one, or a name is taken by something that is not a result."""
+    relative = {image: image.relative_to(base) for image in images}
+    stems = collections.Counter((_key(rel.parent), rel.stem.casefold()) for rel in relative.values())
+    holders = {_key(parent) for rel in relative.values() for parent in rel.parents if parent != Path(".")}
+    plan = {}
+    for image, rel in relative.items():
+        by_stem = rel.parent / rel.stem
+        taken = stems[(_key(rel.parent), rel.stem.casefold())] > 1 or _key(by_stem) in holders or not _free(out / by_stem)
+        plan[image] = out / (rel.parent / rel.name if taken else by_stem)
+    _check_plan(plan, out)
+    return plan
+
+
+def _check_plan(plan: dict[Path, Path], out: Path) -> None:
+    owners: dict[tuple[str, ...], Path] = {}
+    for image, target in plan.items():
+        if _key(target) in owners:
+            raise ResultFolderError(f"{owners[_key(target)]} and {image} would share the result folder {target} "
+                                    "(their names differ only in case): rename one of them")
+        owners[_key(target)] = image
+        if not _free(target):
+            raise ResultFolderError(f"{target} exists and holds files that are not a surge infer result "
+                                    f"(the result of {image} would replace them): move it or choose another --out")
+    for key, image in owners.items():
+        for cut in range(len(_key(out)) + 1, len(key)):
+            if key[:cut] in owners:
+                raise ResultFolderError(f"the result folder of {image} would lie inside that of {owners[key[:cut]]}: "
+                                        "rename one of them")
+
+
+class CreatedFolders:
+    """The folders a run made, so that a failed run can remove those it left empty."""
+
+    def __init__(self):
+        self.created: list[Path] = []
+
+    def make(self, folder: Path) -> None:
+        missing = [p for p in [folder, *folder.parents] if not p.exists()]
+        for path in reversed(missing):
+            path.mkdir(exist_ok=True)
+            self.created.append(path)
+
+    def remove_empty(self) -> None:
+        for path in sorted(self.created, key=lambda p: len(p.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only succeeds when empty
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # ours, from this run's own earlier, failed attempt: nothing writes it now
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's live process
+    return True
+
+
+def remove_leftovers(folder: Path, name: str | None = None) -> None:
+    """Deletes the ``.partial-`` folders in ``folder`` (of result ``name``, or of any) that no live
+    process writes; puts an ``.old-`` result back where its replacement never arrived, else deletes it."""
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return
+    for entry in entries:
+        match = _LEFTOVER.match(entry.name)
+        if not match or not entry.is_dir() or (name is not None and match["name"] != name):
+            continue
+        if match["pid"] is not None and _process_alive(int(match["pid"])):
+            continue
+        target = folder / match["name"]
+        retired = entry / match["name"]
+        if match["kind"] == "old" and retired.is_dir() and not target.exists():
+            os.replace(retired, target)
+        shutil.rmtree(entry, ignore_errors=True)
+
+
+def remove_leftovers_below(root: Path) -> None:
+    """:func:`remove_leftovers` in ``root`` and every folder below it (hidden ones are not entered)."""
+    for folder, subfolders, _ in os.walk(root):
+        if any(_LEFTOVER.match(name) for name in subfolders):
+            remove_leftovers(Path(folder))
+        subfolders[:] = [name for name in subfolders if not name.startswith(".")]
+
+
+def write_atomically(target: Path, write: Callable[[Path], None], created: CreatedFolders) -> None:
+    """Runs ``write(staging_folder)`` and renames the folder to ``target``; a failed or interrupted write
+    leaves ``target`` as it was."""
+    created.make(target.parent)
+    remove_leftovers(target.parent, target.name)
+    prefix = f".{target.name}.%s-{os.getpid()}-"
+    staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=prefix % "partial"))
+    staging.chmod(0o777 & ~_umask())  # mkdtemp makes it private; a result folder should not be
+    retired = None
+    try:
+        write(staging)
+        if target.exists():
+            retired = Path(tempfile.mkdtemp(dir=target.parent, prefix=prefix % "old"))
+            os.replace(target, retired / target.name)
+        os.replace(staging, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # gone already once renamed
+        if retired is not None:
+            if not target.exists():
+                os.replace(retired / target.name, target)  # the new one never arrived: keep the old
+            shutil.rmtree(retired, ignore_errors=True)
+
+
+def is_complete(folder: Path) -> bool:
+    return (folder / COMPLETE_MARKER).is_file()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

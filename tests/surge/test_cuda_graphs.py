@@ -1,0 +1,246 @@
+"""CUDA graphs in ``SurGe.infer``: keys, the cache of captures, token-grid buckets (on the CPU, with the
+eager stand-in of a capture), and graph replay against eager on a GPU (``cuda``-marked)."""
+
+from __future__ import annotations
+
+import copy
+import math
+import random
+import warnings
+
+import pytest
+import torch
+
+from surge import SurGe
+from surge.inference import GraphCache, bucket_aspect_ratio, capture_eagerly, graph_key
+from surge.inference.buckets import BUCKETS_PER_OCTAVE
+from surge.models.configs import tiny_config
+from surge.models.encoder import token_grid
+
+
+def tiny_model(device="cpu") -> SurGe:
+    model = SurGe.from_config(tiny_config()).eval().to(device)
+    model.points_head.set_attention(backend="torch" if device == "cpu" else None)
+    return model
+
+
+def eager_cache(capacity: int = 16) -> GraphCache:
+    return GraphCache(capture=capture_eagerly, capacity=capacity, devices=("cpu",))
+
+
+# -------------------------------------------------------------------------------------------- keys
+
+
+def test_graph_key_is_the_input_signature_and_the_settings():
+    a = torch.zeros(2, 3, 4)
+    key = graph_key([a, torch.zeros(5)], ("bf16",))
+    assert key == graph_key([torch.ones(2, 3, 4), torch.ones(5)], ("bf16",))  # values do not matter
+    assert key != graph_key([torch.zeros(2, 3, 5), torch.zeros(5)], ("bf16",))  # shape
+    assert key != graph_key([a.transpose(1, 2).contiguous().transpose(1, 2), torch.zeros(5)], ("bf16",))  # strides
+    assert key != graph_key([a.double(), torch.zeros(5)], ("bf16",))  # dtype
+    assert key != graph_key([a, torch.zeros(5)], ("fp32",))  # settings
+    assert key != graph_key([torch.zeros(5), a], ("bf16",))  # order
+
+
+# ------------------------------------------------------------------------------------------- cache
+
+
+def test_cache_captures_once_per_signature_and_replays_with_new_values():
+    calls = []
+
+    def fn(x, y):
+        calls.append(x.shape)
+        return x * 2 + y.sum()
+
+    cache = eager_cache()
+    for shape in [(3, 4), (3, 4), (5,), (3, 4), (5,)]:
+        x, y = torch.randn(shape), torch.randn(7)
+        torch.testing.assert_close(cache.run(fn, [x, y]), x * 2 + y.sum(), rtol=0, atol=0)
+    assert (cache.captures, cache.replays, len(cache.keys())) == (2, 5, 2)
+
+
+def test_cache_evicts_the_least_recently_used():
+    cache = eager_cache(capacity=2)
+    fn = lambda x: x + 1  # noqa: E731
+    for n in (1, 2, 1, 3):  # 2 is the least recently used when 3 arrives
+        cache.run(fn, [torch.zeros(n)])
+    assert [k.inputs[0][0] for k in cache.keys()] == [(1,), (3,)]
+    cache.run(fn, [torch.zeros(2)])
+    assert cache.captures == 4
+
+
+def test_a_capture_that_fails_runs_eagerly_with_one_warning():
+    attempts = []
+
+    def refuse(fn, inputs, pool):
+        attempts.append(1)
+        raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
+
+    cache = GraphCache(capture=refuse, devices=("cpu",))
+    x = torch.randn(4)
+    with pytest.warns(RuntimeWarning, match="capture failed.*operation not permitted when stream is capturing; "):
+        torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())  # no second attempt, no second warning
+    assert len(attempts) == 1 and cache.captures == 0 and len(cache.failures) == 1
+
+
+@pytest.mark.parametrize("capacity", [0, -1, 1.5, None])
+def test_cache_capacity_must_be_a_positive_int(capacity):
+    with pytest.raises(ValueError, match="capacity must be an int >= 1"):
+        GraphCache(capacity=capacity)
+
+
+def test_default_cache_captures_only_on_cuda():
+    cache = GraphCache()
+    assert cache.supports("cuda") and cache.supports(torch.device("cuda", 1)) and not cache.supports("cpu")
+    with pytest.raises(TypeError, match="graph_cache must be a surge.inference.GraphCache"):
+        tiny_model().graph_cache = {}
+
+
+def test_moving_copying_or_loading_the_model_drops_its_captures():
+    model = tiny_model()
+    model.graph_cache = eager_cache()
+    image = torch.rand(3, 24, 30)
+    model.infer(image, num_tokens=16)
+    assert len(model.graph_cache.keys()) == 1
+    assert copy.deepcopy(model).graph_cache.keys() == []  # a copy's tensors are not the captured ones
+    model.load_state_dict(model.state_dict())
+    assert model.graph_cache.keys() == []
+    model.infer(image, num_tokens=16)
+    model.double().float()
+    assert model.graph_cache.keys() == []
+
+
+# ---------------------------------------------------------------------------------- infer on a CPU
+
+
+def test_cuda_graphs_switch_is_a_no_op_on_the_cpu():
+    model = tiny_model()
+    image = torch.rand(3, 24, 33)  # its bucket would change the grid at 36 tokens: it must not here
+    assert token_grid(36, 33 / 24) != token_grid(36, bucket_aspect_ratio(33 / 24))
+    on, off = (model.infer(image, num_tokens=36, cuda_graphs=flag) for flag in (True, False))
+    for key in on:
+        torch.testing.assert_close(on[key], off[key], rtol=0, atol=0)
+    assert model.graph_cache.captures == 0
+
+
+def test_mixed_sizes_share_the_captures_of_their_buckets():
+    """A folder's worth of sizes: one capture per bucketed grid, every other call replays; where the
+    bucket keeps the grid, replaying is the eager result exactly."""
+    model = tiny_model()
+    # 24 x 33 has a grid of its own (5 x 7) but shares the 4:3 bucket's (5 x 6)
+    sizes = [(36, 48), (72, 96), (30, 40), (24, 33), (48, 36), (96, 72), (50, 50), (44, 44), (30, 44)]
+    grids = {model.token_grid_for(h, w, 36, cuda_graphs=True) for h, w in sizes}  # default cache: CPU -> exact
+    model.graph_cache = eager_cache()
+    bucketed = [model.token_grid_for(h, w, 36, cuda_graphs=True) for h, w in sizes]
+    assert bucketed == [token_grid(36, bucket_aspect_ratio(w / h)) for h, w in sizes]
+    for (h, w), grid in zip(sizes, bucketed):
+        image = torch.rand(3, h, w)
+        replayed = model.infer(image, num_tokens=36)
+        assert replayed["points"].shape == (h, w, 3)
+        if grid == token_grid(36, w / h):
+            eager = model.infer(image, num_tokens=36, cuda_graphs=False)
+            torch.testing.assert_close(replayed["points"], eager["points"], rtol=0, atol=0)
+    assert model.graph_cache.captures == len(set(bucketed)) < len({token_grid(36, w / h) for h, w in sizes})
+    assert model.graph_cache.replays == len(sizes)
+    assert grids == {token_grid(36, w / h) for h, w in sizes}
+
+
+def test_batch_size_and_settings_are_captured_separately():
+    model = tiny_model()
+    model.graph_cache = eager_cache()
+    image = torch.rand(2, 3, 24, 30)
+    model.infer(image, num_tokens=16)
+    model.infer(image[:1], num_tokens=16)
+    model.infer(image, num_tokens=16, decoder_precision="bf16")
+    model.infer(image, num_tokens=16, autocast_dtype=torch.bfloat16)
+    model.infer(image, num_tokens=16)
+    assert (model.graph_cache.captures, model.graph_cache.replays) == (4, 5)
+
+
+# ----------------------------------------------------------------------------------------- buckets
+
+
+def test_bucket_is_the_nearest_ratio_in_log_space():
+    ladder = [2 ** (k / BUCKETS_PER_OCTAVE) for k in range(-64, 65)]
+    rng = random.Random(0)
+    for _ in range(500):
+        ratio = math.exp(rng.uniform(-2.5, 2.5))
+        nearest = min(ladder, key=lambda r: abs(math.log(r / ratio)))
+        assert bucket_aspect_ratio(ratio) == pytest.approx(nearest, rel=1e-12)
+        assert abs(math.log(bucket_aspect_ratio(ratio) / ratio)) <= math.log(2) / (2 * BUCKETS_PER_OCTAVE) + 1e-12
+    assert bucket_aspect_ratio(1.0) == 1.0 and bucket_aspect_ratio(2.0) == 2.0
+
+
+@pytest.mark.parametrize("ratio", [0.0, -1.0, math.inf, math.nan])
+def test_bucket_of_a_degenerate_ratio_is_refused(ratio):
+    with pytest.raises(ValueError, match="aspect_ratio must be a positive finite number"):
+        bucket_aspect_ratio(ratio)
+
+
+def test_photo_folders_need_few_grids():
+    rng = random.Random(1)
+    common = [(3000, 4000), (4032, 3024), (1080, 1920), (1920, 1080), (2000, 3000), (480, 640), (1000, 1000)]
+    sizes = common + [(rng.randint(400, 4000), rng.randint(400, 4000)) for _ in range(300)]
+    sizes = [(h, w) for h, w in sizes if 0.5 <= w / h <= 2]
+    exact = {token_grid(2802, w / h) for h, w in sizes}
+    bucketed = {token_grid(2802, bucket_aspect_ratio(w / h)) for h, w in sizes}
+    assert len(bucketed) <= 2 * BUCKETS_PER_OCTAVE + 1 < len(exact)
+    assert len({token_grid(2802, bucket_aspect_ratio(w / h)) for h, w in common}) == len({w / h for h, w in common})
+
+
+# -------------------------------------------------------------------------------------------- GPU
+
+
+def _same(a: dict, b: dict, atol: float = 0.0):
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0 if atol == 0 else 1e-5, atol=atol)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32-strict", "bf16"])
+def test_graph_replay_gives_the_eager_output(precision):
+    torch.manual_seed(0)
+    model = tiny_model("cuda")
+    height, width = 36, 48  # 4:3 sits on a bucket: the graph and eager run the same grid
+    assert model.token_grid_for(height, width, 36, cuda_graphs=True) == token_grid(36, width / height)
+    images = [torch.rand(1, 3, height, width, device="cuda") for _ in range(3)]
+    eager = [model.infer(x, num_tokens=36, decoder_precision=precision, cuda_graphs=False) for x in images]
+    replayed = [model.infer(x, num_tokens=36, decoder_precision=precision) for x in images]
+    for a, b in zip(replayed, eager):
+        _same(a, b, atol=1e-5)
+    again = model.infer(images[0], num_tokens=36, decoder_precision=precision)  # static buffers refilled
+    _same(again, replayed[0])
+    assert (model.graph_cache.captures, model.graph_cache.replays, model.graph_cache.failures) == (1, 4, {})
+
+
+@pytest.mark.cuda
+def test_mixed_sizes_reuse_captures_on_the_gpu():
+    torch.manual_seed(0)
+    model = tiny_model("cuda")
+    sizes = [(36, 48), (72, 96), (24, 33), (48, 36), (96, 72), (50, 50), (30, 30), (36, 48)]
+    for h, w in sizes:
+        result = model.infer(torch.rand(3, h, w, device="cuda"), num_tokens=36)
+        assert result["points"].shape == (h, w, 3) and bool(torch.isfinite(result["points"]).all())
+    buckets = {model.token_grid_for(h, w, 36, cuda_graphs=True) for h, w in sizes}
+    assert model.graph_cache.captures == len(buckets) == 3
+    assert model.graph_cache.replays == len(sizes) and not model.graph_cache.failures
+    assert all(seconds > 0 for seconds in model.graph_cache.capture_seconds.values())
+
+
+@pytest.mark.cuda
+def test_activation_bound_is_below_the_measured_peak():
+    from surge.inference import checks
+
+    torch.manual_seed(0)
+    model = tiny_model("cuda")
+    image = torch.rand(1, 3, 90, 120, device="cuda")
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    base = torch.cuda.memory_allocated()
+    model.infer(image, num_tokens=144, decoder_precision="fp32", cuda_graphs=False)
+    peak = torch.cuda.max_memory_allocated() - base
+    rows, cols = model.token_grid_for(90, 120, 144)
+    assert checks.needed_bytes(model._decoder_limits()[1], rows, cols, 1, 4, 90 * 120) <= peak
