@@ -67,7 +67,7 @@ import sys
 import time
 import traceback
 import warnings
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -75,6 +75,7 @@ from torch import Tensor, nn
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from benchmarks import harness, plots  # noqa: E402
+from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
 
 NAME = "decoder"
 
@@ -84,11 +85,9 @@ NAME = "decoder"
 
 
 @dataclasses.dataclass(frozen=True)
-class Policy:
-    name: str
-    matmul_tf32: bool
-    cudnn_tf32: bool
-    autocast: torch.dtype | None = None
+class Policy(DecoderPrecision):
+    """A decoder precision policy (``surge.inference.precision``, the one ``SurGe.infer`` runs) with
+    what the benchmark asks of it."""
 
     def rate_key(self, kind: str) -> tuple[torch.dtype, bool]:
         """(dtype, tf32) of the arithmetic that ``kind`` ("matmul", "conv", "attention") runs in."""
@@ -97,14 +96,9 @@ class Policy:
         tf32 = self.cudnn_tf32 if kind == "conv" else self.matmul_tf32
         return torch.float32, tf32
 
-    @contextlib.contextmanager
-    def flags(self) -> Iterator[None]:
-        previous = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = self.matmul_tf32, self.cudnn_tf32
-        try:
-            yield
-        finally:
-            torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = previous
+    def flags(self):
+        """The policy's TF32 flags for the block (the benchmark runs on CUDA, or on a CPU where they do nothing)."""
+        return self._tf32_flags(torch.device("cuda"))
 
     def autocast_scope(self, device: torch.device):
         if self.autocast is None:
@@ -112,15 +106,7 @@ class Policy:
         return torch.autocast(device.type, dtype=self.autocast)
 
 
-POLICIES = {
-    p.name: p
-    for p in (
-        Policy("fp32-strict", matmul_tf32=False, cudnn_tf32=False),
-        Policy("fp32", matmul_tf32=False, cudnn_tf32=True),
-        Policy("tf32", matmul_tf32=True, cudnn_tf32=True),
-        Policy("bf16", matmul_tf32=False, cudnn_tf32=True, autocast=torch.bfloat16),
-    )
-}
+POLICIES = {name: Policy(**dataclasses.asdict(policy)) for name, policy in DECODER_PRECISIONS.items()}
 PAPER_POLICY = "fp32"  # the paper times its decoders in fp32 under torch defaults
 
 # ---------------------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ import statistics
 import sys
 import tempfile
 import time
-from typing import Callable, Iterator, Sequence
+from typing import Iterator, Sequence
 from unittest import mock
 
 import torch
@@ -203,16 +203,6 @@ def compare(name: str, metrics: list[dict], reference: list[dict], points: list[
     return row
 
 
-def median_seconds(call: Callable[[], object], repeats: int) -> float:
-    call()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def quality_rows(model, scenes, args) -> tuple[list[dict], dict[str, list[dict]]]:
     runs: dict[str, tuple[list[Tensor], list[dict]]] = {}
 
@@ -238,6 +228,16 @@ def quality_rows(model, scenes, args) -> tuple[list[dict], dict[str, list[dict]]
     return rows, {name: metrics for name, (_, metrics) in runs.items()}
 
 
+def untrained_metrics(model, scenes, args) -> dict[str, float]:
+    """The same metrics for the model's architecture with fresh weights: how far training got."""
+    from surge.models.surge import SurGe
+
+    torch.manual_seed(args.seed)
+    fresh = SurGe.from_config(model.config).eval()
+    metrics = scene_metrics(predict(fresh, scenes, args.tokens, "fp32-strict"), scenes, args.align_resolution)
+    return {m: statistics.fmean(_finite([r[m] for r in metrics])) for m in METRICS}
+
+
 def bucket_rows(model, scenes, args) -> list[dict]:
     """Exact token grid against the bucketed one (fp32-strict), at each budget of --bucket-tokens."""
     from surge.inference.buckets import bucket_aspect_ratio
@@ -256,18 +256,29 @@ def bucket_rows(model, scenes, args) -> list[dict]:
 
 
 def timing_rows(model, scene: dict, args) -> list[dict]:
-    """infer's time per policy on this CPU (fp32, tf32 and fp32-strict are the same computation here)."""
-    rows = []
-    for precision in ("fp32", "bf16"):
-        seconds = median_seconds(lambda: model.infer(scene["image"], num_tokens=args.tokens, decoder_precision=precision),
-                                 args.repeats)
-        rows.append({"policy": precision, "infer_ms": 1e3 * seconds, "threads": torch.get_num_threads()})
-    return rows
+    """infer's time per policy on this CPU (fp32, tf32 and fp32-strict are the same computation here),
+    the policies' calls interleaved so that a change in the machine's load reaches both alike."""
+    policies = ("fp32", "bf16")
+    times: dict[str, list[float]] = {p: [] for p in policies}
+    for repeat in range(args.repeats + 1):
+        for precision in policies:
+            start = time.perf_counter()
+            model.infer(scene["image"], num_tokens=args.tokens, decoder_precision=precision)
+            if repeat:  # the first round warms up
+                times[precision].append(time.perf_counter() - start)
+    return [{"policy": p, "infer_ms": 1e3 * statistics.median(times[p]), "calls": args.repeats,
+             "threads": torch.get_num_threads()} for p in policies]
 
 
-def default_policy(rows: list[dict], speed_order: Sequence[str]) -> str:
-    """The first of ``speed_order`` (fastest first) whose measured cost is below the resolution."""
-    below = {row["policy"].split(" ")[0] for row in rows if row.get("below_resolution")} | {"fp32-strict"}
+def acceptable(rows: list[dict]) -> set[str]:
+    """The policies whose measured cost is below the resolution (fp32-strict, the reference, always)."""
+    return {row["policy"].split(" ")[0] for row in rows if row.get("below_resolution")} | {"fp32-strict"}
+
+
+def default_policy(rows: list[dict], speed_order: Sequence[str], exact: Sequence[str] = ()) -> str:
+    """The first of ``speed_order`` (fastest first) whose cost is below the resolution; ``exact`` names
+    policies that compute fp32-strict's numbers on the device in question."""
+    below = acceptable(rows) | set(exact)
     return next(name for name in speed_order if name in below)
 
 
@@ -331,6 +342,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         print(f"[2/4] rendering {args.scenes} held-out scenes")
         scenes = held_out_scenes(args.scenes, pathlib.Path(scratch) / "heldout")
+        model_info["untrained"] = untrained_metrics(model, scenes, args)
         print("[3/4] every policy on them")
         rows, per_scene = quality_rows(model, scenes, args)
         buckets = bucket_rows(model, scenes, args)
@@ -338,7 +350,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         timing = timing_rows(model, scenes[0], args)
     cuda_default = default_policy(rows, sorted(H100_DECODER_MS, key=H100_DECODER_MS.get))
     cpu_order = [r["policy"] for r in sorted(timing, key=lambda r: r["infer_ms"])]
-    cpu_default = default_policy(rows, [p for p in cpu_order] + ["fp32-strict"])
+    cpu_default = default_policy(rows, cpu_order, exact=["fp32"])  # no TF32 on a CPU: fp32 is exact there
     decision = {"cuda": cuda_default, "cpu": cpu_default}
     sections = {
         "Summary (AbsRel in %, MAE_normal in degrees)": summary_table(rows),
@@ -347,7 +359,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     + f"), CPU `{cpu_default}` (order measured here: {', '.join(cpu_order)}).",
         "What the token-grid buckets change (fp32-strict, exact grid against bucketed grid)": harness.markdown_table(buckets),
         "infer time on this CPU": harness.markdown_table(timing),
-        "Model": harness.markdown_table([{**model_info, "cpu": cpu_name(), "threads": args.threads, "scenes": args.scenes,
+        "Model": harness.markdown_table([{**{k: v for k, v in model_info.items() if k != "untrained"},
+                                          **{f"untrained {m}": v for m, v in model_info["untrained"].items()},
+                                          "cpu": cpu_name(), "threads": args.threads, "scenes": args.scenes,
                                           "num_tokens": args.tokens, "sizes": " ".join(f"{h}x{w}" for h, w in SCENE_SIZES)}]),
     }
     extra = {"model": model_info, "cpu": cpu_name(), "defaults": decision, "buckets": buckets, "timing": timing,

@@ -116,6 +116,16 @@ def recover_focal_shift(
     points: [..., H, W, 3]; mask: [..., H, W] bool. Returns (focal [...], shift [...]) in points' dtype.
     """
     batch_shape = points.shape[:-3]
+    solved_focal, shift = solve_focal_shift(*focal_shift_problem(points, mask, focal, downsample_size), iterations)
+    return solved_focal.to(points.dtype).reshape(batch_shape), shift.to(points.dtype).reshape(batch_shape)
+
+
+def focal_shift_problem(
+    points: Tensor, mask: Tensor | None = None, focal: Tensor | None = None, downsample_size: tuple[int, int] = (64, 64)
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The inputs of :func:`solve_focal_shift` for ``points`` [..., H, W, 3]: the downsampled points
+    [N, P, 3], their view-plane targets [N, P, 2] and weights [N, P] (float64), and the fixed focal [N]
+    or None. Their shapes depend on ``downsample_size`` only, not on the image's."""
     height, width = points.shape[-3:-1]
     flat = points.reshape(-1, height, width, 3)
     uv = normalized_view_plane_uv(width, height, dtype=points.dtype, device=points.device)
@@ -131,10 +141,17 @@ def recover_focal_shift(
     xyz = points_lr.reshape(points_lr.shape[0], -1, 3).to(torch.float64)
     target = uv_lr.reshape(1, -1, 2).to(torch.float64).expand(xyz.shape[0], -1, -1)
     weight = weight.reshape(xyz.shape[0], -1)
+    fixed_focal = None if focal is None else focal.reshape(-1).to(torch.float64).expand(xyz.shape[0])
+    return xyz, target, weight, fixed_focal
+
+
+def solve_focal_shift(xyz: Tensor, target: Tensor, weight: Tensor, fixed_focal: Tensor | None,
+                      iterations: int = 30) -> tuple[Tensor, Tensor]:
+    """(focal [N], shift [N]) in float64 from :func:`focal_shift_problem`'s tensors: tensor operations
+    only, no host synchronisation (``SurGe.infer`` replays it as a CUDA graph)."""
     # Invalid pixels may hold NaN/inf: zero them so they cannot poison the sums.
     weight = torch.where(torch.isfinite(xyz).all(-1), weight, torch.zeros_like(weight))
     xyz = torch.where(weight[..., None] > 0, xyz, torch.ones_like(xyz))
-    fixed_focal = None if focal is None else focal.reshape(-1).to(torch.float64).expand(xyz.shape[0])
 
     shift = _solve_shift(xyz, target, weight, fixed_focal, iterations)
     solved_focal = _optimal_focal(xyz, target, weight, shift) if fixed_focal is None else fixed_focal
@@ -142,7 +159,7 @@ def recover_focal_shift(
     degenerate = weight.sum(-1) < 2
     shift = torch.where(degenerate, torch.zeros_like(shift), shift)
     solved_focal = torch.where(degenerate, torch.ones_like(solved_focal), solved_focal)
-    return solved_focal.to(points.dtype).reshape(batch_shape), shift.to(points.dtype).reshape(batch_shape)
+    return solved_focal, shift
 
 
 def _projection(xyz: Tensor, weight: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:

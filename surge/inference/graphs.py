@@ -100,6 +100,12 @@ def capture_eagerly(fn: Callable, inputs: Sequence[Tensor], pool) -> EagerReplay
     return EagerReplay(fn, inputs)
 
 
+def run_captured(cache: "GraphCache | None", fn: Callable, inputs: Sequence[Tensor], settings: tuple = ()) -> Any:
+    """``fn(*inputs)``: through ``cache`` (``settings`` must tell ``fn`` apart from the cache's other
+    functions), or eagerly when there is none."""
+    return fn(*inputs) if cache is None else cache.run(fn, inputs, settings)
+
+
 _EAGER = object()  # a key whose capture failed: run it eagerly
 
 
@@ -136,7 +142,9 @@ class GraphCache:
         self._pool = None
 
     def run(self, fn: Callable, inputs: Sequence[Tensor], settings: tuple = ()) -> Any:
-        """``fn(*inputs)``, through the capture for this signature (made on the first call)."""
+        """``fn(*inputs)``, through the capture for this signature (made on the first call). The key is
+        the inputs' signature and ``settings``, so ``settings`` must name ``fn`` among the functions
+        that share the cache (and anything else the capture depends on)."""
         key = graph_key(inputs, settings)
         entry = self._entries.get(key)
         if entry is None:

@@ -26,14 +26,15 @@ from torch import Tensor, nn
 
 from ..geometry.camera import (
     depth_to_points,
+    focal_shift_problem,
     focal_to_intrinsics,
     fov_x_to_focal,
     normalized_view_plane_uv,
-    recover_focal_shift,
+    solve_focal_shift,
 )
 from ..inference import checks
 from ..inference.buckets import grid_aspect_ratio
-from ..inference.graphs import GraphCache
+from ..inference.graphs import GraphCache, run_captured
 from ..inference.precision import DecoderPrecision
 from ..inference.precision import decoder_precision as resolve_decoder_precision
 from .convstack import ConvStackL
@@ -318,7 +319,7 @@ class SurGe(nn.Module):
         images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
         raw = self._grid_points(images, rows, cols, encoder_dtype, precision, self._graphs_for(cuda_graphs))
         points = self._output_points(raw, (height, width) if resize_output else None)
-        result = self._camera_geometry(points, fov, force_projection, width / height)
+        result = self._camera_geometry(points, fov, force_projection, width / height, self._graphs_for(cuda_graphs))
         return {k: v[0] for k, v in result.items()} if squeeze else result
 
     def _grid_points(self, image: Tensor, rows: int, cols: int, encoder_dtype: torch.dtype | None,
@@ -340,19 +341,18 @@ class SurGe(nn.Module):
                 return self.points_head.forward_channels_last(features)[-1].float()
 
         inputs = [resized, *(uv[level] for level in uv_levels)]
-        if graphs is None:
-            return encode_decode(*inputs)
-        return graphs.run(encode_decode, inputs, settings=(rows, cols, encoder_dtype, precision.name, self.training))
+        settings = ("encoder+decoder", rows, cols, encoder_dtype, precision.name, self.training)
+        return run_captured(graphs, encode_decode, inputs, settings)
 
-    def _camera_geometry(self, points: Tensor, fov: Tensor | None, force_projection: bool,
-                         aspect_ratio: float) -> dict[str, Tensor]:
-        """Focal and shift from the (fp32) point map, or the shift alone for a known ``fov`` [B] (degrees)."""
+    def _camera_geometry(self, points: Tensor, fov: Tensor | None, force_projection: bool, aspect_ratio: float,
+                         graphs: GraphCache | None = None) -> dict[str, Tensor]:
+        """Focal and shift from the (fp32) point map, or the shift alone for a known ``fov`` [B] (degrees).
+        The solve runs on the map downsampled to 64 x 64 whatever the image size: one capture serves all."""
         with torch.autocast(device_type=points.device.type, enabled=False):
-            if fov is None:
-                focal, shift = recover_focal_shift(points)
-            else:
-                focal = fov_x_to_focal(fov, aspect_ratio, like=points)
-                _, shift = recover_focal_shift(points, focal=focal)
+            known = None if fov is None else fov_x_to_focal(fov, aspect_ratio, like=points)
+            problem = [t for t in focal_shift_problem(points, focal=known) if t is not None]
+            focal, shift = run_captured(graphs, _solve_focal_shift, problem, ("focal-shift", known is not None))
+            focal, shift = focal.to(points.dtype), shift.to(points.dtype)
             intrinsics = focal_to_intrinsics(focal, aspect_ratio)
             points[..., 2] += shift[..., None, None]
             depth = points[..., 2].clone()
@@ -360,6 +360,10 @@ class SurGe(nn.Module):
                 points = depth_to_points(depth.double(), intrinsics.double()).to(points.dtype)
             mask = torch.isfinite(points).all(-1) & (depth > 0)
         return {"points": points, "depth": depth, "intrinsics": intrinsics, "mask": mask}
+
+
+def _solve_focal_shift(xyz: Tensor, target: Tensor, weight: Tensor, fixed_focal: Tensor | None = None):
+    return solve_focal_shift(xyz, target, weight, fixed_focal)
 
 
 def _check_image(image: Tensor) -> None:

@@ -28,6 +28,12 @@ def eager_cache(capacity: int = 16) -> GraphCache:
     return GraphCache(capture=capture_eagerly, capacity=capacity, devices=("cpu",))
 
 
+def captured(cache: GraphCache) -> dict[str, int]:
+    """Captures by function: ``infer`` captures its encoder + decoder and its focal / shift solve."""
+    names = [key.settings[0] for key in cache.keys()]
+    return {name: names.count(name) for name in sorted(set(names))}
+
+
 # -------------------------------------------------------------------------------------------- keys
 
 
@@ -104,7 +110,7 @@ def test_moving_copying_or_loading_the_model_drops_its_captures():
     model.graph_cache = eager_cache()
     image = torch.rand(3, 24, 30)
     model.infer(image, num_tokens=16)
-    assert len(model.graph_cache.keys()) == 1
+    assert captured(model.graph_cache) == {"encoder+decoder": 1, "focal-shift": 1}
     assert copy.deepcopy(model).graph_cache.keys() == []  # a copy's tensors are not the captured ones
     model.load_state_dict(model.state_dict())
     assert model.graph_cache.keys() == []
@@ -143,8 +149,9 @@ def test_mixed_sizes_share_the_captures_of_their_buckets():
         if grid == token_grid(36, w / h):
             eager = model.infer(image, num_tokens=36, cuda_graphs=False)
             torch.testing.assert_close(replayed["points"], eager["points"], rtol=0, atol=0)
-    assert model.graph_cache.captures == len(set(bucketed)) < len({token_grid(36, w / h) for h, w in sizes})
-    assert model.graph_cache.replays == len(sizes)
+    assert len(set(bucketed)) < len({token_grid(36, w / h) for h, w in sizes})
+    assert captured(model.graph_cache) == {"encoder+decoder": len(set(bucketed)), "focal-shift": 1}  # 64 x 64 solve
+    assert model.graph_cache.captures == len(set(bucketed)) + 1 and model.graph_cache.replays == 2 * len(sizes)
     assert grids == {token_grid(36, w / h) for h, w in sizes}
 
 
@@ -156,8 +163,11 @@ def test_batch_size_and_settings_are_captured_separately():
     model.infer(image[:1], num_tokens=16)
     model.infer(image, num_tokens=16, decoder_precision="bf16")
     model.infer(image, num_tokens=16, autocast_dtype=torch.bfloat16)
+    model.infer(image, num_tokens=16, fov_x=60.0)
     model.infer(image, num_tokens=16)
-    assert (model.graph_cache.captures, model.graph_cache.replays) == (4, 5)
+    # encoder + decoder: batch 2, batch 1, bf16 decoder, bf16 encoder; focal / shift: batch 2, 1, known fov
+    assert captured(model.graph_cache) == {"encoder+decoder": 4, "focal-shift": 3}
+    assert model.graph_cache.replays == 2 * 6
 
 
 # ----------------------------------------------------------------------------------------- buckets
@@ -213,7 +223,8 @@ def test_graph_replay_gives_the_eager_output(precision):
         _same(a, b, atol=1e-5)
     again = model.infer(images[0], num_tokens=36, decoder_precision=precision)  # static buffers refilled
     _same(again, replayed[0])
-    assert (model.graph_cache.captures, model.graph_cache.replays, model.graph_cache.failures) == (1, 4, {})
+    assert captured(model.graph_cache) == {"encoder+decoder": 1, "focal-shift": 1}
+    assert (model.graph_cache.replays, model.graph_cache.failures) == (2 * 4, {})
 
 
 @pytest.mark.cuda
@@ -225,8 +236,8 @@ def test_mixed_sizes_reuse_captures_on_the_gpu():
         result = model.infer(torch.rand(3, h, w, device="cuda"), num_tokens=36)
         assert result["points"].shape == (h, w, 3) and bool(torch.isfinite(result["points"]).all())
     buckets = {model.token_grid_for(h, w, 36, cuda_graphs=True) for h, w in sizes}
-    assert model.graph_cache.captures == len(buckets) == 3
-    assert model.graph_cache.replays == len(sizes) and not model.graph_cache.failures
+    assert captured(model.graph_cache) == {"encoder+decoder": len(buckets), "focal-shift": 1} and len(buckets) == 3
+    assert model.graph_cache.replays == 2 * len(sizes) and not model.graph_cache.failures
     assert all(seconds > 0 for seconds in model.graph_cache.capture_seconds.values())
 
 

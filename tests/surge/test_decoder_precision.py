@@ -10,13 +10,7 @@ from surge import SurGe
 from surge.inference import DECODER_PRECISIONS, DEFAULT_DECODER_PRECISION, decoder_precision
 from surge.models.configs import tiny_config
 
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    model = SurGe.from_config(tiny_config()).eval()
-    model.points_head.set_attention(backend="torch")
-    return model
+from .test_infer_inputs import model  # noqa: F401 -- the tiny model fixture
 
 
 def test_policy_names_are_design_section_6s():
