@@ -133,13 +133,13 @@ def run_infer(args: argparse.Namespace) -> int:
         plan = plan_result_folders(images, base, args.out)
         model = load_model(args.checkpoint, device)
         options = infer_options(args)
-        check_token_grids(model, sizes, args, options)
+        check_token_grids(model, sizes, options)
         infer_images(model, plan, args, options, created)
     except ResultFolderError as error:
         created.remove_empty()
         raise CLIError(str(error)) from None
     except BaseException:
-        created.remove_empty()  # nothing written: leave no empty folder behind
+        created.remove_empty()  # the folders made for results that never came
         raise
     remove_leftovers_below(args.out)  # of earlier runs that were interrupted
     written = sum(is_complete(target) for target in plan.values())
@@ -157,7 +157,7 @@ def infer_options(args: argparse.Namespace) -> dict:
     }
 
 
-def check_token_grids(model, sizes: dict[Path, tuple[int, int]], args, options: dict) -> None:
+def check_token_grids(model, sizes: dict[Path, tuple[int, int]], options: dict) -> None:
     """Every image's size and token grid, before any work: the first that cannot run is named."""
     for path, (height, width) in sizes.items():
         try:
@@ -197,7 +197,9 @@ def _one_line(error: BaseException) -> str:
     if isinstance(error, torch.OutOfMemoryError):
         return "out of memory (try fewer --tokens, --decoder-precision bf16 or --device cpu)"
     text = " ".join(str(error).split())
-    return text if isinstance(error, (ValueError, TypeError, OSError)) else f"{type(error).__name__}: {text}"
+    if isinstance(error, (ValueError, TypeError, OSError)):
+        return text
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def collect_images(path: Path) -> list[Path]:

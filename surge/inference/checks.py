@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
@@ -182,11 +182,16 @@ def largest_budget(fits) -> int:
 
 
 def check_token_grid(rows: int, cols: int, min_grid: tuple[int, int], budget: int, grid_aspect: float,
-                     size: tuple[int, int], largest: int | None) -> None:
+                     size: tuple[int, int], fits: Callable[[int], bool] | None) -> None:
     """ValueError naming the allowed budgets when the grid (sized for ``grid_aspect``, the image's
-    aspect ratio or its bucket's) is smaller than the decoder's window, or ``budget`` exceeds
-    ``largest``, the most that fits in memory (None: no bound known)."""
+    aspect ratio or its bucket's) is smaller than the decoder's window, or ``fits(budget)`` (does a
+    budget fit in memory; None: unknown) is false. The range is only searched for the message."""
+    too_small = rows < min_grid[0] or cols < min_grid[1]
+    too_large = fits is not None and not fits(budget)
+    if not (too_small or too_large):
+        return
     smallest = smallest_budget(min_grid, grid_aspect)
+    largest = largest_budget(fits) if fits is not None else None
     allowed = f"{smallest}..{largest}" if largest is not None else f">= {smallest}"
     image_aspect = size[1] / size[0]
     where = f"a {size[0]} x {size[1]} image (aspect ratio {image_aspect:.3g}"
@@ -194,9 +199,8 @@ def check_token_grid(rows: int, cols: int, min_grid: tuple[int, int], budget: in
     if largest is not None and smallest > largest:
         raise ValueError(f"{where} needs more memory than this device has even at the smallest num_tokens that holds "
                          f"the decoder's {min_grid[0]} x {min_grid[1]} window ({smallest}; memory allows up to {largest})")
-    if rows < min_grid[0] or cols < min_grid[1]:
+    if too_small:
         raise ValueError(f"num_tokens={budget} gives a {rows} x {cols} token grid for {where}; the decoder needs at least "
                          f"{min_grid[0]} x {min_grid[1]}: num_tokens must be in {allowed} for this image")
-    if largest is not None and budget > largest:
-        raise ValueError(f"num_tokens={budget} needs more memory than this device has for {where} (a lower bound of the "
-                         f"activations exceeds it): num_tokens must be in {allowed} for this image")
+    raise ValueError(f"num_tokens={budget} needs more memory than this device has for {where} (a lower bound of the "
+                     f"activations exceeds it): num_tokens must be in {allowed} for this image")

@@ -7,6 +7,9 @@
 * ``bf16``: the decoder under bf16 autocast (fp32 accumulation, LayerNorm and softmax in fp32).
 
 TF32 is a CUDA feature: on a CPU ``fp32-strict``, ``fp32`` and ``tf32`` compute the same numbers.
+The TF32 switches are torch's process-wide flags: ``scope`` sets them around the decoder and puts
+the caller's back after, so threads that run ``infer`` with different policies at once would see
+each other's.
 The default (``decoder_precision=None``) is :data:`DEFAULT_DECODER_PRECISION` for the model's device:
 the fastest policy whose quality cost the metrics cannot resolve (docs/cli.md has the measurement).
 """

@@ -249,8 +249,7 @@ class SurGe(nn.Module):
             return checks.needed_bytes(widths, *token_grid(n, aspect_ratio), batch, precision.element_size, height * width) <= memory
 
         rows, cols = token_grid(budget, aspect_ratio)
-        checks.check_token_grid(rows, cols, min_grid, budget, aspect_ratio, (height, width),
-                                checks.largest_budget(fits) if memory else None)
+        checks.check_token_grid(rows, cols, min_grid, budget, aspect_ratio, (height, width), fits if memory else None)
         return rows, cols
 
     def _graphs_for(self, cuda_graphs: bool) -> GraphCache | None:

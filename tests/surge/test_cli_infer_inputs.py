@@ -44,7 +44,8 @@ def run(capsys, *args, tokens="16"):
 
 def messages(err: str) -> list[str]:
     """stderr without the progress bar's lines."""
-    return [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "image/s]" not in line]
+    bar = re.compile(r"\| *\d+/\d+ \[")  # tqdm's "| 1/2 [00:01<00:01, ...]"
+    return [line for line in err.replace("\r", "\n").splitlines() if line.strip() and not bar.search(line)]
 
 
 def one_line_error(err: str, *fragments: str) -> None:
@@ -133,7 +134,7 @@ def test_a_fault_while_writing_leaves_no_partial_folder(checkpoint, tmp_path, ca
     assert result_folders(out) == ["a"] and no_leftovers(out)
     assert not (out / "sub").exists()  # made for b's result, left empty: removed
     if fault is MemoryError:
-        one_line_error(err, "b.png", "the 1 result(s) before it are in")
+        one_line_error(err, "b.png: MemoryError; the 1 result(s) before it are in")
 
 
 def test_an_error_in_the_middle_names_the_image_and_keeps_earlier_results(checkpoint, tmp_path, capsys, monkeypatch):

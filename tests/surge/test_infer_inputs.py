@@ -255,3 +255,16 @@ def test_decoder_precision_outside_the_policies_is_refused(model, value):
 def test_image_on_the_meta_device_is_refused(model):
     with pytest.raises(ValueError, match="meta device"):
         model.infer(torch.rand(3, 20, 24, device="meta"), num_tokens=16)
+
+
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16, torch.float16])
+def test_every_autocast_dtype_runs(model, dtype):
+    result = model.infer(torch.rand(3, 20, 24), num_tokens=16, autocast_dtype=dtype)
+    assert result["points"].dtype == torch.float32 and bool(result["mask"].all())
+
+
+def test_without_resizing_the_output_stays_at_the_decoders_grid(model):
+    rows, cols = model.token_grid_for(20, 24, 16)
+    result = model.infer(torch.rand(2, 3, 20, 24), num_tokens=16, resize_output=False)
+    assert result["points"].shape == (2, 16 * rows, 16 * cols, 3) and result["intrinsics"].shape == (2, 3, 3)
+    assert result["depth"].shape == result["mask"].shape == (2, 16 * rows, 16 * cols)
