@@ -326,17 +326,19 @@ class SurGe(nn.Module):
         """The decoder's raw output [B, 16 rows, 16 cols, 3] (fp32, before resize and remap): the image
         resampled to the encoder's input size, then encoder and decoder -- as one captured call where
         ``graphs`` is given (its inputs: the resampled image and the UV of the stages that take it)."""
+        device = image.device
         resized = self.encoder.resize_input(image, rows, cols)
-        uv = self.view_plane_uv(rows, cols, image.shape[-1] / image.shape[-2], image.device)
-        uv_levels = [level for level, u in enumerate(uv) if u is not None]
+        uv = self.view_plane_uv(rows, cols, image.shape[-1] / image.shape[-2], device)
+        uv_levels, levels = [level for level, u in enumerate(uv) if u is not None], len(uv)
 
+        # A capture keeps this function: it refers to no tensor of this call (no image, no UV).
         def encode_decode(resized: Tensor, *stage_uv: Tensor) -> Tensor:
             by_level = dict(zip(uv_levels, stage_uv))
-            with torch.autocast(image.device.type, dtype=encoder_dtype or torch.bfloat16,
+            with torch.autocast(device.type, dtype=encoder_dtype or torch.bfloat16,
                                 enabled=encoder_dtype is not None, cache_enabled=False):
                 encoded = self.encoder(resized, rows, cols)
-            features = self._stage_inputs(encoded, [by_level.get(level) for level in range(len(uv))])
-            with precision.scope(image.device):
+            features = self._stage_inputs(encoded, [by_level.get(level) for level in range(levels)])
+            with precision.scope(device):
                 return self.points_head.forward_channels_last(features)[-1].float()
 
         inputs = [resized, *(uv[level] for level in uv_levels)]

@@ -255,3 +255,18 @@ def test_activation_bound_is_below_the_measured_peak():
     peak = torch.cuda.max_memory_allocated() - base
     rows, cols = model.token_grid_for(90, 120, 144)
     assert checks.needed_bytes(model._decoder_limits()[1], rows, cols, 1, 4, 90 * 120) <= peak
+
+
+def test_a_capture_keeps_no_tensor_of_its_first_call():
+    """The captured function must not hold the first image (a 12 MP photo is 150 MB on the card)."""
+    import gc
+    import weakref
+
+    model = tiny_model()
+    model.graph_cache = eager_cache()
+    image = torch.rand(3, 30, 40)
+    alive = weakref.ref(image)
+    model.infer(image, num_tokens=16)
+    del image
+    gc.collect()
+    assert alive() is None
