@@ -8,9 +8,12 @@ against fp32-strict's:
 
 * ``delta``: the change of the mean over the scenes; ``paired_se``: the standard error of the per-scene
   differences; ``worst``: the largest per-scene change.
-* ``resolution``: the standard error of fp32-strict's own mean over the scenes, i.e. how far the
-  metric moves when the held-out set is drawn again. A policy is *below what the metrics resolve*
-  when ``|delta| < resolution`` for every metric.
+* ``resolution``: the smaller of two things the metric cannot tell apart: the standard error of
+  fp32-strict's own mean over the scenes (how far the metric moves when the held-out set is drawn
+  again), and the unit the paper reports it in (0.01 % for AbsRel, 0.1 degrees for MAE_normal: a
+  smaller change moves no reported digit by one). A policy is *below what the metrics resolve* when
+  ``|delta| < resolution`` for every metric. (A paired test is no resolution: on 32 scenes it tells
+  even torch's default fp32, TF32 convolutions, from fp32-strict.)
 * ``points_rel_l2``: relative L2 of its points against fp32-strict's (mean and worst scene).
 
 How each policy runs here (a CPU has no TF32):
@@ -28,8 +31,9 @@ The default ``decoder_precision`` for CUDA is the fastest policy below the resol
 the committed H100 measurement gives (NAD decoder, 512 x 512, compiled: bf16 8.84 ms, tf32 11.44,
 fp32 18.43, fp32-strict 21.48; ``benchmarks/results/decoder_policies_nvidia-h100-80gb-hbm3_2026-12-14``);
 for the CPU it is the fastest of the policies timed here. A second table shows what the token-grid
-buckets of ``cuda_graphs`` change (exact grid against bucketed grid, fp32-strict, scenes of several
-aspect ratios, at the trained budget and a larger one).
+buckets of ``cuda_graphs`` change: exact grid against bucketed grid, fp32-strict, on other held-out
+scenes whose sizes (``BUCKET_SIZES``) the buckets move to another grid, at the trained budget and a
+larger one.
 
 Examples:
   python benchmarks/decoder_precision_quality.py                                  # train 600 s, 32 scenes
@@ -68,6 +72,10 @@ METRICS = ("abs_rel_glob", "abs_rel_loc", "mae_normal")
 H100_DECODER_MS = {"bf16": 8.844, "tf32": 11.44, "fp32": 18.43, "fp32-strict": 21.48}
 # Held-out sizes within the demo's training aspect ratios (0.8 .. 1.25) and its 96 x 128 scenes.
 SCENE_SIZES = ((96, 128), (96, 120), (104, 104), (120, 96), (100, 112))
+# Sizes whose bucket moves the token grid at 36 and at 144 tokens (the bucketing table's scenes).
+BUCKET_SIZES = ((96, 132), (94, 128), (96, 98), (98, 96), (100, 102), (102, 100))
+# The paper's reporting units (AbsRel in % with two decimals, MAE_normal in degrees with one).
+REPORTED_UNIT = {"abs_rel_glob": 1e-4, "abs_rel_loc": 1e-4, "mae_normal": 0.1}
 HELD_OUT_SEED = 20_000
 TRAINING_RECORD = "training.json"  # beside a saved model: how it was trained  # the demo trains on seeds below 200 and evaluates from 10_000
 
@@ -141,12 +149,12 @@ def trained_model(args) -> tuple[nn.Module, dict]:
     return model, info
 
 
-def held_out_scenes(count: int, directory: pathlib.Path) -> list[dict]:
+def held_out_scenes(count: int, directory: pathlib.Path, sizes=SCENE_SIZES, first_seed: int = HELD_OUT_SEED) -> list[dict]:
     """Synthetic scenes in the MoGe benchmark format (instances included), read back as samples."""
     from surge.data.moge_format import MoGeBenchmark, write_benchmark
     from surge.data.synthetic import render_scene
 
-    scenes = [render_scene(HELD_OUT_SEED + i, *SCENE_SIZES[i % len(SCENE_SIZES)]) for i in range(count)]
+    scenes = [render_scene(first_seed + i, *sizes[i % len(sizes)]) for i in range(count)]
     benchmark = MoGeBenchmark(write_benchmark(directory, scenes), name="synthetic-heldout", min_instance_area=40)
     return [benchmark.sample(i) for i in range(len(benchmark))]
 
@@ -192,7 +200,7 @@ def compare(name: str, metrics: list[dict], reference: list[dict], points: list[
         pairs = [(a, b) for a, b in zip(ours, ref) if math.isfinite(a) and math.isfinite(b)]
         differences = [a - b for a, b in pairs]
         delta = statistics.fmean(differences) if differences else math.nan
-        resolution = standard_error([b for _, b in pairs])
+        resolution = min(standard_error([b for _, b in pairs]), REPORTED_UNIT[metric])
         row.update({metric: statistics.fmean(a for a, _ in pairs) if pairs else math.nan, f"{metric}_delta": delta,
                     f"{metric}_paired_se": standard_error(differences),
                     f"{metric}_worst": max(differences, key=abs, default=math.nan), f"{metric}_resolution": resolution})
@@ -222,7 +230,8 @@ def quality_rows(model, scenes, args) -> tuple[list[dict], dict[str, list[dict]]
     run("fp32-strict (unfused)", unfused, "fp32-strict")
     reference_points, reference = runs["fp32-strict"]
     rows = [{"policy": "fp32-strict", **{m: statistics.fmean(_finite([r[m] for r in reference])) for m in METRICS},
-             **{f"{m}_resolution": standard_error([r[m] for r in reference]) for m in METRICS}}]
+             **{f"{m}_resolution": min(standard_error([r[m] for r in reference]), REPORTED_UNIT[m]) for m in METRICS},
+             **{f"{m}_standard_error": standard_error([r[m] for r in reference]) for m in METRICS}}]
     rows += [compare(name, metrics, reference, points, reference_points)
              for name, (points, metrics) in runs.items() if name != "fp32-strict"]
     return rows, {name: metrics for name, (_, metrics) in runs.items()}
@@ -295,6 +304,9 @@ def summary_table(rows: list[dict]) -> str:
             entry[metric] = scale[metric] * row[metric]
             if f"{metric}_delta" in row:
                 entry[f"{metric} change"] = scale[metric] * row[f"{metric}_delta"]
+                entry[f"{metric} paired se"] = scale[metric] * row[f"{metric}_paired_se"]
+            else:
+                entry[f"{metric} se"] = scale[metric] * row[f"{metric}_standard_error"]
             entry[f"{metric} resolution"] = scale[metric] * row[f"{metric}_resolution"]
         if "points_rel_l2" in row:
             entry.update(points_rel_l2=row["points_rel_l2"], below_resolution=row["below_resolution"])
@@ -345,7 +357,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         model_info["untrained"] = untrained_metrics(model, scenes, args)
         print("[3/4] every policy on them")
         rows, per_scene = quality_rows(model, scenes, args)
-        buckets = bucket_rows(model, scenes, args)
+        bucket_scenes = held_out_scenes(args.scenes, pathlib.Path(scratch) / "buckets", BUCKET_SIZES, HELD_OUT_SEED + args.scenes)
+        buckets = bucket_rows(model, bucket_scenes, args)
         print("[4/4] timing on this CPU")
         timing = timing_rows(model, scenes[0], args)
     cuda_default = default_policy(rows, sorted(H100_DECODER_MS, key=H100_DECODER_MS.get))

@@ -65,23 +65,31 @@ def test_emulation_rounds_the_operands_of_the_decoders_layers(linears, attention
     assert model.points_head.stages[0].upsample.refine._forward_pre_hooks == {}  # the original is untouched
 
 
-def rows_of(deltas: dict[str, float], resolution: float = 1.0):
-    reference = [{m: 10.0 + i for m in script.METRICS} for i in range(4)]  # standard error 0.645
+def rows_of(deltas: dict[str, dict[str, float]], spread: float = 1.0):
+    """compare() rows of policies whose per-scene metrics are the reference's plus ``deltas[name][metric]``."""
+    reference = [{m: 10.0 + spread * i for m in script.METRICS} for i in range(4)]
     points = [torch.ones(2, 2, 3)] * 4
-    return [script.compare(name, [{m: r[m] + delta for m in script.METRICS} for r in reference], reference, points, points)
+    return [script.compare(name, [{m: r[m] + delta[m] for m in script.METRICS} for r in reference], reference, points, points)
             for name, delta in deltas.items()]
 
 
-def test_compare_and_the_default_policy():
-    rows = rows_of({"bf16": 0.7, "tf32 (emulated)": 0.1, "fp32 (emulated)": 0.0})
+def costs(glob: float, loc: float, normal: float) -> dict[str, float]:
+    return {"abs_rel_glob": glob, "abs_rel_loc": loc, "mae_normal": normal}
+
+
+def test_a_change_below_the_standard_error_and_the_reported_unit_is_unresolved():
+    rows = rows_of({"bf16": costs(5e-5, 5e-5, 0.2), "tf32 (emulated)": costs(5e-5, -5e-5, 0.05), "fp32 (emulated)": costs(0, 0, 0)})
     bf16, tf32, fp32 = rows
-    resolution = math.sqrt(sum((i - 1.5) ** 2 for i in range(4)) / 3) / 2
-    assert bf16["abs_rel_glob_delta"] == pytest.approx(0.7) and bf16["abs_rel_glob_resolution"] == pytest.approx(resolution)
-    assert not bf16["below_resolution"] and tf32["below_resolution"] and fp32["below_resolution"]
+    standard_error = math.sqrt(sum((i - 1.5) ** 2 for i in range(4)) / 3) / 2  # 0.645: the units are smaller
+    assert bf16["mae_normal_delta"] == pytest.approx(0.2) and bf16["mae_normal_resolution"] == 0.1
+    assert bf16["abs_rel_glob_resolution"] == 1e-4 < standard_error
+    assert [r["below_resolution"] for r in rows] == [False, True, True]  # bf16 moves MAE_normal by 2 reported units
     order = ["bf16", "tf32", "fp32", "fp32-strict"]
     assert script.default_policy(rows, order) == "tf32"
-    assert script.default_policy(rows_of({"bf16": 0.2}), order) == "bf16"
-    costly = rows_of({"bf16": 5.0, "tf32 (emulated)": 5.0, "fp32 (emulated)": 5.0})
+    assert script.default_policy(rows_of({"bf16": costs(5e-5, 5e-5, 0.05)}), order) == "bf16"
+    tight = rows_of({"bf16": costs(0, 0, 0.01)}, spread=1e-3)  # the scenes agree closely: the error decides
+    assert tight[0]["mae_normal_resolution"] == pytest.approx(1e-3 * standard_error) and not tight[0]["below_resolution"]
+    costly = rows_of({"bf16": costs(1, 1, 1), "tf32 (emulated)": costs(1, 1, 1), "fp32 (emulated)": costs(1, 1, 1)})
     assert script.default_policy(costly, order) == "fp32-strict"
     assert script.default_policy(costly, ["bf16", "fp32"], exact=["fp32"]) == "fp32"  # a CPU: fp32 is exact
 
