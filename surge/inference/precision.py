@@ -68,9 +68,10 @@ DECODER_PRECISIONS: dict[str, DecoderPrecision] = {
     )
 }
 
-# Per device type: the fastest policy whose cost is below what the metrics resolve
-# (benchmarks/results/decoder_precision_quality_*; speed order from benchmarks/results/decoder_policies_*).
-DEFAULT_DECODER_PRECISION: dict[str, str] = {"cuda": "bf16", "cpu": "fp32"}
+# Per device type: the fastest policy whose cost is below what the metrics resolve (docs/cli.md,
+# benchmarks/results/decoder_precision_quality_cpu_2026-12-21: bf16 moves MAE_normal by +0.22 degrees,
+# two reported units; tf32 by +0.001). Speed order on an H100: benchmarks/results/decoder_policies_*.
+DEFAULT_DECODER_PRECISION: dict[str, str] = {"cuda": "tf32", "cpu": "fp32"}
 FALLBACK_DECODER_PRECISION = "fp32"  # other device types: the released model's setting
 
 

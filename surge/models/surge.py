@@ -298,7 +298,7 @@ class SurGe(nn.Module):
         ``force_projection`` recomputes the points from depth and intrinsics (exactly pinhole).
         ``autocast_dtype`` (None, ``torch.bfloat16``, ``torch.float16``) runs the encoder under autocast.
         ``decoder_precision``: ``"fp32-strict"``, ``"fp32"``, ``"tf32"`` or ``"bf16"``
-        (:mod:`surge.inference.precision`); None picks the device's default (bf16 on CUDA, fp32 on the
+        (:mod:`surge.inference.precision`); None picks the device's default (tf32 on CUDA, fp32 on the
         CPU). ``cuda_graphs``: on a CUDA device, run encoder and decoder as one CUDA graph per token
         grid and batch size, captured on the first call (:attr:`graph_cache`); the token grid then
         snaps to its aspect-ratio bucket (:mod:`surge.inference.buckets`). No effect on a CPU.

@@ -210,7 +210,7 @@ def _same(a: dict, b: dict, atol: float = 0.0):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("precision", ["fp32-strict", "bf16"])
+@pytest.mark.parametrize("precision", ["fp32-strict", "tf32", "bf16"])
 def test_graph_replay_gives_the_eager_output(precision):
     torch.manual_seed(0)
     model = tiny_model("cuda")
