@@ -80,6 +80,7 @@ def write_file(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(handle)
     temporary = Path(temporary)
+    temporary.chmod(0o666 & ~_umask())  # mkstemp makes it private; the file it becomes should not be
     try:
         write(temporary)
         _fsync(temporary)

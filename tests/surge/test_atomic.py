@@ -154,3 +154,15 @@ def test_leftovers_of_other_targets_are_not_touched(tmp_path):
     (tmp_path / ".ckpt2.partial-y").mkdir()
     atomic.write_folder(tmp_path / "ckpt", fill({"a": "1"}))
     assert hidden(tmp_path) == [".ckpt2.partial-y", ".other.partial-x"]
+
+
+def test_written_files_get_the_umask_permissions_not_private_ones(tmp_path):
+    """mkstemp creates its file 0600; the file it becomes is an ordinary one (0666 less the umask)."""
+    import os
+
+    from surge import atomic
+
+    path = atomic.write_text(tmp_path / "config.json", "{}")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
