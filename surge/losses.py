@@ -14,6 +14,11 @@ Ground-truth points that are not finite are treated as invalid whatever the mask
 * ``normal_loss`` (L_normal, MoGe) and ``gradient_matching_loss`` (L_gm, log-depth gradient
   matching on z) for the surface-loss ablations.
 
+``protocol`` (``"moge"``, the default, or ``"surge"``) picks the rule of the alignment grids of L_glob
+and L_loc (``surge.geometry.grids``): MoGe's overlapping windows, which MoGe's training code uses and
+so, as far as can be known, the paper's training did; or cells that own the pixels whose centres
+they hold. The solvers are the same under both.
+
 ``LossSet`` weighs these per label type (synthetic / sfm / lidar) as the paper's training recipe.
 Differences to MoGe, all at the edges: local patches are drawn per sample from a per-sample random
 generator (MoGe draws the batch's patches from one pool), so a sample's loss does not depend on the
@@ -30,7 +35,8 @@ import torch
 from torch import Tensor
 
 import surge_ops
-from surge.geometry.alignment import align_points_scale_xyz_shift, align_points_scale_z_shift, masked_nearest_resize
+from surge.geometry.alignment import align_points_scale_xyz_shift, align_points_scale_z_shift
+from surge.geometry.grids import check_grid_rule, masked_nearest_resize
 
 __all__ = [
     "global_point_loss",
@@ -43,7 +49,11 @@ __all__ = [
     "LossSet",
     "DEFAULT_TERMS",
     "DEFAULT_LABEL_WEIGHTS",
+    "DEFAULT_LOSS_PROTOCOL",
 ]
+
+# What MoGe's training code (and so, as far as can be known, the paper's training) aligns on.
+DEFAULT_LOSS_PROTOCOL = "moge"
 
 
 def _sanitize(gt: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -66,13 +76,16 @@ def focal_from_intrinsics(intrinsics: Tensor) -> Tensor:
 
 
 def global_point_loss(
-    pred: Tensor, gt: Tensor, mask: Tensor, *, align_resolution: int = 32, trunc: float = 1.0
+    pred: Tensor, gt: Tensor, mask: Tensor, *, align_resolution: int = 32, trunc: float = 1.0,
+    protocol: str = DEFAULT_LOSS_PROTOCOL,
 ) -> tuple[Tensor, Tensor]:
-    """L_glob per sample ``[B]`` and the alignment scale ``[B]`` (detached; 0 where alignment failed)."""
+    """L_glob per sample ``[B]`` and the alignment scale ``[B]`` (detached; 0 where alignment failed:
+    a sample without a valid pixel, or whose alignment gives no positive scale, costs 0 with zero
+    gradient)."""
     _check_maps(pred, gt, mask)
     gt, mask = _sanitize(gt, mask)
     size = (align_resolution, align_resolution)
-    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred, gt, mask=mask, size=size)
+    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred, gt, mask=mask, size=size, rule=check_grid_rule(protocol, "protocol"))
     weight_lr = lr_mask / gt_lr[..., 2].clamp_min(1e-2)
     scale, shift = align_points_scale_z_shift(
         pred_lr.flatten(1, 2), gt_lr.flatten(1, 2), weight_lr.flatten(1).to(pred.dtype), trunc=trunc
@@ -124,22 +137,31 @@ def local_point_loss(
     num_patches: int,
     trunc: float = 1.0,
     generators: list[torch.Generator] | None = None,
+    protocol: str = DEFAULT_LOSS_PROTOCOL,
 ) -> Tensor:
     """L_loc,level per sample ``[B]``. ``focal`` ``[B]`` is relative to the image diagonal; ``global_scale``
-    ``[B]`` (from L_glob) rejects patches whose own scale differs from it by more than 10x."""
+    ``[B]`` (from L_glob) rejects patches whose own scale differs from it by more than 10x. A sample
+    without a valid pixel or without any kept patch costs 0 with zero gradient."""
     _check_maps(pred, gt, mask)
     gt, mask = _sanitize(gt, mask)
+    grid = _PatchGrid(align_resolution, check_grid_rule(protocol, "protocol"))
     losses = []
     for b in range(pred.shape[0]):
         generator = generators[b] if generators is not None else None
         scale_b = global_scale[b] if global_scale is not None else None
-        losses.append(
-            _local_loss_one(pred[b], gt[b], mask[b], focal[b], scale_b, level, align_resolution, num_patches, trunc, generator)
-        )
+        losses.append(_local_loss_one(pred[b], gt[b], mask[b], focal[b], scale_b, level, grid, num_patches, trunc, generator))
     return torch.stack(losses)
 
 
-def _local_loss_one(pred, gt, mask, focal, global_scale, level, align_resolution, num_patches, trunc, generator):
+@dataclass(frozen=True)
+class _PatchGrid:
+    """The alignment grid of the local patches: its side and rule."""
+
+    resolution: int
+    rule: str
+
+
+def _local_loss_one(pred, gt, mask, focal, global_scale, level, grid: _PatchGrid, num_patches, trunc, generator):
     height, width = mask.shape
     zero = pred.sum() * 0
     if not bool(mask.any()):
@@ -170,8 +192,8 @@ def _local_loss_one(pred, gt, mask, focal, global_scale, level, align_resolution
     gt_patch, patch_radius = gt_patch[keep], patch_radius[keep]
     pred_patch = pred[patch_i, patch_j]
 
-    size = (align_resolution, align_resolution)
-    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred_patch, gt_patch, mask=patch_mask, size=size)
+    size = (grid.resolution, grid.resolution)
+    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred_patch, gt_patch, mask=patch_mask, size=size, rule=grid.rule)
     weight_lr = (lr_mask / (patch_radius[:, None, None] + 1e-7)).flatten(1).to(pred.dtype)
     scale, shift = align_points_scale_xyz_shift(pred_lr.flatten(1, 2), gt_lr.flatten(1, 2), weight_lr, trunc=trunc)
     if global_scale is not None:
@@ -288,8 +310,10 @@ class LossSet:
 
     label_weights: dict[str, dict[str, float]] = field(default_factory=lambda: {k: dict(v) for k, v in DEFAULT_LABEL_WEIGHTS.items()})
     terms: dict[str, LossTerm] = field(default_factory=lambda: dict(DEFAULT_TERMS))
+    protocol: str = DEFAULT_LOSS_PROTOCOL  # alignment grid rule of L_glob and L_loc (module docstring)
 
     def __post_init__(self):
+        check_grid_rule(self.protocol, "protocol")
         for name, term in self.terms.items():
             if term.kind not in _KINDS:
                 raise ValueError(f"loss term {name!r} has unknown kind {term.kind!r}; expected one of {_KINDS}")
@@ -326,10 +350,12 @@ class LossSet:
         global_scale = None
         if glob is not None and (glob in active or any(self.terms[n].kind == "loc" for n in active)):
             term = self.terms[glob]
-            value, global_scale = global_point_loss(pred, gt, mask, align_resolution=term.align_resolution, trunc=term.trunc)
+            value, global_scale = global_point_loss(pred, gt, mask, align_resolution=term.align_resolution, trunc=term.trunc,
+                                                    protocol=self.protocol)
             if glob in active:
                 values[glob], total = value.detach(), total + weights[glob] * value
-        context = {"focal": focal_from_intrinsics(intrinsics.float()), "global_scale": global_scale, "generators": generators}
+        context = {"focal": focal_from_intrinsics(intrinsics.float()), "global_scale": global_scale, "generators": generators,
+                   "protocol": self.protocol}
         for name in active:
             term = self.terms[name]
             if term.kind == "glob":
@@ -343,7 +369,7 @@ def _local_term(term: LossTerm, pred, gt, mask, context) -> Tensor:
     return local_point_loss(
         pred, gt, mask, context["focal"], context["global_scale"], level=term.level,
         align_resolution=term.align_resolution, num_patches=term.num_patches, trunc=term.trunc,
-        generators=context["generators"],
+        generators=context["generators"], protocol=context["protocol"],
     )
 
 

@@ -3,11 +3,11 @@
 Per image (``pred``/``gt`` point maps ``[H, W, 3]`` in camera space, ``mask`` ``[H, W]``):
 
 * ``abs_rel_glob``: MoGe's affine-invariant point AbsRel. The prediction is aligned by a scale and a
-  3-D shift (ROE, weights 1/||P||, no truncation, solved on a 64 x 64 nearest resampling of the valid
+  3-D shift (ROE, weights 1/||P||, no truncation, solved on a 64 x 64 alignment grid of the valid
   pixels) and the error is ``mean ||P* - P|| / ||P||`` over valid pixels.
 * ``abs_rel_loc``: the same per instance mask with its own alignment (weights 1/d_r), residuals
   divided by the instance's diameter ``d_r`` (the largest extent of its ground-truth bounding box),
-  averaged over instances. Instances with fewer than 10 pixels on the alignment grid are skipped.
+  averaged over instances. Instances with fewer than 10 alignment-grid points are skipped.
 * ``mae_normal``: paper eq. 4. Four cross-product normals around each pixel from its neighbours,
   averaged (``surge.geometry.point_map_normals``); the mean angle in degrees between predicted and
   ground-truth normals over pixels whose valid ground truth defines at least one local normal.
@@ -15,6 +15,25 @@ Per image (``pred``/``gt`` point maps ``[H, W, 3]`` in camera space, ``mask`` ``
 * ``depth_abs_rel`` / ``depth_delta1``: the z channel aligned by an affine (scale + shift) ROE fit
   with weights 1/z, then ``mean |z* - z| / z`` and the fraction with ``max(z*/z, z/z*) < 1.25``.
 * ``points_delta1``: fraction of pixels with ``||P* - P|| < 0.25 min(||P||, ||P*||)`` (MoGe).
+
+``protocol`` picks between two readings of these definitions (``PROTOCOLS``, docs/metrics.md):
+``"moge"`` (the default) reproduces MoGe's evaluation code, which computed the published tables;
+``"surge"`` is this project's own, which also corrects two defects of MoGe's code. They differ in:
+
+* the alignment grid (``surge.geometry.grids``): MoGe's overlapping windows / cells that own the
+  pixels whose centres they hold;
+* AbsRel_loc's points: the cells of the one global grid whose pixel lies in the instance (MoGe) /
+  a fresh grid over the instance alone; either way at least 10 of them;
+* AbsRel denominators: ``|gt| + 1e-6`` (MoGe) / ``|gt|``;
+* depth delta1: MoGe counts a prediction behind the camera (``z* < 0``, where both ratios are
+  negative) as an inlier; ``"surge"`` counts it as an outlier (defect);
+* the ROE anchor search: MoGe's leaves the cost of elements tied with the anchor out of the value it
+  compares anchors by (``objective="moge"`` in ``surge.geometry.alignment``) and can so return a worse
+  alignment; ``"surge"`` compares the exact objectives (defect).
+
+Degenerate samples give the same result under both: no valid pixel gives nan for every metric (left
+out of the means; MoGe's solvers raise ``IndexError``); a single valid point is aligned exactly onto
+its label (AbsRel 0, delta1 1); an instance without 10 grid points or of zero diameter is skipped.
 
 ``MetricAccumulator`` averages per-image values per dataset and reports each dataset and the mean
 over datasets.
@@ -24,12 +43,14 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from surge.geometry import point_map_normals
-from surge.geometry.alignment import align_depth_affine, align_points_scale_xyz_shift, masked_nearest_resize
+from surge.geometry.alignment import align_depth_affine, align_points_scale_xyz_shift
+from surge.geometry.grids import grid_sources
 
 __all__ = [
     "abs_rel_glob",
@@ -39,12 +60,46 @@ __all__ = [
     "evaluate_sample",
     "MetricAccumulator",
     "METRIC_NAMES",
+    "Protocol",
+    "PROTOCOLS",
+    "DEFAULT_PROTOCOL",
+    "get_protocol",
 ]
 
 ALIGN_RESOLUTION = 64
 MIN_INSTANCE_ALIGN_POINTS = 10
 
 METRIC_NAMES = ("abs_rel_glob", "abs_rel_loc", "mae_normal", "depth_abs_rel", "depth_delta1", "points_delta1")
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """One reading of the metric definitions (module docstring)."""
+
+    name: str
+    grid: str  # alignment grid rule (surge.geometry.grids)
+    instances_on_global_grid: bool  # AbsRel_loc aligns on the global grid's cells inside the instance
+    relative_eps: float  # AbsRel divides by |gt| + relative_eps
+    behind_camera_is_outlier: bool  # depth delta1
+    objective: str  # how the ROE solver compares anchors (surge.geometry.alignment)
+
+
+PROTOCOLS = {
+    "moge": Protocol("moge", grid="moge", instances_on_global_grid=True, relative_eps=1e-6,
+                     behind_camera_is_outlier=False, objective="moge"),
+    "surge": Protocol("surge", grid="surge", instances_on_global_grid=False, relative_eps=0.0,
+                      behind_camera_is_outlier=True, objective="exact"),
+}
+DEFAULT_PROTOCOL = "moge"
+
+
+def get_protocol(protocol: str | Protocol) -> Protocol:
+    """The ``Protocol`` named ``protocol`` (a ``Protocol`` passes through)."""
+    if isinstance(protocol, Protocol):
+        return protocol
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+    return PROTOCOLS[protocol]
 
 
 def _check(pred: Tensor, gt: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -60,27 +115,41 @@ def _check(pred: Tensor, gt: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tens
     return pred.double(), torch.where(mask[..., None], gt, 1.0).double(), mask
 
 
-def _align_grid(pred: Tensor, gt: Tensor, region: Tensor, resolution: int):
-    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred, gt, mask=region, size=(resolution, resolution))
-    return pred_lr[lr_mask], gt_lr[lr_mask]
+def _grid_cells(mask: Tensor, resolution: int, protocol: Protocol) -> Tensor:
+    """Flat pixel indices of the valid cells of the alignment grid over ``mask`` (MoGe's may repeat a pixel)."""
+    source, valid = grid_sources(mask, (resolution, resolution), protocol.grid)
+    return source[valid]
 
 
-def _aligned_points(pred: Tensor, gt: Tensor, mask: Tensor, resolution: int) -> Tensor:
-    pred_lr, gt_lr = _align_grid(pred, gt, mask, resolution)
-    scale, shift = align_points_scale_xyz_shift(pred_lr, gt_lr, 1 / gt_lr.norm(dim=-1).clamp_min(1e-12))
-    return scale * pred + shift
+def _aligned_points(pred: Tensor, gt: Tensor, cells: Tensor, weight: Tensor, protocol: Protocol, apply_to: Tensor) -> Tensor:
+    """``apply_to`` after the scale + xyz-shift ROE alignment of ``pred`` onto ``gt`` on ``cells``."""
+    pred_lr, gt_lr = pred.reshape(-1, 3)[cells], gt.reshape(-1, 3)[cells]
+    scale, shift = align_points_scale_xyz_shift(pred_lr, gt_lr, weight(gt_lr), objective=protocol.objective)
+    return scale * apply_to + shift
 
 
-def abs_rel_glob(pred: Tensor, gt: Tensor, mask: Tensor, align_resolution: int = ALIGN_RESOLUTION) -> float:
+def _inverse_norm(points: Tensor) -> Tensor:
+    return 1 / points.norm(dim=-1).clamp_min(1e-12)
+
+
+def _global_abs_rel(pred: Tensor, gt: Tensor, mask: Tensor, cells: Tensor, protocol: Protocol) -> tuple[float, Tensor]:
+    aligned = _aligned_points(pred, gt, cells, _inverse_norm, protocol, pred)
+    error = (aligned - gt).norm(dim=-1) / (gt.norm(dim=-1) + protocol.relative_eps)
+    return float(error[mask].mean()), aligned
+
+
+def abs_rel_glob(
+    pred: Tensor, gt: Tensor, mask: Tensor, align_resolution: int = ALIGN_RESOLUTION, protocol: str = DEFAULT_PROTOCOL
+) -> float:
     """Global point AbsRel after scale + 3-D shift alignment (nan when nothing is valid).
 
     ``align_resolution``: side of the grid the alignment is solved on (MoGe: 64).
     """
+    protocol = get_protocol(protocol)
     pred, gt, mask = _check(pred, gt, mask)
     if not bool(mask.any()):
         return math.nan
-    aligned = _aligned_points(pred, gt, mask, align_resolution)
-    return float(((aligned - gt).norm(dim=-1) / gt.norm(dim=-1))[mask].mean())
+    return _global_abs_rel(pred, gt, mask, _grid_cells(mask, align_resolution, protocol), protocol)[0]
 
 
 def _points_delta1(aligned: Tensor, gt: Tensor, mask: Tensor) -> float:
@@ -89,31 +158,46 @@ def _points_delta1(aligned: Tensor, gt: Tensor, mask: Tensor) -> float:
     return float((err < 0.25 * torch.minimum(a.norm(dim=-1), g.norm(dim=-1))).double().mean())
 
 
-def abs_rel_loc(
-    pred: Tensor, gt: Tensor, mask: Tensor, instances: Tensor, align_resolution: int = ALIGN_RESOLUTION
-) -> float:
-    """Instance-wise local point AbsRel. ``instances`` ``[H, W]`` int: 0 is no instance, every other
-    id is one region. nan when no instance qualifies."""
-    pred, gt, mask = _check(pred, gt, mask)
-    if instances.shape != mask.shape:
-        raise ValueError(f"instances must be [H, W] = {tuple(mask.shape)}, got {tuple(instances.shape)}")
+def _instance_cells(region: Tensor, instance_of_cell: Tensor, global_cells: Tensor, instance_id: int,
+                    resolution: int, protocol: Protocol) -> Tensor:
+    if protocol.instances_on_global_grid:
+        return global_cells[instance_of_cell == instance_id]
+    return _grid_cells(region, resolution, protocol)
+
+
+def _local_abs_rel(pred: Tensor, gt: Tensor, mask: Tensor, instances: Tensor, global_cells: Tensor,
+                   resolution: int, protocol: Protocol) -> float:
+    instance_of_cell = instances.reshape(-1)[global_cells]
     errors = []
     for instance_id in torch.unique(instances[mask]).tolist():
         if instance_id == 0:
             continue
         region = mask & (instances == instance_id)
-        pred_lr, gt_lr = _align_grid(pred, gt, region, align_resolution)
-        if pred_lr.shape[0] < MIN_INSTANCE_ALIGN_POINTS:
+        cells = _instance_cells(region, instance_of_cell, global_cells, instance_id, resolution, protocol)
+        if cells.numel() < MIN_INSTANCE_ALIGN_POINTS:
             continue
         gt_region = gt[region]
-        diameter = (gt_region.max(0).values - gt_region.min(0).values).max()
+        diameter = float((gt_region.max(0).values - gt_region.min(0).values).max())
         if not diameter > 0:
             continue
-        weight = torch.full(pred_lr.shape[:1], 1 / float(diameter), dtype=pred.dtype)
-        scale, shift = align_points_scale_xyz_shift(pred_lr, gt_lr, weight)
-        aligned = scale * pred[region] + shift
+        aligned = _aligned_points(pred, gt, cells, lambda g: torch.full(g.shape[:1], 1 / diameter, dtype=g.dtype),
+                                  protocol, pred[region])
         errors.append(float(((aligned - gt_region).norm(dim=-1) / diameter).mean()))
     return sum(errors) / len(errors) if errors else math.nan
+
+
+def abs_rel_loc(
+    pred: Tensor, gt: Tensor, mask: Tensor, instances: Tensor, align_resolution: int = ALIGN_RESOLUTION,
+    protocol: str = DEFAULT_PROTOCOL,
+) -> float:
+    """Instance-wise local point AbsRel. ``instances`` ``[H, W]`` int: 0 is no instance, every other
+    id is one region. nan when no instance qualifies."""
+    protocol = get_protocol(protocol)
+    pred, gt, mask = _check(pred, gt, mask)
+    if instances.shape != mask.shape:
+        raise ValueError(f"instances must be [H, W] = {tuple(mask.shape)}, got {tuple(instances.shape)}")
+    global_cells = _grid_cells(mask, align_resolution, protocol)
+    return _local_abs_rel(pred, gt, mask, instances, global_cells, align_resolution, protocol)
 
 
 def mae_normal(pred: Tensor, gt: Tensor, mask: Tensor) -> float:
@@ -129,41 +213,51 @@ def mae_normal(pred: Tensor, gt: Tensor, mask: Tensor) -> float:
 
 
 def depth_metrics(
-    pred_depth: Tensor, gt_depth: Tensor, mask: Tensor, align_resolution: int = ALIGN_RESOLUTION
+    pred_depth: Tensor, gt_depth: Tensor, mask: Tensor, align_resolution: int = ALIGN_RESOLUTION,
+    protocol: str = DEFAULT_PROTOCOL,
 ) -> dict[str, float]:
     """Affine-aligned depth AbsRel and delta1 (MoGe's ``depth_affine_invariant``)."""
+    protocol = get_protocol(protocol)
     mask = mask.bool() & torch.isfinite(gt_depth) & (gt_depth > 0)
     if not bool(mask.any()):
         return {"depth_abs_rel": math.nan, "depth_delta1": math.nan}
     pred_depth, gt_depth = pred_depth.double(), torch.where(mask, gt_depth, 1.0).double()
-    (pred_lr, gt_lr), lr_mask = masked_nearest_resize(pred_depth, gt_depth, mask=mask, size=(align_resolution, align_resolution))
-    p, g = pred_lr[lr_mask], gt_lr[lr_mask]
-    scale, shift = align_depth_affine(p, g, 1 / g)
+    cells = _grid_cells(mask, align_resolution, protocol)
+    p, g = pred_depth.reshape(-1)[cells], gt_depth.reshape(-1)[cells]
+    scale, shift = align_depth_affine(p, g, 1 / g, objective=protocol.objective)
     aligned = (scale * pred_depth + shift)[mask]
     target = gt_depth[mask]
-    ratio = torch.maximum(aligned / target, target / aligned.clamp_min(1e-12))
+    inlier = torch.maximum(aligned / target, target / aligned) < 1.25
+    if protocol.behind_camera_is_outlier:
+        inlier &= aligned > 0
     return {
-        "depth_abs_rel": float(((aligned - target).abs() / target).mean()),
-        "depth_delta1": float(((aligned > 0) & (ratio < 1.25)).double().mean()),
+        "depth_abs_rel": float(((aligned - target).abs() / (target + protocol.relative_eps)).mean()),
+        "depth_delta1": float(inlier.double().mean()),
     }
 
 
 def evaluate_sample(
-    pred: Tensor, gt: Tensor, mask: Tensor, instances: Tensor | None = None, align_resolution: int = ALIGN_RESOLUTION
+    pred: Tensor, gt: Tensor, mask: Tensor, instances: Tensor | None = None, align_resolution: int = ALIGN_RESOLUTION,
+    protocol: str = DEFAULT_PROTOCOL,
 ) -> dict[str, float]:
-    """All metrics for one image; ``abs_rel_loc`` only when ``instances`` is given."""
+    """All metrics for one image under ``protocol``; ``abs_rel_loc`` only when ``instances`` is given.
+    The global alignment grid is built once and shared, as MoGe's evaluation does."""
+    protocol = get_protocol(protocol)
     pred_d, gt_d, valid = _check(pred, gt, mask)
     if not bool(valid.any()):
         return {name: math.nan for name in METRIC_NAMES}
-    aligned = _aligned_points(pred_d, gt_d, valid, align_resolution)
+    cells = _grid_cells(valid, align_resolution, protocol)
+    abs_rel, aligned = _global_abs_rel(pred_d, gt_d, valid, cells, protocol)
     result = {
-        "abs_rel_glob": float(((aligned - gt_d).norm(dim=-1) / gt_d.norm(dim=-1))[valid].mean()),
+        "abs_rel_glob": abs_rel,
         "points_delta1": _points_delta1(aligned, gt_d, valid),
         "mae_normal": mae_normal(pred, gt, mask),
-        **depth_metrics(pred[..., 2], gt[..., 2], valid, align_resolution),
+        **depth_metrics(pred[..., 2], gt[..., 2], valid, align_resolution, protocol),
     }
     if instances is not None:
-        result["abs_rel_loc"] = abs_rel_loc(pred, gt, mask, instances, align_resolution)
+        if instances.shape != valid.shape:
+            raise ValueError(f"instances must be [H, W] = {tuple(valid.shape)}, got {tuple(instances.shape)}")
+        result["abs_rel_loc"] = _local_abs_rel(pred_d, gt_d, valid, instances, cells, align_resolution, protocol)
     return result
 
 

@@ -302,7 +302,7 @@ def _resize_sample(sample: dict, height: int, width: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from surge.geometry.alignment import masked_nearest_resize
+    from surge.geometry.grids import masked_nearest_resize
 
     image = F.interpolate(sample["image"][None], (height, width), mode="bilinear", align_corners=False, antialias=True)[0]
     maps = [sample["points"].nan_to_num(1.0)]

@@ -15,6 +15,22 @@ that put one point exactly on its label (MoGe's solver makes the same restrictio
 The search runs without autograd; the returned scale and shift are then rebuilt from the two input
 elements that define them, so gradients flow to ``src`` and ``tgt`` as through a closed form (MoGe's
 behaviour). Everything is vectorised over the batch and the anchors, chunked to bound memory.
+
+``objective`` picks how anchors are compared:
+
+* ``"exact"`` (default): by the objective above, every element counted.
+* ``"moge"``: as MoGe's ``align`` does it, for the metrics' ``"moge"`` protocol. Its 1-D solver flips
+  each element by ``sign(x)``, which zeroes an element with ``x = 0`` outright, so the constant cost
+  ``w |y|`` of such elements (after anchoring: a point tied with the anchor on an axis) is left out
+  of the value it compares anchors by, and it takes roots ``y / max(x, 1e-7)``. With tied (quantised,
+  bf16) predictions it can so prefer an anchor whose true objective is worse. Anchors of equal value
+  go to the last one (MoGe's scatter leaves that order to the device; the CPU keeps the last).
+
+Degenerate samples get the same answer under both: no element of positive weight gives scale 0 and
+shift 0; a sample whose weighted points all coincide in ``src`` (one valid point, a constant
+prediction) gives scale 0 and the shift that puts the best anchor on its label (the exact optimum;
+MoGe's solvers raise ``IndexError`` on the first and return a scale made of label differences on the
+second).
 """
 
 from __future__ import annotations
@@ -31,23 +47,28 @@ __all__ = [
     "align_points_scale_xyz_shift",
     "align_depth_affine",
     "alignment_objective",
-    "masked_nearest_resize",
+    "OBJECTIVES",
 ]
 
 # Elements per chunk of the anchored problems (rows x row length); bounds the sweep's temporaries.
 _CHUNK_ELEMENTS = 1 << 22
 
+OBJECTIVES = ("exact", "moge")
+# MoGe's align divides by max(x, 1e-7) when it takes an element's root.
+_MOGE_ROOT_EPS = 1e-7
 
-def _argmin_by_group(values: Tensor, groups: Tensor, num_groups: int) -> tuple[Tensor, Tensor]:
-    """Per group: the smallest value and the first position attaining it (inf and -1 for empty groups)."""
+
+def _argmin_by_group(values: Tensor, groups: Tensor, num_groups: int, last: bool = False) -> tuple[Tensor, Tensor]:
+    """Per group: the smallest value and the first (``last``: the last) position attaining it
+    (inf and -1 for empty groups)."""
     best = torch.full((num_groups,), math.inf, dtype=values.dtype, device=values.device)
     best = best.scatter_reduce(0, groups, values, reduce="amin", include_self=True)
     positions = torch.arange(values.numel(), device=values.device)
     is_best = values == best[groups]
-    sentinel = values.numel()
-    first = torch.full((num_groups,), sentinel, dtype=torch.long, device=values.device)
-    first = first.scatter_reduce(0, groups, torch.where(is_best, positions, sentinel), reduce="amin")
-    return best, torch.where(first == sentinel, -1, first)
+    sentinel = -1 if last else values.numel()
+    chosen = torch.full((num_groups,), sentinel, dtype=torch.long, device=values.device)
+    chosen = chosen.scatter_reduce(0, groups, torch.where(is_best, positions, sentinel), reduce="amax" if last else "amin")
+    return best, torch.where(chosen == sentinel, -1, chosen)
 
 
 def _objective_at(scale: Tensor, x: Tensor, y: Tensor, w: Tensor, trunc: float | None) -> Tensor:
@@ -89,19 +110,22 @@ def _slopes_at_roots(root: Tensor, wx: Tensor, trunc: float | None) -> tuple[Ten
     return left, right, total
 
 
-def _solve_rows(x: Tensor, y: Tensor, w: Tensor, trunc: float | None) -> tuple[Tensor, Tensor]:
+def _solve_rows(x: Tensor, y: Tensor, w: Tensor, trunc: float | None, objective: str = "exact") -> tuple[Tensor, Tensor]:
     """Exact 1-D solve of ``min_a sum_l min(trunc, w_l |a x_l - y_l|)`` for every row of ``[R, L]``.
 
-    Returns the objective at the optimum and the element ``l`` with ``a = y_l / x_l``
-    (inf and -1 for a row without any element of positive weight).
+    Returns the objective at the optimum (``objective="moge"``: without the elements with ``x = 0``)
+    and the element ``l`` with ``a = y_l / x_l``. A row without any element of positive ``w x`` has
+    no root to pick: its value is the objective at ``a = 0`` (every element counted) and its element -1.
     """
     rows, length = x.shape
     sign = torch.where(x < 0, -1.0, 1.0).to(x.dtype)
     x, y = x * sign, y * sign
     wx = w * x
     active = wx > 0
-    root = torch.where(active, y / torch.where(active, x, 1.0), 0.0)
+    divisor = x.clamp_min(_MOGE_ROOT_EPS) if objective == "moge" else x
+    root = torch.where(active, y / torch.where(active, divisor, 1.0), 0.0)
     wx = torch.where(active, wx, 0.0)
+    cost_weight = torch.where(x != 0, w, 0.0) if objective == "moge" else w
     left, right, total = _slopes_at_roots(root, wx, trunc)
     # A local minimum is a root where the slope turns from negative to non-negative; the tolerance
     # keeps a flat stretch (slope exactly 0 in exact arithmetic) from being missed by rounding.
@@ -112,11 +136,13 @@ def _solve_rows(x: Tensor, y: Tensor, w: Tensor, trunc: float | None) -> tuple[T
     step = max(1, _CHUNK_ELEMENTS // max(length, 1))
     for start in range(0, row_of.numel(), step):
         r, e = row_of[start : start + step], element_of[start : start + step]
-        values[start : start + step] = _objective_at(root[r, e], x[r], y[r], w[r], trunc)
+        values[start : start + step] = _objective_at(root[r, e], x[r], y[r], cost_weight[r], trunc)
     best, position = _argmin_by_group(values, row_of, rows)
-    if row_of.numel() == 0:
-        return best, position
-    element = torch.where(position >= 0, element_of[position.clamp_min(0)], -1)
+    element = torch.where(position >= 0, element_of[position.clamp_min(0)], -1) if row_of.numel() else position
+    rootless = position < 0
+    if bool(rootless.any()):
+        at_zero = _objective_at(torch.zeros(int(rootless.sum()), dtype=x.dtype, device=x.device), x[rootless], y[rootless], w[rootless], trunc)
+        best = best.masked_scatter(rootless, at_zero)
     return best, element
 
 
@@ -124,8 +150,8 @@ def solve_scale(x: Tensor, y: Tensor, w: Tensor, trunc: float | None = None) -> 
     """The scale ``a`` minimising ``sum_i min(trunc, w_i |a x_i - y_i|)`` over the last axis.
 
     Returns ``(a, objective, index)`` with ``a = y[index] / x[index]`` differentiable in ``x`` and ``y``;
-    the objective is detached. Weights must be >= 0; a row without positive weight gives ``a = 0``
-    and ``index = -1``.
+    the objective is detached. Weights must be >= 0; a row without an element of positive weight and
+    non-zero ``x`` gives ``a = 0`` and ``index = -1``.
     """
     x, y, w = torch.broadcast_tensors(x, y, w)
     batch_shape, length = x.shape[:-1], x.shape[-1]
@@ -138,11 +164,13 @@ def solve_scale(x: Tensor, y: Tensor, w: Tensor, trunc: float | None = None) -> 
     return scale.reshape(batch_shape), objective.reshape(batch_shape), index.reshape(batch_shape)
 
 
-def _anchored_align(src: Tensor, tgt: Tensor, weight: Tensor, shift_axes: Tensor, trunc: float | None):
+def _anchored_align(src: Tensor, tgt: Tensor, weight: Tensor, shift_axes: Tensor, trunc: float | None, objective: str):
     """Shared solver: ``src``/``tgt`` ``[B, N, C]``, ``weight`` ``[B, N]``, ``shift_axes`` ``[C]`` in {0, 1}.
 
     Returns differentiable ``scale [B]`` and ``shift [B, C]`` (zero where no point has positive weight).
     """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {', '.join(map(repr, OBJECTIVES))}, got {objective!r}")
     batch, n, channels = src.shape
     if batch == 0 or n == 0 or not bool((weight > 0).any()):
         zero = src.sum(dim=(1, 2)) * 0
@@ -155,18 +183,20 @@ def _anchored_align(src: Tensor, tgt: Tensor, weight: Tensor, shift_axes: Tensor
         else:  # no shift: one problem per sample, anchored nowhere
             anchor_batch = torch.arange(batch, device=src.device)
             anchor_point = torch.zeros(batch, dtype=torch.long, device=src.device)
-        objective = torch.empty(anchor_batch.numel(), dtype=src.dtype, device=src.device)
+        values = torch.empty(anchor_batch.numel(), dtype=src.dtype, device=src.device)
         element = torch.empty(anchor_batch.numel(), dtype=torch.long, device=src.device)
         step = max(1, _CHUNK_ELEMENTS // max(n * channels, 1))
         for start in range(0, anchor_batch.numel(), step):
             b, k = anchor_batch[start : start + step], anchor_point[start : start + step]
             x = (s[b] - shift_axes * s[b, k][:, None, :]).reshape(b.numel(), -1)
             y = (t[b] - shift_axes * t[b, k][:, None, :]).reshape(b.numel(), -1)
-            objective[start : start + step], element[start : start + step] = _solve_rows(x, y, wt[b], trunc)
-        _, best = _argmin_by_group(objective, anchor_batch, batch)
-        found = (best >= 0) & (element[best.clamp_min(0)] >= 0)
+            values[start : start + step], element[start : start + step] = _solve_rows(x, y, wt[b], trunc, objective)
+        _, best = _argmin_by_group(values, anchor_batch, batch, last=objective == "moge")
+        found = best >= 0
         best = best.clamp_min(0)
-        anchor, elem = anchor_point[best], element[best].clamp_min(0)
+        anchor, elem = anchor_point[best], element[best]
+        has_root = found & (elem >= 0)
+        elem = elem.clamp_min(0)
 
     rows = torch.arange(batch, device=src.device)
     point, axis = elem // channels, elem % channels
@@ -174,7 +204,7 @@ def _anchored_align(src: Tensor, tgt: Tensor, weight: Tensor, shift_axes: Tensor
     numerator = tgt[rows, point, axis] - shift_axes[axis] * tgt_anchor[rows, axis]
     denominator = src[rows, point, axis] - shift_axes[axis] * src_anchor[rows, axis]
     scale = numerator / torch.where(denominator != 0, denominator, 1.0)
-    scale = torch.where(found, scale, 0.0)
+    scale = torch.where(has_root, scale, 0.0)
     shift = shift_axes * (tgt_anchor - scale[:, None] * src_anchor)
     shift = torch.where(found[:, None], shift, 0.0)
     return scale, shift
@@ -193,52 +223,54 @@ def _check(src: Tensor, tgt: Tensor, weight: Tensor, channels: int | None) -> No
         raise ValueError(f"weight must have shape {tuple(expected)}, got {tuple(weight.shape)}")
 
 
-def _align_points(src, tgt, weight, trunc, shift_axes):
+def _align_points(src, tgt, weight, trunc, shift_axes, objective):
     _check(src, tgt, weight, 3)
     batch_shape, n = src.shape[:-2], src.shape[-2]
     axes = torch.tensor(shift_axes, dtype=src.dtype, device=src.device)
     scale, shift = _anchored_align(
-        src.reshape(-1, n, 3), tgt.reshape(-1, n, 3), weight.reshape(-1, n).to(src.dtype), axes, trunc
+        src.reshape(-1, n, 3), tgt.reshape(-1, n, 3), weight.reshape(-1, n).to(src.dtype), axes, trunc, objective
     )
     return scale.reshape(batch_shape), shift.reshape(*batch_shape, 3)
 
 
-def align_points_scale(src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None) -> Tensor:
+def align_points_scale(
+    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None, *, objective: str = "exact"
+) -> Tensor:
     """Scale ``s`` minimising the (truncated) weighted L1 distance of ``s * src`` to ``tgt``.
 
-    ``src``/``tgt`` ``[..., N, 3]``, ``weight`` ``[..., N]``; returns ``[...]``.
+    ``src``/``tgt`` ``[..., N, 3]``, ``weight`` ``[..., N]``; returns ``[...]``. ``objective``: module docstring.
     """
-    return _align_points(src, tgt, weight, trunc, (0.0, 0.0, 0.0))[0]
+    return _align_points(src, tgt, weight, trunc, (0.0, 0.0, 0.0), objective)[0]
 
 
 def align_points_scale_z_shift(
-    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None
+    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None, *, objective: str = "exact"
 ) -> tuple[Tensor, Tensor]:
     """Scale ``s`` and z shift ``t`` minimising the (truncated) weighted L1 of ``s * src + (0, 0, t) - tgt``.
 
     Exact optimum. Returns ``scale [...]`` and ``shift [..., 3]`` (x and y zero). Only positive scales
     are meaningful: callers discard the rest.
     """
-    return _align_points(src, tgt, weight, trunc, (0.0, 0.0, 1.0))
+    return _align_points(src, tgt, weight, trunc, (0.0, 0.0, 1.0), objective)
 
 
 def align_points_scale_xyz_shift(
-    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None
+    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None, *, objective: str = "exact"
 ) -> tuple[Tensor, Tensor]:
     """Scale ``s`` and shift ``t`` (3-D) minimising the (truncated) weighted L1 of ``s * src + t - tgt``,
     over shifts that place one point exactly on its label (MoGe's ROE solver)."""
-    return _align_points(src, tgt, weight, trunc, (1.0, 1.0, 1.0))
+    return _align_points(src, tgt, weight, trunc, (1.0, 1.0, 1.0), objective)
 
 
 def align_depth_affine(
-    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None
+    src: Tensor, tgt: Tensor, weight: Tensor, trunc: float | None = None, *, objective: str = "exact"
 ) -> tuple[Tensor, Tensor]:
     """Scale and shift of a depth map (``[..., N]``) minimising the (truncated) weighted L1; exact."""
     _check(src, tgt, weight, None)
     batch_shape, n = src.shape[:-1], src.shape[-1]
     axes = torch.ones(1, dtype=src.dtype, device=src.device)
     scale, shift = _anchored_align(
-        src.reshape(-1, n, 1), tgt.reshape(-1, n, 1), weight.reshape(-1, n).to(src.dtype), axes, trunc
+        src.reshape(-1, n, 1), tgt.reshape(-1, n, 1), weight.reshape(-1, n).to(src.dtype), axes, trunc, objective
     )
     return scale.reshape(batch_shape), shift.reshape(batch_shape)
 
@@ -251,42 +283,3 @@ def alignment_objective(
     if trunc is not None:
         residual = residual.clamp_max(trunc)
     return residual.sum(dim=(-2, -1))
-
-
-def masked_nearest_resize(
-    *maps: Tensor, mask: Tensor, size: tuple[int, int]
-) -> tuple[tuple[Tensor, ...], Tensor]:
-    """Resample ``maps`` (``[..., H, W, C]`` or ``[..., H, W]``) to ``size`` by taking, for each target
-    cell, the valid source pixel nearest to the cell's centre among those inside the cell.
-
-    Returns the resampled maps and the target validity ``[..., h, w]`` (a cell with no valid pixel is
-    invalid). This is how alignments pick a bounded, evenly spread set of points from a large map.
-    """
-    *batch_shape, height, width = mask.shape
-    target_h, target_w = size
-    device = mask.device
-    rows = torch.arange(height, device=device, dtype=torch.float64)
-    cols = torch.arange(width, device=device, dtype=torch.float64)
-    # Source pixel centre in target-cell units; each source pixel falls in exactly one cell.
-    cell_y, cell_x = (rows + 0.5) * target_h / height, (cols + 0.5) * target_w / width
-    ti, tj = cell_y.floor().long().clamp_max(target_h - 1), cell_x.floor().long().clamp_max(target_w - 1)
-    distance = (cell_y - ti - 0.5)[:, None] ** 2 + (cell_x - tj - 0.5)[None, :] ** 2
-    cell = (ti[:, None] * target_w + tj[None, :]).reshape(-1)
-    # Rank pixels by distance (ties by index: a stable sort) so one integer min picks the nearest valid pixel.
-    order = torch.sort(distance.reshape(-1), stable=True).indices
-    rank = torch.empty_like(order)
-    rank[order] = torch.arange(order.numel(), device=device)
-    flat_mask = mask.reshape(-1, height * width)
-    sentinel = height * width
-    keys = torch.where(flat_mask, rank, sentinel)
-    best = torch.full((flat_mask.shape[0], target_h * target_w), sentinel, dtype=torch.long, device=device)
-    best = best.scatter_reduce(1, cell.expand_as(keys), keys, reduce="amin")
-    valid = best < sentinel
-    source = order[best.clamp_max(sentinel - 1)]
-    outputs = []
-    for m in maps:
-        trailing = m.shape[len(batch_shape) + 2 :]
-        flat = m.reshape(-1, height * width, *trailing)
-        index = source.reshape(source.shape + (1,) * len(trailing)).expand(-1, -1, *trailing)
-        outputs.append(flat.gather(1, index).reshape(*batch_shape, target_h, target_w, *trailing))
-    return tuple(outputs), valid.reshape(*batch_shape, target_h, target_w)

@@ -13,6 +13,7 @@ Conventions (MoGe's, which the released SurGe uses):
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -95,6 +96,20 @@ def points_to_depth(points: Tensor) -> Tensor:
     return points[..., 2].clone()
 
 
+class IllPosedMapWarning(RuntimeWarning):
+    """A point map does not determine its focal and shift; ``recover_focal_shift`` kept its start."""
+
+
+# The shift search counts as running away when it ends further from its start than this many times
+# the map's largest |z|: the objective keeps falling towards an infinite shift (an ever longer lens).
+RUNAWAY_SHIFT_RATIO = 1e3
+# The objective counts as flat when its Gauss-Newton curvature at the start, times (largest |z|)^2,
+# is below this fraction of sum |uv|^2: moving the shift by the map's own depth changes nothing.
+FLAT_CURVATURE = 1e-12
+# The search ended against the pole when the nearest depth is below this fraction of the largest |z|.
+POLE_MARGIN = 1e-6
+
+
 def recover_focal_shift(
     points: Tensor,
     mask: Tensor | None = None,
@@ -112,6 +127,15 @@ def recover_focal_shift(
     above ``-min(z)`` instead of 0 when some z <= 0, and converges tighter than MoGe's ``ftol=1e-3``).
     With ``focal`` given ([...]) only the shift is solved. Maps with fewer than 2 valid pixels get
     focal 1 and shift 0, as MoGe's.
+
+    The search stays where every depth ``z + s`` is positive (MoGe's can step past the pole). A map
+    is ill-posed, and keeps the start (0 where every z > 0) with the focal that fits it best (or the
+    given one), when its objective is flat in the shift (a fronto-parallel plane: every shift fits,
+    with a focal that grows with it; ``FLAT_CURVATURE``), when the search runs further than
+    ``RUNAWAY_SHIFT_RATIO`` times the largest |z| from its start (the optimum is at an infinite
+    shift: an orthographic-looking map), when it ends against the pole (``POLE_MARGIN``) or when no
+    positive focal fits (a map that is no pinhole view at all, whose start focal can be <= 0 too).
+    An ``IllPosedMapWarning`` says how many maps of the call were.
 
     points: [..., H, W, 3]; mask: [..., H, W] bool. Returns (focal [...], shift [...]) in points' dtype.
     """
@@ -136,10 +160,27 @@ def recover_focal_shift(
     xyz = torch.where(weight[..., None] > 0, xyz, torch.ones_like(xyz))
     fixed_focal = None if focal is None else focal.reshape(-1).to(torch.float64).expand(xyz.shape[0])
 
-    shift = _solve_shift(xyz, target, weight, fixed_focal, iterations)
+    z_min, z_max, z_scale = _depth_extent(xyz, weight)
+    start = _start_shift(z_min, z_max)
+    shift = _solve_shift(xyz, target, weight, fixed_focal, iterations, start, z_min)
     solved_focal = _optimal_focal(xyz, target, weight, shift) if fixed_focal is None else fixed_focal
-
     degenerate = weight.sum(-1) < 2
+    ill_posed = ~degenerate & (
+        _is_flat(xyz, target, weight, fixed_focal, start, z_scale)
+        | ~((shift - start).abs() <= RUNAWAY_SHIFT_RATIO * z_scale)  # also catches nan
+        | ~(z_min + shift > POLE_MARGIN * z_scale)
+        | ~(solved_focal > 0)
+    )
+    if bool(ill_posed.any()):
+        warnings.warn(
+            f"recover_focal_shift: {int(ill_posed.sum())} of {ill_posed.numel()} point maps do not determine "
+            "their focal and shift (a flat objective, an optimum at an infinite shift or at the pole, or no "
+            "positive focal); they keep the search's start (shift 0 where every z > 0) and its best focal",
+            IllPosedMapWarning, stacklevel=2,
+        )
+        shift = torch.where(ill_posed, start, shift)
+        solved_focal = _optimal_focal(xyz, target, weight, shift) if fixed_focal is None else fixed_focal
+
     shift = torch.where(degenerate, torch.zeros_like(shift), shift)
     solved_focal = torch.where(degenerate, torch.ones_like(solved_focal), solved_focal)
     return solved_focal.to(points.dtype).reshape(batch_shape), shift.to(points.dtype).reshape(batch_shape)
@@ -183,16 +224,32 @@ def _cost(xyz, target, weight, shift, fixed_focal) -> Tensor:
     return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, math.inf))
 
 
-def _solve_shift(xyz, target, weight, fixed_focal, iterations: int) -> Tensor:
-    """Levenberg-Marquardt on the 1-D shift, every map of the batch in lockstep."""
-    # MoGe starts at s = 0. Where some z <= 0 that start sits behind the pole at z + s = 0 that walls
-    # off the valid basin (every depth positive), so start just inside it instead.
+def _depth_extent(xyz: Tensor, weight: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The smallest and largest valid z and the largest valid |z| (the map's depth scale) per map."""
     valid = weight > 0
     z = xyz[..., 2]
-    z_min = torch.where(valid, z, torch.full_like(z, math.inf)).amin(-1)
-    z_max = torch.where(valid, z, torch.full_like(z, -math.inf)).amax(-1)
+    z_min, z_max = torch.where(valid, z, math.inf).amin(-1), torch.where(valid, z, -math.inf).amax(-1)
+    return z_min, z_max, torch.where(valid, z.abs(), 0.0).amax(-1).clamp_min(1e-30)
+
+
+def _start_shift(z_min: Tensor, z_max: Tensor) -> Tensor:
+    """MoGe starts at s = 0. Where some z <= 0 that start sits behind the pole at z + s = 0 that walls
+    off the valid basin (every depth positive), so start just inside it instead."""
     margin = 0.01 * (z_max - z_min).clamp_min(1e-6)
-    shift = torch.where(torch.isfinite(z_min) & (z_min <= 0), -z_min + margin, torch.zeros_like(z_min))
+    return torch.where(torch.isfinite(z_min) & (z_min <= 0), -z_min + margin, torch.zeros_like(z_min))
+
+
+def _is_flat(xyz, target, weight, fixed_focal, start: Tensor, z_scale: Tensor) -> Tensor:
+    """Whether moving the shift by the map's depth scale leaves the objective unchanged (``FLAT_CURVATURE``)."""
+    _, jacobian = _residual_and_jacobian(xyz, target, weight, start, fixed_focal)
+    curvature = jacobian.square().sum((1, 2)) * z_scale.square()
+    return ~(curvature > FLAT_CURVATURE * (weight[..., None] * target.square()).sum((1, 2)))
+
+
+def _solve_shift(xyz, target, weight, fixed_focal, iterations: int, start: Tensor, z_min: Tensor) -> Tensor:
+    """Levenberg-Marquardt on the 1-D shift from ``start``, every map of the batch in lockstep, never
+    past the pole (``z_min + s > 0``)."""
+    shift = start
     damping = torch.full_like(shift, 1e-3)
     cost = _cost(xyz, target, weight, shift, fixed_focal)
     for _ in range(iterations):
@@ -203,7 +260,7 @@ def _solve_shift(xyz, target, weight, fixed_focal, iterations: int) -> Tensor:
         step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
         candidate = shift + step
         candidate_cost = _cost(xyz, target, weight, candidate, fixed_focal)
-        better = candidate_cost < cost
+        better = (candidate_cost < cost) & (z_min + candidate > 0)
         shift = torch.where(better, candidate, shift)
         cost = torch.where(better, candidate_cost, cost)
         damping = torch.where(better, damping * 0.1, damping * 10).clamp(1e-12, 1e12)

@@ -29,10 +29,13 @@ EVAL_DESCRIPTION = (
     "Evaluates a checkpoint on MoGe-format benchmark folders (NYUv2, KITTI, ETH3D, iBims-1, GSO, Sintel, "
     "DDAD, DIODE; layout in docs/training.md). DATA is one benchmark folder (it has .index.txt) or a "
     "folder of them. Prints AbsRel_glob and AbsRel_loc (%), MAE_normal (degrees), depth AbsRel and delta1 "
-    "per data set and their mean (metric definitions: docs/metrics.md)."
+    "per data set and their mean (metric definitions: docs/metrics.md). --protocol moge (the default) "
+    "reproduces MoGe's evaluation code, which computed the published tables; --protocol surge is this "
+    "project's own, which also corrects two defects of MoGe's code. The report names its protocol."
 )
 EVAL_EPILOG = """examples:
   surge eval --checkpoint runs/small --data data/eval --num-tokens 1800
+  surge eval --checkpoint runs/small --data data/eval --protocol surge
   surge eval --checkpoint runs/small/checkpoints/step_0010000 --data data/eval/iBims-1 --output ibims.json"""
 
 
@@ -55,6 +58,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-tokens", type=int, default=1800, metavar="N", help="encoder token budget (default 1800)")
     parser.add_argument("--max-samples", type=int, metavar="N", help="at most N samples per data set")
     parser.add_argument("--align-resolution", type=int, default=64, metavar="N", help="alignment grid side (MoGe: 64)")
+    parser.add_argument("--protocol", choices=("moge", "surge"), default="moge",
+                        help="metric protocol: moge (MoGe's published evaluation, default) or surge (docs/metrics.md)")
     parser.add_argument("--min-instance-area", type=int, default=1000, metavar="PIXELS",
                         help="smallest instance region counted by AbsRel_loc (MoGe: 1000)")
     parser.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="resample every sample to H x W first")
@@ -98,13 +103,16 @@ def run_eval(args: argparse.Namespace) -> int:
     except (CheckpointError, CheckpointMissing, FileNotFoundError, ValueError) as error:
         raise _Failure(str(error)) from None
     report = evaluate_model(model, datasets, num_tokens=args.num_tokens, max_samples=args.max_samples,
-                            align_resolution=args.align_resolution, size=tuple(args.size) if args.size else None)
+                            align_resolution=args.align_resolution, size=tuple(args.size) if args.size else None,
+                            protocol=args.protocol)
+    print(f"protocol: {args.protocol}, alignment grid {args.align_resolution} x {args.align_resolution}")
     print(MetricAccumulator.format(report))
     skipped = {d.name: d.skipped for d in datasets if d.skipped}
     if skipped:
         print(f"skipped unreadable samples: {json.dumps(skipped)}")
     if args.output:
-        args.output.write_text(json.dumps(report, indent=2))
+        record = {"protocol": args.protocol, "align_resolution": args.align_resolution, "metrics": report}
+        args.output.write_text(json.dumps(record, indent=2))
         print(f"wrote {args.output}")
     return 0
 

@@ -92,15 +92,18 @@ class ScheduleConfig:
 @dataclass
 class LossConfig:
     """``label_weights``: label type -> {term: weight}; ``terms``: term name -> LossTerm fields
-    (``kind``, ``level``, ``align_resolution``, ``num_patches``, ``trunc``). Empty: the paper's."""
+    (``kind``, ``level``, ``align_resolution``, ``num_patches``, ``trunc``). Empty: the paper's.
+    ``protocol``: the alignment grid rule of L_glob and L_loc, ``moge`` or ``surge`` (docs/metrics.md)."""
 
     label_weights: dict[str, dict[str, float]] = field(default_factory=dict)
     terms: dict[str, dict[str, Any]] = field(default_factory=dict)
+    protocol: str = "moge"
 
 
 @dataclass
 class EvalConfig:
-    """Held-out evaluation during training, every ``every`` steps (0: never)."""
+    """Held-out evaluation during training, every ``every`` steps (0: never). ``protocol``: ``moge``
+    (MoGe's published evaluation) or ``surge`` (docs/metrics.md)."""
 
     every: int = 0
     sources: list[DataSource] = field(default_factory=list)
@@ -109,6 +112,7 @@ class EvalConfig:
     min_instance_area: int = 1000
     height: int | None = None
     width: int | None = None
+    protocol: str = "moge"
 
 
 @dataclass
@@ -149,6 +153,8 @@ class TrainConfig:
             ("schedule.cooldown_fraction", 0 <= self.schedule.cooldown_fraction < 1, "must be in [0, 1)"),
             ("schedule.timescale", self.schedule.timescale >= 1, "must be >= 1"),
             ("optim.grad_clip", self.optim.grad_clip >= 0, "must be >= 0 (0: no clipping)"),
+            ("loss.protocol", self.loss.protocol in ("moge", "surge"), "must be moge or surge"),
+            ("eval.protocol", self.eval.protocol in ("moge", "surge"), "must be moge or surge"),
         ]
         for key, ok, message in checks:
             if not ok:

@@ -3,7 +3,8 @@
 The model's forward output is its affine-invariant point map; the metrics align it themselves
 (scale + shift), so evaluation needs neither the recovered focal nor the shift. Reported per data set
 and as the mean over data sets: AbsRel_glob, AbsRel_loc (data with instance masks), MAE_normal,
-depth AbsRel and delta1, points delta1.
+depth AbsRel and delta1, points delta1, under the metrics' ``protocol`` (``surge.metrics.PROTOCOLS``:
+``"moge"`` reproduces MoGe's published evaluation, ``"surge"`` is this project's own).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from tqdm import tqdm
 
 from surge.data.moge_format import INDEX_FILE, MoGeBenchmark
 from surge.data.synthetic import SyntheticDataset
-from surge.metrics import MetricAccumulator, evaluate_sample
+from surge.metrics import DEFAULT_PROTOCOL, MetricAccumulator, evaluate_sample, get_protocol
 
 from .config import DataSource
 
@@ -62,8 +63,10 @@ def evaluate_model(
     align_resolution: int = 64,
     size: tuple[int, int] | None = None,
     progress: bool = True,
+    protocol: str = DEFAULT_PROTOCOL,
 ) -> dict[str, dict[str, float]]:
-    """Per-dataset and mean metrics; ``size`` resamples every sample to (height, width) first."""
+    """Per-dataset and mean metrics under ``protocol``; ``size`` resamples every sample to (height, width) first."""
+    get_protocol(protocol)  # a bad name fails before the first forward
     was_training = model.training
     model.eval()
     accumulator = MetricAccumulator()
@@ -76,7 +79,7 @@ def evaluate_model(
                 if sample is None:
                     continue  # logged by the reader
                 pred = predict_points(model, sample["image"], num_tokens)
-                metrics = evaluate_sample(pred, sample["points"], sample["mask"], sample.get("instances"), align_resolution)
+                metrics = evaluate_sample(pred, sample["points"], sample["mask"], sample.get("instances"), align_resolution, protocol)
                 accumulator.add(name, metrics)
     finally:
         model.train(was_training)

@@ -183,7 +183,8 @@ class Trainer:
         )
         self.schedule = LRSchedule(config.schedule, config.steps)
         terms = {**DEFAULT_TERMS, **{name: LossTerm(**values) for name, values in config.loss.terms.items()}}
-        self.losses = LossSet(label_weights=config.loss.label_weights or {k: dict(v) for k, v in DEFAULT_LABEL_WEIGHTS.items()}, terms=terms)
+        self.losses = LossSet(label_weights=config.loss.label_weights or {k: dict(v) for k, v in DEFAULT_LABEL_WEIGHTS.items()}, terms=terms,
+                              protocol=config.loss.protocol)
         self.sources = [build_source(s) for s in config.data.sources]
         self.step = 0
         self._wrapped = None
@@ -420,8 +421,9 @@ class Trainer:
             e = self.config.eval
             datasets = sources_for_eval(e.sources, min_instance_area=e.min_instance_area)
             report = evaluate_model(self.model, datasets, num_tokens=self.config.data.num_tokens, max_samples=e.max_samples,
-                                    align_resolution=e.align_resolution, size=(e.height, e.width) if e.height and e.width else None)
-            flat = {"step": self.step, **{f"{d}/{k}": v for d, m in report.items() for k, v in m.items()}}
+                                    align_resolution=e.align_resolution, size=(e.height, e.width) if e.height and e.width else None,
+                                    protocol=e.protocol)
+            flat = {"step": self.step, "protocol": e.protocol, **{f"{d}/{k}": v for d, m in report.items() for k, v in m.items()}}
             _CsvLog(self.output_dir / "eval_log.csv", None).write(flat)
         self.dist.barrier()
         return report

@@ -13,7 +13,6 @@ from surge.geometry.alignment import (
     align_points_scale_xyz_shift,
     align_points_scale_z_shift,
     alignment_objective,
-    masked_nearest_resize,
     solve_scale,
 )
 
@@ -160,21 +159,3 @@ def test_bad_input_is_named():
     with pytest.raises(TypeError, match="weight"):
         align_points_scale(src, src, torch.ones(10, dtype=torch.long))
 
-
-def test_masked_nearest_resize_against_loop():
-    g = torch.Generator().manual_seed(fresh_seed(0))
-    mask = torch.rand(2, 11, 14, generator=g) > 0.6
-    values = torch.randn(2, 11, 14, 3, generator=g)
-    (out,), valid = masked_nearest_resize(values, mask=mask, size=(4, 5))
-    for b, ti, tj in itertools.product(range(2), range(4), range(5)):
-        best, best_d = None, math.inf
-        for i, j in itertools.product(range(11), range(14)):
-            cy, cx = (i + 0.5) * 4 / 11, (j + 0.5) * 5 / 14
-            if min(int(cy), 3) != ti or min(int(cx), 4) != tj or not mask[b, i, j]:
-                continue
-            d = (cy - ti - 0.5) ** 2 + (cx - tj - 0.5) ** 2
-            if d < best_d - 1e-12:
-                best, best_d = (i, j), d
-        assert bool(valid[b, ti, tj]) == (best is not None)
-        if best is not None:
-            assert torch.equal(out[b, ti, tj], values[b, best[0], best[1]])

@@ -7,7 +7,8 @@ import torch
 
 import surge_ops
 from surge.data.synthetic import render_scene
-from surge.geometry.alignment import align_points_scale_z_shift, masked_nearest_resize
+from surge.geometry.alignment import align_points_scale_z_shift
+from surge.geometry.grids import masked_nearest_resize
 from surge.losses import (
     DEFAULT_TERMS,
     LossSet,
