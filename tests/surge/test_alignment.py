@@ -3,6 +3,7 @@
 import itertools
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -159,3 +160,45 @@ def test_bad_input_is_named():
     with pytest.raises(TypeError, match="weight"):
         align_points_scale(src, src, torch.ones(10, dtype=torch.long))
 
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_moge_objective_against_brute_force(seed):
+    # Quantised predictions tie coordinates with the anchors, where MoGe's comparison of anchors differs.
+    from tests.surge.metric_reference import roe_align
+
+    src, tgt, w = points_problem(seed, n=12, outliers=0.2)
+    src = (src / 0.5).round() * 0.5
+    for objective, protocol in (("moge", "moge"), ("exact", "surge")):
+        scale, shift = align_points_scale_xyz_shift(src, tgt, w, objective=objective)
+        expected_scale, expected_shift = roe_align(src.numpy(), tgt.numpy(), w.numpy(), protocol)
+        assert float(scale) == pytest.approx(expected_scale, rel=1e-9)
+        np.testing.assert_allclose(shift.numpy(), expected_shift, rtol=1e-9, atol=1e-12)
+        scale, shift = align_depth_affine(src[:, 2], tgt[:, 2], w, objective=objective)
+        expected_scale, expected_shift = roe_align(src[:, 2:].numpy(), tgt[:, 2:].numpy(), w.numpy(), protocol)
+        assert (float(scale), float(shift)) == pytest.approx((expected_scale, float(expected_shift[0])), rel=1e-9, abs=1e-12)
+    with pytest.raises(ValueError, match="objective must be one of 'exact', 'moge', got 'l2'"):
+        align_points_scale_xyz_shift(src, tgt, w, objective="l2")
+
+
+@pytest.mark.parametrize("objective", ["exact", "moge"])
+def test_degenerate_samples_are_the_same_under_both_objectives(objective):
+    g = torch.Generator().manual_seed(fresh_seed(9))
+    src, tgt = torch.randn(2, 4, 6, 3, generator=g, dtype=D)
+    w = 0.5 + torch.rand(4, 6, generator=g, dtype=D)
+    w[0] = 0  # no valid point
+    w[1, [0, 1, 3, 4, 5]] = 0  # one valid point
+    src[2] = src[2, 0]  # every point the same: a constant prediction
+    scale, shift = align_points_scale_xyz_shift(src, tgt, w, objective=objective)
+    assert scale[0] == 0 and torch.equal(shift[0], torch.zeros(3, dtype=D))
+    assert scale[1] == 0 and torch.equal(shift[1], tgt[1, 2])  # the one point lands on its label
+    # No scale is determined: the shift puts the best anchor (exact objective) on its label.
+    best = min(range(6), key=lambda k: float((w[2, :, None] * (tgt[2] - tgt[2, k]).abs()).sum()))
+    assert scale[2] == 0 and torch.equal(shift[2], tgt[2, best])
+    alone = align_points_scale_xyz_shift(src[3], tgt[3], w[3], objective=objective)
+    assert float(scale[3]) == pytest.approx(float(alone[0]), rel=1e-12) and scale[3] != 0
+    # With a z shift only, x and y still set the scale of one point; its z lands on the label.
+    z_scale, z_shift = align_points_scale_z_shift(src[1], tgt[1], w[1], objective=objective)
+    assert float(z_scale * src[1, 2, 2] + z_shift[2]) == pytest.approx(float(tgt[1, 2, 2]), rel=1e-12)
+    d_scale, d_shift = align_depth_affine(src[1, :, 2], tgt[1, :, 2], w[1], objective=objective)
+    assert d_scale == 0 and d_shift == tgt[1, 2, 2]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import torch
 
 from tests.seeding import fresh_seed
 from surge.geometry import (
+    IllPosedMapWarning,
     depth_to_points,
     focal_to_intrinsics,
     fov_x_to_focal,
@@ -19,6 +21,7 @@ from surge.geometry import (
     point_map_normals,
     recover_focal_shift,
 )
+from surge.geometry.camera import RUNAWAY_SHIFT_RATIO
 
 
 @pytest.mark.parametrize("width, height", [(7, 5), (16, 16), (3, 11)])
@@ -114,6 +117,64 @@ def test_noisy_maps_reach_the_least_squares_optimum():
 
         reference = least_squares(residual, x0=0.0, method="lm", xtol=1e-12, ftol=1e-12).x[0]
         assert math.isclose(shift[b].item(), reference, rel_tol=1e-5, abs_tol=1e-6)
+
+
+def view_plane_map(height, width, xy_of_uv, depth):
+    """A point map whose xy is ``xy_of_uv(uv)`` at the given depth map (float64)."""
+    uv = normalized_view_plane_uv(width, height, dtype=torch.float64)
+    return torch.cat([xy_of_uv(uv), depth[..., None]], -1)
+
+
+def profiled_cost(points, shift):
+    """MoGe's objective with the best focal for ``shift`` (float64 numpy, every pixel)."""
+    height, width = points.shape[:2]
+    uv = normalized_view_plane_uv(width, height, dtype=torch.float64).reshape(-1, 2).numpy()
+    xyz = points.reshape(-1, 3).numpy()
+    return projection_cost(uv, xyz, shift), (lambda p: (p * uv).sum() / (p * p).sum())(xyz[:, :2] / (xyz[:, 2:] + shift))
+
+
+def test_fronto_parallel_plane_keeps_the_start_with_a_warning():
+    # Constant z: every shift fits exactly, with a focal that grows with it. The start (0) is kept,
+    # with the focal that is exact there; the well-posed map of the batch is untouched.
+    plane = view_plane_map(48, 64, lambda uv: uv * 2.5 / 1.3, torch.full((48, 64), 2.5, dtype=torch.float64))
+    assert max(profiled_cost(plane, s)[0] for s in (-2.0, 0.0, 5.0, 1e3)) < 1e-20  # flat: the problem is ill-posed
+    exact, _ = synthetic_point_map(1, 48, 64, 0.9)
+    exact[..., 2] -= 0.6
+    for dtype in (torch.float64, torch.float32):
+        with pytest.warns(IllPosedMapWarning, match="1 of 2 point maps"):
+            focal, shift = recover_focal_shift(torch.cat([plane[None], exact]).to(dtype))
+        assert shift[0] == 0 and float(focal[0]) == pytest.approx(1.3, rel=1e-6)
+        assert float(shift[1]) == pytest.approx(0.6, rel=1e-4) and float(focal[1]) == pytest.approx(0.9, rel=1e-4)
+
+
+def test_map_with_its_optimum_at_infinity_is_bounded_with_a_warning():
+    # Orthographic-looking: xy proportional to uv whatever z is. The objective falls towards an infinite
+    # shift (an ever longer lens), where MoGe's solver stops wherever its ftol says.
+    g = torch.Generator().manual_seed(fresh_seed(11))
+    ortho = view_plane_map(64, 64, lambda uv: 0.8 * uv, 1 + torch.rand(64, 64, generator=g, dtype=torch.float64))  # 64 x 64: no resampling
+    costs = [profiled_cost(ortho, s)[0] for s in (0.0, 10.0, 1e3, 1e5)]
+    assert all(a > b for a, b in zip(costs, costs[1:]))
+    with pytest.warns(IllPosedMapWarning, match="1 of 1 point maps"):
+        focal, shift = recover_focal_shift(ortho[None])
+    assert shift.item() == 0 and focal.item() == pytest.approx(profiled_cost(ortho, 0.0)[1], rel=1e-9)
+
+
+def test_random_maps_give_bounded_answers():
+    # A noisy pinhole map is well posed (no warning; the least-squares optimum is tested above). Random
+    # points are no pinhole view at all: the answer stays bounded, in front of the camera, and warned.
+    well_posed, _ = synthetic_point_map(1, 32, 40, 1.2, seed=5)
+    well_posed = well_posed + 0.02 * torch.randn(well_posed.shape, generator=torch.Generator().manual_seed(fresh_seed(6)), dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IllPosedMapWarning)
+        recover_focal_shift(well_posed)
+    g = torch.Generator().manual_seed(fresh_seed(12))
+    noise = torch.randn(4, 32, 40, 3, generator=g, dtype=torch.float64)
+    noise[..., 2] = noise[..., 2].abs() + 0.5
+    with pytest.warns(IllPosedMapWarning):
+        focal, shift = recover_focal_shift(noise)
+    z = noise[..., 2].reshape(4, -1)
+    assert torch.isfinite(focal).all() and torch.isfinite(shift).all()
+    assert (shift.abs() <= RUNAWAY_SHIFT_RATIO * z.abs().amax(-1)).all() and (z.amin(-1) + shift > 0).all()
 
 
 def test_intrinsics_and_fov_conventions():

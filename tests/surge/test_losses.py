@@ -6,10 +6,11 @@ import pytest
 import torch
 
 import surge_ops
+from tests.surge.metric_reference import CELLS
 from surge.data.synthetic import render_scene
 from surge.geometry.alignment import align_points_scale_z_shift
-from surge.geometry.grids import masked_nearest_resize
 from surge.losses import (
+    DEFAULT_LOSS_PROTOCOL,
     DEFAULT_TERMS,
     LossSet,
     LossTerm,
@@ -42,14 +43,18 @@ def gens(n, seed=0):
     return [torch.Generator().manual_seed(seed + i) for i in range(n)]
 
 
-def test_global_loss_matches_its_definition():
+@pytest.mark.parametrize("protocol", ["moge", "surge"])
+def test_global_loss_matches_its_definition(protocol):
     gt, mask, _ = batch()
     pred = noisy(gt, mask)
-    loss, scale = global_point_loss(pred, gt, mask, align_resolution=12)
+    loss, scale = global_point_loss(pred, gt, mask, align_resolution=16, protocol=protocol)
     for b in range(2):  # float64 reference from the definition (alignment tested separately)
-        (p_lr, g_lr), m_lr = masked_nearest_resize(pred[b], gt[b].nan_to_num(1.0), mask=mask[b], size=(12, 12))
-        w = m_lr / g_lr[..., 2].clamp_min(1e-2)
-        s, t = align_points_scale_z_shift(p_lr.reshape(-1, 3), g_lr.reshape(-1, 3), w.reshape(-1).double(), 1.0)
+        # 40 x 52 onto 16 x 16: ratios 2.5 and 3.25, where the grid rules pick different pixels.
+        cells = [c for c in CELLS[protocol](mask[b].numpy(), 16, 16) if c is not None]
+        rows, cols = torch.tensor([c[0] for c in cells]), torch.tensor([c[1] for c in cells])
+        p_lr, g_lr = pred[b, rows, cols], gt[b, rows, cols]
+        w = 1 / g_lr[..., 2].clamp_min(1e-2)
+        s, t = align_points_scale_z_shift(p_lr, g_lr, w, 1.0)
         weight = mask[b] / gt[b, ..., 2].nan_to_num(1.0)
         weight = weight.clamp_max(10 * weight[mask[b]].mean())
         ref = ((s * pred[b] + t - gt[b].nan_to_num(1.0)).abs() * weight[..., None]).mean()
@@ -153,6 +158,55 @@ def test_gradients_are_finite_and_nan_labels_are_ignored():
     total, _ = LossSet(label_weights=weights, terms=terms)(pred, gt.float(), mask, K.float(), ["synthetic"] * 2, gens(2))
     total.sum().backward()
     assert torch.isfinite(total).all() and torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
+def test_loss_grids_follow_the_protocol_and_moge_is_the_default():
+    gt, mask, K = batch(seeds=(3, 4))
+    pred = noisy(gt, mask, seed=5)
+    focal = focal_from_intrinsics(K)
+    glob = {p: global_point_loss(pred, gt, mask, align_resolution=16, protocol=p) for p in ("moge", "surge")}
+    assert DEFAULT_LOSS_PROTOCOL == "moge"
+    torch.testing.assert_close(global_point_loss(pred, gt, mask, align_resolution=16), glob["moge"], rtol=0, atol=0)
+    assert not torch.allclose(glob["moge"][0], glob["surge"][0], rtol=1e-6, atol=0)
+    # 40 x 52 patches of level 4 are 19 x 19 pixels, onto 8 x 8 grids (ratio 2.375).
+    kwargs = dict(level=4, align_resolution=8, num_patches=16)
+    loc = {p: local_point_loss(pred, gt, mask, focal, glob[p][1], generators=gens(2), protocol=p, **kwargs) for p in ("moge", "surge")}
+    assert not torch.allclose(loc["moge"], loc["surge"], rtol=1e-6, atol=0)
+    # LossSet hands its protocol to both terms.
+    terms = {"glob": LossTerm("glob", align_resolution=16), "loc4": LossTerm("loc", 4, 8, 16)}
+    for protocol in ("moge", "surge"):
+        _, values = LossSet(label_weights={"lidar": {"glob": 1.0, "loc4": 1.0}}, terms=terms, protocol=protocol)(
+            pred, gt, mask, K, ["lidar"] * 2, gens(2))
+        torch.testing.assert_close(values["glob"], glob[protocol][0], rtol=0, atol=0)
+        torch.testing.assert_close(values["loc4"], loc[protocol], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="protocol must be one of 'moge', 'surge', got 'exact'"):
+        LossSet(protocol="exact")
+    with pytest.raises(ValueError, match="protocol"):
+        global_point_loss(pred, gt, mask, protocol="MoGe")
+
+
+@pytest.mark.parametrize("protocol", ["moge", "surge"])
+def test_degenerate_samples_cost_nothing(protocol):
+    # A batch where nothing is valid, and one whose samples have no valid pixel or a single one (MoGe's
+    # solvers raise IndexError on the first and return garbage scales for the others).
+    gt, mask, K = batch(seeds=(1, 2, 3))
+    focal = focal_from_intrinsics(K)
+    pred = noisy(gt, mask).requires_grad_()
+    kwargs = dict(level=4, align_resolution=8, num_patches=8, protocol=protocol)
+    nothing = torch.zeros_like(mask)
+    loss, scale = global_point_loss(pred, gt, nothing, align_resolution=16, protocol=protocol)
+    loc = local_point_loss(pred, gt, nothing, focal, scale, generators=gens(3), **kwargs)
+    (loss.sum() + loc.sum()).backward()
+    assert torch.equal(loss, torch.zeros(3, dtype=D)) and torch.equal(scale, torch.zeros(3, dtype=D))
+    assert torch.equal(loc, torch.zeros(3, dtype=D)) and torch.equal(pred.grad, torch.zeros_like(pred))
+    partial = mask.clone()
+    partial[0] = False
+    partial[1] = False
+    partial[1, 10, 20] = True
+    loss, scale = global_point_loss(pred.detach(), gt, partial, align_resolution=16, protocol=protocol)
+    assert loss[0] == 0 and loss[1] == 0 and scale[0] == 0 and scale[1] == 0
+    alone, _ = global_point_loss(pred.detach()[2:], gt[2:], partial[2:], align_resolution=16, protocol=protocol)
+    assert float(loss[2]) == pytest.approx(float(alone[0]), rel=1e-12) and loss[2] > 0
 
 
 def test_configuration_errors_are_named():

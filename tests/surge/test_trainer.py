@@ -217,13 +217,44 @@ def test_eval_command_reports_per_dataset_and_mean(tmp_path, capsys):
     run(tiny_config(tmp_path / "run", steps=2))
     for name, seed in (("a", 0), ("b", 5)):
         write_benchmark(tmp_path / "data" / name, [render_scene(seed + i, 30, 40) for i in range(2)])
-    code = main(["eval", "--checkpoint", str(tmp_path / "run"), "--data", str(tmp_path / "data"), "--num-tokens", "12",
-                 "--align-resolution", "16", "--min-instance-area", "20", "--output", str(tmp_path / "r.json")])
-    assert code == 0
-    printed = capsys.readouterr().out
-    assert "abs_rel_glob" in printed and "mae_normal" in printed
-    import json
+    common = ["eval", "--checkpoint", str(tmp_path / "run"), "--data", str(tmp_path / "data"), "--num-tokens", "12",
+              "--align-resolution", "16", "--min-instance-area", "20"]
+    reports = {}
+    for protocol, extra in (("moge", []), ("surge", ["--protocol", "surge"])):
+        assert main([*common, *extra, "--output", str(tmp_path / f"{protocol}.json")]) == 0
+        printed = capsys.readouterr().out
+        assert f"protocol: {protocol}" in printed and "abs_rel_glob" in printed and "mae_normal" in printed
+        import json
 
-    report = json.loads((tmp_path / "r.json").read_text())
-    assert set(report) == {"a", "b", "mean"} and report["mean"]["abs_rel_glob"] > 0
+        record = json.loads((tmp_path / f"{protocol}.json").read_text())
+        assert record["protocol"] == protocol and record["align_resolution"] == 16
+        reports[protocol] = record["metrics"]
+        assert set(reports[protocol]) == {"a", "b", "mean"} and reports[protocol]["mean"]["abs_rel_glob"] > 0
+    assert reports["moge"]["mean"]["mae_normal"] == reports["surge"]["mean"]["mae_normal"]  # no alignment there
+    assert reports["moge"]["mean"]["abs_rel_glob"] != reports["surge"]["mean"]["abs_rel_glob"]
     assert main(["eval", "--checkpoint", str(tmp_path / "nothing"), "--data", str(tmp_path / "data")]) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        main([*common, "--protocol", "MoGe"])
+    assert exit_info.value.code == 2 and "invalid choice: 'MoGe'" in capsys.readouterr().err
+
+
+def test_training_takes_its_protocols_and_logs_the_evaluation_one(tmp_path):
+    values = tiny_config(tmp_path, steps=2, **{
+        "loss.protocol": "surge",
+        "eval": {"every": 2, "sources": [{"name": "held", "num_scenes": 1, "seed": 9}], "max_samples": 1,
+                 "align_resolution": 8, "min_instance_area": 4, "height": 30, "width": 32, "protocol": "surge"},
+    })
+    trainer, _ = run(values)
+    assert trainer.losses.protocol == "surge"
+    import csv
+
+    with (tmp_path / "eval_log.csv").open(newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["protocol"] == "surge" and row["step"] == "2" and float(row["held/abs_rel_glob"]) > 0
+    defaults = config_from_dict(tiny_config(tmp_path / "defaults"))
+    assert defaults.loss.protocol == "moge" and defaults.eval.protocol == "moge"
+    from surge.train.config import ConfigError
+
+    for key, override in (("loss.protocol", {"loss.protocol": "exact"}), ("eval.protocol", {"eval": {"protocol": "exact"}})):
+        with pytest.raises(ConfigError, match=f"{key} must be moge or surge, got 'exact'"):
+            config_from_dict(tiny_config(tmp_path / "bad", **override))
