@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -115,13 +116,19 @@ def _check(pred: Tensor, gt: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tens
     return pred.double(), torch.where(mask[..., None], gt, 1.0).double(), mask
 
 
+def _check_instances(instances: Tensor, mask: Tensor) -> None:
+    if instances.shape != mask.shape:
+        raise ValueError(f"instances must be [H, W] = {tuple(mask.shape)}, got {tuple(instances.shape)}")
+
+
 def _grid_cells(mask: Tensor, resolution: int, protocol: Protocol) -> Tensor:
     """Flat pixel indices of the valid cells of the alignment grid over ``mask`` (MoGe's may repeat a pixel)."""
     source, valid = grid_sources(mask, (resolution, resolution), protocol.grid)
     return source[valid]
 
 
-def _aligned_points(pred: Tensor, gt: Tensor, cells: Tensor, weight: Tensor, protocol: Protocol, apply_to: Tensor) -> Tensor:
+def _aligned_points(pred: Tensor, gt: Tensor, cells: Tensor, weight: Callable[[Tensor], Tensor], protocol: Protocol,
+                    apply_to: Tensor) -> Tensor:
     """``apply_to`` after the scale + xyz-shift ROE alignment of ``pred`` onto ``gt`` on ``cells``."""
     pred_lr, gt_lr = pred.reshape(-1, 3)[cells], gt.reshape(-1, 3)[cells]
     scale, shift = align_points_scale_xyz_shift(pred_lr, gt_lr, weight(gt_lr), objective=protocol.objective)
@@ -194,8 +201,7 @@ def abs_rel_loc(
     id is one region. nan when no instance qualifies."""
     protocol = get_protocol(protocol)
     pred, gt, mask = _check(pred, gt, mask)
-    if instances.shape != mask.shape:
-        raise ValueError(f"instances must be [H, W] = {tuple(mask.shape)}, got {tuple(instances.shape)}")
+    _check_instances(instances, mask)
     global_cells = _grid_cells(mask, align_resolution, protocol)
     return _local_abs_rel(pred, gt, mask, instances, global_cells, align_resolution, protocol)
 
@@ -255,8 +261,7 @@ def evaluate_sample(
         **depth_metrics(pred[..., 2], gt[..., 2], valid, align_resolution, protocol),
     }
     if instances is not None:
-        if instances.shape != valid.shape:
-            raise ValueError(f"instances must be [H, W] = {tuple(valid.shape)}, got {tuple(instances.shape)}")
+        _check_instances(instances, valid)
         result["abs_rel_loc"] = _local_abs_rel(pred_d, gt_d, valid, instances, cells, align_resolution, protocol)
     return result
 

@@ -161,20 +161,26 @@ def test_map_with_its_optimum_at_infinity_is_bounded_with_a_warning():
 
 def test_random_maps_give_bounded_answers():
     # A noisy pinhole map is well posed (no warning; the least-squares optimum is tested above). Random
-    # points are no pinhole view at all: the answer stays bounded, in front of the camera, and warned.
+    # points are no pinhole view at all: every answer stays bounded and in front of the camera; a map
+    # that is not flagged (and so keeps the start, 0) ends at a local minimum with a positive focal.
     well_posed, _ = synthetic_point_map(1, 32, 40, 1.2, seed=5)
     well_posed = well_posed + 0.02 * torch.randn(well_posed.shape, generator=torch.Generator().manual_seed(fresh_seed(6)), dtype=torch.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("error", IllPosedMapWarning)
         recover_focal_shift(well_posed)
     g = torch.Generator().manual_seed(fresh_seed(12))
-    noise = torch.randn(4, 32, 40, 3, generator=g, dtype=torch.float64)
+    noise = torch.randn(6, 64, 64, 3, generator=g, dtype=torch.float64)  # 64 x 64: no resampling
     noise[..., 2] = noise[..., 2].abs() + 0.5
-    with pytest.warns(IllPosedMapWarning):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IllPosedMapWarning)
         focal, shift = recover_focal_shift(noise)
-    z = noise[..., 2].reshape(4, -1)
+    z = noise[..., 2].reshape(6, -1)
     assert torch.isfinite(focal).all() and torch.isfinite(shift).all()
     assert (shift.abs() <= RUNAWAY_SHIFT_RATIO * z.abs().amax(-1)).all() and (z.amin(-1) + shift > 0).all()
+    for b in torch.nonzero(shift != 0)[:, 0].tolist():
+        s, step = shift[b].item(), 1e-4 * max(abs(shift[b].item()), 1.0)
+        assert focal[b] > 0
+        assert profiled_cost(noise[b], s)[0] <= min(profiled_cost(noise[b], s + d)[0] for d in (-step, step)) * (1 + 1e-12)
 
 
 def test_intrinsics_and_fov_conventions():

@@ -199,7 +199,7 @@ def test_grid_windows_at_a_non_integer_ratio():
 
 
 def test_random_scenes_match_the_reference_in_both_protocols():
-    for seed, (height, width) in enumerate([(18, 22), (9, 13)]):  # the second is smaller than the grid
+    for seed, (height, width) in enumerate([(18, 22), (6, 7)]):  # the second is smaller than the 8 x 8 grid
         gt, mask, instances = small_scene(20 + seed, height, width, holes=0.2)
         assert_metrics_match_reference(noisy(gt, seed), gt, mask, instances, 8)
 
