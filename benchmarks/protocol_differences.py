@@ -23,6 +23,7 @@ import pathlib
 import sys
 
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
@@ -103,7 +104,8 @@ def loss_changes(gt, mask, intrinsics, pred) -> dict[str, float]:
     return changes
 
 
-def measure(sizes, scenes: int, holes: float, small_scale: float, behind: float, resolution: int = 64, seed: int = 0):
+def measure(sizes, scenes: int, holes: float, small_scale: float, behind: float, resolution: int = 64, seed: int = 0,
+            progress: bool = False):
     """``{row: {quantity: [relative changes over scenes and sizes]}}``."""
     rows: dict[str, dict[str, list[float]]] = {name: {} for name in ("cells", *SWITCHES, "losses")}
 
@@ -111,22 +113,26 @@ def measure(sizes, scenes: int, holes: float, small_scale: float, behind: float,
         for name, value in changes.items():
             rows[row].setdefault(name, []).append(value)
 
-    for size in sizes:
-        for index in range(seed, seed + scenes):
-            gt, mask, instances, intrinsics, g = scene(index, size, holes)
-            pred = prediction(gt, g)
-            (a, va), (b, vb) = (grid_sources(mask, (resolution, resolution), rule) for rule in ("moge", "surge"))
-            add("cells", {f"{size[0]}x{size[1]}": float(((va != vb) | (va & (a != b))).double().mean())})
-            inputs = {
-                "grid": (pred, gt), "instances": (pred, gt), "objective": (pred.to(torch.bfloat16).double(), gt),
-                "denominators": (pred * small_scale, gt * small_scale), "delta1": (behind_the_camera(pred, gt, mask, behind), gt),
-            }
-            for row, (switch, names) in SWITCHES.items():
-                p, t = inputs[row]
-                moge = evaluate_sample(p, t, mask, instances, resolution, MOGE)
-                switched = evaluate_sample(p, t, mask, instances, resolution, dataclasses.replace(MOGE, name=row, **switch))
-                add(row, relative_change(switched, moge, names))
-            add("losses", loss_changes(gt, mask, intrinsics, pred))
+    work = [(size, index) for size in sizes for index in range(seed, seed + scenes)]
+    for size, index in tqdm(work, desc="scenes", disable=not progress):
+        gt, mask, instances, intrinsics, g = scene(index, size, holes)
+        pred = prediction(gt, g)
+        (a, va), (b, vb) = (grid_sources(mask, (resolution, resolution), rule) for rule in ("moge", "surge"))
+        add("cells", {f"{size[0]}x{size[1]}": float(((va != vb) | (va & (a != b))).double().mean())})
+        plain = (pred, gt)
+        inputs = {
+            "grid": plain, "instances": plain, "objective": (pred.to(torch.bfloat16).double(), gt),
+            "denominators": (pred * small_scale, gt * small_scale), "delta1": (behind_the_camera(pred, gt, mask, behind), gt),
+        }
+        baselines = {}  # rows on the same input share MoGe's values
+        for row, (switch, names) in SWITCHES.items():
+            p, t = inputs[row]
+            if id(p) not in baselines:
+                baselines[id(p)] = evaluate_sample(p, t, mask, instances, resolution, MOGE)
+            moge = baselines[id(p)]
+            switched = evaluate_sample(p, t, mask, instances, resolution, dataclasses.replace(MOGE, name=row, **switch))
+            add(row, relative_change(switched, moge, names))
+        add("losses", loss_changes(gt, mask, intrinsics, pred))
     return rows
 
 
@@ -151,7 +157,7 @@ def main(argv=None) -> int:
     parser.add_argument("--resolution", type=int, default=64, help="metric alignment grid side (MoGe: 64)")
     parser.add_argument("--output", type=pathlib.Path, metavar="FILE.md", help="also write the table here")
     args = parser.parse_args(argv)
-    text = table(measure(args.sizes, args.scenes, args.holes, args.small_scale, args.behind, args.resolution))
+    text = table(measure(args.sizes, args.scenes, args.holes, args.small_scale, args.behind, args.resolution, progress=True))
     print(text)
     if args.output:
         args.output.write_text(text + "\n")
