@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import math
 import pathlib
+import statistics
 import sys
 
 import torch
@@ -137,11 +138,11 @@ def measure(sizes, scenes: int, holes: float, small_scale: float, behind: float,
 
 
 def table(rows) -> str:
+    """Markdown: per row and quantity the high median and the largest value over scenes and sizes."""
     lines = ["| difference | quantity | median | max |", "| --- | --- | --- | --- |"]
     for row, quantities in rows.items():
         for name, values in quantities.items():
-            ordered = sorted(values)
-            lines.append(f"| {row} | {name} | {ordered[len(ordered) // 2]:.1e} | {ordered[-1]:.1e} |")
+            lines.append(f"| {row} | {name} | {statistics.median_high(values):.1e} | {max(values):.1e} |")
     return "\n".join(lines)
 
 
