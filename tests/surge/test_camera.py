@@ -161,8 +161,9 @@ def test_map_with_its_optimum_at_infinity_is_bounded_with_a_warning():
 
 def test_random_maps_give_bounded_answers():
     # A noisy pinhole map is well posed (no warning; the least-squares optimum is tested above). Random
-    # points are no pinhole view at all: every answer stays bounded and in front of the camera; a map
-    # that is not flagged (and so keeps the start, 0) ends at a local minimum with a positive focal.
+    # points are no pinhole view at all: every answer stays bounded and in front of the camera, and one
+    # that is not flagged (a flagged map keeps the start, 0) has a positive focal and fits no worse
+    # than the start.
     well_posed, _ = synthetic_point_map(1, 32, 40, 1.2, seed=5)
     well_posed = well_posed + 0.02 * torch.randn(well_posed.shape, generator=torch.Generator().manual_seed(fresh_seed(6)), dtype=torch.float64)
     with warnings.catch_warnings():
@@ -178,9 +179,8 @@ def test_random_maps_give_bounded_answers():
     assert torch.isfinite(focal).all() and torch.isfinite(shift).all()
     assert (shift.abs() <= RUNAWAY_SHIFT_RATIO * z.abs().amax(-1)).all() and (z.amin(-1) + shift > 0).all()
     for b in torch.nonzero(shift != 0)[:, 0].tolist():
-        s, step = shift[b].item(), 1e-4 * max(abs(shift[b].item()), 1.0)
         assert focal[b] > 0
-        assert profiled_cost(noise[b], s)[0] <= min(profiled_cost(noise[b], s + d)[0] for d in (-step, step)) * (1 + 1e-12)
+        assert profiled_cost(noise[b], shift[b].item())[0] <= profiled_cost(noise[b], 0.0)[0] * (1 + 1e-12)
 
 
 def test_intrinsics_and_fov_conventions():

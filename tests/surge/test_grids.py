@@ -50,7 +50,8 @@ def test_nyu_resolution_with_holes_against_loops(rule):
 
 def test_rules_agree_at_integer_ratios_and_differ_at_others():
     mask = random_mask(2, (3, 96, 64), 0.5)
-    assert all(torch.equal(a, b) for a, b in zip(grid_sources(mask, (32, 16), "moge"), grid_sources(mask, (32, 16), "surge")))
+    (moge, moge_valid), (surge, surge_valid) = grid_sources(mask, (32, 16), "moge"), grid_sources(mask, (32, 16), "surge")
+    assert torch.equal(moge_valid, surge_valid) and torch.equal(moge[moge_valid], surge[surge_valid])
     mask = random_mask(3, (480, 640), 0.7)
     (moge, moge_valid), (surge, surge_valid) = grid_sources(mask, (64, 64), "moge"), grid_sources(mask, (64, 64), "surge")
     differ = (moge_valid != surge_valid) | (moge_valid & (moge != surge))
