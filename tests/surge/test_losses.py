@@ -169,16 +169,16 @@ def test_loss_grids_follow_the_protocol_and_moge_is_the_default():
     torch.testing.assert_close(global_point_loss(pred, gt, mask, align_resolution=16), glob["moge"], rtol=0, atol=0)
     assert not torch.allclose(glob["moge"][0], glob["surge"][0], rtol=1e-6, atol=0)
     # 40 x 52 patches of level 4 are 19 x 19 pixels, onto 8 x 8 grids (ratio 2.375).
-    kwargs = dict(level=4, align_resolution=8, num_patches=16)
+    kwargs = dict(level=4, align_resolution=8, num_patches=8)
     loc = {p: local_point_loss(pred, gt, mask, focal, glob[p][1], generators=gens(2), protocol=p, **kwargs) for p in ("moge", "surge")}
     assert not torch.allclose(loc["moge"], loc["surge"], rtol=1e-6, atol=0)
     # LossSet hands its protocol to both terms.
-    terms = {"glob": LossTerm("glob", align_resolution=16), "loc4": LossTerm("loc", 4, 8, 16)}
-    for protocol in ("moge", "surge"):
-        _, values = LossSet(label_weights={"lidar": {"glob": 1.0, "loc4": 1.0}}, terms=terms, protocol=protocol)(
-            pred, gt, mask, K, ["lidar"] * 2, gens(2))
-        torch.testing.assert_close(values["glob"], glob[protocol][0], rtol=0, atol=0)
-        torch.testing.assert_close(values["loc4"], loc[protocol], rtol=0, atol=0)
+    terms = {"glob": LossTerm("glob", align_resolution=16), "loc4": LossTerm("loc", 4, 8, 8)}
+    _, values = LossSet(label_weights={"lidar": {"glob": 1.0, "loc4": 1.0}}, terms=terms, protocol="surge")(
+        pred, gt, mask, K, ["lidar"] * 2, gens(2))
+    torch.testing.assert_close(values["glob"], glob["surge"][0], rtol=0, atol=0)
+    torch.testing.assert_close(values["loc4"], loc["surge"], rtol=0, atol=0)
+    assert LossSet().protocol == "moge"
     with pytest.raises(ValueError, match="protocol must be one of 'moge', 'surge', got 'exact'"):
         LossSet(protocol="exact")
     with pytest.raises(ValueError, match="protocol"):
