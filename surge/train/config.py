@@ -16,6 +16,7 @@ from typing import Any
 
 from surge import validation as check
 from surge.losses import DEFAULT_LABEL_WEIGHTS, DEFAULT_TERMS, LossTerm
+from surge.metrics import PROTOCOLS
 
 __all__ = [
     "ConfigError",
@@ -166,10 +167,12 @@ class ScheduleConfig:
 @dataclass
 class LossConfig:
     """``label_weights``: label type -> {term: weight}; ``terms``: term name -> LossTerm fields
-    (``kind``, ``level``, ``align_resolution``, ``num_patches``, ``trunc``). Empty: the paper's."""
+    (``kind``, ``level``, ``align_resolution``, ``num_patches``, ``trunc``). Empty: the paper's.
+    ``protocol``: the alignment grid rule of L_glob and L_loc, ``moge`` or ``surge`` (docs/metrics.md)."""
 
     label_weights: dict[str, dict[str, float]] = field(default_factory=dict)
     terms: dict[str, LossTerm] = field(default_factory=dict)
+    protocol: str = "moge"
 
     def effective_terms(self) -> dict[str, LossTerm]:
         return {**DEFAULT_TERMS, **self.terms}
@@ -178,6 +181,7 @@ class LossConfig:
         return self.label_weights or {label: dict(weights) for label, weights in DEFAULT_LABEL_WEIGHTS.items()}
 
     def validate(self) -> None:
+        check.choice("protocol", self.protocol, PROTOCOLS)
         for name, term in check.mapping("terms", self.terms).items():
             if not isinstance(term, LossTerm):
                 raise check.InvalidType(f"terms.{name}", "must be a LossTerm (kind, level, align_resolution, ...)", term)
@@ -192,7 +196,8 @@ class LossConfig:
 
 @dataclass
 class EvalConfig:
-    """Held-out evaluation during training, every ``every`` steps (0: never)."""
+    """Held-out evaluation during training, every ``every`` steps (0: never). ``protocol``: ``moge``
+    (MoGe's published evaluation) or ``surge`` (docs/metrics.md)."""
 
     every: int = 0
     sources: list[DataSource] = field(default_factory=list)
@@ -201,9 +206,11 @@ class EvalConfig:
     min_instance_area: int = 1000
     height: int | None = None
     width: int | None = None
+    protocol: str = "moge"
 
     def validate(self) -> None:
         check.integer_at_least("every", self.every, 0)
+        check.choice("protocol", self.protocol, PROTOCOLS)
         check.sequence("sources", self.sources, min_length=1 if self.every else 0)
         check.integer_at_least("max_samples", self.max_samples, 1)
         check.integer_at_least("align_resolution", self.align_resolution, 1)

@@ -256,7 +256,8 @@ class Trainer:
             weight_decay=config.optim.weight_decay
         )
         self.schedule = LRSchedule(config.schedule, config.steps)
-        self.losses = LossSet(label_weights=config.loss.effective_label_weights(), terms=config.loss.effective_terms())
+        self.losses = LossSet(label_weights=config.loss.effective_label_weights(), terms=config.loss.effective_terms(),
+                              protocol=config.loss.protocol)
         self.sources = [_source(f"data.sources[{i}]", s) for i, s in enumerate(config.data.sources)]
         self.step = 0
         self._wrapped = None
@@ -557,8 +558,9 @@ class Trainer:
             e = self.config.eval
             datasets = sources_for_eval(e.sources, min_instance_area=e.min_instance_area)
             report = evaluate_model(self.model, datasets, num_tokens=self.config.data.num_tokens, max_samples=e.max_samples,
-                                    align_resolution=e.align_resolution, size=(e.height, e.width) if e.height and e.width else None)
-            flat = {"step": self.step, **{f"{d}/{k}": v for d, m in report.items() for k, v in m.items()}}
+                                    align_resolution=e.align_resolution, size=(e.height, e.width) if e.height and e.width else None,
+                                    protocol=e.protocol)
+            flat = {"step": self.step, "protocol": e.protocol, **{f"{d}/{k}": v for d, m in report.items() for k, v in m.items()}}
             _CsvLog(self.output_dir / "eval_log.csv", None).write(flat)
         self.dist.barrier()
         return report
