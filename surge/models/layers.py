@@ -1,4 +1,5 @@
-"""Small layers shared by the decoders: LayerScale, norm/activation factories and the 2x upsampler.
+"""Small layers shared by the decoders: LayerScale, norm/activation factories, the 2x upsampler and the
+decoder interface (``PointDecoder``, ``StagedDecoder``).
 
 Parameter names follow the released SurGe implementation (``gamma``, ``resample``, ``refine``) so
 that its checkpoints load with ``strict=True``.
@@ -127,7 +128,38 @@ def run_block(block: nn.Module, *args, checkpointed: bool):
     return block(*args)
 
 
-class StagedDecoder(nn.Module):
+class PointDecoder(nn.Module):
+    """What ``SurGe`` needs of a decoder (``points_head``): ``num_stages`` inputs, one per resolution
+    level l (the token grid times 2^l), given channels-last to ``forward_channels_last``, whose last
+    output is the point map at 16x the token grid; and ``set_grad_checkpointing``. ``forward`` is the
+    released NCHW interface around ``forward_channels_last``."""
+
+    @property
+    def num_stages(self) -> int:
+        raise NotImplementedError
+
+    def set_grad_checkpointing(self, enable: bool = True) -> "PointDecoder":
+        raise NotImplementedError
+
+    def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor | None]:
+        raise NotImplementedError
+
+    def _check_features(self, features: Sequence[Tensor | None]) -> None:
+        if len(features) != self.num_stages:
+            raise ValueError(f"{type(self).__name__} has {self.num_stages} stages but got {len(features)} features")
+
+    def forward(self, in_features: Sequence[Tensor | None]) -> list[Tensor | None]:
+        """The released interface: features [..., C, H, W] (NCHW, any leading batch dims) in and out."""
+        first = next(x for x in in_features if x is not None)
+        batch_shape = first.shape[:-3]
+        channels_last = [
+            None if x is None else x.reshape(-1, *x.shape[-3:]).permute(0, 2, 3, 1).contiguous() for x in in_features
+        ]
+        outputs = self.forward_channels_last(channels_last)
+        return [None if x is None else x.permute(0, 3, 1, 2).unflatten(0, batch_shape) for x in outputs]
+
+
+class StagedDecoder(PointDecoder):
     """What NAD and ConvStack-L share: a list of ``stages``, each taking its input features and the
     previous stage's upsampled running features and returning (stage output, next running features).
     Subclasses build ``self.stages``; parameter names are theirs alone. Each stage's blocks run through
@@ -149,20 +181,9 @@ class StagedDecoder(nn.Module):
 
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor | None]:
         """features[l]: [B, X_l, Y_l, dim_in[l]] or None -> outputs[l]: [B, X_l, Y_l, dim_out[l]] or None."""
-        if len(features) != self.num_stages:
-            raise ValueError(f"{type(self).__name__} has {self.num_stages} stages but got {len(features)} features")
+        self._check_features(features)
         outputs, x = [], None
         for stage, feature in zip(self.stages, features):
             output, x = stage(feature, x)
             outputs.append(output)
         return outputs
-
-    def forward(self, in_features: Sequence[Tensor | None]) -> list[Tensor | None]:
-        """The released interface: features [..., C, H, W] (NCHW, any leading batch dims) in and out."""
-        first = next(x for x in in_features if x is not None)
-        batch_shape = first.shape[:-3]
-        channels_last = [
-            None if x is None else x.reshape(-1, *x.shape[-3:]).permute(0, 2, 3, 1).contiguous() for x in in_features
-        ]
-        outputs = self.forward_channels_last(channels_last)
-        return [None if x is None else x.permute(0, 3, 1, 2).unflatten(0, batch_shape) for x in outputs]

@@ -32,14 +32,21 @@ from ..geometry.camera import (
     recover_focal_shift,
 )
 from .convstack import ConvStackL
+from .dpt import DPTHead
 from .encoder import DINOv2Encoder, token_grid
+from .moge_convstack import ConvStack
 from .nad import NAD
+from .vit_head import ViTHead
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
 # Config "type" names -> classes (the released configs use specbuild-style {"type": ..., **kwargs}).
-MODULE_TYPES: dict[str, type[nn.Module]] = {"DINOv2Encoder": DINOv2Encoder, "NAD": NAD, "ConvStackL": ConvStackL}
+MODULE_TYPES: dict[str, type[nn.Module]] = {
+    "DINOv2Encoder": DINOv2Encoder, "NAD": NAD, "ConvStackL": ConvStackL,
+    # the decoder ablation's other heads (docs/ablation.md)
+    "ConvStack": ConvStack, "DPTHead": DPTHead, "ViTHead": ViTHead,
+}
 
 
 class CheckpointError(RuntimeError):
