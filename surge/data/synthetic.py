@@ -17,17 +17,24 @@ A rendered scene is a dict of numpy arrays:
 * ``intrinsics`` float32 ``[3, 3]``: normalised (fx, cx in image widths; fy, cy in image heights)
 
 Everything follows from ``(seed, height, width)``: the same arguments give the same scene, and the
-layout (not the sampling) is shared between sizes of one seed.
+layout (not the sampling) is shared between sizes of one seed. So a rendered scene can be kept and
+reused: inside ``with render_cache(max_bytes):`` every ``SyntheticDataset`` of the process keeps its
+renders in memory (least recently used dropped first), which makes a training run that draws from a
+few hundred scenes at a few image sizes, or many runs over the same scenes, stop paying for ray
+casting after the first draw.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["render_scene", "SyntheticDataset", "LABEL_TYPE"]
+__all__ = ["render_scene", "render_cache", "SyntheticDataset", "LABEL_TYPE"]
 
 LABEL_TYPE = "synthetic"
 _MAX_DEPTH = 200.0
@@ -285,6 +292,66 @@ def _compact_ids(ids: np.ndarray) -> np.ndarray:
     return table[ids]
 
 
+class _RenderCache:
+    """Rendered scenes by ``(seed, height, width)``, bounded in bytes; thread-safe (the trainer's
+    loader threads share it). Callers get copies: nothing they do reaches the stored arrays."""
+
+    def __init__(self):
+        self.max_bytes = 0
+        self._scenes: OrderedDict[tuple[int, int, int], dict[str, np.ndarray]] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def render(self, seed: int, height: int, width: int) -> dict[str, np.ndarray]:
+        if self.max_bytes <= 0:
+            return render_scene(seed, height, width)
+        key = (seed, height, width)
+        with self._lock:
+            scene = self._scenes.get(key)
+            if scene is not None:
+                self._scenes.move_to_end(key)
+        if scene is None:
+            scene = render_scene(seed, height, width)
+            self._store(key, scene)
+        return {name: array.copy() for name, array in scene.items()}
+
+    def _store(self, key, scene) -> None:
+        size = sum(array.nbytes for array in scene.values())
+        with self._lock:
+            if key in self._scenes or size > self.max_bytes:
+                return
+            self._scenes[key] = scene
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, dropped = self._scenes.popitem(last=False)
+                self._bytes -= sum(array.nbytes for array in dropped.values())
+
+    def clear(self) -> None:
+        with self._lock:
+            self._scenes.clear()
+            self._bytes = 0
+
+
+_CACHE = _RenderCache()
+
+
+@contextlib.contextmanager
+def render_cache(max_bytes: int = 2 * 2**30):
+    """Within the block, ``SyntheticDataset.sample`` keeps up to ``max_bytes`` of rendered scenes in
+    memory and reuses them (the renders are deterministic, so the samples are the same). A 128 x 128
+    scene takes 0.4 MB. Restores the previous setting, and empties the cache, on exit."""
+    if not isinstance(max_bytes, int) or isinstance(max_bytes, bool) or max_bytes < 0:
+        raise ValueError(f"max_bytes must be an int >= 0, got {max_bytes!r}")
+    previous = _CACHE.max_bytes
+    _CACHE.max_bytes = max_bytes
+    try:
+        yield
+    finally:
+        _CACHE.max_bytes = previous
+        if previous == 0:
+            _CACHE.clear()
+
+
 class SyntheticDataset:
     """``num_scenes`` procedural scenes; scene ``i`` is ``render_scene(seed * 1_000_003 + i, ...)``.
 
@@ -314,7 +381,7 @@ class SyntheticDataset:
         if not 0 <= index < self.num_scenes:
             raise IndexError(f"scene index {index} out of range for {self.num_scenes} scenes")
         h, w = (height or self.size[0]), (width or self.size[1])
-        scene = render_scene(self.scene_seed(index), h, w)
+        scene = _CACHE.render(self.scene_seed(index), h, w)
         return {
             "image": torch.from_numpy(scene["image"]).permute(2, 0, 1).float() / 255,
             "points": torch.from_numpy(scene["points"]),

@@ -68,3 +68,40 @@ def test_dataset_samples_and_sizes():
         data[4]
     with pytest.raises(ValueError, match="height and width"):
         render_scene(0, 2, 10)
+
+
+def test_render_cache_returns_the_uncached_samples_and_keeps_them_apart(monkeypatch):
+    from surge.data import synthetic
+
+    data = SyntheticDataset(3, seed=int(torch.randint(0, 1000, ())))
+    plain = [data.sample(i, 24, 20) for i in range(3)]
+    renders = []
+    monkeypatch.setattr(synthetic, "render_scene", lambda *a: renders.append(a) or render_scene(*a))
+    with synthetic.render_cache(2 * 2**20):
+        first = [data.sample(i, 24, 20) for i in range(3)]
+        first[0]["points"].add_(1.0)  # a caller's in-place edit must not reach the stored scene
+        again = [data.sample(i, 24, 20) for i in (2, 0, 1)]
+        data.sample(0, 30, 20)  # another size is another entry
+    assert len(renders) == 4
+    for got in (first[1:], [again[1], again[2], again[0]]):
+        for a, b in zip(got, plain[1:] if len(got) == 2 else plain):
+            for key in ("image", "points", "mask", "instances", "intrinsics"):
+                assert torch.equal(a[key].nan_to_num(), b[key].nan_to_num()), key
+    data.sample(0, 24, 20)  # outside the block: rendered again, nothing kept
+    assert len(renders) == 5 and synthetic._CACHE.max_bytes == 0 and not synthetic._CACHE._scenes
+
+
+def test_render_cache_drops_the_least_recently_used_past_its_bound(monkeypatch):
+    from surge.data import synthetic
+
+    data = SyntheticDataset(4, seed=3)
+    renders = []
+    monkeypatch.setattr(synthetic, "render_scene", lambda *a: renders.append(a[0]) or render_scene(*a))
+    one_scene = sum(v.nbytes for v in render_scene(0, 16, 16).values())
+    with synthetic.render_cache(2 * one_scene):
+        for i in (0, 1, 0, 2, 0, 1):  # 2 evicts 1 (0 was used last); then 1 evicts 2
+            data.sample(i, 16, 16)
+    assert [r - data.scene_seed(0) for r in renders] == [0, 1, 2, 1]
+    with pytest.raises(ValueError, match="max_bytes"):
+        with synthetic.render_cache(-1):
+            pass
