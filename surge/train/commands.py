@@ -1,6 +1,6 @@
-"""``surge train`` and ``surge eval``: their arguments and handlers.
+"""``surge train``, ``surge eval`` and ``surge ablate``: their arguments and handlers.
 
-``register_commands(register, Command, CLIError)`` adds both to the ``surge`` CLI's registry
+``register_commands(register, Command, CLIError)`` adds them to the ``surge`` CLI's registry
 (``surge/cli.py`` calls it); ``python -m surge.train`` runs the same commands on their own, which is
 also what ``torchrun ... -m surge.train train`` uses.
 """
@@ -13,7 +13,9 @@ import logging
 import sys
 from pathlib import Path
 
-__all__ = ["register_commands", "main", "add_train_arguments", "add_eval_arguments", "run_train", "run_eval"]
+from surge.ablation import command as ablate_command
+
+__all__ = ["register_commands", "main", "add_train_arguments", "add_eval_arguments", "run_train", "run_eval", "run_ablate"]
 
 TRAIN_DESCRIPTION = (
     "Trains SurGe from a YAML config (every key: docs/training.md). A run whose output folder holds "
@@ -109,6 +111,13 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_ablate(args: argparse.Namespace) -> int:
+    try:
+        return ablate_command.run(args)
+    except ablate_command.AblationError as error:
+        raise _Failure(str(error)) from None
+
+
 def _reporting(run, error_type):
     def wrapped(args):
         try:
@@ -120,13 +129,16 @@ def _reporting(run, error_type):
 
 
 def register_commands(register, command_type, error_type) -> None:
-    """Adds ``train`` and ``eval`` to a ``surge`` CLI registry (``register(name, Command(...))``)."""
+    """Adds ``train``, ``eval`` and ``ablate`` to a ``surge`` CLI registry (``register(name, Command(...))``)."""
     register("train", command_type(help="train SurGe from a YAML config", description=TRAIN_DESCRIPTION,
                                    epilog=TRAIN_EPILOG, add_arguments=add_train_arguments,
                                    run=_reporting(run_train, error_type)))
     register("eval", command_type(help="evaluate a checkpoint on benchmark folders", description=EVAL_DESCRIPTION,
                                   epilog=EVAL_EPILOG, add_arguments=add_eval_arguments,
                                   run=_reporting(run_eval, error_type)))
+    register("ablate", command_type(help="train and evaluate the paper's decoder and surface-loss ablations",
+                                    description=ablate_command.DESCRIPTION, epilog=ablate_command.EPILOG,
+                                    add_arguments=ablate_command.add_arguments, run=_reporting(run_ablate, error_type)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, add, run, description, epilog in (
         ("train", add_train_arguments, run_train, TRAIN_DESCRIPTION, TRAIN_EPILOG),
         ("eval", add_eval_arguments, run_eval, EVAL_DESCRIPTION, EVAL_EPILOG),
+        ("ablate", ablate_command.add_arguments, run_ablate, ablate_command.DESCRIPTION, ablate_command.EPILOG),
     ):
         sub = subparsers.add_parser(name, description=description, epilog=epilog,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)

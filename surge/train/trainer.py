@@ -104,7 +104,8 @@ def _write_atomically(path: Path, text: str) -> None:
 
 
 class _Distributed:
-    """The process group, if ``torchrun`` started us (NCCL on GPUs, gloo on the CPU)."""
+    """The process group, if ``torchrun`` started us (NCCL on GPUs, gloo on the CPU). One that exists
+    already (a caller that trains several runs in one process keeps its own) is used, not destroyed."""
 
     def __init__(self, device_kind: str):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -118,7 +119,8 @@ class _Distributed:
         if device_kind == "cuda":
             torch.cuda.set_device(self.device)
         self.active = self.world > 1
-        if self.active and not dist.is_initialized():
+        self.owns_group = self.active and not dist.is_initialized()
+        if self.owns_group:
             dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
 
     def all_true(self, flag: bool) -> bool:
@@ -140,7 +142,7 @@ class _Distributed:
             dist.barrier()
 
     def close(self):
-        if self.active and dist.is_initialized():
+        if self.owns_group and dist.is_initialized():
             dist.destroy_process_group()
 
 
