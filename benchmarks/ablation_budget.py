@@ -10,8 +10,9 @@ training step,
 
 summed (the losses synchronise with the host several times a step, so the two hardly overlap). The
 ops and FLOPs are counted on the CPU over one real training step of each variant (forward, losses,
-backward; the optimizer and gradient clipping are one multi-tensor kernel each on a GPU and counted
-as such), the CPU's own work is timed. c_op and c_custom are calibrated here, not assumed: the
+backward; the optimizer and gradient clipping are a few multi-tensor kernels on a GPU and counted as
+such) at batches 1 and 2 and extrapolated to the scale's batch (the counts are linear in it: the
+losses loop over samples); the CPU's own work (loading a batch) is timed the same way. c_op and c_custom are calibrated here, not assumed: the
 decoders' forwards at 256 x 256, batch 1, tf32, eager, measured on an H100 (the committed
 ``decoder_sweep_*`` JSON), minus their FLOPs at the measured TF32 rate, divided by their op counts
 (ConvStack-L has no custom op and gives c_op; NAD's remainder over its custom-op calls gives
@@ -19,7 +20,7 @@ c_custom). Held-out evaluation: the forward's ops the same way, plus the metrics
 CPU (timed here per scene).
 
     python benchmarks/ablation_budget.py                      # the full scale, every variant
-    python benchmarks/ablation_budget.py --variants nad vit --cpu-batch 2
+    python benchmarks/ablation_budget.py --variants nad vit --out budget.json
 
 CPU times are process times (this process's CPU seconds), which a busy machine inflates less than
 wall time; the GPU host's CPU is taken to be as fast as this one.
@@ -29,7 +30,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import datetime
 import json
+import shlex
 import sys
 import tempfile
 import time
@@ -43,13 +46,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import bench_decoder  # noqa: E402
-from surge.ablation.report import summarize  # noqa: E402
 from surge.ablation.runs import DataSpec, plan_runs  # noqa: E402
 from surge.ablation.scales import SCALES  # noqa: E402
 from surge.ablation.variants import ABLATIONS, VARIANTS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 CALIBRATION = "decoder_sweep_nvidia-h100-80gb-hbm3_2026-12-14.json"
+POLICIES = "decoder_policies_nvidia-h100-80gb-hbm3_2026-12-14.json"
 # On a GPU, AdamW (foreach) and clip_grad_norm_ are a few multi-tensor launches each.
 OPTIMIZER_LAUNCHES = 30
 
@@ -111,22 +114,22 @@ def calibrate(path: Path) -> dict:
     return {"c_op": c_op, "c_custom": max(c_custom, c_op), "from": path.name, "counts": counts}
 
 
-def _trainer(run, batch: int | None):
+def _trainer(run, batch: int):
     from surge.train.config import config_from_dict
     from surge.train.trainer import Trainer
 
-    config = dict(run.config, output_dir=tempfile.mkdtemp(prefix="ablation-budget-"))
-    if batch:
-        config["batch_size"] = batch
-    return Trainer(config_from_dict(config))
+    config = dict(run.config, output_dir=tempfile.mkdtemp(prefix="ablation-budget-"), batch_size=batch)
+    trainer = Trainer(config_from_dict(config))
+    trainer.step = trainer.config.schedule.backbone_frozen_steps  # past the frozen phase: the backbone trains too
+    return trainer
 
 
-def measure_step(run, cpu_batch: int | None) -> dict:
-    """Ops and FLOPs of one training step at the run's batch; CPU seconds of a step at ``cpu_batch``."""
-    trainer = _trainer(run, None)
+def measure_step(run, batch: int) -> dict:
+    """At ``batch``: the aten and custom ops and FLOPs of a training step (forward, losses, backward),
+    the CPU seconds of the step and of loading its batch from the warm render cache."""
+    trainer = _trainer(run, batch)
     try:
-        trainer.train_step()  # the backbone's frozen phase is cheaper: count a step after it
-        trainer.step = trainer.config.schedule.backbone_frozen_steps
+        trainer.train_step()  # warm-up (allocations, the first renders)
         ops, flops = OpCounter(), FlopCounterMode(display=False)
         step_optimizer, clip = trainer.optimizer.step, torch.nn.utils.clip_grad_norm_
 
@@ -142,26 +145,27 @@ def measure_step(run, cpu_batch: int | None) -> dict:
                 trainer.train_step()
         finally:
             trainer.optimizer.step, torch.nn.utils.clip_grad_norm_ = step_optimizer, clip
-        data_start = time.process_time()
-        trainer._batches_for(trainer._plan(trainer.step))  # the render cache is warm: the host's data work
-        data_seconds = time.process_time() - data_start
-        counted = {"ops": ops.ops + OPTIMIZER_LAUNCHES, "custom": ops.custom, **flop_kinds(flops),
-                   "data_cpu_s": data_seconds, "batch": trainer.config.batch_size}
-        counted["parameters"] = {n: sum(p.numel() for p in getattr(trainer.model, n).parameters()) for n in ("encoder", "points_head")}
+        start = time.process_time()
+        trainer.train_step()
+        cpu_step = time.process_time() - start
+        plan = trainer._plan(trainer.step - 1)
+        list(trainer._micro_batches(plan))  # this step's scenes are in the render cache now
+        start = time.process_time()
+        list(trainer._micro_batches(plan))  # the host's data work for a batch, on this thread alone
+        data = time.process_time() - start
+        measured = {"ops": ops.ops, "custom": ops.custom, **flop_kinds(flops), "data_cpu_s": data, "cpu_step_s": cpu_step,
+                    "parameters": {n: sum(p.numel() for p in getattr(trainer.model, n).parameters())
+                                   for n in ("encoder", "points_head")}}
+        measured.update(measure_eval(trainer, run))
+        return measured
     finally:
         trainer.close()
-    small = _trainer(run, cpu_batch) if cpu_batch else _trainer(run, None)
-    try:
-        small.step = small.config.schedule.backbone_frozen_steps
-        small.train_step()
-        start = time.process_time()
-        small.train_step()
-        counted["cpu_step_s"] = time.process_time() - start
-        counted["cpu_batch"] = small.config.batch_size
-        counted.update(measure_eval(small, run))
-    finally:
-        small.close()
-    return counted
+
+
+def at_batch(small: dict, large: dict, b_small: int, b_large: int, batch: int) -> dict:
+    """Per-step counts are linear in the batch (the losses loop over samples): extrapolate two batches."""
+    slope = {k: (large[k] - small[k]) / (b_large - b_small) for k in ("ops", "custom", "matmul", "conv", "data_cpu_s")}
+    return {k: small[k] + slope[k] * (batch - b_small) for k in slope}
 
 
 def measure_eval(trainer, run) -> dict:
@@ -182,61 +186,82 @@ def measure_eval(trainer, run) -> dict:
 
 
 def gpu_step_seconds(m: dict, calibration: dict, rates: dict) -> float:
-    host = m["ops"] * calibration["c_op"] + m["custom"] * calibration["c_custom"] + m["data_cpu_s"]
+    host = (m["ops"] + OPTIMIZER_LAUNCHES) * calibration["c_op"] + m["custom"] * calibration["c_custom"] + m["data_cpu_s"]
     device = m["matmul"] / rates["float32"] + m["conv"] / rates["tf32"]
     return host + device
 
 
-def estimate(variants, scale, cpu_batch: int | None, calibration: dict, rates: dict) -> list[dict]:
+def estimate(variants, scale, calibration: dict, rates: dict, batches=(1, 2)) -> list[dict]:
     runs = {run.variant.key: run for run in plan_runs(variants, scale.with_overrides(seeds=1), DataSpec(), Path(tempfile.gettempdir()))}
     rows = []
     for key, run in runs.items():
-        m = measure_step(run, cpu_batch)
+        small, large = (measure_step(run, b) for b in batches)
+        m = at_batch(small, large, *batches, scale.batch_size)
         step = gpu_step_seconds(m, calibration, rates)
-        eval_scene = m["eval_ops"] * calibration["c_op"] + m["eval_custom"] * calibration["c_custom"] + m["eval_metrics_cpu_s"]
+        eval_scene = large["eval_ops"] * calibration["c_op"] + large["eval_custom"] * calibration["c_custom"] + large["eval_metrics_cpu_s"]
         evals = len(scale.eval_steps()) * scale.eval_scenes * eval_scene
         rows.append({
-            "variant": key, "decoder M params": m["parameters"]["points_head"] / 1e6,
+            "variant": key, "decoder M params": large["parameters"]["points_head"] / 1e6,
             "step GFLOP (matmul / conv)": f"{m['matmul'] / 1e9:.1f} / {m['conv'] / 1e9:.1f}",
-            "aten ops / custom ops a step": f"{m['ops']} / {m['custom']}",
-            f"CPU s a step (batch {m['cpu_batch']})": m["cpu_step_s"],
-            "H100 s a step (est.)": step, "eval s a run (est.)": evals,
-            "H100 s a run (est.)": scale.steps * step + evals,
+            "ops a step (aten / custom)": f"{m['ops']:.0f} / {m['custom']:.0f}",
+            f"CPU s a step (batch {batches[1]})": large["cpu_step_s"],
+            "H100 s a step (est.)": step, "metrics CPU s a scene": large["eval_metrics_cpu_s"],
+            "eval s a run (est.)": evals, "H100 s a run (est.)": scale.steps * step + evals,
         })
+        print(f"  {key}: {step:.3f} s a step, {scale.steps * step + evals:.0f} s a run (est.)", flush=True)
     return rows
+
+
+def budget_markdown(result: dict) -> str:
+    """The estimate as a page: calibration, one row a variant, the total."""
+    from benchmarks.harness import markdown_table
+
+    c, rates = result["calibration"], result["rates"]
+    return "\n".join([
+        f"# `surge ablate` {result['scale']} scale: H100 time estimated from CPU counts ({result['date']})", "",
+        f"`{result['command']}`. CPU times are process times on this machine; the H100 constants come from "
+        f"`{c['from']}` (per-op host cost, TF32 rate) and the fp32 matmul rate of `{POLICIES}`. How the "
+        "estimate is made: this script's docstring and docs/ablation.md.", "",
+        f"Calibration: c_op {1e6 * c['c_op']:.1f} us, c_custom {1e6 * c['c_custom']:.1f} us; fp32 matmul "
+        f"{rates['float32'] / 1e12:.0f}, TF32 {rates['tf32'] / 1e12:.0f} TFLOP/s.", "",
+        markdown_table(result["rows"]), "",
+        f"{result['scale']} scale: {result['steps']} steps of batch {result['batch_size']}, {result['seeds']} seeds, "
+        f"{result['variants']} distinct variants: **{result['total_s'] / 60:.1f} min** of training and evaluation; each "
+        "call adds about half a minute of start-up (imports, CUDA, the first renders of the training scenes) and, "
+        "without the compiled extension, Triton's first tuning of the NAD kernels.", "",
+    ])
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", choices=sorted(SCALES), default="full")
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=sorted(VARIANTS))
-    parser.add_argument("--cpu-batch", type=int, default=None, help="batch of the timed CPU step (default: the scale's)")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, help="also write the rows and the estimate as JSON")
+    parser.add_argument("--out", type=Path, metavar="FILE.json", help="also write the estimate as JSON and, beside it, markdown")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from benchmarks.harness import markdown_table
+    from surge.data.synthetic import render_cache
 
     scale = SCALES[args.scale]
     path = RESULTS / CALIBRATION
     ceilings = json.loads(path.read_text())["ceilings"]
-    policies = json.loads((RESULTS / "decoder_policies_nvidia-h100-80gb-hbm3_2026-12-14.json").read_text())["ceilings"]
+    policies = json.loads((RESULTS / POLICIES).read_text())["ceilings"]
     rates = {"float32": policies["float32_tflops"] * 1e12, "tf32": ceilings["tf32_tflops"] * 1e12}
     calibration = calibrate(path)
-    rows = estimate([VARIANTS[k] for k in args.variants], scale, args.cpu_batch, calibration, rates)
+    with render_cache():  # as surge ablate trains: a scene is rendered once
+        rows = estimate([VARIANTS[k] for k in args.variants], scale, calibration, rates)
     per_run = {r["variant"]: r["H100 s a run (est.)"] for r in rows}
-    planned = {v.key for a in ABLATIONS.values() for v in (row.variant for row in a.rows)}
-    total = scale.seeds * sum(per_run[k] for k in planned if k in per_run)
-    print(f"calibration ({calibration['from']}): c_op {1e6 * calibration['c_op']:.1f} us, "
-          f"c_custom {1e6 * calibration['c_custom']:.1f} us; fp32 matmul {rates['float32'] / 1e12:.0f}, "
-          f"TF32 {rates['tf32'] / 1e12:.0f} TFLOP/s")
-    print(markdown_table(rows))
-    print(f"\n{scale.name} scale: {scale.steps} steps of batch {scale.batch_size}, {scale.seeds} seeds, "
-          f"{len(planned)} distinct variants: {total / 60:.1f} min of training and evaluation"
-          + ("" if planned <= set(per_run) else " (for the variants measured)"))
+    planned = {row.variant.key for a in ABLATIONS.values() for row in a.rows}
+    result = {"scale": scale.name, "date": datetime.date.today().isoformat(), "steps": scale.steps,
+              "batch_size": scale.batch_size, "seeds": scale.seeds, "variants": len(planned & set(per_run)),
+              "command": shlex.join(["python", "benchmarks/ablation_budget.py", *(argv if argv is not None else sys.argv[1:])]),
+              "calibration": calibration, "rates": rates, "rows": rows,
+              "total_s": scale.seeds * sum(per_run[k] for k in planned if k in per_run)}
+    text = budget_markdown(result)
+    print(text)
     if args.out:
-        args.out.write_text(json.dumps({"calibration": calibration, "rates": rates, "rows": rows, "total_s": total,
-                                        "scale": scale.name, "summary": summarize(list(per_run.values()))}, indent=1))
+        args.out.write_text(json.dumps(result, indent=1))
+        args.out.with_suffix(".md").write_text(text)
     return 0
 
 

@@ -10,7 +10,10 @@
 # Steps: build, test (TEST_PATHS, default tests; TEST_SPLIT=1 makes each path its own step with its own
 # LIMIT_TEST), sanitize, bench (dispatch, na2d, block_tail, pgm, decoder; BENCHES picks a subset, NAME@LABEL
 # runs one again with other arguments), and on request probe (tests/surge_ops/probe_tail_tiles.py: which
-# block-tail tile faults, one process a tile; LIMIT_PROBE, PROBE_ARGS). Each step's status is recorded; a failed
+# block-tail tile faults, one process a tile; LIMIT_PROBE, PROBE_ARGS) and ablate (the full-scale
+# `surge ablate` into $ABLATE_OUT, default ./ablation_out, stopping by ABLATE_MINUTES, default 8.5, with
+# $ABLATE_ARGS; rerun until its summary line says all runs are done; the results without checkpoints come
+# back as ablation.tgz, docs/ablation.md). Each step's status is recorded; a failed
 # step does not stop the others. Each has a time limit (LIMIT_BUILD, LIMIT_TEST, LIMIT_SANITIZE,
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
 # SUITE_DEADLINE (seconds from the start) caps them all: a step gets at most what is left of it, and
@@ -84,6 +87,14 @@ fi
 
 if has probe; then  # not in the default steps: one process per Triton block-tail tile (PROBE_ARGS: see its --help)
   step probe_tail "${LIMIT_PROBE:-400}" python3 tests/surge_ops/probe_tail_tiles.py --out "$OUT/probe_tail.md" ${PROBE_ARGS:-}
+fi
+
+if has ablate; then  # not in the default steps: resumable, each call trains what fits in ABLATE_MINUTES
+  ABLATE_OUT=${ABLATE_OUT:-$PWD/ablation_out}
+  step ablate "${LIMIT_ABLATE:-590}" python3 -m surge.train ablate --out "$ABLATE_OUT" --time-limit "${ABLATE_MINUTES:-8.5}" ${ABLATE_ARGS:-}
+  grep -a "report:" "$OUT/ablate.log" | tail -n 1 | tee -a "$SUMMARY"
+  # results, curves and logs, not checkpoints: what a fresh machine needs (carried back) to skip finished runs
+  tar czf "$OUT/ablation.tgz" --exclude=checkpoints --exclude=tensorboard -C "$ABLATE_OUT" . && pack
 fi
 
 if has sanitize && [ -f tests/surge_ops/sanitize_na2d.py ]; then

@@ -34,7 +34,8 @@ class Scale:
     train_scenes: int
     decoder_lr: float
     backbone_lr: float
-    schedule: dict[str, Any]
+    # None: the paper's schedule scaled to ``steps`` (``paper_schedule``)
+    schedule: dict[str, Any] | None
     # losses: L_glob and L_loc terms (LossTerm fields); the surface term comes from the variant
     loss_terms: dict[str, dict[str, Any]]
     # held-out evaluation: scenes, alignment grid, held-out points along training (the last is the final one)
@@ -42,6 +43,8 @@ class Scale:
     eval_align_resolution: int
     eval_points: int
     checkpoint_every: int
+    # threads that load (render) the next step's batch while the current one trains
+    num_workers: int = 0
     min_instance_area: int = 50
     log_every: int = 10
 
@@ -52,6 +55,9 @@ class Scale:
             raise ValueError(f"unknown scale field(s) {unknown}; known: {sorted(self.__dataclass_fields__)}")
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
+    def lr_schedule(self) -> dict[str, Any]:
+        return dict(self.schedule) if self.schedule is not None else paper_schedule(self.steps)
+
     def eval_steps(self) -> list[int]:
         """The steps after which the held-out scenes are evaluated: ``eval_points`` of them, evenly
         spaced on checkpoint steps (a resumed run never retrains past one), the last one ``steps``."""
@@ -59,6 +65,18 @@ class Scale:
         points = max(1, self.eval_points)
         steps = {max(every, round(self.steps * (i + 1) / points / every) * every) for i in range(points - 1)}
         return sorted({s for s in steps if s < self.steps} | {self.steps})
+
+
+PAPER_STEPS = 120_000
+
+
+def paper_schedule(steps: int, min_warmup: int = 20) -> dict[str, Any]:
+    """The paper's schedule (1000 warmup steps with the backbone frozen, 1000 of backbone warmup,
+    rsqrt timescale 2400, 10 % cooldown, all of 120k steps) in proportion to ``steps``; the warmups
+    take at least ``min_warmup`` steps (Adam needs a few to settle)."""
+    warmup = max(min_warmup, round(steps * 1000 / PAPER_STEPS))
+    return {"warmup_steps": warmup, "backbone_frozen_steps": warmup, "backbone_warmup_steps": warmup,
+            "timescale": max(1, round(steps * 2400 / PAPER_STEPS)), "cooldown_fraction": 0.1}
 
 
 SMOKE = Scale(
@@ -98,25 +116,23 @@ FULL = Scale(
     head_dim=32,
     kernel_size=7,
     vit_head_depth=5,
-    steps=600,
-    batch_size=16,
+    steps=250,
+    batch_size=8,
     seeds=3,
     image_side=128,
     num_tokens=64,
-    train_scenes=512,
+    train_scenes=256,
     decoder_lr=3e-4,
     backbone_lr=3e-4,
-    # The paper's schedule shape (warmup, frozen backbone, backbone warmup, rsqrt timescale, cooldown)
-    # scaled from 120k steps to ours, with warmups of at least 20 steps.
-    schedule={"warmup_steps": 20, "backbone_frozen_steps": 20, "backbone_warmup_steps": 20, "timescale": 12,
-              "cooldown_fraction": 0.1},
+    schedule=None,
     loss_terms={"glob": {"kind": "glob", "align_resolution": 32},
                 "loc4": {"kind": "loc", "level": 4, "align_resolution": 16, "num_patches": 16},
                 "loc16": {"kind": "loc", "level": 16, "align_resolution": 8, "num_patches": 256}},
-    eval_scenes=24,
+    eval_scenes=16,
     eval_align_resolution=32,
-    eval_points=2,
-    checkpoint_every=100,
+    eval_points=1,
+    checkpoint_every=50,
+    num_workers=1,
 )
 
 SCALES: dict[str, Scale] = {scale.name: scale for scale in (SMOKE, FULL)}

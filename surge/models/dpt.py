@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .convstack import ResidualConvBlock
-from .layers import PointDecoder, run_block
+from .layers import SingleLevelDecoder, run_block
 
 OUTPUT_SCALE = 16  # the decoder output is 16x the token grid, as every SurGe decoder's
 
@@ -55,7 +55,7 @@ class FusionBlock(nn.Module):
         return self.out_conv(x)
 
 
-class DPTHead(PointDecoder):
+class DPTHead(SingleLevelDecoder):
     """One input: ``[B, rows, cols, dim_in]`` (encoder features + UV at the token grid); output the
     ``dim_out``-channel map at 16x the grid."""
 
@@ -76,15 +76,6 @@ class DPTHead(PointDecoder):
             nn.Conv2d(features // 2, head_hidden, kernel_size=3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(head_hidden, dim_out, kernel_size=1),
         )
-        self.grad_checkpointing = False
-
-    @property
-    def num_stages(self) -> int:
-        return 1
-
-    def set_grad_checkpointing(self, enable: bool = True) -> "DPTHead":
-        self.grad_checkpointing = bool(enable)
-        return self
 
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor]:
         self._check_features(features)

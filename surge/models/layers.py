@@ -1,5 +1,5 @@
 """Small layers shared by the decoders: LayerScale, norm/activation factories, the 2x upsampler and the
-decoder interface (``PointDecoder``, ``StagedDecoder``).
+decoder interfaces (``PointDecoder``, ``SingleLevelDecoder``, ``StagedDecoder``).
 
 Parameter names follow the released SurGe implementation (``gamma``, ``resample``, ``refine``) so
 that its checkpoints load with ``strict=True``.
@@ -157,6 +157,21 @@ class PointDecoder(nn.Module):
         ]
         outputs = self.forward_channels_last(channels_last)
         return [None if x is None else x.permute(0, 3, 1, 2).unflatten(0, batch_shape) for x in outputs]
+
+
+class SingleLevelDecoder(PointDecoder):
+    """A decoder that reads one input, the encoder features (+ UV) at the token grid; its blocks run
+    through ``run_block(..., checkpointed=self.grad_checkpointing)``."""
+
+    grad_checkpointing = False
+
+    @property
+    def num_stages(self) -> int:
+        return 1
+
+    def set_grad_checkpointing(self, enable: bool = True) -> "SingleLevelDecoder":
+        self.grad_checkpointing = bool(enable)
+        return self
 
 
 class StagedDecoder(PointDecoder):

@@ -14,13 +14,13 @@ from typing import Sequence
 
 from torch import Tensor, nn
 
-from .layers import PointDecoder, run_block
+from .layers import SingleLevelDecoder, run_block
 from .vit import Block, ViTConfig
 
 OUTPUT_SCALE = 16  # pixels per token side: the decoder output is 16x the token grid
 
 
-class ViTHead(PointDecoder):
+class ViTHead(SingleLevelDecoder):
     """One input: ``[B, rows, cols, dim_in]``; output ``[B, 16 rows, 16 cols, dim_out]``."""
 
     def __init__(self, dim_in: int, dim_out: int = 3, embed_dim: int = 1024, depth: int = 5, num_heads: int = 16,
@@ -34,15 +34,6 @@ class ViTHead(PointDecoder):
         self.blocks = nn.ModuleList(Block(config) for _ in range(depth))
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.output_projection = nn.Linear(embed_dim, dim_out * OUTPUT_SCALE**2)
-        self.grad_checkpointing = False
-
-    @property
-    def num_stages(self) -> int:
-        return 1
-
-    def set_grad_checkpointing(self, enable: bool = True) -> "ViTHead":
-        self.grad_checkpointing = bool(enable)
-        return self
 
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor]:
         self._check_features(features)
