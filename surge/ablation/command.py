@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from .scales import FULL
+
 __all__ = ["DESCRIPTION", "EPILOG", "AblationError", "add_arguments", "run"]
 
 DESCRIPTION = (
@@ -61,9 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder: runs/, report.md, curves_*.png, report.json (default ablation_out)")
     parser.add_argument("--smoke", action="store_true", help="the smoke scale (a tiny model, a few steps: checks the harness)")
     parser.add_argument("--ablation", choices=("decoder", "loss", "all"), default="all", help="which ablation (default all)")
-    parser.add_argument("--seeds", type=_positive, metavar="N", help="seeds per variant (default: the scale's; full 3)")
-    parser.add_argument("--steps", type=_positive, metavar="N", help="training steps per run (default: the scale's; full 600)")
-    parser.add_argument("--batch-size", type=_positive, metavar="N", help="global batch (default: the scale's; full 16)")
+    parser.add_argument("--seeds", type=_positive, metavar="N", help=f"seeds per variant (default: the scale's; full {FULL.seeds})")
+    parser.add_argument("--steps", type=_positive, metavar="N", help=f"training steps per run (default: the scale's; full {FULL.steps})")
+    parser.add_argument("--batch-size", type=_positive, metavar="N", help=f"global batch (default: the scale's; full {FULL.batch_size})")
     parser.add_argument("--surface-weight", type=_surface_weight, action="append", default=[], metavar="TERM=W",
                         help="weight of a surface loss term (pgm, normal, gm) in the rows that use it; repeatable")
     parser.add_argument("--train-data", metavar="DIR", help="train on a MoGe-format folder (or a folder of them) "
@@ -122,12 +124,43 @@ def _final_line(result: dict) -> str:
             f"AbsRel_glob {100 * metrics.get('abs_rel_glob', float('nan')):.2f} %")
 
 
+def _record_call(out: Path, begin: float, finished: int) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    call = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "wall_seconds": time.time() - begin, "finished": finished}
+    with (out / "calls.jsonl").open("a") as f:
+        f.write(json.dumps(call) + "\n")
+
+
+def _train(args, ablations, runs, todo, clock, say, tally: dict) -> bool:
+    """Trains the unfinished runs in order, counting them in ``tally["finished"]`` as they finish (an
+    interruption keeps the count); True when the time limit stopped the call."""
+    from surge.data.synthetic import render_cache
+
+    from . import runs as runs_module
+    from .report import write_report
+
+    with render_cache(), runs_module.process_group(args.device):
+        for index, one in enumerate(todo, 1):
+            say(f"[{index}/{len(todo)}] {one.name}")
+            start = time.time()
+            result = runs_module.execute_run(one, clock, progress=say)
+            if result is None:
+                return True
+            tally["finished"] += 1
+            if "final" in result:  # process 0's result; the others only know the run is done
+                say(f"  done in {time.time() - start:.0f} s: {_final_line(result)}")
+                write_report(args.out, ablations, runs, _calls(args.out), plots=False)
+    return False
+
+
 def run(args: argparse.Namespace) -> int:
     begin = time.time()
     scale, ablations, runs = _plan(args)
     from .report import write_report
+    from .runs import RunClock, load_result
 
-    is_main = int(os.environ.get("RANK", "0")) == 0
     if args.list:
         for i, one in enumerate(runs, 1):
             print(f"{i:>3} {_state(one):<8} {one.name:<24} {one.folder}")
@@ -139,39 +172,25 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    from surge.data.synthetic import render_cache
+    is_main = int(os.environ.get("RANK", "0")) == 0  # under torchrun, process 0 reports and writes
 
-    from .runs import RunClock, execute_run, load_result, process_group
+    def say(line: str) -> None:
+        if is_main:
+            print(line, flush=True)
 
     todo = [one for one in runs if load_result(one.result_path, one.fingerprint) is None]
-    print(f"ablate ({scale.name} scale): {len(runs)} runs, {len(runs) - len(todo)} done, {len(todo)} to train; "
-          f"{scale.steps} steps of batch {scale.batch_size} each; output in {args.out}")
+    say(f"ablate ({scale.name} scale): {len(runs)} runs, {len(runs) - len(todo)} done, {len(todo)} to train; "
+        f"{scale.steps} steps of batch {scale.batch_size} each; output in {args.out}")
     clock = RunClock(begin + 60 * args.time_limit if args.time_limit else None)
-    finished, stopped = 0, False
+    tally = {"finished": 0}
     try:
-        with render_cache(), process_group(args.device):
-            for index, one in enumerate(todo, 1):
-                print(f"[{index}/{len(todo)}] {one.name}")
-                start = time.time()
-                result = execute_run(one, clock)
-                if result is None:
-                    stopped = True
-                    break
-                finished += 1
-                if is_main:
-                    print(f"  done in {time.time() - start:.0f} s: {_final_line(result)}")
-                    write_report(args.out, ablations, runs, _calls(args.out), plots=False)
+        stopped = _train(args, ablations, runs, todo, clock, say, tally)
     finally:
         if is_main:
-            args.out.mkdir(parents=True, exist_ok=True)
-            call = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-                    "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-                    "wall_seconds": time.time() - begin, "finished": finished}
-            with (args.out / "calls.jsonl").open("a") as f:
-                f.write(json.dumps(call) + "\n")
+            _record_call(args.out, begin, tally["finished"])
     if is_main:
         path = write_report(args.out, ablations, runs, _calls(args.out))
-        left = len(todo) - finished
+        left = len(todo) - tally["finished"]
         status = f"{left} runs left: run the same command again to continue" if stopped or left else "all runs done"
         print(f"report: {path} ({status}; {time.time() - begin:.0f} s this call)")
     return 0

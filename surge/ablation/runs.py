@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import torch
+
 from surge.data.moge_format import INDEX_FILE
 
 from .scales import Scale
@@ -240,15 +242,13 @@ def process_group(device: str):
 def execute_run(run: Run, clock: RunClock, progress: Callable[[str], None] = print) -> dict | None:
     """Trains and evaluates ``run`` to the end, resuming whatever it finds; returns its result, or None
     when the deadline stopped it (its checkpoints stay for the next call)."""
-    import torch
-
     from surge.train.config import config_from_dict
     from surge.train.trainer import Trainer
 
     config = config_from_dict({**run.config, "output_dir": str(run.folder / "train")})
     trainer = Trainer(config)
     try:
-        return _train_and_evaluate(run, trainer, clock, progress, torch)
+        return _train_and_evaluate(run, trainer, clock, progress)
     finally:
         trainer.close()
 
@@ -261,7 +261,7 @@ def _init_seed(seed: int, attempt: int) -> int:
     return seed if attempt == 0 else int(hashlib.sha256(f"{seed}/{attempt}".encode()).hexdigest()[:12], 16)
 
 
-def choose_initialisation(trainer, torch) -> int:
+def choose_initialisation(trainer) -> int:
     """Replaces the trainer's fresh model by the first initialisation whose prediction aligns with a
     positive scale on most probe scenes (see the module docstring); returns its attempt number. The
     global RNG is left as the trainer had it."""
@@ -277,6 +277,7 @@ def choose_initialisation(trainer, torch) -> int:
     gt, mask = torch.stack([s["points"] for s in samples]).to(device), torch.stack([s["mask"] for s in samples]).to(device)
     glob = next(t for t in trainer.losses.terms.values() if t.kind == "glob")
     rng = torch.get_rng_state()
+    cuda_rng = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
     try:
         for attempt in range(MAX_INIT_ATTEMPTS):
             if attempt:
@@ -291,16 +292,18 @@ def choose_initialisation(trainer, torch) -> int:
         return attempt
     finally:
         torch.set_rng_state(rng)
+        if cuda_rng is not None:
+            torch.cuda.set_rng_state_all(cuda_rng)
 
 
 def _agree(trainer, flag: bool) -> bool:
     return all(trainer.dist.gather(flag))
 
 
-def _train_and_evaluate(run: Run, trainer, clock: RunClock, progress, torch) -> dict | None:
+def _train_and_evaluate(run: Run, trainer, clock: RunClock, progress) -> dict | None:
     curve_path = run.folder / "curve.json"
     state = {"eval": {}, "train_seconds": 0.0, "eval_seconds": 0.0}
-    if curve_path.is_file():
+    if curve_path.is_file() and trainer.step > 0:  # at step 0 nothing of an earlier attempt counts
         try:
             state.update(json.loads(curve_path.read_text()))
         except ValueError:
@@ -311,7 +314,7 @@ def _train_and_evaluate(run: Run, trainer, clock: RunClock, progress, torch) -> 
     if trainer.step > 0:
         progress(f"  {run.name}: resuming at step {trainer.step} of {steps}")
     else:  # a fresh model: no checkpoint yet
-        state["init_attempt"] = choose_initialisation(trainer, torch)
+        state["init_attempt"] = choose_initialisation(trainer)
 
     def evaluate() -> None:
         start = time.perf_counter()

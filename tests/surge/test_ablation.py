@@ -145,7 +145,7 @@ def test_a_fresh_model_is_redrawn_until_it_aligns_with_a_positive_scale():
         run = plan_runs([VARIANTS["nad-no-surface"]], SMOKE.with_overrides(seeds=seed + 1), DataSpec(), Path("/nonexistent"))[-1]
         trainer = Trainer(config_from_dict({**run.config, "output_dir": "/nonexistent"}))
         state = torch.get_rng_state()
-        attempt = choose_initialisation(trainer, torch)
+        attempt = choose_initialisation(trainer)
         assert torch.equal(torch.get_rng_state(), state)
         if attempt:
             break
@@ -227,17 +227,17 @@ def test_an_interrupted_ablation_keeps_its_finished_runs(tmp_path, monkeypatch):
     calls = []
     real = runs_module.execute_run
 
-    def interrupt_the_second(run, clock):
+    def interrupt_the_second(run, clock, **options):
         calls.append(run.name)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real(run, clock)
+        return real(run, clock, **options)
 
     monkeypatch.setattr(runs_module, "execute_run", interrupt_the_second)
     with pytest.raises(KeyboardInterrupt):
         ablate("--out", tmp_path, "--ablation", "loss", "--seeds", "1")
     first = calls[0]
-    monkeypatch.setattr(runs_module, "execute_run", lambda run, clock: calls.append(run.name) or real(run, clock))
+    monkeypatch.setattr(runs_module, "execute_run", lambda run, clock, **o: calls.append(run.name) or real(run, clock, **o))
     assert ablate("--out", tmp_path, "--ablation", "loss", "--seeds", "1") == 0
     assert first not in calls[2:] and len(calls[2:]) == 3
     assert [json.loads(line)["finished"] for line in (tmp_path / "calls.jsonl").read_text().splitlines()] == [1, 3]
