@@ -20,10 +20,8 @@ def test_output_is_16x_the_token_grid_at_any_grid(rows, cols):
 
 def test_pyramid_levels_are_4x_2x_1x_and_half_the_grid():
     head = DPTHead(dim_in=9, features=6, out_channels=[4, 5, 6, 7])
-    x = torch.randn(1, 5, 7, 9).permute(0, 3, 1, 2)
     sizes = [tuple(resize(torch.randn(1, c, 5, 7)).shape[-2:]) for resize, c in zip(head.resize_layers, [4, 5, 6, 7])]
     assert sizes == [(20, 28), (10, 14), (5, 7), (3, 4)]
-    assert x.shape[1] == 9
 
 
 def test_fusion_block_is_skip_unit_plus_path_then_unit_resize_and_1x1():
