@@ -60,7 +60,7 @@ CONFIG_CASES = [
     ("type", "points_head.attention_backend", 1, TypeError, "points_head.attention_backend must be a string"),
     ("type", "points_head.mlp_ratio", "4", TypeError, "points_head.mlp_ratio must be a number, got '4'"),
     ("choice", "remap_output", "log", ValueError, "remap_output must be one of 'linear', 'exp', got 'log'"),
-    ("choice", "encoder.type", "ViT", ValueError, "encoder.type must be one of 'ConvStackL', 'DINOv2Encoder', 'NAD', got 'ViT'"),
+    ("choice", "encoder.type", "ViT", ValueError, "encoder.type must be one of 'ConvStack', 'ConvStackL', 'DINOv2Encoder', 'DPTHead', 'NAD', 'ViTHead', got 'ViT'"),
     ("choice", "encoder.type", MISSING, ValueError, "encoder.type must be one of .*, got None"),
     ("choice", "encoder.backbone", "dinov3", ValueError, "encoder.backbone must be one of 'dinov2_vitb14'"),
     ("choice", "encoder.reduction", "max", ValueError, "encoder.reduction must be one of 'sum', 'mean', None, got 'max'"),
