@@ -1,4 +1,5 @@
-"""Compile every csrc/ source for sm_90 (no link): catches C++/CUDA errors on machines without a GPU."""
+"""Compile every csrc/ source for sm_90 and sm_80 (no link) against the installed torch's headers, with the
+C++ standard those headers require: catches C++/CUDA errors on machines without a GPU."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tools"))
+from cxx_standard import compiler_refusal, required_standard  # noqa: E402  (the path above)
 
 
 def main() -> int:
@@ -19,10 +22,19 @@ def main() -> int:
     if nvcc is None:
         print("compile-check: nvcc not found, skipped")
         return 0
+    import torch
     import torch.utils.cpp_extension as ext
 
+    standard = required_standard(ext.include_paths())
+    print(f"compile-check: torch {torch.__version__}, -std={standard or '(nvcc default)'} as torch's headers require")
+    refusal = standard and compiler_refusal([nvcc], standard)
+    if refusal:
+        print(f"compile-check: FAILED, torch's headers require {standard} but {refusal}")
+        return 1
     includes = [str(ROOT / "csrc"), sysconfig.get_paths()["include"], *ext.include_paths()]
-    flags = ["-std=c++17", "-O1", "--expt-relaxed-constexpr", "-DTORCH_EXTENSION_NAME=_C", "-D_GLIBCXX_USE_CXX11_ABI=1"]
+    abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
+    std = [f"-std={standard}"] if standard else []
+    flags = [*std, "-O1", "--expt-relaxed-constexpr", "-DTORCH_EXTENSION_NAME=_C", f"-D_GLIBCXX_USE_CXX11_ABI={abi}"]
     # sm_90 is what `pip install` builds by default; sm_80 must keep compiling.
     arches = os.environ.get("SURGE_OPS_CHECK_ARCHES", "90,80").split(",")
     sources = sorted([*ROOT.glob("csrc/**/*.cu"), *ROOT.glob("csrc/**/*.cpp")])

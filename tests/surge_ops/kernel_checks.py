@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import contextlib
-
 import pytest
 import torch
+
+from ..torch_flags import torch_flags
 
 # ||out - ref|| / ||ref||: fp32 without TF32 lands far under 1e-5; bf16/fp16 operands (8/11 mantissa bits)
 # between 1e-3 and 1e-2.
@@ -77,15 +77,9 @@ def assert_fused_within(errors: dict[str, float], dtype: torch.dtype, parameter_
         assert error < limit, (name, errors)
 
 
-@contextlib.contextmanager
 def matmul_tf32(allowed: bool):
     """torch.backends.cuda.matmul.allow_tf32 = allowed inside the block, restored after it."""
-    previous = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = allowed
-    try:
-        yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32 = previous
+    return torch_flags(torch.backends.cuda.matmul, allow_tf32=allowed)
 
 
 def poison_empty(monkeypatch, module) -> None:

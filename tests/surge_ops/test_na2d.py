@@ -16,6 +16,7 @@ from surge_ops import na2d
 from surge_ops._checks import neighborhood
 from surge_ops.na2d.reference import na2d_reference
 
+from .kernel_checks import matmul_tf32
 from .na2d_oracle import dense_na2d
 
 natten = pytest.importorskip("natten")
@@ -225,9 +226,9 @@ def test_cuda_backend_passes_the_tf32_flag_to_the_kernels(allowed, monkeypatch):
             return args[0], None
 
     monkeypatch.setattr(na2d_cuda, "cuda_ops", RecordingOps)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", allowed)
     q = torch.zeros(1, 8, 8, 1, 16)
-    na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
+    with matmul_tf32(allowed):
+        na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
     assert seen["allow_tf32"] is allowed
 
 
