@@ -56,6 +56,7 @@ def test_global_loss_matches_its_definition():
         assert float(scale[b]) == pytest.approx(float(s))
 
 
+@pytest.mark.slow
 def test_global_and_local_losses_are_affine_invariant():
     gt, mask, K = batch()
     pred = noisy(gt, mask)
@@ -77,6 +78,7 @@ def test_global_and_local_losses_are_affine_invariant():
     assert local_point_loss(clean, gt, mask, focal, torch.ones(2, dtype=D), generators=gens(2), **kwargs).abs().max() < 1e-12
 
 
+@pytest.mark.slow
 def test_per_sample_values_do_not_depend_on_the_batch():
     gt, mask, K = batch(seeds=(3, 4, 5))
     pred = noisy(gt, mask, seed=1)

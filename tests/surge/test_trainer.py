@@ -67,6 +67,7 @@ def run(values, stop_after=None):
         trainer.close()
 
 
+@pytest.mark.slow
 def test_loss_falls_over_fifty_steps(tmp_path):
     values = tiny_config(tmp_path, steps=50, log_every=1, **{"data.sources": [{"num_scenes": 2}],
                                                             "schedule.cooldown_fraction": 0.0})
@@ -117,6 +118,7 @@ def _write_config(path, values):
     return path
 
 
+@pytest.mark.slow
 def test_two_process_gloo_matches_one_process(tmp_path):
     # The losses are scale-invariant, so the gradient of the output's log-depth bias is rounding noise;
     # Adam's normalisation would blow that noise up to full-size steps unless eps dominates it.
@@ -163,6 +165,7 @@ KILLER = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_kill_during_checkpoint_keeps_the_previous_one(tmp_path):
     values = tiny_config(tmp_path / "run", steps=4, checkpoint_every=2)
     config = _write_config(tmp_path / "kill.yaml", values)

@@ -16,6 +16,7 @@ from surge_ops import na2d
 from surge_ops._checks import neighborhood
 from surge_ops.na2d.reference import na2d_reference
 
+from ..slow import quick_first
 from .kernel_checks import matmul_tf32
 from .na2d_oracle import dense_na2d
 
@@ -51,7 +52,7 @@ def call_natten(q, k, v, case):
 SWEEP = [random_case(random.Random(i)) for i in range(220)]
 
 
-@pytest.mark.parametrize("case", SWEEP, ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
+@pytest.mark.parametrize("case", quick_first(SWEEP, 10), ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
 def test_reference_matches_natten_fp32(case):
     q, k, v = make_qkv(case)
     out = na2d(q, k, v, case["kernel"], case["dilation"], case["causal"], backend="torch")

@@ -18,6 +18,7 @@ from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
 from tests.seeding import fresh_seed
+from ..slow import PARTS, part
 from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, poison_empty, rel_err  # noqa: F401
 from .triton_bounds import bounds_checked, interpreter_builder
 
@@ -85,8 +86,9 @@ def test_matches_reference(case):
 GPU_TILE_CASE = (2, 13, 11, 2, 1, 16, 5, (1, 2), False)
 
 
+@pytest.mark.parametrize("tiles", PARTS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-fma-tiles", "bf16-tensor-core-tiles"])
-def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
+def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, tiles, monkeypatch):
     """Forward and backward with each tile the GPU may autotune to for this dtype, interpreted with every
     load and store checked against the kernel's tensor arguments: an index past a tensor fails here
     before it is an illegal address on a GPU."""
@@ -96,7 +98,7 @@ def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
 
     B, X, Y, H, kv_heads, D, kernel_size, dilation, causal = GPU_TILE_CASE
     q, k, v = make_inputs(B, X, Y, H, D, dtype, kv_heads=kv_heads)
-    for tile in tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES:
+    for tile in part(tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES, tiles):
         for kernel, block_name in ((tk.na2d_fwd, "BLOCK_N"), (tk.na2d_bwd_dq, "BLOCK_N"), (tk.na2d_bwd_dkdv, "BLOCK_M")):
             monkeypatch.setattr(kernel, "configs", [tk._config(block_name, tile)])
         with bounds_checked():

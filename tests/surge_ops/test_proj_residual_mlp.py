@@ -15,6 +15,7 @@ from surge_ops.proj_residual_mlp.op import dispatcher, proj_residual_mlp_forward
 from surge_ops.proj_residual_mlp.reference import (
     BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
 )
+from ..slow import PARTS, part
 from .kernel_checks import TOLERANCE, poison_empty, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
@@ -407,8 +408,9 @@ GPU_TILE_CASES = {
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16-on-fp32-weights"])
+@pytest.mark.parametrize("tiles", PARTS)
 @pytest.mark.parametrize("case", GPU_TILE_CASES)
-def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
+def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, tiles, monkeypatch):
     """Forward and backward with each tile the GPU may autotune to (and the weight-gradient kernel's
     GPU tile), interpreted with every load and store checked against the kernel's tensor arguments: an
     index past a tensor fails here before it is an illegal address on a GPU."""
@@ -424,9 +426,9 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
     want_grads = proj_residual_mlp_reference_backward(grad_out.double(), attn.double(), x.double(),
                                                       weights.to(torch.float64), torch.float64)
     grad_tolerance = TOLERANCE[dtype] if dtype == torch.float32 else 2e-2
-    tiles = tk.gpu_configs(C, hidden)
-    assert len(tiles) > 1  # the case is there to try several
-    for tile in tiles:
+    every_tile = tk.gpu_configs(C, hidden)
+    assert len(every_tile) > 1  # the case is there to try several
+    for tile in part(every_tile, tiles):
         for kernel in (tk.proj_residual_mlp_fwd, tk.proj_residual_mlp_bwd_rows):
             monkeypatch.setattr(kernel, "configs", [tile])
         with bounds_checked():

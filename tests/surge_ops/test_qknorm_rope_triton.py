@@ -15,6 +15,7 @@ from surge_ops.na2d import triton as na2d_triton
 from surge_ops.qknorm_rope import triton as fused_triton
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
+from ..slow import PARTS, part
 from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, poison_empty, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
@@ -72,8 +73,9 @@ def test_matches_reference(case):
     check_against_reference(qkv, params, H, kernel_size, dilation, rope)
 
 
+@pytest.mark.parametrize("tiles", PARTS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32-fma-tiles", "bf16-tensor-core-tiles"])
-def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
+def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, tiles, monkeypatch):
     """The fused forward (LayerNorm + RoPE on the key halo as it loads) and backward with each tile the
     GPU may autotune to, every interpreted load and store checked against the kernel's tensor arguments."""
     if interpreter_builder() is None:
@@ -82,7 +84,7 @@ def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, monkeypatch):
 
     B, X, Y, H, D, kernel_size = 1, 9, 11, 2, 16, 5  # borders, sizes no tile divides; batch is na2d's test
     qkv, params = make_inputs(B, X, Y, H, D, dtype)
-    for tile in tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES:
+    for tile in part(tk.FMA_TILES if dtype == torch.float32 else tk.TENSOR_CORE_TILES, tiles):
         for kernel, block_name in ((tk.na2d_fwd, "BLOCK_N"), (tk.na2d_bwd_dq, "BLOCK_N"), (tk.na2d_bwd_dkdv, "BLOCK_M")):
             monkeypatch.setattr(kernel, "configs", [tk._config(block_name, tile)])
         with bounds_checked():
