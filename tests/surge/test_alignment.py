@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from tests.seeding import fresh_seed
+from tests.slow import quick_first
 from surge.geometry.alignment import (
     align_depth_affine,
     align_points_scale,
@@ -78,7 +79,7 @@ def best_z_shift(s, src, tgt, w, trunc):
 
 
 @pytest.mark.parametrize("trunc", [None, 1.0, 0.1])
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", quick_first(range(3), 1))
 def test_scale_z_shift_matches_dense_scale_grid(seed, trunc):
     src, tgt, w = points_problem(seed, outliers=0.3)
     scale, shift = align_points_scale_z_shift(src, tgt, w, trunc)

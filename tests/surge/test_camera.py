@@ -88,6 +88,7 @@ def test_mask_excludes_garbage_pixels():
     assert (focal.item(), shift.item()) == (1.0, 0.0)  # MoGe's answer with fewer than 2 valid pixels
 
 
+@pytest.mark.slow
 def test_noisy_maps_reach_the_least_squares_optimum():
     """On inexact maps the answer is the minimiser of MoGe's objective: no shift does better, checked
     on a dense grid in float64 (and against scipy's solver where scipy is installed)."""

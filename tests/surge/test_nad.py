@@ -275,6 +275,7 @@ def test_triton_block_tail_in_a_nad():
     torch.testing.assert_close(fused, chain, rtol=1e-4, atol=1e-4 * chain.abs().max().item())
 
 
+@pytest.mark.slow
 def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks():
     from surge.models.nad import NADBlock
 
@@ -315,6 +316,7 @@ def test_mlp_relu_writes_over_the_hidden_instead_of_a_second_copy():
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("decoder", ["nad", "convstack-l"])
 def test_grad_checkpointing_recomputes_blocks_and_changes_no_number(decoder):
     """With set_grad_checkpointing every block runs again in the backward (its activations were not

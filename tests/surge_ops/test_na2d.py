@@ -59,7 +59,7 @@ def test_reference_matches_natten_fp32(case):
     torch.testing.assert_close(out, call_natten(q, k, v, case), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("case", SWEEP[:24], ids=lambda c: f"k{c['kernel']}d{c['dilation']}c{c['causal']}".replace(" ", ""))
+@pytest.mark.parametrize("case", quick_first(SWEEP[:24], 4), ids=lambda c: f"k{c['kernel']}d{c['dilation']}c{c['causal']}".replace(" ", ""))
 def test_reference_matches_natten_bf16(case):
     # bf16 inputs, fp32 accumulation in both; the outputs are rounded to bf16 (8 mantissa bits), so
     # elements agree to about 2^-8 relative, and natten's flex path may round its intermediate
@@ -82,9 +82,9 @@ def test_reference_forward_matches_dense_oracle(case):
 
 @pytest.mark.parametrize(
     "spatial,kernel,dilation,causal,heads",
-    [((5, 6), (3, 3), (1, 1), (False, False), (2, 1)),
-     ((6, 5), (2, 4), (2, 1), (True, False), (2, 2)),
-     ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))],
+    quick_first([((5, 6), (3, 3), (1, 1), (False, False), (2, 1)),
+                 ((6, 5), (2, 4), (2, 1), (True, False), (2, 2)),
+                 ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))], 1),
 )
 def test_reference_gradcheck(spatial, kernel, dilation, causal, heads):
     X, Y = spatial
@@ -164,6 +164,7 @@ class TinyNABlock(torch.nn.Module):
         return x + self.proj(na2d(q, k, v, 5, backend="torch").reshape(B, X, Y, C))
 
 
+@pytest.mark.slow
 def test_torch_compile_fullgraph_matches_eager():
     block = TinyNABlock()
     x = torch.randn(2, 12, 13, 16, requires_grad=True)
