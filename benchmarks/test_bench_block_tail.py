@@ -45,6 +45,7 @@ def test_block_tail_forward(benchmark, variant):
     assert out.shape == x.shape and rel_err(out, want) < TOLERANCE[DTYPE]
 
 
+@pytest.mark.slow
 def test_script_end_to_end(tmp_path):
     """The command line: every requested variant is a row (timed or skipped with a reason), floors set."""
     variants = ["chain", "torch", "compile"] + ([] if bench.unavailable("triton", DEVICE) else ["triton"])

@@ -254,6 +254,7 @@ def test_quality_with_trained_weights_loads_the_saved_model(tmp_path):
         bench.parse_args(["--weights", str(tmp_path)])
 
 
+@pytest.mark.slow
 def test_grad_checkpointing_rows_sit_beside_the_plain_training_rows(tmp_path):
     """--grad-checkpointing adds training rows of both decoders with recomputed blocks; their ratio is
     taken against the checkpointed ConvStack-L, and two steps give the same loss either way."""

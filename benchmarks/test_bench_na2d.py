@@ -107,6 +107,7 @@ def test_fused_core_forward_backward(benchmark, impl, dtype_name):
     assert rel_err(out, ref) < TOLERANCE[dtype_name]
 
 
+@pytest.mark.slow
 def test_script_runs_end_to_end_on_the_cpu(tmp_path):
     """``main`` writes its JSON and markdown (rows, ceilings, completion flag), here on the CPU with
     the torch reference at the smallest NAD stage."""
@@ -123,6 +124,7 @@ def test_script_runs_end_to_end_on_the_cpu(tmp_path):
     assert result.with_suffix(".md").exists()
 
 
+@pytest.mark.slow
 def test_kernel_profiles_land_in_the_json_and_the_markdown(tmp_path):
     import json
 
@@ -135,6 +137,7 @@ def test_kernel_profiles_land_in_the_json_and_the_markdown(tmp_path):
     assert "## Top kernels of each row" in markdown and profile["kernels"][0]["kernel"].split("(")[0] in markdown
 
 
+@pytest.mark.slow
 def test_fused_rows_time_each_requested_pass(tmp_path):
     """``--fused-passes fwd fwd+bwd`` gives the fused-core comparison a forward row beside its
     forward + backward row, each with its own floor (the forward moves fewer bytes)."""

@@ -52,7 +52,7 @@ def call_natten(q, k, v, case):
 SWEEP = [random_case(random.Random(i)) for i in range(220)]
 
 
-@pytest.mark.parametrize("case", quick_first(SWEEP, 10), ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
+@pytest.mark.parametrize("case", quick_first(SWEEP, 5), ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
 def test_reference_matches_natten_fp32(case):
     q, k, v = make_qkv(case)
     out = na2d(q, k, v, case["kernel"], case["dilation"], case["causal"], backend="torch")
@@ -188,6 +188,7 @@ MEMORY_PROBE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_512x512_reference_stays_under_2_gib():
     done = subprocess.run([sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

@@ -253,6 +253,7 @@ def test_scale_invariance(backend):
     assert not torch.allclose(pgm_loss(shifted, gt, valid, reduction="none", backend=backend), loss, rtol=1e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", backend_params(KERNELS))
 def test_kernels_are_deterministic(backend):
     device = backend_device(backend)
@@ -280,6 +281,7 @@ def test_opcheck(backend):
         torch.library.opcheck(pgm_forward, (pred.requires_grad_(), gt, valid, edge_mask, 1e-6, per_sample, True, backend))
 
 
+@pytest.mark.slow
 def test_compiled_loss_matches_eager():
     pred, gt, valid = random_maps(2, 8, 11)
     edges = random_edges(2, 8, 11)
