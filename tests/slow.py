@@ -6,9 +6,13 @@ from __future__ import annotations
 import pytest
 
 
-def quick_first(values, count: int) -> list:
-    """``values`` for ``pytest.mark.parametrize``: the first ``count`` plain, the others marked slow."""
-    return [value if i < count else pytest.param(value, marks=pytest.mark.slow) for i, value in enumerate(values)]
+def quick_first(values, count: int, *, several_names: bool = False) -> list:
+    """``values`` for ``pytest.mark.parametrize``: the first ``count`` plain, the others marked slow.
+    ``several_names``: each value is the tuple of several argnames' values."""
+    def slow(value):
+        return pytest.param(*(value if several_names else (value,)), marks=pytest.mark.slow)
+
+    return [value if i < count else slow(value) for i, value in enumerate(values)]
 
 
 # For a test that loops over a list itself (every autotuning tile): "first" takes the list's first

@@ -84,7 +84,7 @@ def test_reference_forward_matches_dense_oracle(case):
     "spatial,kernel,dilation,causal,heads",
     quick_first([((5, 6), (3, 3), (1, 1), (False, False), (2, 1)),
                  ((6, 5), (2, 4), (2, 1), (True, False), (2, 2)),
-                 ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))], 1),
+                 ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))], 1, several_names=True),
 )
 def test_reference_gradcheck(spatial, kernel, dilation, causal, heads):
     X, Y = spatial
