@@ -83,6 +83,7 @@ def test_flops_match_design(benchmark):
     assert conv["total"] == pytest.approx(675e9, rel=0.01)
 
 
+@pytest.mark.slow
 def test_script_end_to_end(benchmark, tmp_path):
     """The command line on tiny sizes: JSON, markdown and plots, unavailable backends skipped with a reason."""
     argv = ["--device", DEVICE.type, "--quick", "--sizes", str(SIZE), "--policies", "fp32", "bf16",
@@ -145,6 +146,7 @@ def test_resident_bytes_are_the_rows_own():
     assert workload.resident_bytes() - before >= 2 * params
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("attention", ["torch", "torch+tail"])
 def test_whole_nad_compiles_without_graph_breaks(attention):
     """The compiled rows' protocol, torch.compile(dynamic=True), traces the whole NAD (fused attention

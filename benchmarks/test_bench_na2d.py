@@ -81,6 +81,7 @@ def test_na2d_forward_backward(benchmark, impl, dtype_name):
         assert rel_err(got, ref) < TOLERANCE[dtype_name], f"d{name}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype_name", DTYPES)
 @pytest.mark.parametrize("impl", bench.FUSED_IMPLS)
 def test_fused_core_forward_backward(benchmark, impl, dtype_name):
