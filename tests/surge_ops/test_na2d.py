@@ -16,6 +16,8 @@ from surge_ops import na2d
 from surge_ops._checks import neighborhood
 from surge_ops.na2d.reference import na2d_reference
 
+from ..slow import quick_first
+from .kernel_checks import matmul_tf32
 from .na2d_oracle import dense_na2d
 
 natten = pytest.importorskip("natten")
@@ -50,14 +52,14 @@ def call_natten(q, k, v, case):
 SWEEP = [random_case(random.Random(i)) for i in range(220)]
 
 
-@pytest.mark.parametrize("case", SWEEP, ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
+@pytest.mark.parametrize("case", quick_first(SWEEP, 5), ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
 def test_reference_matches_natten_fp32(case):
     q, k, v = make_qkv(case)
     out = na2d(q, k, v, case["kernel"], case["dilation"], case["causal"], backend="torch")
     torch.testing.assert_close(out, call_natten(q, k, v, case), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("case", SWEEP[:24], ids=lambda c: f"k{c['kernel']}d{c['dilation']}c{c['causal']}".replace(" ", ""))
+@pytest.mark.parametrize("case", quick_first(SWEEP[:24], 4), ids=lambda c: f"k{c['kernel']}d{c['dilation']}c{c['causal']}".replace(" ", ""))
 def test_reference_matches_natten_bf16(case):
     # bf16 inputs, fp32 accumulation in both; the outputs are rounded to bf16 (8 mantissa bits), so
     # elements agree to about 2^-8 relative, and natten's flex path may round its intermediate
@@ -80,9 +82,9 @@ def test_reference_forward_matches_dense_oracle(case):
 
 @pytest.mark.parametrize(
     "spatial,kernel,dilation,causal,heads",
-    [((5, 6), (3, 3), (1, 1), (False, False), (2, 1)),
-     ((6, 5), (2, 4), (2, 1), (True, False), (2, 2)),
-     ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))],
+    quick_first([((5, 6), (3, 3), (1, 1), (False, False), (2, 1)),
+                 ((6, 5), (2, 4), (2, 1), (True, False), (2, 2)),
+                 ((7, 4), (3, 2), (2, 2), (False, True), (1, 1))], 1, several_names=True),
 )
 def test_reference_gradcheck(spatial, kernel, dilation, causal, heads):
     X, Y = spatial
@@ -162,6 +164,7 @@ class TinyNABlock(torch.nn.Module):
         return x + self.proj(na2d(q, k, v, 5, backend="torch").reshape(B, X, Y, C))
 
 
+@pytest.mark.slow
 def test_torch_compile_fullgraph_matches_eager():
     block = TinyNABlock()
     x = torch.randn(2, 12, 13, 16, requires_grad=True)
@@ -185,6 +188,7 @@ MEMORY_PROBE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_512x512_reference_stays_under_2_gib():
     done = subprocess.run([sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
@@ -225,9 +229,9 @@ def test_cuda_backend_passes_the_tf32_flag_to_the_kernels(allowed, monkeypatch):
             return args[0], None
 
     monkeypatch.setattr(na2d_cuda, "cuda_ops", RecordingOps)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", allowed)
     q = torch.zeros(1, 8, 8, 1, 16)
-    na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
+    with matmul_tf32(allowed):
+        na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
     assert seen["allow_tf32"] is allowed
 
 
