@@ -64,7 +64,8 @@ def test_na2d_forward(benchmark, impl, dtype_name):
     assert rel_err(out, ref) < TOLERANCE[dtype_name]
 
 
-@pytest.mark.parametrize("dtype_name", DTYPES)
+# fp32's forward + backward through the interpreter is the quick suite's slowest benchmark (12 s): slow
+@pytest.mark.parametrize("dtype_name", [pytest.param(d, marks=pytest.mark.slow) if d == "fp32" else d for d in DTYPES])
 @pytest.mark.parametrize("impl", [i for i in ATTENTION_IMPLS if not i.endswith("-kernels")])
 def test_na2d_forward_backward(benchmark, impl, dtype_name):
     attend = implementation(impl)

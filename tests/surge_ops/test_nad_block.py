@@ -198,6 +198,7 @@ def kv_source():
     block_triton.BACKEND.kv_source = previous
 
 
+@pytest.mark.slow
 def test_both_key_value_sources_compute_the_same_block(kv_source):
     """k and v recomputed from x in the block kernel, or written once by the row kernel and read back:
     the same roundings in the same order, so the same numbers, and both at float64's."""
