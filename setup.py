@@ -15,6 +15,8 @@ The outcome lands in ``surge_ops/_build_info.py`` (``surge_ops.build_info()``) o
 
 import glob
 import os
+import shutil
+import subprocess
 import sys
 
 from setuptools import setup
@@ -31,10 +33,40 @@ def forced() -> bool:
     return os.environ.get("SURGE_OPS_FORCE_CUDA") == "1"
 
 
+def nvcc_toolkit_root() -> str | None:
+    """The CUDA toolkit the ``nvcc`` on PATH belongs to, as nvcc itself reports it (``TOP`` in its
+    ``--dryrun`` listing), or None."""
+    nvcc = shutil.which("nvcc")
+    if nvcc is None:
+        return None
+    try:
+        listing = subprocess.run([nvcc, "--dryrun", "-x", "cu", "-c", os.devnull, "-o", os.devnull],
+                                 capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in (listing.stdout + listing.stderr).splitlines():
+        if line.startswith("#$ TOP="):
+            return os.path.realpath(line.split("=", 1)[1].strip())
+    return None
+
+
+def point_torch_at_the_toolkit() -> None:
+    """torch takes CUDA_HOME to be the parent of the folder holding ``nvcc``, which is wrong when that
+    nvcc is a wrapper or link outside the toolkit (``/usr/local/bin/nvcc`` running
+    ``/usr/local/cuda-13.0/bin/nvcc``): the link then misses ``libcudart``. Unless the user set
+    CUDA_HOME or CUDA_PATH, the toolkit nvcc reports is used."""
+    if os.environ.get("CUDA_HOME") or os.environ.get("CUDA_PATH"):
+        return
+    root = nvcc_toolkit_root()
+    if root and os.path.isfile(os.path.join(root, "include", "cuda_runtime.h")):
+        os.environ["CUDA_HOME"] = root
+
+
 def extension_plan():
     """(torch.utils.cpp_extension or None, the C++ standard, reason for skipping)."""
     if os.environ.get("SURGE_OPS_NO_CUDA") == "1":
         return None, None, "SURGE_OPS_NO_CUDA=1 is set"
+    point_torch_at_the_toolkit()  # before cpp_extension reads CUDA_HOME at its import
     try:
         import torch
         from torch.utils import cpp_extension
