@@ -140,7 +140,8 @@ def recover_focal_shift(
     points: [..., H, W, 3]; mask: [..., H, W] bool. Returns (focal [...], shift [...]) in points' dtype.
     """
     batch_shape = points.shape[:-3]
-    solved_focal, shift = solve_focal_shift(*focal_shift_problem(points, mask, focal, downsample_size), iterations)
+    solved_focal, shift, ill_posed = solve_focal_shift(*focal_shift_problem(points, mask, focal, downsample_size), iterations)
+    warn_if_ill_posed(ill_posed)
     return solved_focal.to(points.dtype).reshape(batch_shape), shift.to(points.dtype).reshape(batch_shape)
 
 
@@ -170,9 +171,12 @@ def focal_shift_problem(
 
 
 def solve_focal_shift(xyz: Tensor, target: Tensor, weight: Tensor, fixed_focal: Tensor | None,
-                      iterations: int = 30) -> tuple[Tensor, Tensor]:
-    """(focal [N], shift [N]) in float64 from :func:`focal_shift_problem`'s tensors: tensor operations
-    only, no host synchronisation (``SurGe.infer`` replays it as a CUDA graph)."""
+                      iterations: int = 30) -> tuple[Tensor, Tensor, Tensor]:
+    """(focal [N], shift [N], ill_posed [N] bool) in float64 from :func:`focal_shift_problem`'s tensors.
+
+    Tensor operations only, no host synchronisation (``SurGe.infer`` replays it as a CUDA graph), so
+    it does not warn itself: an ill-posed map gets its bounded answer (:func:`recover_focal_shift`)
+    and its flag, which the caller hands to :func:`warn_if_ill_posed` outside any capture."""
     # Invalid pixels may hold NaN/inf: zero them so they cannot poison the sums.
     weight = torch.where(torch.isfinite(xyz).all(-1), weight, torch.zeros_like(weight))
     xyz = torch.where(weight[..., None] > 0, xyz, torch.ones_like(xyz))
@@ -188,19 +192,26 @@ def solve_focal_shift(xyz: Tensor, target: Tensor, weight: Tensor, fixed_focal: 
         | ~(z_min + shift > POLE_MARGIN * z_scale)
         | ~(solved_focal > 0)
     )
-    if bool(ill_posed.any()):
-        warnings.warn(
-            f"recover_focal_shift: {int(ill_posed.sum())} of {ill_posed.numel()} point maps do not determine "
-            "their focal and shift (a flat objective, an optimum at an infinite shift or at the pole, or no "
-            "positive focal); they keep the search's start (shift 0 where every z > 0) and its best focal",
-            IllPosedMapWarning, stacklevel=2,
-        )
-        shift = torch.where(ill_posed, start, shift)
-        solved_focal = _optimal_focal(xyz, target, weight, shift) if fixed_focal is None else fixed_focal
+    shift = torch.where(ill_posed, start, shift)
+    if fixed_focal is None:  # the best focal at the start where the map is ill-posed (unchanged elsewhere)
+        solved_focal = torch.where(ill_posed, _optimal_focal(xyz, target, weight, shift), solved_focal)
 
     shift = torch.where(degenerate, torch.zeros_like(shift), shift)
     solved_focal = torch.where(degenerate, torch.ones_like(solved_focal), solved_focal)
-    return solved_focal, shift
+    return solved_focal, shift, ill_posed
+
+
+def warn_if_ill_posed(ill_posed: Tensor) -> None:
+    """An ``IllPosedMapWarning`` saying how many of the maps flagged by :func:`solve_focal_shift` were
+    ill-posed (none: no warning). Reads the flags on the host."""
+    count = int(ill_posed.sum())
+    if count:
+        warnings.warn(
+            f"recover_focal_shift: {count} of {ill_posed.numel()} point maps do not determine "
+            "their focal and shift (a flat objective, an optimum at an infinite shift or at the pole, or no "
+            "positive focal); they keep the search's start (shift 0 where every z > 0) and its best focal",
+            IllPosedMapWarning, stacklevel=3,
+        )
 
 
 def _projection(xyz: Tensor, weight: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:

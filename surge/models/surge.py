@@ -30,6 +30,7 @@ from ..geometry.camera import (
     fov_x_to_focal,
     normalized_view_plane_uv,
     solve_focal_shift,
+    warn_if_ill_posed,
 )
 from .. import validation as check
 from ..inference import checks
@@ -384,7 +385,8 @@ class SurGe(nn.Module):
         with torch.autocast(device_type=points.device.type, enabled=False):
             known = None if fov is None else fov_x_to_focal(fov, aspect_ratio, like=points)
             problem = [t for t in focal_shift_problem(points, focal=known) if t is not None]
-            focal, shift = run_captured(graphs, _solve_focal_shift, problem, ("focal-shift", known is not None))
+            focal, shift, ill_posed = run_captured(graphs, _solve_focal_shift, problem, ("focal-shift", known is not None))
+            warn_if_ill_posed(ill_posed)  # on the host, after the (captured) solve
             focal, shift = focal.to(points.dtype), shift.to(points.dtype)
             intrinsics = focal_to_intrinsics(focal, aspect_ratio)
             points[..., 2] += shift[..., None, None]

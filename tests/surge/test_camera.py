@@ -21,7 +21,7 @@ from surge.geometry import (
     point_map_normals,
     recover_focal_shift,
 )
-from surge.geometry.camera import RUNAWAY_SHIFT_RATIO
+from surge.geometry.camera import RUNAWAY_SHIFT_RATIO, focal_shift_problem, solve_focal_shift
 
 
 @pytest.mark.parametrize("width, height", [(7, 5), (16, 16), (3, 11)])
@@ -182,6 +182,28 @@ def test_random_maps_give_bounded_answers():
     for b in torch.nonzero(shift != 0)[:, 0].tolist():
         assert focal[b] > 0
         assert profiled_cost(noise[b], shift[b].item())[0] <= profiled_cost(noise[b], 0.0)[0] * (1 + 1e-12)
+
+
+def test_solve_reads_nothing_on_the_host_and_flags_what_recover_warns_about():
+    # SurGe.infer captures solve_focal_shift as a CUDA graph, where a host read fails the capture: on
+    # meta tensors (no values at all) any such read raises.
+    meta = [torch.empty(shape, dtype=torch.float64, device="meta") for shape in ((3, 64, 3), (3, 64, 2), (3, 64))]
+    for focal in (None, torch.empty(3, dtype=torch.float64, device="meta")):
+        outputs = solve_focal_shift(*meta, focal)
+        assert [tuple(t.shape) for t in outputs] == [(3,)] * 3 and outputs[2].dtype == torch.bool
+    # Its flags are the maps recover_focal_shift warns about, and its answers are recover's.
+    plane = view_plane_map(32, 40, lambda uv: uv * 2.0, torch.full((32, 40), 2.0, dtype=torch.float64))
+    exact, _ = synthetic_point_map(1, 32, 40, 1.1, seed=13)
+    exact[..., 2] -= 0.3
+    maps = torch.cat([exact, plane[None], exact * 2])
+    focal, shift, ill_posed = solve_focal_shift(*focal_shift_problem(maps))
+    assert ill_posed.tolist() == [False, True, False]
+    with pytest.warns(IllPosedMapWarning, match="1 of 3 point maps"):
+        recovered = recover_focal_shift(maps)
+    torch.testing.assert_close(recovered, (focal, shift), rtol=0, atol=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IllPosedMapWarning)
+        recover_focal_shift(maps[[0, 2]])
 
 
 def test_intrinsics_and_fov_conventions():

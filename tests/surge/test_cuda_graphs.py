@@ -132,6 +132,21 @@ def test_cuda_graphs_switch_is_a_no_op_on_the_cpu():
     assert model.graph_cache.captures == 0
 
 
+def test_infer_warns_about_an_ill_posed_map_on_every_call_through_the_captured_solve():
+    # The captured solve only flags the map; infer warns on the host, at the capture and at every replay.
+    from surge.geometry import IllPosedMapWarning, normalized_view_plane_uv
+
+    model = tiny_model()
+    model.graph_cache = eager_cache()
+    uv = normalized_view_plane_uv(40, 30, dtype=torch.float32)
+    plane = torch.cat([uv * 1.5, torch.full((30, 40, 1), 1.5)], -1)[None]  # fronto-parallel: any shift fits
+    for _ in range(2):
+        with pytest.warns(IllPosedMapWarning, match="1 of 1 point maps"):
+            result = model._camera_geometry(plane.clone(), None, False, 40 / 30, model.graph_cache)
+        assert float(result["depth"].amin()) == pytest.approx(1.5)  # the start: no shift
+    assert captured(model.graph_cache) == {"focal-shift": 1} and model.graph_cache.replays == 2
+
+
 def test_mixed_sizes_share_the_captures_of_their_buckets():
     """A folder's worth of sizes: one capture per bucketed grid, every other call replays; where the
     bucket keeps the grid, replaying is the eager result exactly."""
