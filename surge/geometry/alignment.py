@@ -23,7 +23,10 @@ behaviour). Everything is vectorised over the batch and the anchors, chunked to 
   each element by ``sign(x)``, which zeroes an element with ``x = 0`` outright, so the constant cost
   ``w |y|`` of such elements (after anchoring: a point tied with the anchor on an axis) is left out
   of the value it compares anchors by, and it takes roots ``y / max(x, 1e-7)``. With tied (quantised,
-  bf16) predictions it can so prefer an anchor whose true objective is worse. Anchors of equal value
+  bf16) predictions it can so prefer an anchor whose true objective is worse. Without truncation
+  each anchor's root is MoGe's weighted median: the first sorted root where the slope, summed in
+  that order, turns non-negative; on a flat stretch the rounding of those sums picks the end, so the
+  same sums are taken (``_moge_median_rows``). Anchors of equal value
   go to the last one (MoGe's scatter leaves that order to the device; the CPU keeps the last).
 
 Degenerate samples get the same answer under both: no element of positive weight gives scale 0 and
@@ -120,6 +123,8 @@ def _solve_rows(x: Tensor, y: Tensor, w: Tensor, trunc: float | None, objective:
     rows, length = x.shape
     sign = torch.where(x < 0, -1.0, 1.0).to(x.dtype)
     x, y = x * sign, y * sign
+    if objective == "moge" and trunc is None:
+        return _moge_median_rows(x, y, w)
     wx = w * x
     active = wx > 0
     divisor = x.clamp_min(_MOGE_ROOT_EPS) if objective == "moge" else x
@@ -144,6 +149,30 @@ def _solve_rows(x: Tensor, y: Tensor, w: Tensor, trunc: float | None, objective:
         at_zero = _objective_at(torch.zeros(int(rootless.sum()), dtype=x.dtype, device=x.device), x[rootless], y[rootless], w[rootless], trunc)
         best = best.masked_scatter(rootless, at_zero)
     return best, element
+
+
+def _moge_median_rows(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """``_solve_rows`` for ``objective="moge"`` without truncation, as MoGe's ``align`` picks its root
+    (``x >= 0`` already flipped): the weighted median. Elements with ``x = 0`` are zeroed (root 0, no
+    weight, no cost); the roots ``y / max(x, 1e-7)`` are sorted and the first one at which the slope
+    ``2 cumsum(w x) - sum(w x)``, both taken in that order, is ``>= 0`` wins. On a flat stretch of the
+    objective (slope 0 between two roots) rounding in those sums decides which end that is, so they
+    are the same torch reductions over the same sorted rows, not an equivalent formula. A row without
+    an element of positive ``w x`` gives what the general solver gives (value at scale 0, element -1).
+    """
+    rows, length = x.shape
+    rootless = ~((w * x) > 0).any(-1)
+    at_zero = _objective_at(torch.zeros_like(x[:, 0]), x, y, w, None)  # every element counted
+    y = torch.where(x == 0, 0.0, y)
+    root = y / x.clamp_min(_MOGE_ROOT_EPS)
+    root, order = root.sort(dim=-1)
+    wx = (x * w).gather(-1, order)
+    slope = 2 * wx.cumsum(dim=-1) - wx.sum(dim=-1, keepdim=True)
+    first = torch.searchsorted(slope, torch.zeros_like(slope[:, :1]), side="left").clamp_max(length - 1)
+    scale = root.gather(-1, first)
+    element = order.gather(-1, first)[:, 0]
+    value = (w * (scale * x - y).abs()).sum(dim=-1)
+    return torch.where(rootless, at_zero, value), torch.where(rootless, -1, element)
 
 
 def solve_scale(x: Tensor, y: Tensor, w: Tensor, trunc: float | None = None) -> tuple[Tensor, Tensor, Tensor]:

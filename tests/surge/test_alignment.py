@@ -163,6 +163,28 @@ def test_bad_input_is_named():
 
 
 
+def test_moge_objective_takes_the_end_of_a_flat_stretch_that_its_slope_sums_give():
+    # Depths 7, 2, 10, 7, 6, 4 -> 13.9, 1.4, 17, 13.9, 8.2, 9.8, weights 0.3. Anchored at 10 -> 17, the
+    # roots (sorted) are 0 (the anchor), 31/30 twice, 1.2, 1.95, 2.2 with w|x| = 0.3 * (0, 3, 3, 6, 8, 4):
+    # the slope is exactly 0 between 1.2 and 1.95, where every scale costs 3.3. MoGe's align takes the
+    # first sorted root where 2 cumsum(w|x|) - sum(w|x|), summed in that order, is >= 0; in floating
+    # point that sum is just below 0 at 1.2, so it takes 1.95 (MoGe's code returns scale 1.95, shift -2.5).
+    src = torch.tensor([7.0, 2, 10, 7, 6, 4], dtype=D)
+    tgt = torch.tensor([13.9, 1.4, 17, 13.9, 8.2, 9.8], dtype=D)
+    weight = torch.full((6,), 0.3, dtype=D)
+    wx = (torch.tensor([0.0, 3, 3, 6, 8, 4], dtype=D) * 0.3)
+    slope = 2 * wx.cumsum(0) - wx.sum()
+    assert slope[3] < 0 <= slope[4]
+    scale, shift = align_depth_affine(src, tgt, weight, objective="moge")
+    assert (float(scale), float(shift)) == pytest.approx((1.95, 17 - 1.95 * 10), rel=1e-12)
+    for end in (1.2, 1.95):  # both ends are optimal: the exact objective may take either
+        cost = float(alignment_objective(src[:, None], tgt[:, None], weight, torch.tensor(end, dtype=D),
+                                         torch.tensor([17 - end * 10], dtype=D)))
+        assert cost == pytest.approx(3.3, rel=1e-12)
+    exact = align_depth_affine(src, tgt, weight)
+    assert float(alignment_objective(src[:, None], tgt[:, None], weight, exact[0], exact[1][None])) == pytest.approx(3.3, rel=1e-12)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_moge_objective_against_brute_force(seed):
     # Quantised predictions tie coordinates with the anchors, where MoGe's comparison of anchors differs.
