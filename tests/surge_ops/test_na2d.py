@@ -211,8 +211,12 @@ def test_backends_report_reasons():
 def test_cuda_backend_unavailable_says_why_and_how():
     if "cuda" not in surge_ops.backends()["na2d"]:
         pytest.skip("na2d has no cuda backend module in this checkout")
+    from surge_ops._extension import _load_error
+
+    # A built extension on a machine without a GPU names the missing device; a missing build says how to make one.
+    expected = "no CUDA device" if _load_error() is None else "pip install --no-build-isolation"
     q = torch.randn(1, 9, 9, 1, 8)
-    with pytest.raises(surge_ops.BackendUnavailableError, match="pip install --no-build-isolation"):
+    with pytest.raises(surge_ops.BackendUnavailableError, match=expected):
         na2d(q, q, q, 3, backend="cuda")
 
 
