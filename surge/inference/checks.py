@@ -105,16 +105,22 @@ def num_tokens(value: Any, token_range: tuple[int, int]) -> int:
 # ---------------------------------------------------------------------------------- token budget
 
 
+def decoder_levels(decoder: nn.Module) -> list[nn.Module]:
+    """The decoder's modules per resolution level (``PointDecoder.level_modules``), or the decoder as one."""
+    levels = getattr(decoder, "level_modules", None)
+    return list(levels()) if callable(levels) else [decoder]
+
+
 def minimum_token_grid(decoder: nn.Module) -> tuple[int, int]:
-    """The smallest (rows, cols) the decoder runs on: stage l works on the grid times 2^l, and each
-    neighborhood attention there needs ``kernel_size * dilation`` tokens per axis (padded convolutions
-    other than zero padding need more than their padding)."""
+    """The smallest (rows, cols) the decoder runs on: level l works on the grid times 2^l, and each
+    neighborhood attention there needs ``kernel_size * dilation`` tokens per axis (a reflect-padded
+    convolution needs more than its padding)."""
     need = [1, 1]
-    for level, stage in enumerate(getattr(decoder, "stages", ())):
+    for level, stage in enumerate(decoder_levels(decoder)):
         for module in stage.modules():
             if hasattr(module, "kernel_size") and hasattr(module, "dilation") and not isinstance(module, nn.modules.conv._ConvNd):
                 extents = [k * d for k, d in zip(module.kernel_size, module.dilation)]
-            elif isinstance(module, nn.Conv2d) and module.padding_mode != "zeros":
+            elif isinstance(module, nn.Conv2d) and module.padding_mode == "reflect":
                 extents = [p + 1 for p in module.padding]
             else:
                 continue
@@ -192,7 +198,7 @@ def check_token_grid(rows: int, cols: int, min_grid: tuple[int, int], budget: in
         return
     smallest = smallest_budget(min_grid, grid_aspect)
     largest = largest_budget(fits) if fits is not None else None
-    allowed = f"{smallest}..{largest}" if largest is not None else f">= {smallest}"
+    allowed = f"in {smallest}..{largest}" if largest is not None else f">= {smallest}"
     image_aspect = size[1] / size[0]
     where = f"a {size[0]} x {size[1]} image (aspect ratio {image_aspect:.3g}"
     where += f", token grid for its bucket {grid_aspect:.3g})" if grid_aspect != image_aspect else ")"
@@ -201,6 +207,6 @@ def check_token_grid(rows: int, cols: int, min_grid: tuple[int, int], budget: in
                          f"the decoder's {min_grid[0]} x {min_grid[1]} window ({smallest}; memory allows up to {largest})")
     if too_small:
         raise ValueError(f"num_tokens={budget} gives a {rows} x {cols} token grid for {where}; the decoder needs at least "
-                         f"{min_grid[0]} x {min_grid[1]}: num_tokens must be in {allowed} for this image")
+                         f"{min_grid[0]} x {min_grid[1]}: num_tokens must be {allowed} for this image")
     raise ValueError(f"num_tokens={budget} needs more memory than this device has for {where} (a lower bound of the "
-                     f"activations exceeds it): num_tokens must be in {allowed} for this image")
+                     f"activations exceeds it): num_tokens must be {allowed} for this image")

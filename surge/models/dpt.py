@@ -77,6 +77,14 @@ class DPTHead(SingleLevelDecoder):
             nn.Conv2d(head_hidden, dim_out, kernel_size=1),
         )
 
+    @property
+    def input_widths(self) -> list[int]:
+        return [self.projects[0].in_features]
+
+    @property
+    def output_width(self) -> int:
+        return self.output_conv2[-1].out_channels
+
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor]:
         self._check_features(features)
         (x,) = features

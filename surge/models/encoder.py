@@ -125,6 +125,12 @@ class DINOv2Encoder(nn.Module):
             self.backbone.eval()
 
     @property
+    def output_widths(self) -> list[int]:
+        """Channels of each feature ``forward`` returns: one (the reduced map) or one per layer (``reduction=None``)."""
+        widths = [p.out_channels if isinstance(p, nn.Conv2d) else self.num_features for p in self.output_projections]
+        return widths[:1] if self.reduction is not None else widths
+
+    @property
     def patch_size(self) -> int:
         return self.backbone.patch_size
 

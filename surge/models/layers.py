@@ -68,6 +68,15 @@ def check_upsampling(count: int, mode, refine_kernel_size, padding_mode="zeros")
     }
 
 
+def linear_width(layer: nn.Module | None, side: str) -> int | None:
+    """A projection's input (``side="in"``) or output width; None for no projection (None, Identity)."""
+    if isinstance(layer, nn.Linear):
+        return layer.in_features if side == "in" else layer.out_features
+    if isinstance(layer, nn.modules.conv._ConvNd):
+        return layer.in_channels if side == "in" else layer.out_channels
+    return None
+
+
 class LayerScale(nn.Module):
     """Per-channel scale on the last dim (timm's LayerScale, parameter ``gamma``)."""
 
@@ -196,6 +205,32 @@ class PointDecoder(nn.Module):
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor | None]:
         raise NotImplementedError
 
+    @property
+    def input_widths(self) -> list[int | None] | None:
+        """Channels each stage's input feature must have (None: the stage takes none), or None where
+        the decoder does not say (SurGe then skips its width check)."""
+        return None
+
+    @property
+    def output_width(self) -> int | None:
+        """Channels of the last stage's output (the point map's), or None where there is none / unknown."""
+        return None
+
+    def level_modules(self) -> list[nn.Module]:
+        """The modules that run at each resolution level l (the token grid times 2^l), coarsest first:
+        what the token-budget checks walk (``surge.inference.checks``). One level unless a subclass
+        says otherwise."""
+        return [self]
+
+    @property
+    def smallest_grid(self) -> tuple[int, int]:
+        """The smallest stage-1 token grid (rows, cols) the decoder runs on: every neighbourhood
+        attention of level l needs ``kernel_size * dilation`` tokens per axis of the grid times 2^l
+        (``surge.inference.checks.minimum_token_grid``)."""
+        from ..inference.checks import minimum_token_grid
+
+        return minimum_token_grid(self)
+
     def _check_features(self, features: Sequence[Tensor | None]) -> None:
         if len(features) != self.num_stages:
             raise ValueError(f"{type(self).__name__} has {self.num_stages} stages but got {len(features)} features")
@@ -248,10 +283,15 @@ class StagedDecoder(PointDecoder):
         return len(self.stages)
 
     @property
-    def smallest_grid(self) -> tuple[int, int]:
-        """The smallest stage-1 grid (rows, cols) the decoder can run on; 1 x 1 unless a subclass's
-        stages need more (NAD: its neighbourhoods)."""
-        return 1, 1
+    def input_widths(self) -> list[int | None]:
+        return [linear_width(stage.input_projection, "in") for stage in self.stages]
+
+    @property
+    def output_width(self) -> int | None:
+        return linear_width(self.stages[-1].output_projection, "out")
+
+    def level_modules(self) -> list[nn.Module]:
+        return list(self.stages)
 
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor | None]:
         """features[l]: [B, X_l, Y_l, dim_in[l]] or None -> outputs[l]: [B, X_l, Y_l, dim_out[l]] or None."""

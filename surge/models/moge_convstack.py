@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from .convstack import ResidualConvBlock
 from .. import validation as check
-from .layers import UPSAMPLE_MODES, PointDecoder, UpsampleBlock, optional_width, per_stage, run_block
+from .layers import UPSAMPLE_MODES, PointDecoder, UpsampleBlock, linear_width, optional_width, per_stage, run_block
 
 MOGE2_WIDTHS = (1024, 256, 128, 64, 32)
 MOGE2_NECK_DEPTH = (0, 2, 2, 2, 0)
@@ -97,6 +97,22 @@ class ConvStack(PointDecoder):
     @property
     def num_stages(self) -> int:
         return len(self.dim_out)
+
+    def level_modules(self) -> list[nn.Module]:
+        """Level l: both passes' input projection, blocks and output projection there, and the resamplers into it."""
+        passes = (self.neck, self.head)
+        return [nn.ModuleList([module for stack in passes for module in (
+                    stack.input_projections[level], stack.blocks[level], stack.output_projections[level],
+                    *([stack.resamplers[level - 1]] if level else []))])
+                for level in range(self.num_stages)]
+
+    @property
+    def input_widths(self) -> list[int | None]:
+        return [linear_width(layer, "in") for layer in self.neck.input_projections]
+
+    @property
+    def output_width(self) -> int | None:
+        return linear_width(self.head.output_projections[-1], "out")
 
     def set_grad_checkpointing(self, enable: bool = True) -> "ConvStack":
         self.neck.grad_checkpointing = self.head.grad_checkpointing = bool(enable)

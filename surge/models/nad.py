@@ -404,17 +404,6 @@ class NAD(StagedDecoder):
         self.set_block_tail(fused=fused_block_tail)
         self.set_fused_block(fused=fused_block)
 
-    @property
-    def smallest_grid(self) -> tuple[int, int]:
-        """The smallest stage-1 grid (rows, cols) on which every block's neighbourhood fits: stage l runs
-        on 2^l times stage 1's grid, and na2d needs kernel_size * dilation <= the map's side."""
-        rows = cols = 1
-        for level, stage in enumerate(self.stages):
-            for block in stage.blocks:
-                (kx, ky), (dx, dy) = block.attn.kernel_size, block.attn.dilation
-                rows, cols = max(rows, -(-kx * dx // 2**level)), max(cols, -(-ky * dy // 2**level))
-        return rows, cols
-
     def attention_modules(self) -> list[NeighborhoodAttention2d]:
         return [m for m in self.modules() if isinstance(m, NeighborhoodAttention2d)]
 

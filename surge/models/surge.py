@@ -40,7 +40,6 @@ from ..inference.precision import decoder_precision as resolve_decoder_precision
 from .convstack import ConvStackL
 from .dpt import DPTHead
 from .encoder import DINOv2Encoder, token_grid
-from .layers import StagedDecoder
 from .moge_convstack import ConvStack
 from .nad import NAD
 from .vit_head import ViTHead
@@ -80,11 +79,42 @@ def uv_flags(concat_uv, stages: int | None) -> bool | list[bool]:
     return check.boolean("concat_uv", concat_uv)
 
 
+UV_CHANNELS = 2  # the view-plane (u, v) appended to a stage's input where concat_uv says so
+POINT_CHANNELS = 3  # x, y, z of the point map: the decoder's last output
+
+
+def check_decoder_inputs(encoder: nn.Module, head: nn.Module, concat_uv: bool | list[bool]) -> None:
+    """The decoder's stages take what SurGe feeds them: stage l gets the encoder's l-th feature (one
+    feature when the encoder reduces its layers) plus 2 UV channels where ``concat_uv[l]``, and the last
+    stage outputs the 3 point channels (a stage fed nothing may keep an unused input projection).
+    Raises InvalidValue naming ``points_head.dim_in[l]`` (or ``points_head.dim_out``); decoders or
+    encoders that do not report their widths are not checked."""
+    inputs, features = getattr(head, "input_widths", None), getattr(encoder, "output_widths", None)
+    stages = len(inputs) if inputs is not None else None
+    flags = concat_uv if isinstance(concat_uv, list) else [concat_uv] * (stages or 0)
+    if inputs is not None and features is not None:
+        if len(features) > stages:
+            raise check.InvalidValue("encoder.intermediate_layers", f"must give at most one feature per decoder stage "
+                                     f"({stages}) with reduction=None", shown=f"{len(features)} features")
+        for level, (given, with_uv) in enumerate(zip(inputs, flags)):
+            encoded = features[level] if level < len(features) else 0
+            expected = encoded + UV_CHANNELS * with_uv
+            if expected and given != expected:  # a stage fed nothing may keep a projection: it is not used
+                parts = [f"{encoded} encoder channels (encoder.dim_out)"] if encoded else []
+                parts += [f"{UV_CHANNELS} UV channels (concat_uv)"] if with_uv else []
+                name = f"points_head.dim_in[{level}]" if stages > 1 else "points_head.dim_in"
+                raise check.InvalidValue(name, f"must be {expected}: SurGe feeds stage {level} {' + '.join(parts)}", given)
+    output = getattr(head, "output_width", None)
+    if inputs is not None and output != POINT_CHANNELS:
+        name = "points_head.dim_out[-1]" if stages > 1 else "points_head.dim_out"
+        raise check.InvalidValue(name, f"must be {POINT_CHANNELS}: the last stage outputs the point map (x, y, z)", output)
+
+
 class SurGe(nn.Module):
     def __init__(
         self,
         encoder: dict[str, Any],
-        points_head: dict[str, Any] | None = None,
+        points_head: dict[str, Any],
         remap_output: Literal["linear", "exp"] = "exp",
         concat_uv: bool | Sequence[bool] = True,
         num_tokens_range: Sequence[int] = (1024, 2802),
@@ -97,15 +127,15 @@ class SurGe(nn.Module):
         remap_output = check.choice("remap_output", remap_output, ("linear", "exp"))
         num_tokens_range = check.interval("num_tokens_range", num_tokens_range, check.at_least(1))
         encoder_module = build_module(encoder, "encoder")
-        head = build_module(points_head, "points_head") if points_head is not None else None
-        concat_uv = uv_flags(concat_uv, head.num_stages if isinstance(head, StagedDecoder) else None)
+        head = build_module(points_head, "points_head")
+        concat_uv = uv_flags(concat_uv, getattr(head, "num_stages", None))
+        check_decoder_inputs(encoder_module, head, concat_uv)
         self.config = {
             "encoder": copy.deepcopy(encoder), "points_head": copy.deepcopy(points_head),
             "remap_output": remap_output, "concat_uv": concat_uv, "num_tokens_range": list(num_tokens_range),
         }
         self.encoder = encoder_module
-        if head is not None:
-            self.points_head = head
+        self.points_head = head
         self.remap_output = remap_output
         self.concat_uv = concat_uv
         self.num_tokens_range = num_tokens_range
@@ -114,13 +144,15 @@ class SurGe(nn.Module):
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> "SurGe":
-        """Builds a (randomly initialised, unless the encoder names DINOv2 ``weights``) model."""
-        return cls(**config)
+        """Builds a (randomly initialised, unless the encoder names DINOv2 ``weights``) model from a mapping
+        of the constructor's arguments; an unknown or missing key is named."""
+        return cls(**check.keywords("", dict(check.mapping("config", config)), cls))
 
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike, *, strict: bool = True, map_location: str | torch.device = "cpu") -> "SurGe":
         """Loads ``config.json`` + ``model.safetensors`` from a local folder (released format)."""
         strict = check.boolean("strict", strict)
+        map_location = torch_device("map_location", map_location)
         directory = Path(directory).expanduser()
         config = read_config(directory / CONFIG_NAME)
         try:
@@ -220,6 +252,11 @@ class SurGe(nn.Module):
         """image [B, 3, H, W] RGB in [0, 1] (no normalisation) -> {"points": [B, H, W, 3] fp32}, affine-invariant
         (unknown scale and z shift). With ``resize_output=False`` the map stays at 16x the token grid."""
         _check_image(image)
+        num_tokens = check.integer_at_least("num_tokens", num_tokens, 1)
+        resize_output = check.boolean("resize_output", resize_output)
+        height, width = image.shape[-2:]
+        rows, cols = token_grid(num_tokens, width / height)
+        checks.check_token_grid(rows, cols, self._decoder_limits()[0], num_tokens, width / height, (height, width), None)
         features = self.decoder_features(image, num_tokens)
         with torch.autocast(device_type=image.device.type, enabled=False):
             raw = self.points_head.forward_channels_last(features)[-1]
@@ -294,7 +331,7 @@ class SurGe(nn.Module):
         key = (id(self.encoder), id(self.points_head))
         cached = self.__dict__.get("_limits")
         if cached is None or cached[0] != key:
-            widths = [checks.activation_elements_per_token(stage) for stage in self.points_head.stages]
+            widths = [checks.activation_elements_per_token(level) for level in checks.decoder_levels(self.points_head)]
             widths[0] = max(widths[0], checks.activation_elements_per_token(self.encoder))
             cached = self.__dict__["_limits"] = (key, (checks.minimum_token_grid(self.points_head), widths))
         return cached[1]
@@ -395,17 +432,34 @@ class SurGe(nn.Module):
         return {"points": points, "depth": depth, "intrinsics": intrinsics, "mask": mask}
 
 
+def torch_device(name: str, value) -> torch.device:
+    """A ``torch.device`` or a string naming one (``"cpu"``, ``"cuda"``, ``"cuda:1"``)."""
+    if isinstance(value, torch.device):
+        return value
+    if not isinstance(value, str):
+        raise check.InvalidType(name, "must be a torch.device or a device string such as 'cpu' or 'cuda:1'", value)
+    try:
+        return torch.device(value)
+    except (RuntimeError, ValueError):
+        raise check.InvalidValue(name, "must name a torch device such as 'cpu', 'cuda' or 'cuda:1'", value) from None
+
+
 def _solve_focal_shift(xyz: Tensor, target: Tensor, weight: Tensor, fixed_focal: Tensor | None = None):
     return solve_focal_shift(xyz, target, weight, fixed_focal)
 
 
 def _check_image(image: Tensor) -> None:
+    """``forward``'s image: a floating-point [B, 3, H, W] tensor with B, H and W >= 1 (its values are the
+    caller's: the training loop's batches are not range-checked at every step)."""
     if not isinstance(image, Tensor):
-        raise TypeError(f"image must be a torch.Tensor, got {type(image).__name__}")
+        raise check.InvalidType("image", "must be a torch.Tensor [B, 3, H, W]", shown=type(image).__name__)
     if image.dim() != 4 or image.shape[1] != 3:
-        raise ValueError(f"image must be [B, 3, H, W] RGB in [0, 1], got shape {tuple(image.shape)}")
+        raise check.InvalidValue("image", "must be [B, 3, H, W] RGB in [0, 1]", shown=f"shape {tuple(image.shape)}")
     if not image.is_floating_point():
-        raise TypeError(f"image must be floating point in [0, 1], got dtype {image.dtype}")
+        raise check.InvalidType("image", "must be floating point in [0, 1]", shown=f"dtype {image.dtype}")
+    if min(image.shape[0], image.shape[2], image.shape[3]) < 1:
+        raise check.InvalidValue("image", "must hold at least one image of at least 1 x 1 pixels (B, H, W >= 1)",
+                                 shown=f"shape {tuple(image.shape)}")
 
 
 # ------------------------------------------------------------------------------------ checkpoint I/O

@@ -36,6 +36,14 @@ class ViTHead(SingleLevelDecoder):
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.output_projection = nn.Linear(embed_dim, dim_out * OUTPUT_SCALE**2)
 
+    @property
+    def input_widths(self) -> list[int]:
+        return [self.input_projection.in_features]
+
+    @property
+    def output_width(self) -> int:
+        return self.dim_out
+
     def forward_channels_last(self, features: Sequence[Tensor | None]) -> list[Tensor]:
         self._check_features(features)
         (x,) = features

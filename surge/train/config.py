@@ -294,6 +294,7 @@ class TrainConfig:
         """Builds the model on the meta device (no memory, no weights read): every constructor check runs."""
         import torch
 
+        from surge.inference.checks import minimum_token_grid
         from surge.models.surge import SurGe
 
         if not self.model:
@@ -311,9 +312,8 @@ class TrainConfig:
                                          weights)
         with torch.device("meta"):
             built = SurGe(**check.keywords("", {**model, "encoder": {**encoder, "pretrained": False}}, SurGe))
-        decoder = getattr(built, "points_head", None)
-        if decoder is not None and hasattr(decoder, "smallest_grid"):
-            _checked("data", lambda: self.data.check_token_budgets(decoder.smallest_grid))
+        smallest_grid = minimum_token_grid(built.points_head)
+        _checked("data", lambda: self.data.check_token_budgets(smallest_grid))
 
 
 def _lookup(config, dotted: str):

@@ -100,6 +100,19 @@ CONFIG_CASES = [
     ("length", "points_head.dim_out", [None, 3], ValueError, r"points_head.dim_out must be one value or a list of one per stage \(5\)"),
     ("length", "points_head.embed_dim", [], ValueError, r"points_head.embed_dim must have at least 1 entry"),
     ("length", "encoder.image_mean", [0.5, 0.5], ValueError, "encoder.image_mean must have 3 entries"),
+    ("type", "points_head", None, TypeError, "points_head must be a mapping, got NoneType None"),
+    ("key", "points_head", MISSING, ValueError, r"must give 'points_head' \(SurGe needs them\)"),
+    # what the encoder and the UV feed each stage, and the point map out of the last one
+    ("fit", "encoder.dim_out", 7, ValueError, r"points_head.dim_in\[0\] must be 9: SurGe feeds stage 0 7 encoder "
+                                             r"channels \(encoder.dim_out\) \+ 2 UV channels \(concat_uv\), got 18"),
+    ("fit", "points_head.dim_in", [5, 2, 2, 2, 2], ValueError, r"points_head.dim_in\[0\] must be 18: .*, got 5"),
+    ("fit", "concat_uv", False, ValueError, r"points_head.dim_in\[0\] must be 16: SurGe feeds stage 0 16 encoder channels "
+                                           r"\(encoder.dim_out\), got 18"),
+    ("fit", "points_head.dim_in", [18, None, 2, 2, 2], ValueError, r"points_head.dim_in\[1\] must be 2: SurGe feeds stage 1 "
+                                                                  r"2 UV channels \(concat_uv\), got None"),
+    ("fit", "points_head.dim_out", [None, None, None, None, 4], ValueError,
+     r"points_head.dim_out\[-1\] must be 3: the last stage outputs the point map \(x, y, z\), got 4"),
+    ("fit", "points_head.dim_out", None, ValueError, r"points_head.dim_out\[-1\] must be 3: .*, got None"),
 ]
 
 
@@ -123,6 +136,56 @@ CONVSTACK_CASES = [
 def test_bad_convstack_config_is_refused_by_key(key, value, error, message):
     with pytest.raises(error, match=message), torch.device("meta"):
         SurGe.from_config(config_with(key, value, decoder="ConvStackL"))
+
+
+def decoder_config(kind: str, dim_in: list, dim_out: int) -> dict:
+    """A small decoder of ``kind`` taking ``dim_in`` (one per stage; one entry for single-level heads)."""
+    staged = {"dim_in": dim_in, "dim_out": [None] * (len(dim_in) - 1) + [dim_out]}
+    return {
+        "NAD": {"type": "NAD", **staged, "embed_dim": [8] * len(dim_in), "depth": 1, "head_dim": 4, "kernel_size": 3},
+        "ConvStackL": {"type": "ConvStackL", **staged, "embed_dim": [8] * len(dim_in), "depth": 1},
+        "ConvStack": {"type": "ConvStack", **staged, "embed_dim": [8] * len(dim_in), "depth": 1, "head_depth": 1,
+                      "upsample_mode": "nearest"},
+        "DPTHead": {"type": "DPTHead", "dim_in": dim_in[0], "dim_out": dim_out, "features": 4, "out_channels": [4, 4, 4, 4]},
+        "ViTHead": {"type": "ViTHead", "dim_in": dim_in[0], "dim_out": dim_out, "embed_dim": 8, "depth": 1, "num_heads": 2},
+    }[kind]
+
+
+@pytest.mark.parametrize("kind", ["NAD", "ConvStackL", "ConvStack", "DPTHead", "ViTHead"])
+def test_every_decoder_must_take_what_the_encoder_and_uv_feed_it(kind):
+    generator = torch.Generator().manual_seed(int(torch.randint(0, 2**31, ())))
+    width = int(torch.randint(3, 20, (), generator=generator))  # the encoder's feature width, fresh each run
+    stages = 1 if kind in ("DPTHead", "ViTHead") else 5
+    uv = [bool(f) for f in torch.randint(0, 2, (stages,), generator=generator)] if stages > 1 else [True]
+    expected = [width + 2 * uv[0]] + [2 if with_uv else None for with_uv in uv[1:]]
+    config = {"encoder": {"type": "DINOv2Encoder", "backbone": {"embed_dim": 24, "depth": 1, "num_heads": 2},
+                          "intermediate_layers": 1, "dim_out": width},
+              "points_head": decoder_config(kind, expected, 3), "concat_uv": uv if stages > 1 else True,
+              "num_tokens_range": [16, 36]}
+    model = SurGe.from_config(copy.deepcopy(config)).eval()
+    model.points_head.set_attention(backend="torch") if kind == "NAD" else None
+    assert model(torch.rand(1, 3, 28, 28), 16)["points"].shape == (1, 28, 28, 3)
+    assert model.infer(torch.rand(3, 28, 28), num_tokens=16)["points"].shape == (28, 28, 3)  # every head, not only NAD's
+
+    stage = int(torch.randint(0, stages, (), generator=generator)) if uv[0] else 0
+    while expected[stage] is None:  # a stage fed nothing may keep a projection: pick one that is fed
+        stage = (stage + 1) % stages
+    wrong = list(expected)
+    wrong[stage] = expected[stage] + int(torch.randint(1, 5, (), generator=generator))
+    name = rf"points_head\.dim_in\[{stage}\]" if stages > 1 else r"points_head\.dim_in"
+    with pytest.raises(ValueError, match=rf"{name} must be {expected[stage]}: SurGe feeds stage {stage} .*, got {wrong[stage]}"), \
+            torch.device("meta"):
+        SurGe.from_config({**config, "points_head": decoder_config(kind, wrong, 3)})
+    name = r"points_head\.dim_out\[-1\]" if stages > 1 else r"points_head\.dim_out"
+    with pytest.raises(ValueError, match=rf"{name} must be 3: the last stage outputs the point map"), torch.device("meta"):
+        SurGe.from_config({**config, "points_head": decoder_config(kind, expected, 4)})
+
+
+def test_from_config_takes_a_mapping_of_the_constructor_arguments():
+    with pytest.raises(TypeError, match=r"config must be a mapping, got list"):
+        SurGe.from_config([tiny_config()])
+    with pytest.raises(ValueError, match=r"decoder is not an argument of SurGe \(its arguments: encoder, points_head"):
+        SurGe.from_config({**tiny_config(), "decoder": "NAD"})
 
 
 def test_per_stage_flags_are_kept_as_bools_and_change_only_their_stages():
@@ -211,6 +274,11 @@ def test_a_lower_precision_checkpoint_loads(checkpoint):
 def test_loading_arguments_are_checked(checkpoint):
     with pytest.raises(TypeError, match="strict must be a bool"):
         SurGe.from_pretrained(checkpoint, strict="no")
+    with pytest.raises(ValueError, match=r"map_location must name a torch device such as 'cpu', .*, got 'gpu0'"):
+        SurGe.from_pretrained(checkpoint, map_location="gpu0")
+    with pytest.raises(TypeError, match=r"map_location must be a torch.device or a device string"):
+        SurGe.from_pretrained(checkpoint, map_location=["cpu"])
+    assert SurGe.from_pretrained(checkpoint, map_location=torch.device("cpu")).device.type == "cpu"
 
 
 # ---- save_pretrained: one atomic commit per folder -------------------------------------------------

@@ -194,3 +194,33 @@ def test_bad_inputs_are_named():
         model(torch.rand(1, 4, 28, 28), 16)
     with pytest.raises(ValueError, match="num_tokens"):
         model.infer(torch.rand(1, 3, 28, 28), num_tokens="most")
+
+
+@pytest.mark.parametrize("tokens, error, message", [
+    (16.0, TypeError, "num_tokens must be an int, got 16.0"), (True, TypeError, "num_tokens must be an int, got True"),
+    ("max", TypeError, "num_tokens must be an int, got 'max'"), (0, ValueError, "num_tokens must be an int >= 1, got 0"),
+])
+def test_forward_refuses_a_token_budget_that_is_not_an_int_of_at_least_one(tokens, error, message):
+    with pytest.raises(error, match=message):
+        tiny_model()(torch.rand(1, 3, 28, 28), tokens)
+
+
+def test_forward_names_the_smallest_budget_whose_grid_holds_the_decoders_window():
+    height, width = (int(v) for v in torch.randint(8, 80, (2,)))
+    expected = next(n for n in range(1, 10_000) if min(token_grid(n, width / height)) >= 3)  # k = 3 in tiny_config
+    model = tiny_model()
+    with pytest.raises(ValueError, match=rf"num_tokens={expected - 1} gives a \d+ x \d+ token grid .*needs at least 3 x 3: "
+                                         rf"num_tokens must be >= {expected} for this image"):
+        model(torch.rand(1, 3, height, width), expected - 1)
+    assert model(torch.rand(1, 3, height, width), expected)["points"].shape == (1, height, width, 3)
+
+
+@pytest.mark.parametrize("shape", [(0, 3, 28, 28), (1, 3, 0, 28), (1, 3, 28, 0)])
+def test_forward_refuses_an_empty_batch_or_image(shape):
+    with pytest.raises(ValueError, match=r"image must hold at least one image of at least 1 x 1 pixels .*got shape"):
+        tiny_model()(torch.rand(shape), 16)
+
+
+def test_forward_flags_must_be_bools():
+    with pytest.raises(TypeError, match="resize_output must be a bool"):
+        tiny_model()(torch.rand(1, 3, 28, 28), 16, resize_output="no")
