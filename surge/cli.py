@@ -24,8 +24,8 @@ import numpy as np
 
 from .inference.checks import MIN_IMAGE_SIDE
 from .inference.precision import DECODER_PRECISIONS, DEFAULT_DECODER_PRECISION
-from .result_folders import (CreatedFolders, ResultFolderError, is_complete, plan_result_folders, remove_leftovers_below,
-                             write_atomically)
+from .result_folders import (SOURCE_KEY, CreatedFolders, ResultFolderError, is_complete, plan_result_folders,
+                             remove_leftovers_below, source_name, write_atomically)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 # Point maps and normal maps are in OpenCV camera space (RDF); PLY and GLB in the glTF/trimesh
@@ -134,7 +134,7 @@ def run_infer(args: argparse.Namespace) -> int:
         model = load_model(args.checkpoint, device)
         options = infer_options(args)
         check_token_grids(model, sizes, options)
-        infer_images(model, plan, args, options, created)
+        infer_images(model, plan, base, args, options, created)
     except ResultFolderError as error:
         created.remove_empty()
         raise CLIError(str(error)) from None
@@ -167,15 +167,16 @@ def check_token_grids(model, sizes: dict[Path, tuple[int, int]], options: dict) 
             raise CLIError(f"{path}: {error}") from None
 
 
-def infer_images(model, plan: dict[Path, Path], args, options: dict, created: CreatedFolders) -> None:
+def infer_images(model, plan: dict[Path, Path], base: Path, args, options: dict, created: CreatedFolders) -> None:
     from tqdm import tqdm
 
     with tqdm(plan.items(), desc="surge infer", unit="image", disable=len(plan) < 2) as progress:  # closed before any error
         for done, (path, target) in enumerate(progress):
-            infer_image(model, path, target, done, args, options, created)
+            infer_image(model, path, source_name(path.relative_to(base)), target, done, args, options, created)
 
 
-def infer_image(model, path: Path, target: Path, done: int, args, options: dict, created: CreatedFolders) -> None:
+def infer_image(model, path: Path, source: str, target: Path, done: int, args, options: dict,
+                created: CreatedFolders) -> None:
     import torch
 
     colors, pixels = read_image(path)
@@ -183,7 +184,8 @@ def infer_image(model, path: Path, target: Path, done: int, args, options: dict,
         result = model.infer(torch.from_numpy(pixels).permute(2, 0, 1), **options)
         if not bool(result["mask"].any()):
             raise ValueError("the prediction has no valid point (every depth is non-finite or <= 0)")
-        write_atomically(target, lambda folder: write_outputs(folder, colors, result, args.mesh_edge_tolerance), created)
+        write_atomically(target, lambda folder: write_outputs(folder, colors, result, args.mesh_edge_tolerance, source),
+                         created)
     except CLIError:
         raise
     except Exception as error:  # noqa: BLE001 -- one line for the user, whatever the cause
@@ -310,7 +312,9 @@ def load_model(checkpoint: Path, device):
         raise CLIError(str(error)) from None
 
 
-def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_tolerance: float) -> None:
+def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_tolerance: float, source: str | None = None) -> None:
+    """The result files of one image into ``folder``; camera.json (written last) records ``source``, the
+    image's path relative to the input folder, so that a later run never replaces it with another image's."""
     from PIL import Image
 
     from .geometry import intrinsics_to_fov, normals_to_rgb, point_map_normals
@@ -336,6 +340,7 @@ def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_toler
     fov_x, fov_y = (np.degrees(v.item()) for v in intrinsics_to_fov(K))
     height, width = depth_np.shape
     camera = {
+        **({SOURCE_KEY: source} if source is not None else {}),
         "width": width, "height": height, "fov_x_degrees": round(fov_x, 4), "fov_y_degrees": round(fov_y, 4),
         "intrinsics_normalized": K.tolist(),
         "intrinsics_pixels": pixel_intrinsics(K.numpy(), width, height).tolist(),

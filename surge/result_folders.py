@@ -4,8 +4,10 @@ in the place of another input's result.
 * Names (:func:`plan_result_folders`): an image's result folder keeps its path relative to the input
   folder and is named after its stem (``sub/photo.jpg`` -> ``OUT/sub/photo``), unless that name is
   taken: by another image of the same stem (``x.jpg`` and ``x.png``), by a folder that holds other
-  inputs' results (``a.png`` beside ``a/b.png``), or by something in ``OUT`` that is not a result.
-  Then it is named after the whole file name (``OUT/x.jpg``, ``OUT/a.png``).
+  inputs' results (``a.png`` beside ``a/b.png``), by an earlier run's result of another image (its
+  ``camera.json`` names the image it came from: ``x.png`` there, ``x.jpg`` now), or by something in
+  ``OUT`` that is not a result. Then it is named after the whole file name (``OUT/x.jpg``,
+  ``OUT/a.png``). A result is replaced only by a new result of the same image (same relative path).
 * Writes (:func:`write_atomically`): into a hidden ``.NAME.partial-PID-*`` folder beside the target,
   renamed into place when complete; an older result of the same name is set aside as
   ``.NAME.old-PID-*`` and deleted only once the new one is in place.
@@ -29,6 +31,7 @@ from typing import Callable, Iterable
 RESULT_FILES = frozenset({"depth_map_colorized.png", "point_map.npy", "point_map.exr", "point_normals_map.png",
                           "point_cloud.ply", "mesh.glb", "camera.json"})
 COMPLETE_MARKER = "camera.json"  # written last
+SOURCE_KEY = "image"  # camera.json's record of the image (relative to the input folder) the result is of
 _LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[^/]*$")
 
 
@@ -48,8 +51,23 @@ def is_result_folder(folder: Path) -> bool:
         return False
 
 
-def _free(target: Path) -> bool:
-    return not target.exists() and not target.is_symlink() or is_result_folder(target)
+def result_source(folder: Path) -> str | None:
+    """The image (path relative to its input folder) whose result ``folder`` holds, as its camera.json
+    records it; None where it records none (or cannot be read)."""
+    import json
+
+    try:
+        source = json.loads((folder / COMPLETE_MARKER).read_text()).get(SOURCE_KEY)
+    except (OSError, ValueError, AttributeError):
+        return None
+    return source if isinstance(source, str) else None
+
+
+def _free(target: Path, source: str) -> bool:
+    """Nothing there, or a result folder of ``source`` (or of an image it does not name)."""
+    if not target.exists() and not target.is_symlink():
+        return True
+    return is_result_folder(target) and result_source(target) in (None, source)
 
 
 def plan_result_folders(images: Iterable[Path], base: Path, out: Path) -> dict[Path, Path]:
@@ -61,20 +79,29 @@ def plan_result_folders(images: Iterable[Path], base: Path, out: Path) -> dict[P
     plan = {}
     for image, rel in relative.items():
         by_stem = rel.parent / rel.stem
-        taken = stems[(_key(rel.parent), rel.stem.casefold())] > 1 or _key(by_stem) in holders or not _free(out / by_stem)
+        taken = (stems[(_key(rel.parent), rel.stem.casefold())] > 1 or _key(by_stem) in holders
+                 or not _free(out / by_stem, source_name(rel)))
         plan[image] = out / (rel.parent / rel.name if taken else by_stem)
-    _check_plan(plan, out)
+    _check_plan(plan, relative, out)
     return plan
 
 
-def _check_plan(plan: dict[Path, Path], out: Path) -> None:
+def source_name(relative: Path) -> str:
+    """How a result records its image: the path relative to the input folder, with forward slashes."""
+    return relative.as_posix()
+
+
+def _check_plan(plan: dict[Path, Path], relative: dict[Path, Path], out: Path) -> None:
     owners: dict[tuple[str, ...], Path] = {}
     for image, target in plan.items():
         if _key(target) in owners:
             raise ResultFolderError(f"{owners[_key(target)]} and {image} would share the result folder {target} "
                                     "(their names differ only in case): rename one of them")
         owners[_key(target)] = image
-        if not _free(target):
+        if not _free(target, source_name(relative[image])):
+            if is_result_folder(target):
+                raise ResultFolderError(f"{target} holds the result of another image ({result_source(target)}), which "
+                                        f"the result of {image} would replace: move it or choose another --out")
             raise ResultFolderError(f"{target} exists and holds files that are not a surge infer result "
                                     f"(the result of {image} would replace them): move it or choose another --out")
     for key, image in owners.items():

@@ -89,6 +89,31 @@ def test_every_input_gets_its_own_folder_and_the_count_is_on_disk(checkpoint, tm
     assert result_folders(out) == sorted(expected) and no_leftovers(out)
 
 
+def test_a_later_run_never_replaces_another_images_result(checkpoint, tmp_path, capsys):
+    rng = np.random.default_rng()
+    heights = [int(h) for h in rng.choice(np.arange(24, 60), size=3, replace=False)]  # tells the results apart
+    first, second, again = save(tmp_path / "one" / "x.png", heights[0]), save(tmp_path / "two" / "x.jpg", heights[1]), \
+        save(tmp_path / "three" / "x.png", heights[2])
+    out = tmp_path / "out"
+    for image in (first, second):
+        code, stdout, err = run(capsys, image, "--checkpoint", checkpoint, "--out", out)
+        assert code == 0 and printed_count(stdout) == 1, err
+    recorded = {folder: json.loads((out / folder / "camera.json").read_text()) for folder in result_folders(out)}
+    assert {folder: (camera["image"], camera["height"]) for folder, camera in recorded.items()} == \
+        {"x": ("x.png", heights[0]), "x.jpg": ("x.jpg", heights[1])}
+    # the same image name again replaces its own result, and only that
+    assert run(capsys, again, "--checkpoint", checkpoint, "--out", out)[0] == 0
+    assert json.loads((out / "x" / "camera.json").read_text())["height"] == heights[2]
+    assert json.loads((out / "x.jpg" / "camera.json").read_text())["height"] == heights[1]
+    # a full-name folder holding another image's result is refused, not replaced
+    camera = out / "x.jpg" / "camera.json"
+    camera.write_text(json.dumps({**json.loads(camera.read_text()), "image": "elsewhere/x.jpg"}))
+    code, _, err = run(capsys, second, "--checkpoint", checkpoint, "--out", out)
+    assert code == 2
+    one_line_error(err, "x.jpg holds the result of another image (elsewhere/x.jpg)")
+    assert json.loads(camera.read_text())["height"] == heights[1]
+
+
 def test_a_users_folder_in_the_way_is_never_replaced(checkpoint, tmp_path, capsys):
     image = save(tmp_path / "photo.png")
     out = tmp_path / "out"

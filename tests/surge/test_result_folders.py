@@ -151,3 +151,16 @@ def test_created_folders_that_stay_empty_are_removed(tmp_path):
     created.make(tmp_path / "existing")
     created.remove_empty()
     assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == ["a", "a/kept", "a/kept/result", "existing"]
+
+
+def test_a_result_of_another_image_keeps_its_folder(tmp_path):
+    import json
+
+    out = tmp_path / "out"
+    for folder, source in (("x", "x.png"), ("y", None), ("z", "z.png")):
+        (out / folder).mkdir(parents=True)
+        (out / folder / "camera.json").write_text(json.dumps({} if source is None else {"image": source}))
+    names = ["x.jpg", "y.png", "z.png", "sub/x.png"]
+    # x holds x.png's result: x.jpg takes its whole name; y records no image (an older run): replaced;
+    # z holds z.png's own: replaced; sub/x.png is another folder's x
+    assert planned(tmp_path, names) == {"x.jpg": "x.jpg", "y.png": "y", "z.png": "z", "sub/x.png": "sub/x"}
