@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from .. import validation as check
 from .scales import FULL
 
 __all__ = ["DESCRIPTION", "EPILOG", "AblationError", "add_arguments", "run"]
@@ -40,14 +41,8 @@ class AblationError(ValueError):
     """A problem with the command's arguments or data; one line, exit code 2."""
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value}")
-    return value
+_positive = check.argument_type(check.integer_at_least, 1)
+_minutes = check.argument_type(check.positive, parse=float)
 
 
 def _surface_weight(text: str) -> tuple[str, float]:
@@ -76,8 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                            "of them) instead of held-out synthetic scenes")
     parser.add_argument("--eval-size", type=_positive, nargs=2, metavar=("H", "W"),
                         help="resample held-out samples to H x W (default: the training image size)")
-    parser.add_argument("--time-limit", type=float, metavar="MINUTES",
-                        help="start no training chunk that would end after this many minutes; rerun to continue")
+    parser.add_argument("--time-limit", type=_minutes, metavar="MINUTES",
+                        help="start no training chunk that would end after this many minutes (> 0); rerun to continue")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: cuda if present")
     parser.add_argument("--threads", type=_positive, metavar="N", help="torch CPU threads (small models run fastest on 1)")
     parser.add_argument("--report-only", action="store_true", help="only regenerate the report from the runs' JSON")
@@ -181,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     todo = [one for one in runs if load_result(one.result_path, one.fingerprint) is None]
     say(f"ablate ({scale.name} scale): {len(runs)} runs, {len(runs) - len(todo)} done, {len(todo)} to train; "
         f"{scale.steps} steps of batch {scale.batch_size} each; output in {args.out}")
-    clock = RunClock(begin + 60 * args.time_limit if args.time_limit else None)
+    clock = RunClock(begin + 60 * args.time_limit if args.time_limit is not None else None)
     tally = {"finished": 0}
     try:
         stopped = _train(args, ablations, runs, todo, clock, say, tally)

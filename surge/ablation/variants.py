@@ -17,6 +17,7 @@ width, pyramid widths 1/4, 1/2, 1, 1); the ViT head the encoder width with pi^3'
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
@@ -146,8 +147,9 @@ def with_surface_weights(ablation: Ablation, weights: dict[str, float]) -> Ablat
     for term, weight in weights.items():
         if term not in SURFACE_TERMS:
             raise ValueError(f"surface weight for {term!r}: the surface terms are {sorted(SURFACE_TERMS)}")
-        if not weight > 0:
-            raise ValueError(f"surface weight {term}={weight!r} must be > 0 (the 'none' row has no surface loss)")
+        if not (weight > 0 and math.isfinite(weight)):
+            raise ValueError(f"surface weight {term}={weight!r} must be a finite number > 0 (the 'none' row has no "
+                             "surface loss)")
     rows = tuple(
         Row(row.label, replace(row.variant, surface_weight=weights[row.variant.surface]))
         if row.variant.surface in weights else row

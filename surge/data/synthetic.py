@@ -234,10 +234,13 @@ def _camera(rng: np.random.Generator, height: int, width: int):
     return intrinsics, rot_pitch @ rot_roll  # camera -> world
 
 
+MIN_SIDE = 4  # the smallest image side a scene renders at
+
+
 def render_scene(seed: int, height: int = 128, width: int = 128) -> dict[str, np.ndarray]:
     """Render scene ``seed`` at ``height x width``; see the module docstring for the outputs."""
-    if not (isinstance(height, int) and isinstance(width, int)) or height < 4 or width < 4:
-        raise ValueError(f"height and width must be ints >= 4, got {height!r} x {width!r}")
+    if not (isinstance(height, int) and isinstance(width, int)) or height < MIN_SIDE or width < MIN_SIDE:
+        raise ValueError(f"height and width must be ints >= {MIN_SIDE}, got {height!r} x {width!r}")
     rng = np.random.default_rng(seed)
     intrinsics, cam_to_world = _camera(rng, height, width)
     builder = _SceneBuilder(rng)

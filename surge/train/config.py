@@ -8,6 +8,7 @@ paper's recipe (appendix C) except where a small run needs otherwise (model size
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -78,6 +79,15 @@ class DataSource:
         check.boolean("cooldown", self.cooldown)
 
 
+def image_sides(area: float, aspect_ratio: float, multiple: int) -> tuple[int, int]:
+    """(height, width) of a training image of about ``area`` pixels and ``aspect_ratio`` (width / height),
+    each side rounded to the nearest multiple of ``multiple`` (at least one multiple)."""
+    def rounded(side: float) -> int:
+        return max(multiple, int(round(side / multiple)) * multiple)
+
+    return rounded(math.sqrt(area / aspect_ratio)), rounded(math.sqrt(area * aspect_ratio))
+
+
 @dataclass
 class DataConfig:
     """The token-budget schedule: the first ``1 - high_res_fraction`` of training uses images of
@@ -108,6 +118,22 @@ class DataConfig:
         low, high = check.interval("aspect_ratio_range", self.aspect_ratio_range, check.positive)
         check.integer_at_least("size_multiple", self.size_multiple, 1)
         check.integer_at_least("num_workers", self.num_workers, 0)
+        self._check_image_sides(low, high)
+
+    def _check_image_sides(self, low_aspect: float, high_aspect: float) -> None:
+        """Every image drawn has sides >= the smallest the data pipeline makes (the synthetic renderer's)."""
+        from surge.data.synthetic import MIN_SIDE
+
+        areas = [("image_area", self.image_area)] if self.high_res_fraction < 1 else []
+        areas += [("high_res_area[0]", self.high_res_area[0])] if self.high_res_fraction > 0 else []
+        for name, area in areas:
+            height = image_sides(area, high_aspect, self.size_multiple)[0]  # the shortest height and width drawn
+            width = image_sides(area, low_aspect, self.size_multiple)[1]
+            if min(height, width) < MIN_SIDE:
+                raise check.InvalidValue(
+                    name, f"must give images of at least {MIN_SIDE} x {MIN_SIDE} pixels at every aspect ratio in "
+                    f"[{low_aspect:g}, {high_aspect:g}] (sides rounded to size_multiple = {self.size_multiple}); it gives "
+                    f"{height} rows at {high_aspect:g} and {width} columns at {low_aspect:g}", area)
 
     def check_token_budgets(self, smallest_grid: tuple[int, int]) -> None:
         """Every token budget in use gives, at every aspect ratio drawn, a grid of at least
@@ -419,7 +445,7 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Tr
     except (OSError, UnicodeDecodeError) as error:
         raise ConfigError(f"{path}: cannot read it as UTF-8 text: {error}") from error
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+        raise ConfigError(f"{path}: not valid YAML: {_yaml_problem(error)}") from error
     values = {} if values is None else values
     where = str(path)
     if overrides:
@@ -431,6 +457,15 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Tr
         return config_from_dict(values)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from error
+
+
+def _yaml_problem(error) -> str:
+    """A YAML error on one line: what is wrong and where (line and column, from 1)."""
+    mark, problem = getattr(error, "problem_mark", None), getattr(error, "problem", None)
+    if mark is not None and problem:
+        context = getattr(error, "context", None)
+        return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" + (f" ({context})" if context else "")
+    return " ".join(str(error).split())
 
 
 def config_to_dict(config: TrainConfig) -> dict:

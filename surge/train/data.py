@@ -21,7 +21,7 @@ from surge.data.synthetic import SyntheticDataset
 
 from surge import validation as check
 
-from .config import DataConfig, DataSource
+from .config import DataConfig, DataSource, image_sides
 
 __all__ = ["StepPlan", "plan_step", "build_source", "load_micro_batch", "slot_seed"]
 
@@ -42,10 +42,6 @@ def slot_seed(seed: int, step: int, slot: int) -> int:
     return int(np.random.SeedSequence([seed, step, slot, 7]).generate_state(1, np.uint64)[0] % (2**63))
 
 
-def _round_to(value: float, multiple: int) -> int:
-    return max(multiple, int(round(value / multiple)) * multiple)
-
-
 def plan_step(data: DataConfig, lengths: list[int], seed: int, step: int, total_steps: int,
               batch_size: int, cooldown_start: int) -> StepPlan:
     check.sequence("lengths", lengths, check.at_least(1), length=len(data.sources))
@@ -60,8 +56,7 @@ def plan_step(data: DataConfig, lengths: list[int], seed: int, step: int, total_
         tokens = int(rng.integers(data.high_res_tokens[0], data.high_res_tokens[1] + 1))
     else:
         area, tokens = data.image_area, data.num_tokens
-    height = _round_to(math.sqrt(area / aspect), data.size_multiple)
-    width = _round_to(math.sqrt(area * aspect), data.size_multiple)
+    height, width = image_sides(area, aspect, data.size_multiple)
     weights = np.array([s.weight * (s.cooldown or step < cooldown_start) for s in data.sources], dtype=float)
     if weights.sum() <= 0:  # no cooldown source configured: keep the full mix
         weights = np.array([s.weight for s in data.sources], dtype=float)

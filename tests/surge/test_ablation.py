@@ -119,8 +119,15 @@ def test_bad_arguments_are_refused_by_name(tmp_path, capsys):
     assert "gm=0" in capsys.readouterr().err
     assert ablate("--out", tmp_path, "--eval-data", tmp_path / "missing") == 2
     assert "missing" in capsys.readouterr().err
+    assert ablate("--out", tmp_path, "--surface-weight", "pgm=inf") == 2
+    assert "pgm=inf must be a finite number > 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         ablate("--out", tmp_path, "--seeds", "0")
+    assert "argument --seeds: must be an int >= 1, got 0" in capsys.readouterr().err
+    for minutes in ("0", "-1", "nan", "inf"):  # 0 was "no limit", a negative limit trained nothing and exited 0
+        with pytest.raises(SystemExit):
+            ablate("--out", tmp_path, "--time-limit", minutes)
+        assert f"argument --time-limit: must be a finite number > 0, got {float(minutes)}" in capsys.readouterr().err
 
 
 def test_every_variant_builds_at_both_scales_and_conv_stack_is_the_smaller_conv_head():

@@ -50,8 +50,9 @@ def test_file_errors_name_the_file(tmp_path):
         load_config(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("steps: [1, 2\n")
-    with pytest.raises(ConfigError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(ConfigError, match=r"bad.yaml: not valid YAML: expected ',' or '\]', but got .* at line 2, column 1") as error:
         load_config(bad)
+    assert "\n" not in str(error.value)  # one line on the command line
     typo = tmp_path / "typo.yaml"
     typo.write_text(yaml.safe_dump({"model": MODEL, "loss": {"weights": {}}}))
     with pytest.raises(ConfigError, match="typo.yaml: unknown config key 'loss.weights'"):
@@ -151,6 +152,8 @@ KEY_CASES = [
     ("range", {"schedule": {"cooldown_fraction": 1.0}}, r"schedule.cooldown_fraction must be a number in \[0, 1\), got 1.0"),
     ("range", {"schedule": {"lr_min_factor": -0.1}}, r"schedule.lr_min_factor must be a number in \[0, 1\]"),
     ("range", {"data": {"image_area": 0}}, "data.image_area must be an int >= 1, got 0"),
+    ("range", {"data": {"image_area": 9}}, r"data.image_area must give images of at least 4 x 4 pixels at every aspect ratio in \[0.5, 2\]"),
+    ("range", {"data": {"high_res_fraction": 0.5, "high_res_area": [12, 900]}}, r"data.high_res_area\[0\] must give images of at least 4 x 4"),
     ("range", {"data": {"num_tokens": 0}}, "data.num_tokens must be an int >= 1, got 0"),
     ("range", {"data": {"num_tokens": 4}}, r"data.num_tokens must give a token grid of at least 3 x 3 \(what the decoder runs on\)"),
     ("range", {"data": {"high_res_fraction": 0.5, "high_res_tokens": [2, 9]}}, r"data.high_res_tokens\[0\] must give a token grid of at least 3 x 3"),
@@ -233,3 +236,26 @@ def test_unreadable_files_are_named(tmp_path):
     listed.write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="list.yaml: a training config is a mapping at the top level, got list"):
         load_config(listed)
+
+
+def test_image_area_must_give_sides_the_data_pipeline_can_make():
+    """The smallest image_area accepted is the first whose images, at both ends of the aspect-ratio range,
+    have sides >= 4 (the renderer's minimum); every step's plan at that area has such sides."""
+    import numpy as np
+
+    from surge.train.data import plan_step
+
+    rng = np.random.default_rng()
+    low, high, multiple = float(rng.uniform(0.3, 1.0)), float(rng.uniform(1.0, 3.0)), int(rng.integers(1, 4))
+
+    def shortest(area):  # independent: height at the widest aspect, width at the narrowest, rounded to the multiple
+        return min(max(multiple, round(math.sqrt(area / high) / multiple) * multiple),
+                   max(multiple, round(math.sqrt(area * low) / multiple) * multiple))
+
+    smallest = next(area for area in range(1, 10_000) if shortest(area) >= 4)
+    data = {"aspect_ratio_range": [low, high], "size_multiple": multiple, "high_res_fraction": 0.0, "num_tokens": 1024}
+    config = config_from_dict({"model": MODEL, "data": {**data, "image_area": smallest}})
+    plans = [plan_step(config.data, [4], 0, step, 50, 1, 50) for step in range(50)]
+    assert min(min(plan.height, plan.width) for plan in plans) >= 4
+    with pytest.raises(ConfigError, match=rf"data.image_area must give images of at least 4 x 4 pixels .*, got {smallest - 1}"):
+        config_from_dict({"model": MODEL, "data": {**data, "image_area": smallest - 1}})
