@@ -28,12 +28,12 @@ def check_inputs(query: Tensor, key: Tensor, value: Tensor) -> None:
         if t.dim() != 5:
             raise InvalidValue(name, "must be [batch, X, Y, heads, head_dim] (5-D)", t, shown=f"shape {tuple(t.shape)}")
     _checks.same_device_dtype(tensors)
-    if key.shape != value.shape:
-        raise InvalidValue("value", f"must have key's shape {tuple(key.shape)}", value, shown=f"shape {tuple(value.shape)}")
     B, X, Y, H, D = query.shape
-    if key.shape[:3] != (B, X, Y) or key.shape[4] != D:
+    if key.shape[:3] != (B, X, Y) or key.shape[4] != D:  # key against query first: it names the one that is off
         raise InvalidValue("key", f"must match query {tuple(query.shape)} in batch, X, Y and head_dim", key,
                            shown=f"shape {tuple(key.shape)}")
+    if key.shape != value.shape:
+        raise InvalidValue("value", f"must have key's shape {tuple(key.shape)}", value, shown=f"shape {tuple(value.shape)}")
     _checks.at_least_one("query", H, "heads", query.shape)
     _checks.at_least_one("query", D, "head_dim", query.shape)
     _checks.at_least_one("key", key.shape[3], "heads", key.shape)
