@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from .inference.checks import MIN_IMAGE_SIDE
+from .inference.checks import FOV_RANGE_DEGREES, MIN_IMAGE_SIDE
 from .inference.precision import DECODER_PRECISIONS, DEFAULT_DECODER_PRECISION
 from .result_folders import (SOURCE_KEY, CreatedFolders, ResultFolderError, is_complete, plan_result_folders,
                              remove_leftovers_below, source_name, write_atomically)
@@ -108,9 +108,9 @@ def _number(value: str) -> float:
 
 
 def _fov_degrees(value: str) -> float:
-    degrees = _number(value)
-    if not 0 < degrees < 180:
-        raise argparse.ArgumentTypeError(f"a field of view must be in (0, 180) degrees, got {value}")
+    degrees, (low, high) = _number(value), FOV_RANGE_DEGREES  # the range infer's fov_x checker enforces
+    if not low < degrees < high:
+        raise argparse.ArgumentTypeError(f"a field of view must be in ({low:g}, {high:g}) degrees, got {value}")
     return degrees
 
 
