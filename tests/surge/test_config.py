@@ -185,6 +185,8 @@ KEY_CASES = [
     ("range", {"eval": {"sources": [{"kind": "moge"}]}}, r"eval.sources\[0\].path is required for kind 'moge'"),
     ("range", {"model": {**MODEL, "num_tokens_range": "ab"}}, "model.num_tokens_range must be a list of 2, got 'ab'"),
     ("range", {"model": {**MODEL, "concat_uv": "no"}}, "model.concat_uv must be a bool"),
+    ("fit", {"model": {**MODEL, "encoder": {**MODEL["encoder"], "dim_out": 7}}},
+     r"model.points_head.dim_in\[0\] must be 9: SurGe feeds stage 0 7 encoder channels \(encoder.dim_out\) \+ 2 UV"),
     ("file", {"model": {**MODEL, "encoder": {**MODEL["encoder"], "pretrained": True}}}, "model.encoder.weights is required with pretrained: true"),
     ("file", {"model": {**MODEL, "encoder": {**MODEL["encoder"], "pretrained": True, "weights": "/nowhere/dinov2.pth"}}}, "model.encoder.weights must be an existing DINOv2 weights file"),
 ]
