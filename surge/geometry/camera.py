@@ -19,6 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .. import validation as check
+from . import checks
+
 
 def normalized_view_plane_uv(
     width: int,
@@ -81,7 +84,10 @@ def pixel_center_uv(height: int, width: int, dtype=None, device=None) -> Tensor:
 
 
 def depth_to_points(depth: Tensor, intrinsics: Tensor) -> Tensor:
-    """Unprojects a depth map [..., H, W] with normalised intrinsics [..., 3, 3] to points [..., H, W, 3]."""
+    """Unprojects a depth map [..., H, W] with normalised intrinsics [..., 3, 3] to points [..., H, W, 3]
+    (floating-point tensors; the intrinsics' leading dims broadcast with the depth's)."""
+    depth = checks.floating_tensor("depth", depth, "[..., H, W]", 2)
+    intrinsics = checks.intrinsics_for("intrinsics", intrinsics, depth.shape[:-2])
     height, width = depth.shape[-2:]
     uv = pixel_center_uv(height, width, dtype=depth.dtype, device=depth.device)
     K = intrinsics.to(depth.dtype)[..., None, None, :, :]
@@ -137,8 +143,24 @@ def recover_focal_shift(
     positive focal fits (a map that is no pinhole view at all, whose start focal can be <= 0 too).
     An ``IllPosedMapWarning`` says how many maps of the call were.
 
-    points: [..., H, W, 3]; mask: [..., H, W] bool. Returns (focal [...], shift [...]) in points' dtype.
+    points: [..., H, W, 3] floating point, H and W >= 2 (one pixel fixes no focal); mask: None or
+    [..., H, W] bool; focal: None or positive finite values broadcasting to [...]; downsample_size: a
+    pair of ints >= 2; iterations: an int >= 1. Returns (focal [...], shift [...]) in points' dtype.
     """
+    points = checks.point_map("points", points, min_side=2)
+    checks.mask_for("mask", mask, points.shape[:-1], "points")
+    check.sequence("downsample_size", downsample_size, check.at_least(2), length=2)
+    check.integer_at_least("iterations", iterations, 1)
+    if focal is not None:
+        values = torch.as_tensor(focal).detach()
+        if values.is_complex() or values.dtype == torch.bool or not bool(((values > 0) & torch.isfinite(values)).all()):
+            raise check.InvalidValue("focal", "must be None or positive finite values (relative to the half diagonal)",
+                                     shown=check.show(focal) if values.numel() != 1 else repr(values.item()))
+        try:
+            torch.broadcast_shapes(values.shape, points.shape[:-3])
+        except RuntimeError:
+            raise check.InvalidValue("focal", f"must broadcast to the batch {tuple(points.shape[:-3])}",
+                                     shown=f"shape {tuple(values.shape)}") from None
     batch_shape = points.shape[:-3]
     solved_focal, shift = solve_focal_shift(*focal_shift_problem(points, mask, focal, downsample_size), iterations)
     return solved_focal.to(points.dtype).reshape(batch_shape), shift.to(points.dtype).reshape(batch_shape)

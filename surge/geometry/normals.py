@@ -17,15 +17,22 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .. import validation as check
+from . import checks
+
 
 def point_map_normals(points: Tensor, mask: Tensor | None = None, eps: float = 1e-12) -> tuple[Tensor, Tensor]:
     """Normals [..., H, W, 3] (unit length, zero where undefined) and their mask [..., H, W].
 
-    ``mask`` marks valid points; non-finite points count as invalid either way.
+    ``points``: a floating-point [..., H, W, 3] tensor; ``mask``: None or a bool [..., H, W] tensor
+    marking valid points (non-finite points count as invalid either way); ``eps``: a finite number >= 0.
     """
+    points = checks.point_map("points", points)
+    mask = checks.mask_for("mask", mask, points.shape[:-1], "points")
+    eps = check.non_negative("eps", eps)
     valid_points = torch.isfinite(points).all(-1)
     if mask is not None:
-        valid_points = valid_points & mask.bool()
+        valid_points = valid_points & mask
     points = torch.where(valid_points[..., None], points, torch.zeros_like(points))
 
     padded = F.pad(points.movedim(-1, -3), (1, 1, 1, 1)).movedim(-3, -1)  # [..., H+2, W+2, 3]
