@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import json
 import os
 import re
 import shutil
@@ -54,8 +55,6 @@ def is_result_folder(folder: Path) -> bool:
 def result_source(folder: Path) -> str | None:
     """The image (path relative to its input folder) whose result ``folder`` holds, as its camera.json
     records it; None where it records none (or cannot be read)."""
-    import json
-
     try:
         source = json.loads((folder / COMPLETE_MARKER).read_text()).get(SOURCE_KEY)
     except (OSError, ValueError, AttributeError):

@@ -160,7 +160,7 @@ def _moge_median_rows(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     are the same torch reductions over the same sorted rows, not an equivalent formula. A row without
     an element of positive ``w x`` gives what the general solver gives (value at scale 0, element -1).
     """
-    rows, length = x.shape
+    length = x.shape[-1]
     rootless = ~((w * x) > 0).any(-1)
     at_zero = _objective_at(torch.zeros_like(x[:, 0]), x, y, w, None)  # every element counted
     y = torch.where(x == 0, 0.0, y)

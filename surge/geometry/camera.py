@@ -151,16 +151,7 @@ def recover_focal_shift(
     checks.mask_for("mask", mask, points.shape[:-1], "points")
     check.sequence("downsample_size", downsample_size, check.at_least(2), length=2)
     check.integer_at_least("iterations", iterations, 1)
-    if focal is not None:
-        values = torch.as_tensor(focal).detach()
-        if values.is_complex() or values.dtype == torch.bool or not bool(((values > 0) & torch.isfinite(values)).all()):
-            raise check.InvalidValue("focal", "must be None or positive finite values (relative to the half diagonal)",
-                                     shown=check.show(focal) if values.numel() != 1 else repr(values.item()))
-        try:
-            torch.broadcast_shapes(values.shape, points.shape[:-3])
-        except RuntimeError:
-            raise check.InvalidValue("focal", f"must broadcast to the batch {tuple(points.shape[:-3])}",
-                                     shown=f"shape {tuple(values.shape)}") from None
+    checks.focal_for("focal", focal, points.shape[:-3])
     batch_shape = points.shape[:-3]
     solved_focal, shift, ill_posed = solve_focal_shift(*focal_shift_problem(points, mask, focal, downsample_size), iterations)
     warn_if_ill_posed(ill_posed)

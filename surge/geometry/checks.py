@@ -1,6 +1,6 @@
 """Argument checks of the public geometry functions (``depth_to_points``, ``point_map_normals``,
-``recover_focal_shift``): shapes and dtypes on the host, errors that name the argument
-(``surge.validation``'s ``InvalidType`` / ``InvalidValue``)."""
+``recover_focal_shift``): shapes, dtypes and the given focal's values, read on the host; errors name
+the argument (``surge.validation``'s ``InvalidType`` / ``InvalidValue``)."""
 
 from __future__ import annotations
 
@@ -61,3 +61,17 @@ def intrinsics_for(name: str, intrinsics, batch: torch.Size) -> Tensor:
         raise check.InvalidValue(name, f"must have leading dims that broadcast with the depth's {tuple(batch)}",
                                  shown=_shape(intrinsics)) from None
     return intrinsics
+
+
+def focal_for(name: str, focal, batch: torch.Size) -> None:
+    """None, or positive finite focal lengths (relative to the half diagonal) broadcasting to ``batch``."""
+    if focal is None:
+        return
+    values = torch.as_tensor(focal).detach()
+    if values.is_complex() or values.dtype == torch.bool or not bool(((values > 0) & torch.isfinite(values)).all()):
+        raise check.InvalidValue(name, "must be None or positive finite values (relative to the half diagonal)",
+                                 shown=check.show(focal) if values.numel() != 1 else repr(values.item()))
+    try:
+        torch.broadcast_shapes(values.shape, batch)
+    except RuntimeError:
+        raise check.InvalidValue(name, f"must broadcast to the batch {tuple(batch)}", shown=_shape(values)) from None
