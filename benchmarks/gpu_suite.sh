@@ -90,7 +90,7 @@ if has probe; then  # not in the default steps: one process per Triton block-tai
 fi
 
 if has ablate; then  # not in the default steps: resumable, each call trains what fits in ABLATE_MINUTES
-  ABLATE_OUT=${ABLATE_OUT:-$PWD/ablation_out}
+  ABLATE_OUT=${ABLATE_OUT:-ablation_out}  # relative: the report records the command as typed
   step ablate "${LIMIT_ABLATE:-590}" python3 -m surge.train ablate --out "$ABLATE_OUT" --time-limit "${ABLATE_MINUTES:-8.5}" ${ABLATE_ARGS:-}
   grep -a "report:" "$OUT/ablate.log" | tail -n 1 | tee -a "$SUMMARY"
   # results, curves and logs, not checkpoints: what a fresh machine needs (carried back) to skip finished runs

@@ -119,10 +119,19 @@ def _final_line(result: dict) -> str:
             f"AbsRel_glob {100 * metrics.get('abs_rel_glob', float('nan')):.2f} %")
 
 
+def _invocation() -> list[str]:
+    """The command line as it was typed: ``python -m surge.train ...`` rather than the path of a
+    ``__main__.py``, ``surge ...`` for the console script."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name:
+        return ["python", "-m", spec.name.removesuffix(".__main__"), *sys.argv[1:]]
+    return [Path(sys.argv[0]).name, *sys.argv[1:]]
+
+
 def _record_call(out: Path, begin: float, finished: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     call = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "command": shlex.join(_invocation()),
             "wall_seconds": time.time() - begin, "finished": finished}
     with (out / "calls.jsonl").open("a") as f:
         f.write(json.dumps(call) + "\n")

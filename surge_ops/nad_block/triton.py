@@ -22,12 +22,18 @@ WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 MAX_KERNEL = 13
 KV_SOURCES = ("recompute", "read")
-# backend=None never picks this kernel yet: on an H100 (bf16, batch 1, device time) the split
-# backend's ops ran every NAD stage faster -- 0.348 against 0.420 ms at 512^2 x 64, 0.223 against
-# 0.343 at 256^2 x 128, 0.150 against 0.509 at 128^2 x 256 (benchmarks/results/nad_block_*,
-# docs/kernels.md) -- so it runs only when asked for by name.
-MEASURED_SLOWER = ("the one-kernel block measured slower than the split ops at every NAD stage on an H100 "
-                   "(0.42 against 0.35 ms at 512^2 x 64, bf16): it runs only when backend='triton' is asked for")
+# One head's k and v weight slices (2 C x D) sit in shared memory together beside a tile of x; past
+# 128 KiB of them no tile of either kernel fits in a Hopper SM's 227 KiB.
+MAX_HEAD_WEIGHT_BYTES = 128 * 1024
+# backend=None takes this kernel (keys and values read) only where it measured faster than the split
+# ops: the 512^2 x 64 stage in 16 bits, device time 0.266 against 0.347 ms on an H200 (bf16, batch 1);
+# at 256^2 x 128 the split ops won, 0.207 against 0.235 (benchmarks/results/nad_block_*,
+# docs/kernels.md). fp32 and tf32 have not been measured with keys and values read.
+AUTO_MAX_WIDTH = 64
+AUTO_DTYPES = (torch.bfloat16, torch.float16)
+MEASURED_SLOWER = ("the one-kernel block measured faster than the split ops only at width <= 64 in bf16/fp16 with "
+                   "kv_source='read' (0.27 against 0.35 ms at 512^2 x 64 on an H200); elsewhere it runs only when "
+                   "backend='triton' is asked for")
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
@@ -74,12 +80,21 @@ class TritonBackend:
             return f"hidden width {hidden} is not a multiple of 16"
         if cfg.compute_dtype not in DTYPES or x.dtype not in DTYPES:
             return f"dtypes {x.dtype} / {cfg.compute_dtype} are not fp32, bf16 or fp16"
+        head_weight_bytes = 2 * C * head_dim * cfg.compute_dtype.itemsize
+        if head_weight_bytes > MAX_HEAD_WEIGHT_BYTES:
+            return (f"one head's k and v weights ({head_weight_bytes // 1024} KiB at width {C}, head_dim {head_dim}, "
+                    f"{cfg.compute_dtype}) exceed the {MAX_HEAD_WEIGHT_BYTES // 1024} KiB of shared memory the "
+                    "kernels hold them in")
         if max(cfg.nb.kernel_size) > MAX_KERNEL:
             return f"kernel_size {cfg.nb.kernel_size} exceeds {MAX_KERNEL}"
         return device_refusal(x)
 
     def auto_refusal(self, x, weights, cfg) -> str | None:
-        return MEASURED_SLOWER if x.device.type == "cuda" else interpreter_refusal(x)
+        if x.device.type != "cuda":
+            return interpreter_refusal(x)
+        measured_faster = (self.kv_source == "read" and x.shape[-1] <= AUTO_MAX_WIDTH
+                           and cfg.compute_dtype in AUTO_DTYPES)
+        return None if measured_faster else MEASURED_SLOWER
 
     def forward(self, x, weights, cfg):
         from . import triton_kernels as tk
@@ -96,10 +111,10 @@ class TritonBackend:
         kv_read = self.kv_source == "read"
         kv = empty((B, X, Y, 2 * C), cfg.compute_dtype, x.device) if kv_read else x
         if kv_read:
-            tk.nad_block_kv[(cdiv(B * X * Y, tk.KV_BLOCK_M),)](
+            tk.nad_block_kv[lambda meta: (cdiv(B * X * Y, meta["BLOCK_M"]),)](
                 x, kv, w[0], w[1], w[4], w[5], sin, cos, B * X * Y, X, Y, *x.stride()[:3], cfg.eps,
-                C=C, HEADS=cfg.heads, ROPE=cfg.rope, COMPUTE=tk.TL_DTYPES[cfg.compute_dtype], PRECISION=precision,
-                BLOCK_M=tk.KV_BLOCK_M,
+                C=C, HEADS=cfg.heads, ROPE=cfg.rope, COMPUTE=tk.TL_DTYPES[cfg.compute_dtype],
+                DTYPES=str(cfg.compute_dtype), PRECISION=precision,
             )
         (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](

@@ -155,14 +155,25 @@ def nad_block_fwd(
     tl.store(OUT + o_offsets[:, None] + c[None, :], out, mask=q_valid[:, None])
 
 
-KV_BLOCK_M = 64
+# (BLOCK_M, num_warps, num_stages). A program holds its [BLOCK_M, C] rows of x and one head's two
+# [C, D] weight slices in shared memory, which the head loop multi-buffers per pipeline stage: at
+# C = 128 in fp32 or C = 256 in bf16 a 64-row tile with 3 stages asks for 232-240 KiB and no Hopper
+# SM has that, so the space goes down to one stage and 16 rows and autotuning drops what does not fit.
+KV_TILES = [(64, 4, 2), (64, 4, 1), (32, 4, 1), (16, 4, 1)]
 
 
+def kv_gpu_configs() -> list[triton.Config]:
+    """The row kernel's autotuning space on a GPU (the bounds-checked CPU tests run each of these)."""
+    return [triton.Config({"BLOCK_M": m}, num_warps=warps, num_stages=stages) for m, warps, stages in KV_TILES]
+
+
+@triton.autotune(configs=[triton.Config({"BLOCK_M": 16}, num_warps=1, num_stages=1)] if INTERPRET else kv_gpu_configs(),
+                 key=["C", "HEADS", "ROPE", "DTYPES", "PRECISION"])
 @triton.jit
 def nad_block_kv(
     X, KV, QKV_W, QKV_B, KN_W, KN_B, SIN, COS, M, XS, YS, sxb, sxx, sxy, eps,
-    C: tl.constexpr, HEADS: tl.constexpr, ROPE: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr,
-    BLOCK_M: tl.constexpr,
+    C: tl.constexpr, HEADS: tl.constexpr, ROPE: tl.constexpr, COMPUTE: tl.constexpr, DTYPES: tl.constexpr,
+    PRECISION: tl.constexpr, BLOCK_M: tl.constexpr,
 ):
     """k = RoPE(LayerNorm(x @ Wk^T + bk)) and v = x @ Wv^T + bv of BLOCK_M tokens, written once as the
     contiguous ``[B, X, Y, 2C]`` (k's heads, then v's) that ``nad_block_fwd`` reads with KV_READ."""

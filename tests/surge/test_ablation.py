@@ -278,3 +278,20 @@ def test_torchrun_two_processes_run_the_ablation(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads((tmp_path / "report.json").read_text())["runs"]
     assert len(results) == 4 and all(r["world_size"] == 2 for r in results)
+
+
+def test_calls_record_the_command_as_typed(monkeypatch):
+    """``python -m surge.train ablate`` runs ``surge/train/__main__.py``: the record names the module,
+    not the file's path; the console script keeps its name."""
+    import types
+
+    from surge.ablation import command
+
+    main = types.ModuleType("__main__")
+    main.__spec__ = types.SimpleNamespace(name="surge.train.__main__")
+    monkeypatch.setitem(sys.modules, "__main__", main)
+    monkeypatch.setattr(sys, "argv", ["/some/where/surge/train/__main__.py", "ablate", "--out", "runs/a b"])
+    assert command._invocation() == ["python", "-m", "surge.train", "ablate", "--out", "runs/a b"]
+    main.__spec__ = None
+    monkeypatch.setattr(sys, "argv", ["/usr/local/bin/surge", "ablate"])
+    assert command._invocation() == ["surge", "ablate"]

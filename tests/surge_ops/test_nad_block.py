@@ -245,6 +245,12 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
         with bounds_checked(), torch.no_grad():
             got = block.call(x, "triton", weights)
         assert rel_err(got, want) < TOLERANCE[dtype], tile
+    if source == "read":  # and each row-kernel tile that writes the keys and values it reads
+        for kv_tile in tk.kv_gpu_configs():
+            monkeypatch.setattr(tk.nad_block_kv, "configs", [kv_tile])
+            with bounds_checked(), torch.no_grad():
+                got = block.call(x, "triton", weights)
+            assert rel_err(got, want) < TOLERANCE[dtype], kv_tile
 
 
 @pytest.mark.parametrize("C, hidden", [(16, 64), (32, 128), (64, 256), (128, 512), (256, 1024)])
@@ -292,12 +298,18 @@ def test_compiled_block_matches_eager():
 
 
 @pytest.mark.cuda
-def test_gpu_auto_selection_runs_the_split_ops():
-    """Until the one-kernel block beats the split ops on a GPU it runs only by name."""
+@pytest.mark.parametrize("C, dtype, source, want", [
+    (64, torch.bfloat16, "read", "triton"), (64, torch.float16, "read", "triton"),
+    (64, torch.bfloat16, "recompute", "split"), (128, torch.bfloat16, "read", "split"), (64, torch.float32, "read", "split"),
+], ids=["64-bf16-read", "64-fp16-read", "64-bf16-recompute", "128-bf16-read", "64-fp32-read"])
+def test_gpu_auto_selection_takes_the_one_kernel_block_only_where_it_measured_faster(C, dtype, source, want, kv_source):
     backend_device("triton")
-    block, x = make_case(CASES["small"], device="cuda")
-    assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name == "split"
-    assert "measured slower" in block_triton.BACKEND.auto_refusal(x, block.weights(), config_of(block, x))
+    kv_source(source)
+    block, x = make_case((1, 12, 12, C, C // 32, 9, 1), device="cuda")
+    cfg = config_of(block, x)._replace(compute_dtype=dtype)
+    assert dispatcher.select(None, x.to(dtype), block.weights(), cfg).name == want
+    if want == "split":
+        assert "measured faster" in block_triton.BACKEND.auto_refusal(x, block.weights(), cfg)
 
 
 def test_cpu_auto_selection_runs_the_split_ops():
@@ -320,6 +332,12 @@ def test_triton_says_where_it_does_not_run_and_why():
     assert "width 48" in block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
     block, x = make_case((1, 5, 6, 32, 4, 3, 1))
     assert "head_dim 8" in block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
+    block, x = make_case((1, 5, 6, 256, 1, 3, 1))  # one fp32 head of 256: 512 KiB of k and v weights
+    reason = block_triton.BACKEND.unsupported(x, block.weights(), config_of(block, x))
+    assert "512 KiB" in reason and "head_dim 256" in reason
+    bf16 = config_of(block, x)._replace(compute_dtype=torch.bfloat16)
+    assert "256 KiB" in block_triton.BACKEND.unsupported(x.bfloat16(), block.weights(), bf16)
+    assert block_triton.BACKEND.unsupported(x.bfloat16(), block.weights(), bf16._replace(heads=2)) is None  # 128 KiB
 
 
 @pytest.mark.parametrize("name, shape, match", [
