@@ -12,8 +12,9 @@ the released module (permuted views, no copies for channels-last inputs);
 ``forward_channels_last`` is the same without the permutes.
 
 On a GPU the blocks of the wide-map stages (up to ``FUSED_BLOCK_MAX_WIDTH`` channels) run as one
-``surge_ops.nad_block`` call each (:meth:`NAD.set_fused_block`): cuBLAS's qkv Linear, the fused
-attention core and the fused block tail, and a backward that recomputes the block from its input, so
+``surge_ops.nad_block`` call each (:meth:`NAD.set_fused_block`): at 64 channels in 16 bits one Triton
+kernel for the whole block, otherwise cuBLAS's qkv Linear, the fused attention core and the fused
+block tail; either way a backward that recomputes the block from its input, so
 that training keeps one tensor per block there. With the fused block off (the per-op path, and the default on the CPU), the
 block is its modules: attention through the fused ``surge_ops.na2d_qknorm_rope``
 (``fused_attention=True``) or the unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``,
