@@ -24,6 +24,48 @@ def test_folder_rows_on_the_cpu(tmp_path):
     assert len(saved["rows"]) == 2 and next(tmp_path.glob("infer_graphs_cpu_*.md")).exists()
 
 
+class CountingCache:
+    """A graph cache that 'captures' each new key: lifetime counters, as the real one keeps."""
+
+    def __init__(self):
+        self.captures, self.capture_seconds, self.failures, self._keys = 0, {}, {}, []
+
+    def clear(self):
+        self._keys = []
+
+    def keys(self):
+        return list(self._keys)
+
+    def see(self, key):
+        if key not in self._keys:
+            self._keys.append(key)
+            self.captures += 1
+            self.capture_seconds[key] = 0.5
+
+
+class CountingModel:
+    def __init__(self):
+        self.graph_cache = CountingCache()
+
+    def token_grid_for(self, height, width, tokens, **options):
+        return (height, width)
+
+    def infer(self, image, **options):
+        self.graph_cache.see((tuple(image.shape), options["decoder_precision"]))
+        self.graph_cache.see("solve")  # shared by every precision, captured again after each clear
+
+
+def test_each_row_counts_only_its_own_captures():
+    model, cpu = CountingModel(), torch.device("cpu")
+    images = [torch.zeros(3, 4, 4), torch.zeros(3, 4, 6), torch.zeros(3, 4, 4)]
+    first = bench.run_folder(model, images, 36, "bf16", True, cpu)
+    second = bench.run_folder(model, images, 36, "tf32", True, cpu)
+    for row in (first, second):  # two grids and the solve, each folder after the cache was cleared
+        assert row["captures"] == 3 and row["capture_s"] == pytest.approx(1.5) and row["capture_failures"] == 0
+    model.graph_cache.failures["x"] = "boom"
+    assert bench.run_folder(model, images, 36, "tf32", True, cpu)["capture_failures"] == 0  # an earlier row's
+
+
 def test_arguments_are_checked(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--images", "1"])
