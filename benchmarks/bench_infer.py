@@ -72,10 +72,10 @@ def timed(call, device: torch.device) -> float:
 
 
 def run_folder(model, images: Sequence[torch.Tensor], tokens: int, precision: str, graphs: bool, device) -> dict:
-    model.graph_cache.clear()
     cache = model.graph_cache
+    cache.clear()
     # the cache's counters run over its lifetime: each row reports what its own folder added
-    before = cache.captures, set(cache.failures)
+    captures_before, failed_before = cache.captures, set(cache.failures)
     on_gpu = device.type == "cuda"
     if on_gpu:
         torch.cuda.empty_cache()
@@ -88,10 +88,10 @@ def run_folder(model, images: Sequence[torch.Tensor], tokens: int, precision: st
         milliseconds = timed(lambda: model.infer(image, **options), device)
         (steady if grid in seen else first).append(milliseconds)
         seen.add(grid)
-    failures = [reason for key, reason in cache.failures.items() if key not in before[1]]
+    failures = [reason for key, reason in cache.failures.items() if key not in failed_before]
     row = {"tokens": tokens, "precision": precision, "cuda_graphs": graphs, "images": len(images), "grids": len(seen),
            "first_ms": statistics.fmean(first), "steady_ms": statistics.median(steady) if steady else float("nan"),
-           "total_s": (sum(first) + sum(steady)) / 1e3, "captures": cache.captures - before[0],
+           "total_s": (sum(first) + sum(steady)) / 1e3, "captures": cache.captures - captures_before,
            "capture_s": sum(cache.capture_seconds.get(key, 0.0) for key in cache.keys()),  # all made by this folder
            "capture_failures": len(failures)}
     if on_gpu:

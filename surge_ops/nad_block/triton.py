@@ -26,14 +26,15 @@ KV_SOURCES = ("recompute", "read")
 # 128 KiB of them no tile of either kernel fits in a Hopper SM's 227 KiB.
 MAX_HEAD_WEIGHT_BYTES = 128 * 1024
 # backend=None takes this kernel (keys and values read) only where it measured faster than the split
-# ops: the 512^2 x 64 stage in 16 bits, device time 0.266 against 0.347 ms on an H200 (bf16, batch 1);
-# at 256^2 x 128 the split ops won, 0.207 against 0.235 (benchmarks/results/nad_block_*,
+# ops: the 512^2 x 64 stage in 16 bits, device time 0.271 against 0.352 ms on an H100 and 0.266 against
+# 0.347 on an H200 (bf16, batch 1); at 256^2 x 128 the cards disagree, 0.204 against 0.223 on the H100,
+# 0.235 against 0.207 on the H200, so split keeps it (benchmarks/results/nad_block_*,
 # docs/kernels.md). fp32 and tf32 have not been measured with keys and values read.
 AUTO_MAX_WIDTH = 64
 AUTO_DTYPES = (torch.bfloat16, torch.float16)
-MEASURED_SLOWER = ("the one-kernel block measured faster than the split ops only at width <= 64 in bf16/fp16 with "
-                   "kv_source='read' (0.27 against 0.35 ms at 512^2 x 64 on an H200); elsewhere it runs only when "
-                   "backend='triton' is asked for")
+NOT_MEASURED_FASTER = ("the one-kernel block measured faster than the split ops only at width <= 64 in bf16/fp16 "
+                       "with kv_source='read' (0.27 against 0.35 ms at 512^2 x 64 on an H100 and an H200); elsewhere "
+                       "it runs only when backend='triton' is asked for")
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
@@ -94,7 +95,7 @@ class TritonBackend:
             return interpreter_refusal(x)
         measured_faster = (self.kv_source == "read" and x.shape[-1] <= AUTO_MAX_WIDTH
                            and cfg.compute_dtype in AUTO_DTYPES)
-        return None if measured_faster else MEASURED_SLOWER
+        return None if measured_faster else NOT_MEASURED_FASTER
 
     def forward(self, x, weights, cfg):
         from . import triton_kernels as tk
