@@ -75,6 +75,7 @@ from torch import Tensor, nn
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from benchmarks import harness, plots  # noqa: E402
+from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
 
 NAME = "decoder"
@@ -100,10 +101,12 @@ class Policy(DecoderPrecision):
         """The policy's TF32 flags for the block (the benchmark runs on CUDA, or on a CPU where they do nothing)."""
         return self._tf32_flags(torch.device("cuda"))
 
-    def autocast_scope(self, device: torch.device):
+    def autocast_scope(self, device: torch.device, cache: bool = True):
+        """``cache=False`` for CUDA graphs: a weight cast cached across the autocast region would be freed
+        at its end while a captured graph still reads it (``SurGe.infer`` runs the same way)."""
         if self.autocast is None:
             return contextlib.nullcontext()
-        return torch.autocast(device.type, dtype=self.autocast)
+        return torch.autocast(device.type, dtype=self.autocast, cache_enabled=cache)
 
 
 POLICIES = {name: Policy(**dataclasses.asdict(policy)) for name, policy in DECODER_PRECISIONS.items()}
@@ -576,12 +579,46 @@ class ModelCache:
 # ---------------------------------------------------------------------------------------------
 
 
+CUDA_GRAPHS = "cuda-graphs"  # a --compile-mode that is not torch.compile's: capture the eager model, no Inductor
+
+
+class GraphedModule:
+    """``module`` captured into one CUDA graph per input signature and replayed, as ``SurGe.infer`` runs
+    its decoder (``surge.inference.graphs``): the eager kernels without their per-launch host time, and
+    without Inductor's compilation. Non-tensor arguments are part of the signature. On a CPU the same
+    contract runs eagerly (``capture_eagerly``), which is what the CPU tests check."""
+
+    def __init__(self, module: nn.Module, device: torch.device):
+        self.module = module
+        capture = capture_cuda_graph if device.type == "cuda" else capture_eagerly
+        self.cache = GraphCache(capture=capture, capacity=4, devices=(device.type,))
+
+    def __call__(self, *args):
+        leaves, spec = torch.utils._pytree.tree_flatten(args)
+        tensor_at = [i for i, leaf in enumerate(leaves) if isinstance(leaf, Tensor)]
+        constants = tuple((i, leaf) for i, leaf in enumerate(leaves) if i not in tensor_at)
+
+        def forward(*tensors):
+            filled = list(leaves)
+            for i, tensor in zip(tensor_at, tensors, strict=True):
+                filled[i] = tensor
+            return self.module(*torch.utils._pytree.tree_unflatten(filled, spec))
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a failed capture is raised below instead
+            out = self.cache.run(forward, [leaves[i] for i in tensor_at], constants)
+        if self.cache.failures:  # the cache would go on eagerly; a row labelled "graphs" must not
+            raise RuntimeError(f"CUDA graph capture failed: {next(iter(self.cache.failures.values()))}")
+        return out
+
+
 class Compiler:
-    """torch.compile(dynamic=True) per model, within a budget of compile seconds; failures fall back."""
+    """torch.compile(dynamic=True) per model (or, in the ``cuda-graphs`` mode, a CUDA graph capture of the
+    eager model), within a budget of compile seconds; failures fall back."""
 
     def __init__(self, mode: str, budget_s: float, compile_mode: str = "default"):
         self.mode, self.budget_s, self.spent_s = mode, budget_s, 0.0
-        self.compile_mode = compile_mode  # torch.compile's mode: "reduce-overhead" adds CUDA graphs
+        self.compile_mode = compile_mode  # "reduce-overhead" adds CUDA graphs to Inductor; CUDA_GRAPHS has none
         self.compiled: dict[int, Callable] = {}
         self.failed: dict[int, str] = {}
 
@@ -598,9 +635,15 @@ class Compiler:
             return f"compile budget of {self.budget_s:.0f} s spent"
         return None
 
+    @property
+    def captures_graphs(self) -> bool:
+        return self.mode != "none" and self.compile_mode == CUDA_GRAPHS
+
     def wrap(self, module: nn.Module) -> Callable:
         if id(module) not in self.compiled:
-            self.compiled[id(module)] = torch.compile(module, dynamic=True, mode=self.compile_mode)
+            device = next(module.parameters()).device
+            self.compiled[id(module)] = (GraphedModule(module, device) if self.compile_mode == CUDA_GRAPHS
+                                         else torch.compile(module, dynamic=True, mode=self.compile_mode))
         return self.compiled[id(module)]
 
     def forget(self, module: nn.Module) -> None:
@@ -658,7 +701,9 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
     with policy.flags():
         workload = make_workload(case, settings.scale, device, models)  # parameters outside inference mode
     with policy.flags(), inference:
-        scope = policy.autocast_scope(device) if case.mode != "train" else contextlib.nullcontext()  # train: inside the step
+        # train: inside the step; graphs: no weight-cast cache that outlives a capture
+        scope = (policy.autocast_scope(device, cache=not compiler.captures_graphs) if case.mode != "train"
+                 else contextlib.nullcontext())
         with scope, warnings.catch_warnings():
             _, notes = fallbacks_during(workload.once)
             warnings.filterwarnings("ignore", message=".*falling back.*")  # recorded once above
@@ -668,14 +713,16 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
                 compiled_call = workload.make_call(compiler.wrap(workload.module))
                 t0 = time.perf_counter()
                 try:
-                    compiled_call()
-                    harness.synchronize(device)
+                    # a capture's peak: its warm-ups and the graph's pool, which it holds from then on
+                    capture_mib = harness.peak_memory_mib(compiled_call, device)
                     call = compiled_call
                     row["compile_s"] = time.perf_counter() - t0
                 except Exception as error:  # noqa: BLE001 -- any compiler failure means: run eager
                     reason = compiler.fail(workload.module, error)
                 compiler.spent_s += time.perf_counter() - t0
             row["compiled"] = reason is None
+            if row["compiled"]:
+                row["compile_mode"] = compiler.compile_mode
             if reason is not None:
                 row["compile_note"] = reason
             t0 = time.perf_counter()
@@ -687,6 +734,8 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
             row["ms"] = harness.time_ms(call, warmup=warmup, iters=iters, device=device)
             row["iters"], row["warmup"] = iters, warmup
             row["peak_gib"] = peak_gib(call, workload.resident_bytes(), device)
+            if row["compiled"] and compiler.captures_graphs:  # a replay allocates only its outputs' clones
+                row["peak_gib"] = max(row["peak_gib"], (workload.resident_bytes() / 2**20 + capture_mib) / 1024)
     if notes:
         row["dispatch_note"] = "; ".join(notes)
     return row
@@ -834,14 +883,14 @@ def measure_cases(args, settings: Settings, bar, models: ModelCache, compiler: C
                     torch.cuda.empty_cache()
             add_work(row, case, settings)
         rows.append(row)
-        tqdm.write(summary_line(row), file=sys.stderr)
+        tqdm.write(summary_line(row, args.compile_mode), file=sys.stderr)
 
 
-def summary_line(row: dict) -> str:
+def summary_line(row: dict, compile_mode: str = "default") -> str:
     what = f"{row['mode']:7s} {row['encoder']:8s} {row['decoder']:11s} {row['backend']:14s} {row['policy']:11s} {row['size']:5d} b{row['batch']}"
     what += " checkpointed" if row.get("grad_checkpointing") else ""
     if "ms" in row:
-        return f"{what}  {row['ms']:9.3f} ms  {'compiled' if row.get('compiled') else 'eager':8s}"
+        return f"{what}  {row['ms']:9.3f} ms  {ran(row, compile_mode):8s}"
     return f"{what}  {row.get('skipped') or row.get('error')}"
 
 
@@ -1037,17 +1086,17 @@ def headline_rows(rows: list[dict]) -> list[dict]:
     """DESIGN section 7's decoder targets, from the 512 px batch-1 decoder rows."""
     # A NAD row is compared with the ConvStack-L row of the same compile state (and, in a merged
     # result, the same run).
-    timed = {(r["decoder"], r["backend"], r["policy"], bool(r.get("compiled")), r.get("run", 0)): r for r in rows
+    timed = {(r["decoder"], r["backend"], r["policy"], ran(r), r.get("run", 0)): r for r in rows
              if r["mode"] == "decoder" and r["size"] == 512 and r["batch"] == 1 and "ms" in r}
     out = []
     order = lambda key: ((BACKENDS + (key[0],)).index(key[0]), key[1:])  # noqa: E731
-    nad_keys = sorted({(b, c, run) for d, b, _, c, run in timed if d == "nad"}, key=order)
-    for backend, compiled, run in nad_keys:
+    nad_keys = sorted({(b, how_ran, run) for d, b, _, how_ran, run in timed if d == "nad"}, key=order)
+    for backend, how_ran, run in nad_keys:
         def pair(nad_policy, conv_policy):
-            return (timed.get(("nad", backend, nad_policy, compiled, run)),
-                    timed.get(("convstack-l", NO_BACKEND, conv_policy, compiled, run)))
+            return (timed.get(("nad", backend, nad_policy, how_ran, run)),
+                    timed.get(("convstack-l", NO_BACKEND, conv_policy, how_ran, run)))
 
-        how = {"backend": backend, "compiled": compiled, **({"run": run} if any("run" in r for r in rows) else {})}
+        how = {"backend": backend, "ran": how_ran, **({"run": run} if any("run" in r for r in rows) else {})}
         for policy in ("fp32-strict", "tf32", "bf16"):
             nad, conv = pair(policy, policy)
             if nad and conv:
@@ -1075,7 +1124,7 @@ def paper_table_rows(rows: list[dict]) -> list[dict]:
             continue
         paper = PAPER_TABLE.get((r["encoder"], r["decoder"]))
         out.append({"encoder": ENCODER_LABEL[r["encoder"]], "decoder": DECODER_LABEL[r["decoder"]],
-                    "backend": r["backend"], "compiled": r.get("compiled"), "ms": r["ms"],
+                    "backend": r["backend"], "ran": r.get("ran", ran(r)), "ms": r["ms"],
                     "relative": r.get("vs_convstack", 1.0 if r["decoder"] == "convstack-l" else None),
                     "peak_gib": r.get("peak_gib"), "paper_ms": paper[0] if paper else None,
                     "paper_gib": paper[1] if paper else None})
@@ -1083,7 +1132,7 @@ def paper_table_rows(rows: list[dict]) -> list[dict]:
 
 
 TABLE_COLUMNS = ("run", "mode", "encoder", "decoder", "backend", "policy", "size", "batch", "grad_checkpointing",
-                 "compiled", "ms",
+                 "ran", "ms",
                  "vs_convstack", "peak_gib", "mem_vs_convstack", "gflop", "tflops", "floor_ms",
                  "time_over_floor", "iters", "skipped", "error", "compile_note", "dispatch_note")
 
@@ -1099,6 +1148,7 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     # for the plots' labels: a merged result's rows carry their run's compile mode, a single run's is global
     rows = [dict(row, compile_mode=row.get("compile_mode", result.get("compile_mode", "default")))
             for row in result["rows"]]
+    rows = [dict(row, ran=ran(row)) for row in rows]
     stem = json_path.with_suffix("")
     pictures = [p for p in (plot_latency(rows, stem.with_name(stem.name + "_latency.png")),
                             plot_ratio(rows, stem.with_name(stem.name + "_ratio.png"))) if p]
@@ -1133,11 +1183,18 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     return md
 
 
-def _compiled(row: dict) -> str:
+def ran(row: dict, compile_mode: str | None = None) -> str:
+    """How a row ran: eager, compiled (with its torch.compile mode unless the default), or CUDA graphs."""
     if not row.get("compiled"):
-        return ""
-    mode = row.get("compile_mode", "default")
-    return ", compiled" if mode == "default" else f", compiled {mode}"
+        return "eager"
+    mode = compile_mode or row.get("compile_mode", "default")
+    if mode == CUDA_GRAPHS:
+        return "CUDA graphs"
+    return "compiled" if mode == "default" else f"compiled {mode}"
+
+
+def _compiled(row: dict) -> str:
+    return "" if not row.get("compiled") else f", {ran(row)}"
 
 
 def _label(row: dict) -> str:
@@ -1200,10 +1257,12 @@ def parse_args(argv=None):
     parser.add_argument("--compile", choices=("auto", "all", "none"), default="auto",
                         help="auto: compile the 512 px batch-1 inference rows (the paper's protocol) while the "
                              "budget lasts, eager elsewhere; all: every inference row; none: eager only")
-    parser.add_argument("--compile-mode", choices=("default", "reduce-overhead", "max-autotune-no-cudagraphs"),
+    parser.add_argument("--compile-mode", choices=("default", "reduce-overhead", "max-autotune-no-cudagraphs", CUDA_GRAPHS),
                         default="default",
                         help="torch.compile mode of the compiled rows: default is the paper's protocol; reduce-overhead "
-                             "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's)")
+                             "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's); "
+                             f"{CUDA_GRAPHS} is no torch.compile: the eager model captured into a CUDA graph per input "
+                             "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes)")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
     parser.add_argument("--warmup", type=int, default=10)

@@ -140,9 +140,11 @@ def allow_natten_flex_compile() -> None:
 
 
 def peak_memory_mib(fn: Callable[[], object], device="cuda") -> float:
-    """Peak device memory allocated while running ``fn`` once, above what was allocated before."""
+    """Peak device memory allocated while running ``fn`` once, above what was allocated before (NaN off a
+    GPU, where ``fn`` still runs: callers may rely on its effects)."""
     device = torch.device(device)
     if device.type != "cuda":
+        fn()
         return float("nan")
     synchronize(device)
     torch.cuda.reset_peak_memory_stats(device)

@@ -220,9 +220,9 @@ def test_merge_keeps_each_comparison_inside_its_run(tmp_path):
                   ("cuda", bench.NO_BACKEND) and "ms" in r]
         return row["ms"]
 
-    headline = {(h["comparison"], h["compiled"]): h for h in bench.headline_rows(merged["rows"]) if h["backend"] == "cuda"}
-    for run, compiled in ((0, False), (1, True)):
-        h = headline[("NAD (bf16) / ConvStack-L (bf16)", compiled)]
+    headline = {(h["comparison"], h["ran"]): h for h in bench.headline_rows(merged["rows"]) if h["backend"] == "cuda"}
+    for run, how in ((0, "eager"), (1, "compiled")):
+        h = headline[("NAD (bf16) / ConvStack-L (bf16)", how)]
         assert h["ratio"] == ms(run, "nad", "bf16") / ms(run, "convstack-l", "bf16")
     md = path.with_suffix(".md").read_text()
     assert "--merge decoder_sweep_" in md and "## Runs merged here" in md
@@ -280,3 +280,42 @@ def test_grad_checkpointing_rows_sit_beside_the_plain_training_rows(tmp_path):
         workload.once()  # the first step's gradients (through the recomputed blocks) move the weights
         losses.append(float(workload.once()))
     assert losses[0] == losses[1]
+
+
+def test_graphed_module_replays_each_signature_on_fresh_inputs():
+    """The cuda-graphs rows' wrapper: each call sees its own inputs (copied into the capture's static
+    buffers), a new shape or non-tensor argument is a new capture, and a failed capture raises instead of
+    running eagerly under a 'graphs' label."""
+    module = torch.nn.Linear(5, 3)
+    graphed = bench.GraphedModule(lambda x, scale: module(x) * scale, torch.device("cpu"))
+    with torch.no_grad():
+        for shape, scale in [((4, 5), 2), ((4, 5), 2), ((7, 5), 2), ((4, 5), 3)]:
+            x = torch.randn(shape)
+            torch.testing.assert_close(graphed(x, scale), module(x) * scale, rtol=0, atol=0)
+    assert graphed.cache.captures == 3 and graphed.cache.replays == 4
+
+    def refuses_capture(fn, inputs, pool):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    failing = bench.GraphedModule(module, torch.device("cpu"))
+    failing.cache.capture = refuses_capture
+    with pytest.raises(RuntimeError, match="CUDA graph capture failed: RuntimeError: operation not permitted"):
+        failing(torch.randn(2, 5))
+
+
+@pytest.mark.slow
+def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
+    """--compile all --compile-mode cuda-graphs: every inference row runs through GraphedModule (no
+    torch.compile), is recorded as such, and the training rows stay eager."""
+    argv = ["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--batches", "1", "--policies", "fp32", "bf16",
+            "--backends", "torch", "--encoders", "none", "dinov2-l", "--compile", "all", "--compile-mode",
+            bench.CUDA_GRAPHS, "--iters", "2", "--warmup", "1", "--scenes", "0", "--out", str(tmp_path)]
+    path = bench.main(argv)
+    result = json.loads(path.read_text())
+    assert result["compile_mode"] == bench.CUDA_GRAPHS
+    rows = [r for r in result["rows"] if "ms" in r]
+    inference = [r for r in rows if r["mode"] != "train"]
+    assert inference and all(r["compiled"] for r in inference), [r.get("compile_note") for r in inference]
+    assert all(not r["compiled"] for r in rows if r["mode"] == "train")
+    assert all(bench.ran(r) == "CUDA graphs" for r in inference)
+    assert "CUDA graphs" in path.with_suffix(".md").read_text()
