@@ -582,6 +582,13 @@ class ModelCache:
 CUDA_GRAPHS = "cuda-graphs"  # a --compile-mode that is not torch.compile's: capture the eager model, no Inductor
 
 
+def numerics_state(device: torch.device) -> tuple:
+    """What a captured graph bakes in besides its inputs: autocast and the TF32 switches. One model
+    serves every policy's rows, so each policy must get its own capture (torch.compile guards on the same)."""
+    return (torch.is_autocast_enabled(device.type), torch.get_autocast_dtype(device.type),
+            torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+
+
 class GraphedModule:
     """``module`` captured into one CUDA graph per input signature and replayed, as ``SurGe.infer`` runs
     its decoder (``surge.inference.graphs``): the eager kernels without their per-launch host time, and
@@ -589,7 +596,7 @@ class GraphedModule:
     contract runs eagerly (``capture_eagerly``), which is what the CPU tests check."""
 
     def __init__(self, module: nn.Module, device: torch.device):
-        self.module = module
+        self.module, self.device = module, device
         capture = capture_cuda_graph if device.type == "cuda" else capture_eagerly
         self.cache = GraphCache(capture=capture, capacity=4, devices=(device.type,))
 
@@ -606,7 +613,7 @@ class GraphedModule:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a failed capture is raised below instead
-            out = self.cache.run(forward, [leaves[i] for i in tensor_at], constants)
+            out = self.cache.run(forward, [leaves[i] for i in tensor_at], (constants, numerics_state(self.device)))
         if self.cache.failures:  # the cache would go on eagerly; a row labelled "graphs" must not
             raise RuntimeError(f"CUDA graph capture failed: {next(iter(self.cache.failures.values()))}")
         return out

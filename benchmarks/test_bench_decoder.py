@@ -293,6 +293,12 @@ def test_graphed_module_replays_each_signature_on_fresh_inputs():
             x = torch.randn(shape)
             torch.testing.assert_close(graphed(x, scale), module(x) * scale, rtol=0, atol=0)
     assert graphed.cache.captures == 3 and graphed.cache.replays == 4
+    # the rows of every policy share one model: autocast (and the TF32 switches) are part of the signature
+    x = torch.randn(4, 5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False):
+        got, want = graphed(x, 2), module(x) * 2
+    assert got.dtype == torch.bfloat16 and graphed.cache.captures == 4
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
 
     def refuses_capture(fn, inputs, pool):
         raise RuntimeError("operation not permitted when stream is capturing")
