@@ -47,10 +47,27 @@ def check_inputs(attn: Tensor, x: Tensor, weights: BlockTailWeights) -> None:
         raise InvalidValue("attn", f"must be on x's device {x.device}", shown=f"{attn.device}")
 
 
+def _autocast_device_types() -> frozenset[str]:
+    found = set()
+    for device in ("cpu", "cuda", "xpu", "mps", "hpu", "mtia", "xla", "privateuseone"):
+        try:
+            if torch.amp.is_autocast_available(device):
+                found.add(device)
+        except RuntimeError:  # a device type this build does not know
+            pass
+    return frozenset(found)
+
+
+# Looked up once, outside any traced code: torch.amp.is_autocast_available is a C builtin that
+# torch.compile cannot trace in some releases (2.11 on the H100: a graph break at every NAD block, each
+# block then its own frame, recompiled per width and module until the recompile limit ran it eagerly).
+AUTOCAST_DEVICE_TYPES = _autocast_device_types()
+
+
 def compute_dtype_of(attn: Tensor) -> torch.dtype:
     """The Linear layers' operand dtype: the autocast dtype inside an autocast region, else attn's."""
     device = attn.device.type
-    if torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device):
+    if device in AUTOCAST_DEVICE_TYPES and torch.is_autocast_enabled(device):
         return torch.get_autocast_dtype(device)
     return attn.dtype
 

@@ -297,6 +297,29 @@ def test_compiled_block_matches_eager():
                                rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16-autocast"])
+def test_compiled_block_asks_nothing_that_breaks_the_graph(autocast, monkeypatch):
+    """The op's own Python (checks, autocast dtype, backend choice) traces into one graph even where
+    torch.compile cannot trace ``torch.amp.is_autocast_available`` (torch 2.11: a graph break at every
+    NAD block, which split the compiled decoder into a frame per block). The builtin is replaced by a
+    function torch.compile refuses to trace, so calling it while tracing fails under fullgraph=True."""
+    block, x = make_case((1, 6, 5, 32, 2, 3, 1))
+    want = block.call(x, "split")
+    monkeypatch.setattr(torch.amp, "is_autocast_available", torch.compiler.disable(lambda device_type: True))
+
+    def run(x):
+        return block.call(x, "split")
+
+    torch._dynamo.reset()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast, cache_enabled=False):
+        got = torch.compile(run, fullgraph=True, backend="aot_eager")(x)
+        eager = run(x)
+    assert got.dtype == eager.dtype
+    torch.testing.assert_close(got, eager, rtol=0, atol=0)
+    if not autocast:
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("C, dtype, source, want", [
     (64, torch.bfloat16, "read", "triton"), (64, torch.float16, "read", "triton"),
