@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from benchmarks import bench_decoder as bench
+from tests.torch_flags import untraceable_autocast_probe
 
 DEVICE = torch.device("cuda" if torch.cuda.is_available() else "cpu")
 SCALE_NAME = "paper" if DEVICE.type == "cuda" else "tiny"
@@ -148,10 +149,11 @@ def test_resident_bytes_are_the_rows_own():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("attention", ["torch", "torch+tail"])
-def test_whole_nad_compiles_without_graph_breaks(attention):
+def test_whole_nad_compiles_without_graph_breaks(attention, monkeypatch):
     """The compiled rows' protocol, torch.compile(dynamic=True), traces the whole NAD (fused attention
     core, and with '+tail' the fused block tails) as one graph, and matches eager (aot_eager here: the
     graph capture is what is under test, not inductor's CPU code)."""
+    untraceable_autocast_probe(monkeypatch)  # what torch 2.11 cannot trace stays out of the graph
     torch.manual_seed(0)
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"])).eval()
     bench.set_attention(model, bench.Attention.parse(attention))

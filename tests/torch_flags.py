@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import contextlib
 
+import torch
+
 
 @contextlib.contextmanager
 def torch_flags(target, **flags):
@@ -23,3 +25,10 @@ def torch_flags(target, **flags):
     finally:
         for name, value in previous.items():
             setattr(target, name, value)
+
+
+def untraceable_autocast_probe(monkeypatch) -> None:
+    """Replaces ``torch.amp.is_autocast_available`` by a function torch.compile refuses to trace, as
+    torch 2.11's compile treats the builtin: code that calls it while tracing then breaks the graph
+    (an error under ``fullgraph=True``) on every torch release, not only on the ones that cannot trace it."""
+    monkeypatch.setattr(torch.amp, "is_autocast_available", torch.compiler.disable(lambda device_type: True))

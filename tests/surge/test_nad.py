@@ -13,6 +13,7 @@ import torch
 
 from surge.models import nad as nad_module
 from surge.models.nad import NAD
+from ..torch_flags import untraceable_autocast_probe
 
 KEYS_FILE = Path(__file__).parent / "data" / "released_nad_keys.txt"
 RELEASED_CONFIG = dict(dim_in=[1026, 2, 2, 2, 2], dim_out=[None, None, None, None, 3])
@@ -286,8 +287,10 @@ def test_triton_block_tail_in_a_nad():
 
 
 @pytest.mark.slow
-def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks():
+def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks(monkeypatch):
     from surge.models.nad import NADBlock
+
+    untraceable_autocast_probe(monkeypatch)
 
     block = NADBlock(32, num_heads=2, qk_norm=True, kernel_size=5, rope_temperature=5 / math.pi).eval()
     block.attn.backend, block.fused_tail, block.tail_backend = "torch", True, "torch"
@@ -435,8 +438,10 @@ def test_triton_fused_block_in_a_nad():
     torch.testing.assert_close(fused, chain, rtol=1e-4, atol=1e-4 * chain.abs().max().item())
 
 
-def test_fused_block_compiles_without_graph_breaks():
+def test_fused_block_compiles_without_graph_breaks(monkeypatch):
     from surge.models.nad import NADBlock
+
+    untraceable_autocast_probe(monkeypatch)
 
     block = NADBlock(32, num_heads=2, qk_norm=True, kernel_size=5, rope_temperature=5 / math.pi)
     block.set_fused_block(True, "split")

@@ -17,6 +17,7 @@ from surge_ops.nad_block.reference import NADBlockWeights
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, neighborhood_temperature
 from .kernel_checks import TOLERANCE, poison_empty, rel_err, relu_kink_clearance
 from .triton_bounds import bounds_checked, interpreter_builder
+from ..torch_flags import untraceable_autocast_probe
 
 BACKENDS = ["torch", "split", "triton"]
 
@@ -301,11 +302,10 @@ def test_compiled_block_matches_eager():
 def test_compiled_block_asks_nothing_that_breaks_the_graph(autocast, monkeypatch):
     """The op's own Python (checks, autocast dtype, backend choice) traces into one graph even where
     torch.compile cannot trace ``torch.amp.is_autocast_available`` (torch 2.11: a graph break at every
-    NAD block, which split the compiled decoder into a frame per block). The builtin is replaced by a
-    function torch.compile refuses to trace, so calling it while tracing fails under fullgraph=True."""
+    NAD block, which split the compiled decoder into a frame per block)."""
     block, x = make_case((1, 6, 5, 32, 2, 3, 1))
     want = block.call(x, "split")
-    monkeypatch.setattr(torch.amp, "is_autocast_available", torch.compiler.disable(lambda device_type: True))
+    untraceable_autocast_probe(monkeypatch)
 
     def run(x):
         return block.call(x, "split")
