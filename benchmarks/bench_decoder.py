@@ -619,6 +619,23 @@ class GraphedModule:
         return out
 
 
+REPLAY_TOLERANCE = 1e-5  # a replay runs the eager kernels: far below tf32's 2e-4 or bf16's 4e-3 against fp32
+
+
+def replay_error(eager: Callable[[], object], replay: Callable[[], object]) -> float:
+    """The largest relative L2 distance between a replay's output tensors and the eager call's; raises
+    when it is more than rounding, so that a row never times a graph that computes something else
+    (another policy's capture, a stale input)."""
+    want, _ = torch.utils._pytree.tree_flatten(eager())
+    got, _ = torch.utils._pytree.tree_flatten(replay())
+    pairs = [(g, w) for g, w in zip(got, want, strict=True) if isinstance(w, Tensor)]
+    error = max(((g.double() - w.double()).norm() / w.double().norm().clamp_min(1e-30)).item() for g, w in pairs)
+    if not error <= REPLAY_TOLERANCE:
+        raise RuntimeError(f"the replay's output differs from the eager call's by {error:.2e} (relative L2), "
+                           f"more than {REPLAY_TOLERANCE:g}")
+    return error
+
+
 class Compiler:
     """torch.compile(dynamic=True) per model (or, in the ``cuda-graphs`` mode, a CUDA graph capture of the
     eager model), within a budget of compile seconds; failures fall back."""
@@ -722,6 +739,8 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
                 try:
                     # a capture's peak: its warm-ups and the graph's pool, which it holds from then on
                     capture_mib = harness.peak_memory_mib(compiled_call, device)
+                    if compiler.captures_graphs:
+                        row["replay_rel_l2"] = replay_error(workload.once, compiled_call)
                     call = compiled_call
                     row["compile_s"] = time.perf_counter() - t0
                 except Exception as error:  # noqa: BLE001 -- any compiler failure means: run eager

@@ -326,4 +326,16 @@ def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
     assert inference and all(r["compiled"] for r in inference), [r.get("compile_note") for r in inference]
     assert all(not r["compiled"] for r in rows if r["mode"] == "train")
     assert all(bench.ran(r) == "CUDA graphs" for r in inference)
+    assert all(r["replay_rel_l2"] <= bench.REPLAY_TOLERANCE for r in inference)
     assert "CUDA graphs" in path.with_suffix(".md").read_text()
+
+
+def test_a_replay_that_computes_something_else_is_refused():
+    """A graph row first compares its replay with the eager call: another policy's capture (here: the
+    output of a bf16 run where fp32 is due) or a stale input is an error, never a timed row."""
+    x = torch.randn(64, 16)
+    assert bench.replay_error(lambda: [x, None], lambda: [x.clone(), None]) == 0
+    with pytest.raises(RuntimeError, match="differs from the eager call's by"):
+        bench.replay_error(lambda: x, lambda: x.bfloat16().float())
+    with pytest.raises(RuntimeError, match="differs"):
+        bench.replay_error(lambda: (x, x), lambda: (x, torch.randn(64, 16)))
