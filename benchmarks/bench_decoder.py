@@ -173,11 +173,16 @@ class Attention:
     # None: the backend's default
     forward_norm: str | None = None
     block: bool = False  # each block one surge_ops.nad_block call (backend=None); the rest is then unused
+    block_max_width: int | None = None  # the widest block that runs fused (None: the model's default)
 
     @classmethod
     def parse(cls, name: str) -> "Attention":
-        if name == BLOCK_BACKEND:
-            return cls(fused=True, backend="cuda", block=True)
+        if name == BLOCK_BACKEND or name.startswith(BLOCK_BACKEND + "-"):  # "block-256": fused up to 256 channels
+            width = name.removeprefix(BLOCK_BACKEND).removeprefix("-")
+            if name != BLOCK_BACKEND and not (width.isdigit() and int(width) > 0):
+                raise ValueError(f"backend {name!r}: the fused blocks' width after '{BLOCK_BACKEND}-' must be an "
+                                 "int >= 1, e.g. block-256")
+            return cls(fused=True, backend="cuda", block=True, block_max_width=int(width) if width else None)
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
         if base in FORWARD_NORM_BACKENDS:
             return cls(fused=True, backend="cuda", tail=tail, forward_norm=FORWARD_NORM_BACKENDS[base])
@@ -254,7 +259,9 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
     ``FullModel`` around one (a no-op for ConvStack-L)."""
     decoder = getattr(model, "decoder", model)
     if attention is not None and hasattr(decoder, "set_attention"):
-        decoder.set_fused_block(fused=attention.block)
+        from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
+
+        decoder.set_fused_block(fused=attention.block, max_width=attention.block_max_width or FUSED_BLOCK_MAX_WIDTH)
         decoder.set_attention(fused=attention.fused, backend=attention.backend)
         decoder.set_block_tail(fused=attention.tail)
         if attention.fused and attention.backend == "cuda":
@@ -1265,7 +1272,7 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: block (each block one surge_ops.nad_block call, the model's default "
-                             "on a GPU), cuda, triton, torch (fused op), natten (the released unfused chain), "
+                             "on a GPU; block-256 fuses blocks up to 256 channels instead of 128), cuda, triton, torch (fused op), natten (the released unfused chain), "
                              "unfused-<backend>, cuda-staged / cuda-prepass / cuda-key-prepass (where the CUDA core's forward "
                              "normalises); a '+tail' suffix "
                              "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "
@@ -1319,7 +1326,11 @@ def parse_args(argv=None):
     args.row_budget_s = args.row_budget_s or (5.0 if quick else 20.0)
     args.scale = args.scale or ("paper" if torch.device(args.device).type == "cuda" else "tiny")
     for backend in args.backends:
-        if Attention.parse(backend).backend not in ("cuda", "triton", "torch", "natten"):
+        try:
+            attention = Attention.parse(backend)
+        except ValueError as error:
+            parser.error(f"--backends: {error}")
+        if attention.backend not in ("cuda", "triton", "torch", "natten"):
             parser.error(f"--backends: unknown backend {backend!r}")
     if args.weights is not None and not (args.weights / "config.json").is_file():
         parser.error(f"--weights: {args.weights} holds no config.json (expected a SurGe folder: config.json + "

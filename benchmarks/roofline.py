@@ -43,6 +43,7 @@ from torch.utils._pytree import tree_flatten
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from benchmarks import bench_decoder as bench  # noqa: E402
+from surge.models.nad import FUSED_BLOCK_MAX_WIDTH  # noqa: E402
 
 H100_CEILINGS = {"copy_gbs": 2981.4, "bfloat16_tflops": 782.4, "tf32_tflops": 408.1, "float32_tflops": 51.3}
 POLICY_DTYPES = {"bf16": (torch.bfloat16, "bfloat16_tflops"), "tf32": (torch.float32, "tf32_tflops"),
@@ -193,34 +194,32 @@ class OpRecorder(TorchDispatchMode):
 
 
 def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-           block_tail: bool = False, fused_block: bool = False) -> list[tuple[str, int, int]]:
+           block_tail: bool = False, fused_block: int = 0) -> list[tuple[str, int, int]]:
     """The ops of one forward; ``block_tail``: the NAD's blocks end in the fused proj_residual_mlp;
-    ``fused_block``: blocks up to the fused kernel's width are one nad_block op."""
+    ``fused_block``: blocks up to that many channels are one nad_block op (0: none)."""
     return run_recorded(decoder, size, batch, dtype, scale, block_tail, fused_block).ops
 
 
 def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                 block_tail: bool, fused_block: bool = False) -> tuple[torch.nn.Module, list[torch.Tensor]]:
+                 block_tail: bool, fused_block: int = 0) -> tuple[torch.nn.Module, list[torch.Tensor]]:
     """The decoder (eval mode) and its input features for a ``size`` px output, on the meta device.
-    With ``fused_block`` the NAD's blocks up to ``FUSED_BLOCK_MAX_WIDTH`` channels are one nad_block op
-    each, charged as the one-kernel block (x read, output written), and wider ones the per-op path
-    with the fused tail."""
-    from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
-
+    With ``fused_block`` (a width, the model's default is ``FUSED_BLOCK_MAX_WIDTH``) the NAD's blocks
+    up to that many channels are one nad_block op each, charged as the one-kernel block (x read,
+    output written), and wider ones the per-op path with the fused tail."""
     with torch.device("meta"):
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
-        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail or fused_block))
+        bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail or fused_block > 0))
         for block in getattr(model.decoder, "blocks", list)():
             # the meta device is not a GPU: a named backend runs the op (its fake) all the same
-            block.set_fused_block(fused_block and block.attn.embed_dim <= FUSED_BLOCK_MAX_WIDTH, "split")
+            block.set_fused_block(block.attn.embed_dim <= fused_block, "split", max_width=max(fused_block, 1))
         grid = size // bench.UPSAMPLING
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     return model, features
 
 
 def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                 block_tail: bool = False, fused_block: bool = False) -> OpRecorder:
+                 block_tail: bool = False, fused_block: int = 0) -> OpRecorder:
     """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
     model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail, fused_block)
     recorder = OpRecorder()
@@ -234,14 +233,17 @@ CHECKPOINTED_INPUTS = "checkpointed block inputs"
 
 
 def saved_for_backward(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
-                       block_tail: bool = False, grad_checkpointing: bool = False) -> dict[str, int]:
+                       block_tail: bool = False, grad_checkpointing: bool = False, fused_block: int = 0) -> dict[str, int]:
     """Bytes autograd keeps from one training forward for the backward, by the kind of module (its
     class) that saved them; a storage saved twice (a Linear's output that the next Linear also saves)
     counts once, for the module that saved it first; weights and input features are left out. This is
     what a training step holds at its peak beyond weights, gradients, optimizer state, inputs and the
     backward's own temporaries. With ``grad_checkpointing`` a block keeps only its inputs (counted as
-    ``CHECKPOINTED_INPUTS``); what it saves inside is recomputed in the backward."""
-    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail)
+    ``CHECKPOINTED_INPUTS``); what it saves inside is recomputed in the backward. ``fused_block``: as
+    :func:`meta_decoder`; a fused block saves its input (and its weights, not counted)."""
+    model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail, fused_block)
+    if hasattr(model.decoder, "set_block_tail"):
+        model.decoder.set_block_tail(fused=block_tail)  # the blocks left unfused run as NAD runs them
     model.train()
     model.decoder.set_grad_checkpointing(grad_checkpointing)
     # torch.utils.checkpoint saves a block's inputs while its stage is the innermost running module
@@ -266,7 +268,9 @@ def saved_for_backward(decoder: str, size: int, batch: int, dtype: torch.dtype, 
         return tensor
 
     try:
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor), warnings.catch_warnings():
+        # under a dispatch mode the ops take their custom-op path, whose fake kernels run on meta tensors
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor), OpRecorder(), \
+                warnings.catch_warnings():
             warnings.simplefilter("ignore")
             model(features)
     finally:
@@ -322,9 +326,11 @@ def parse_args(argv=None):
     parser.add_argument("--block-tail", action="store_true",
                         help="the NAD's blocks end in the fused proj + residual + MLP + residual op "
                              "(surge_ops.proj_residual_mlp: one read of attn and x, one write)")
-    parser.add_argument("--fused-block", action="store_true",
-                        help="NAD blocks up to the fused kernel's width run as one surge_ops.nad_block op (x read, "
-                             "output written), wider ones the split ops; also prints the fused block's floor per stage")
+    parser.add_argument("--fused-block", type=int, nargs="?", const=FUSED_BLOCK_MAX_WIDTH, default=0, metavar="MAX_WIDTH",
+                        help="NAD blocks up to MAX_WIDTH channels (default: the model's, "
+                             f"{FUSED_BLOCK_MAX_WIDTH}) run as one surge_ops.nad_block op (x read, output written), "
+                             "wider ones the split ops; also prints the fused block's floor per stage and, with "
+                             "--training, counts what the fused blocks keep")
     parser.add_argument("--training", action="store_true",
                         help="also print the bytes a training forward saves for the backward, by module kind, "
                              "without and with gradient checkpointing")
@@ -363,7 +369,7 @@ def main(argv=None) -> dict[str, list[dict]]:
         for decoder in args.decoders:
             for checkpointing in (False, True):
                 saved = saved_for_backward(decoder, args.size, args.batch, dtype, bench.SCALES[args.scale],
-                                           args.block_tail, checkpointing)
+                                           args.block_tail, checkpointing, args.fused_block)
                 how = " with grad checkpointing" if checkpointing else ""
                 report[f"{decoder} saved for backward{how}"] = [{"module": k, "gib": v / 2**30} for k, v in saved.items()]
                 print(f"\n{decoder}: saved for the backward{how} {sum(saved.values()) / 2**30:.3f} GiB")

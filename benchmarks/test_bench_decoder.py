@@ -339,3 +339,21 @@ def test_a_replay_that_computes_something_else_is_refused():
         bench.replay_error(lambda: x, lambda: x.bfloat16().float())
     with pytest.raises(RuntimeError, match="differs"):
         bench.replay_error(lambda: (x, x), lambda: (x, torch.randn(64, 16)))
+
+
+def test_block_backend_names_the_widest_fused_block():
+    """'block' keeps the model's default width, 'block-256' fuses blocks up to 256 channels; a bad width
+    is a usage error naming the option."""
+    assert bench.Attention.parse("block").block_max_width is None
+    assert bench.Attention.parse("block-256") == bench.Attention(fused=True, backend="cuda", block=True,
+                                                                 block_max_width=256)
+    model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
+    bench.set_attention(model, bench.Attention.parse("block-256"))
+    assert {b.fused_block_max_width for b in model.decoder.blocks()} == {256}
+    bench.set_attention(model, bench.Attention.parse("block"))
+    from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
+
+    assert {b.fused_block_max_width for b in model.decoder.blocks()} == {FUSED_BLOCK_MAX_WIDTH}
+    for bad in ("block-", "block-0", "block-x"):
+        with pytest.raises(SystemExit):
+            bench.parse_args(["--backends", bad])

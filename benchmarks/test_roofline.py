@@ -126,3 +126,24 @@ def test_grad_checkpointing_keeps_only_the_block_inputs():
         totals[decoder] = sum(checkpointed.values()), sum(plain.values())
     assert all(ckpt < plain for ckpt, plain in totals.values())
     assert totals["nad"][0] < totals["nad"][1] / 2
+
+
+def test_fused_blocks_save_only_their_inputs():
+    """A fused block (nad_block, recomputing backward) keeps its input map and nothing else: with every
+    block fused the blocks' share is exactly their inputs' bytes, and the per-op blocks' attention and
+    ReLU saves are gone; fusing up to a narrower width keeps the wide blocks' saves."""
+    scale = bench.SCALES["tiny"]
+    widest = max(scale.widths)
+    model, features = roofline.meta_decoder("nad", 64, 2, torch.float32, scale, False, widest)
+    inputs = []
+    for block in model.decoder.blocks():
+        block.register_forward_pre_hook(lambda module, args: inputs.append(args[0].numel() * args[0].element_size()))
+    with torch.no_grad(), roofline.OpRecorder():  # the ops' custom-op path: fake kernels on meta tensors
+        model(features)
+    everything = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale, fused_block=widest)
+    assert everything["NADBlock"] == sum(inputs)
+    assert "ReLU" not in everything and "NeighborhoodAttention2d" not in everything
+    narrow = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale, fused_block=min(scale.widths))
+    plain = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale)
+    assert 0 < narrow["ReLU"] < plain["ReLU"]
+    assert sum(everything.values()) < sum(narrow.values()) < sum(plain.values())

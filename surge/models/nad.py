@@ -173,6 +173,7 @@ class NADBlock(nn.Module):
         self.tail_backend: str | None = None
         self.fused_block = True
         self.block_backend: str | None = None
+        self.fused_block_max_width = FUSED_BLOCK_MAX_WIDTH
 
     @property
     def can_fuse_tail(self) -> bool:
@@ -203,19 +204,22 @@ class NADBlock(nn.Module):
         return dict(heads=attn.num_heads, kernel_size=attn.kernel_size, dilation=attn.dilation, eps=attn.q_norm.eps,
                     rope=attn.rope_temperature is not None, scale=attn.scale)
 
-    def set_fused_block(self, fused: bool | None = None, backend: str | None = None) -> "NADBlock":
+    def set_fused_block(self, fused: bool | None = None, backend: str | None = None,
+                        max_width: int | None = None) -> "NADBlock":
         if fused is not None:
             self.fused_block = fused
+        if max_width is not None:
+            self.fused_block_max_width = max_width
         self.block_backend = backend
         return self
 
     def runs_fused_block(self, x: Tensor) -> bool:
-        """The fused block is the default on a GPU up to ``FUSED_BLOCK_MAX_WIDTH`` channels, where it
-        measured faster; elsewhere it runs only when a backend is named (on the CPU its recomputing
-        backward would cost a forward for nothing)."""
-        if not (self.fused_block and self.can_fuse_block):
+        """The fused block is the default on a GPU up to ``fused_block_max_width`` channels
+        (``FUSED_BLOCK_MAX_WIDTH`` unless set), where it measured faster; elsewhere it runs only when a
+        backend is named (on the CPU its recomputing backward would cost a forward for nothing)."""
+        if not (self.fused_block and self.can_fuse_block) or self.attn.embed_dim > self.fused_block_max_width:
             return False
-        return self.block_backend is not None or (x.is_cuda and self.attn.embed_dim <= FUSED_BLOCK_MAX_WIDTH)
+        return self.block_backend is not None or x.is_cuda
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         if self.runs_fused_block(x):
@@ -411,14 +415,19 @@ class NAD(StagedDecoder):
     def blocks(self) -> list[NADBlock]:
         return [m for m in self.modules() if isinstance(m, NADBlock)]
 
-    def set_fused_block(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
+    def set_fused_block(self, fused: bool | None = None, backend: str | None = None,
+                        max_width: int | None = None) -> "NAD":
         """Each block as one ``surge_ops.nad_block`` call (``fused``; on by default, where a GPU runs
-        it, and for blocks it can compute), and its backend (None: automatic; a name also runs it on
-        the CPU). Off: the per-op path, configured by :meth:`set_attention` and :meth:`set_block_tail`."""
+        it, and for blocks it can compute), its backend (None: automatic; a name also runs it on the
+        CPU), and the widest block that runs fused (``max_width``, default ``FUSED_BLOCK_MAX_WIDTH``;
+        256 also fuses the 128^2 stage, which keeps one tensor per block there in training instead of
+        the per-op path's qkv, attention output and MLP hidden, for a slower backward). Off: the per-op
+        path, configured by :meth:`set_attention` and :meth:`set_block_tail`."""
         fused = check.optional(check.boolean, "fused", fused)
         backend = check.optional(check.string, "backend", backend)
+        max_width = check.optional(check.integer_at_least, "max_width", max_width, 1)
         for block in self.blocks():
-            block.set_fused_block(fused, backend)
+            block.set_fused_block(fused, backend, max_width)
         return self
 
     def set_attention(self, fused: bool | None = None, backend: str | None = None) -> "NAD":

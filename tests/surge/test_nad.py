@@ -455,3 +455,25 @@ def test_fused_block_compiles_without_graph_breaks(monkeypatch):
     for g, w in zip(torch.autograd.grad(got, [x, *block.parameters()], grad),
                     torch.autograd.grad(want, [x, *block.parameters()], grad)):
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_block_max_width_picks_which_blocks_run_fused(monkeypatch):
+    """``set_fused_block(max_width=...)``: blocks up to that width run as one nad_block call, wider
+    ones the per-op path, and the decoder computes the same either way."""
+    import surge_ops
+
+    model = NAD(**tiny_nad_kwargs(embed_dim=[16, 8, 8]), attention_backend="torch")
+    randomize_(model)
+    features = random_features(1, 3, 5, [12, 2, 2])
+    widths = []
+    real = surge_ops.nad_block
+    monkeypatch.setattr(surge_ops, "nad_block", lambda x, *args, **kwargs: widths.append(x.shape[-1]) or real(x, *args, **kwargs))
+    with torch.no_grad():
+        chain = model.set_fused_block(fused=False)(features)[-1]
+        for max_width, fused_widths in ((8, [8, 8]), (16, [16, 16, 8, 8]), (7, [])):
+            widths.clear()
+            out = model.set_fused_block(fused=True, backend="torch", max_width=max_width)(features)[-1]
+            assert widths == fused_widths
+            torch.testing.assert_close(out, chain, rtol=1e-5, atol=1e-5 * chain.abs().max().item())
+    with pytest.raises(ValueError, match="max_width must be an int >= 1"):
+        model.set_fused_block(max_width=0)
