@@ -265,6 +265,9 @@ class TrainConfig:
     backbone_precision: str = "auto"
     # the encoder's and decoder's blocks recompute their activations in the backward (less memory, ~1 more forward)
     grad_checkpointing: bool = False
+    # NAD blocks up to this width run as one fused block (its backward recomputes it from the block
+    # input: less memory); 0 keeps the model's default (128); 256 also fuses the 128^2 stage
+    fused_block_max_width: int = 0
     model: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -304,6 +307,7 @@ class TrainConfig:
         check.choice("device", self.device, ("auto", "cpu", "cuda"))
         check.choice("backbone_precision", self.backbone_precision, ("auto", "bf16", "fp32"))
         check.boolean("grad_checkpointing", self.grad_checkpointing)
+        check.integer_at_least("fused_block_max_width", self.fused_block_max_width, 0)
 
     def _validate_label_types(self) -> None:
         weights = self.loss.effective_label_weights()

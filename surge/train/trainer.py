@@ -253,6 +253,12 @@ class Trainer:
             precision = "bf16" if self.device.type == "cuda" else "fp32"
         self.model.encoder.autocast_dtype = "bfloat16" if precision == "bf16" else None
         self.model.set_grad_checkpointing(config.grad_checkpointing)
+        if config.fused_block_max_width:
+            head = self.model.points_head
+            if not hasattr(head, "set_fused_block"):
+                raise ConfigError(f"fused_block_max_width applies to the NAD decoder; this model's is "
+                                  f"{type(head).__name__} (set it to 0)")
+            head.set_fused_block(max_width=config.fused_block_max_width)
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, config.optim), betas=tuple(config.optim.betas), eps=config.optim.eps,
             weight_decay=config.optim.weight_decay

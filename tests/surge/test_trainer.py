@@ -397,6 +397,19 @@ def test_runtime_config_errors_name_the_key(tmp_path):
         Trainer(config_from_dict(tiny_config(tmp_path, device="cuda")))
 
 
+def test_fused_block_max_width_reaches_every_nad_block_and_is_refused_for_other_decoders(tmp_path):
+    trainer = Trainer(config_from_dict(tiny_config(tmp_path / "nad", fused_block_max_width=256)))
+    try:
+        assert {block.fused_block_max_width for block in trainer.model.points_head.blocks()} == {256}
+    finally:
+        trainer.close()
+    nad = TINY_MODEL["points_head"]
+    convstack = {**TINY_MODEL, "points_head": {"type": "ConvStackL", "dim_in": nad["dim_in"], "dim_out": nad["dim_out"],
+                                               "embed_dim": nad["embed_dim"], "depth": 1}}
+    with pytest.raises(ConfigError, match="fused_block_max_width applies to the NAD decoder; this model's is"):
+        Trainer(config_from_dict(tiny_config(tmp_path / "conv", model=convstack, fused_block_max_width=256)))
+
+
 def test_training_takes_its_protocols_and_logs_the_evaluation_one(tmp_path):
     values = tiny_config(tmp_path, steps=2, **{
         "loss.protocol": "surge",
