@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as _dt
 import functools
 import json
+import os
 import pathlib
 import re
 import statistics
@@ -207,7 +208,10 @@ def _driver() -> str | None:
 @functools.lru_cache(maxsize=None)
 def _commit() -> str | None:
     """HEAD's short hash, with "+dirty" when tracked files differ from it (the numbers then belong to
-    the working tree, not to that commit)."""
+    the working tree, not to that commit). ``SURGE_SOURCE_COMMIT`` names it instead, for a copy of the
+    tree whose ``.git`` is not the tree's own (a machine the working tree was copied to)."""
+    if os.environ.get("SURGE_SOURCE_COMMIT"):
+        return os.environ["SURGE_SOURCE_COMMIT"]
     here = pathlib.Path(__file__).resolve().parent
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
