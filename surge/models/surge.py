@@ -386,6 +386,9 @@ class SurGe(nn.Module):
         checks.image_range(images)
         images = images.to(device)
         images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
+        # One memory layout for every input: resampling and convolution pick kernels by layout, and
+        # on some CPUs those round differently (channels_last against NCHW differed by 2e-6).
+        images = images.contiguous()
         raw = self._grid_points(images, rows, cols, encoder_dtype, precision, self._graphs_for(cuda_graphs))
         points = self._output_points(raw, (height, width) if resize_output else None)
         result = self._camera_geometry(points, fov, force_projection, width / height, self._graphs_for(cuda_graphs))

@@ -202,7 +202,9 @@ def kv_source():
 @pytest.mark.slow
 def test_both_key_value_sources_compute_the_same_block(kv_source):
     """k and v recomputed from x in the block kernel, or written once by the row kernel and read back:
-    the same roundings in the same order, so the same numbers, and both at float64's."""
+    the same roundings in the same order, and both at float64's. Under the CPU interpreter a dot is
+    numpy's matmul, whose order of summation depends on the operands' shapes and the CPU's vector
+    unit (bit-identical on some hosts, 7e-8 apart on an AVX2 one), so the two may differ by a few ulps."""
     backend_device("triton")
     block, x = make_case((2, 5, 9, 32, 2, 3, 1))
     with torch.no_grad():
@@ -211,7 +213,7 @@ def test_both_key_value_sources_compute_the_same_block(kv_source):
         for source in block_triton.KV_SOURCES:
             kv_source(source)
             outputs[source] = block.call(x, "triton")
-    assert torch.equal(outputs["read"], outputs["recompute"])
+    assert rel_err(outputs["read"], outputs["recompute"]) < 4 * torch.finfo(torch.float32).eps
     assert rel_err(outputs["read"], want) < TOLERANCE[torch.float32]
     with pytest.raises(ValueError, match="kv_source must be one of"):
         kv_source("cached")
