@@ -916,14 +916,14 @@ def measure_cases(args, settings: Settings, bar, models: ModelCache, compiler: C
                     torch.cuda.empty_cache()
             add_work(row, case, settings)
         rows.append(row)
-        tqdm.write(summary_line(row, args.compile_mode), file=sys.stderr)
+        tqdm.write(summary_line(row), file=sys.stderr)
 
 
-def summary_line(row: dict, compile_mode: str = "default") -> str:
+def summary_line(row: dict) -> str:
     what = f"{row['mode']:7s} {row['encoder']:8s} {row['decoder']:11s} {row['backend']:14s} {row['policy']:11s} {row['size']:5d} b{row['batch']}"
     what += " checkpointed" if row.get("grad_checkpointing") else ""
     if "ms" in row:
-        return f"{what}  {row['ms']:9.3f} ms  {ran(row, compile_mode):8s}"
+        return f"{what}  {row['ms']:9.3f} ms  {ran(row):8s}"
     return f"{what}  {row.get('skipped') or row.get('error')}"
 
 
@@ -1157,7 +1157,7 @@ def paper_table_rows(rows: list[dict]) -> list[dict]:
             continue
         paper = PAPER_TABLE.get((r["encoder"], r["decoder"]))
         out.append({"encoder": ENCODER_LABEL[r["encoder"]], "decoder": DECODER_LABEL[r["decoder"]],
-                    "backend": r["backend"], "ran": r.get("ran", ran(r)), "ms": r["ms"],
+                    "backend": r["backend"], "ran": ran(r), "ms": r["ms"],
                     "relative": r.get("vs_convstack", 1.0 if r["decoder"] == "convstack-l" else None),
                     "peak_gib": r.get("peak_gib"), "paper_ms": paper[0] if paper else None,
                     "paper_gib": paper[1] if paper else None})
@@ -1216,11 +1216,11 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     return md
 
 
-def ran(row: dict, compile_mode: str | None = None) -> str:
+def ran(row: dict) -> str:
     """How a row ran: eager, compiled (with its torch.compile mode unless the default), or CUDA graphs."""
     if not row.get("compiled"):
         return "eager"
-    mode = compile_mode or row.get("compile_mode", "default")
+    mode = row.get("compile_mode", "default")
     if mode == CUDA_GRAPHS:
         return "CUDA graphs"
     return "compiled" if mode == "default" else f"compiled {mode}"

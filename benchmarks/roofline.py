@@ -210,9 +210,10 @@ def meta_decoder(decoder: str, size: int, batch: int, dtype: torch.dtype, scale:
         torch.manual_seed(0)
         model = bench.Head(bench.build_decoder(decoder, scale)).to(dtype).eval()
         bench.set_attention(model, bench.Attention(fused=True, backend=None, tail=block_tail or fused_block > 0))
-        for block in getattr(model.decoder, "blocks", list)():
-            # the meta device is not a GPU: a named backend runs the op (its fake) all the same
-            block.set_fused_block(block.attn.embed_dim <= fused_block, "split", max_width=max(fused_block, 1))
+        if hasattr(model.decoder, "set_fused_block"):
+            # the meta device is not a GPU: a named backend runs the op (its fake) all the same; the model's
+            # own rule leaves blocks wider than max_width to the per-op path
+            model.decoder.set_fused_block(fused=fused_block > 0, backend="split", max_width=fused_block or None)
         grid = size // bench.UPSAMPLING
         features = [f.to(dtype) for f in bench.decoder_inputs(batch, grid, scale, torch.device("meta"))]
     return model, features
