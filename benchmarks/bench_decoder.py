@@ -1298,6 +1298,9 @@ def parse_args(argv=None):
                              "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes)")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
+    parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
+                        help="torch.backends.cudnn.benchmark for every row (default on: ConvStack-L at its best, "
+                             "cuDNN's fastest algorithm per shape; NAD's convolutions get the same)")
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--iters", type=int, default=50, help="timed iterations (median reported)")
     parser.add_argument("--row-budget-s", type=float, default=None,
@@ -1352,13 +1355,14 @@ def main(argv=None) -> pathlib.Path:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: torch sees no CUDA device (use --device cpu)")
+    torch.backends.cudnn.benchmark = args.cudnn_benchmark
     settings = Settings(device, args.scale, args.warmup, args.iters, min(5, args.iters), args.row_budget_s)
     if device.type == "cuda" and "natten" in args.backends and Attention.parse("natten").unavailable() is None:
         harness.allow_natten_flex_compile()  # eager flex attention runs out of memory at 512^2 tokens
     started = time.perf_counter()
     rows, profiles = run_matrix(args, settings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
-             "compile_mode": args.compile_mode,
+             "compile_mode": args.compile_mode, "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder."}
     if args.scenes:
         try:

@@ -5,7 +5,9 @@ kernel 9) and every dtype, times the forward pass and forward + backward of each
 implementation -- ``triton`` and ``cuda`` (when built) through the public op, ``triton-kernels`` and
 ``cuda-kernels`` (the backend's forward/backward called directly, to separate kernel time from the
 host time of the public op; ``cuda-packed-kernels`` on q, k, v that are strided slots of one packed
-tensor, as in the NAD), the torch ``reference``, ``natten`` (its
+tensor, as in the NAD; ``triton-tma-kernels`` and ``triton-gather-kernels`` the Triton forward with
+its Hopper TMA main loop or its pointer-gather one named, ``--tma-tiles`` adding one row per autotuning
+tile of the TMA loop), the torch ``reference``, ``natten`` (its
 fastest backend on this machine, compiled flex attention where natten has no compiled library) and
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
@@ -47,8 +49,9 @@ from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, rope_temperature
 # (token-map side, heads) of the NAD attention stages for a 512 x 512 image.
 NAD_STAGES = {32: 16, 64: 8, 128: 4, 256: 2, 512: 1}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-NA2D_IMPLS = ("triton", "triton-kernels", "cuda", "cuda-kernels", "cuda-packed-kernels", "reference", "natten", "flex",
-              "autograd-only")
+NA2D_IMPLS = ("triton", "triton-kernels", "triton-tma-kernels", "triton-tma-packed-kernels", "triton-gather-kernels",
+              "cuda", "cuda-kernels", "cuda-packed-kernels", "reference", "natten", "flex", "autograd-only")
+MAIN_LOOPS = ("tma", "gather")  # triton-<main loop>-kernels: surge_ops.na2d.triton.forward(..., main_loop=...)
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
                "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "fused-cuda-group-rows-kernels",
@@ -71,6 +74,8 @@ def parse_args(argv=None):
     parser.add_argument("--head-dim", type=int, default=64)
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--tf32", action="store_true", help="allow TF32 for fp32 matmuls (policy 'tf32')")
+    parser.add_argument("--tma-tiles", action="store_true",
+                        help="time triton-tma-kernels once per autotuning tile too (rows 'triton-tma-kernels[tile]')")
     parser.add_argument("--iters", type=int, default=30, help="timed repetitions per row (median reported)")
     parser.add_argument("--profile-host", action="store_true",
                         help="also record each row's top host-side operations (torch profiler), to see where "
@@ -169,12 +174,16 @@ class KernelsOnly:
     """A kernel backend's forward/backward called directly: kernel time without the custom op, the
     dispatcher and autograd (their host cost dominates the small stages)."""
 
-    def __init__(self, backend: str, kernel_size: int, side: int):
+    def __init__(self, backend: str, kernel_size: int, side: int, main_loop: str | None = None):
         from surge_ops._checks import neighborhood
         from surge_ops.na2d.op import dispatcher
 
         self.backend = dispatcher.get(backend)
         self.nb = neighborhood(kernel_size, 1, False, (side, side))
+        if main_loop is not None:
+            from surge_ops.na2d import triton as na2d_triton
+
+            self.backend = MainLoop(main_loop, na2d_triton)
 
     def forward(self, q, k, v):
         return self.backend.forward(q, k, v, self.nb, q.shape[-1] ** -0.5)
@@ -187,13 +196,28 @@ class KernelsOnly:
                                              scale)
 
 
+class MainLoop:
+    """The Triton backend with its forward's main loop named (its backward is the backend's)."""
+
+    def __init__(self, main_loop: str, module):
+        self.main_loop, self.module = main_loop, module
+
+    def forward(self, q, k, v, nb, scale):
+        return self.module.forward(q, k, v, nb, scale, main_loop=self.main_loop)
+
+    def backward(self, *args):
+        return self.module.backward(*args)
+
+
 def na2d_impl(name: str, kernel_size: int, side: int, device):
     """(function, None) or (None, reason it cannot run here)."""
     available = surge_ops.backends()["na2d"]
     if name.endswith("-kernels"):
-        backend = name.removesuffix("-kernels").removesuffix(PACKED)
+        backend, _, main_loop = name.removesuffix("-kernels").removesuffix(PACKED).partition("-")
         reason = available.get(backend, f"no {backend} backend")
-        return (KernelsOnly(backend, kernel_size, side), None) if reason is None else (None, reason)
+        if reason is None and main_loop:
+            reason = main_loop_refusal(main_loop, kernel_size, side, device)
+        return (KernelsOnly(backend, kernel_size, side, main_loop or None), None) if reason is None else (None, reason)
     if name in ("triton", "cuda"):
         reason = available.get(name, f"no {name} backend")
         return (surge_na2d(name, kernel_size), None) if reason is None else (None, reason)
@@ -206,6 +230,36 @@ def na2d_impl(name: str, kernel_size: int, side: int, device):
             return None, available["natten"]
         return natten_na2d(kernel_size), None
     return flex_na2d(kernel_size, side, device), None
+
+
+def main_loop_refusal(main_loop: str, kernel_size: int, side: int, device) -> str | None:
+    if main_loop != "tma":
+        return None
+    from surge_ops._checks import neighborhood
+    from surge_ops.na2d import triton as na2d_triton
+
+    probe = torch.empty(1, side, side, 1, 64, device=device)
+    return na2d_triton.tma_refusal(probe, probe, probe, probe, neighborhood(kernel_size, 1, False, (side, side)))
+
+
+def tma_tile_sweep(name: str):
+    """(label, context manager) per autotuning tile of the TMA main loop: inside it, the kernel runs that tile."""
+    import contextlib
+
+    from surge_ops.na2d import tma_kernels as tk
+
+    @contextlib.contextmanager
+    def only(tile):
+        kernel = tk.na2d_fwd_tma
+        saved = kernel.configs, dict(kernel.cache)
+        kernel.configs, kernel.cache = [tk.config(tile)], {}
+        try:
+            yield
+        finally:
+            kernel.configs, kernel.cache = saved[0], saved[1]
+
+    tag = lambda t: f"{t[0]}x{t[1]}x{t[2]},w{t[3]},s{t[4]}{',persistent' if t[5] else ''}"  # noqa: E731
+    return [(f"{name}[{tag(tile)}]", only(tile)) for tile in tk.TILES]
 
 
 class FusedKernelsOnly:
@@ -340,6 +394,10 @@ def na2d_rows(args, side, dtype_name, device):
                 make_step = lambda fn=fn: forward_and_backward(fn, (q, kk, v))  # noqa: E731
             bytes_moved, flops = attention_costs(side, heads, D, k, q.element_size(), pass_name == "fwd", args.batch)
             yield time_row(label, make_step, bytes_moved, flops, dtype, args, device)
+            if args.tma_tiles and name.startswith("triton-tma") and pass_name == "fwd":
+                for tile_name, only in tma_tile_sweep(name):
+                    with only:
+                        yield time_row({**label, "impl": tile_name}, make_step, bytes_moved, flops, dtype, args, device)
 
 
 def fused_rows(args, side, dtype_name, device):

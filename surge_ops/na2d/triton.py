@@ -62,15 +62,50 @@ def no_norm_args(q: torch.Tensor) -> tuple:
     return (q, q, q, q, q, q, 0.0)
 
 
-def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None, rope=False):
-    """(out, lse). ``norm_args`` (q/k LayerNorm parameters, RoPE tables, eps) switches on the fused
-    prologue of na2d_qknorm_rope; ``out`` may be a strided view to write into."""
-    from . import triton_kernels as tk
+# The TMA main loop's shared-memory ring must fit Hopper's 227 KiB a block (two stages at least).
+TMA_SHARED_BYTES = 227 * 1024
+TMA_BAND_KEYS = 128
 
+
+def tma_refusal(q, k, v, out, nb: Neighborhood) -> str | None:
+    """Why the Hopper main loop (``tma_kernels.py``) cannot run this forward, or None."""
+    if not interpreting() and not (q.is_cuda and torch.cuda.get_device_capability(q.device)[0] >= 9):
+        return "the TMA main loop needs a Hopper (sm_90) or newer GPU"
+    if nb.dilation != (1, 1):
+        return f"the TMA main loop runs dilation 1 only, got {nb.dilation}"
+    if q.dtype == torch.float32 and dot_precision(q.dtype) != "tf32" and not interpreting():
+        return "exact fp32 runs FMA dots, not the tensor cores the TMA main loop feeds"
+    D = q.shape[-1]
+    if 2 * 2 * TMA_BAND_KEYS * D * q.element_size() > TMA_SHARED_BYTES:
+        return f"two stages of {TMA_BAND_KEYS}-key bands of head_dim {D} in {q.dtype} exceed {TMA_SHARED_BYTES} bytes"
+    for name, t in (("query", q), ("key", k), ("value", v), ("out", out)):
+        if t.stride(-1) != 1 or t.data_ptr() % 16 or any(s * t.element_size() % 16 for s in t.stride()[:-1]):
+            return f"{name} is not a TMA-compatible view (16-byte aligned base and strides, unit channel stride)"
+    return None
+
+
+def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None, rope=False, main_loop=None):
+    """(out, lse). ``norm_args`` (q/k LayerNorm parameters, RoPE tables, eps) switches on the fused
+    prologue of na2d_qknorm_rope; ``out`` may be a strided view to write into. ``main_loop`` is
+    ``"tma"`` (the Hopper main loop), ``"gather"`` (the pointer-gather kernel, any GPU and dilation)
+    or None: the TMA loop where ``tma_refusal`` allows it (the fused prologue runs in the gather
+    kernel only)."""
     q, k, v = unit_last_dim(q), unit_last_dim(k), unit_last_dim(v)
     B, X, Y, H, D = q.shape
     out = empty_like(q) if out is None else out
     lse = empty((B, X, Y, H), torch.float32, q.device)
+    if main_loop is None:
+        main_loop = "tma" if norm_args is None and not interpreting() and tma_refusal(q, k, v, out, nb) is None else "gather"
+    if main_loop == "tma":
+        reason = "the fused prologue runs in the gather kernel only" if norm_args is not None else tma_refusal(q, k, v, out, nb)
+        if reason is not None:
+            raise ValueError(f"main_loop='tma': {reason}")
+        _forward_tma(q, k, v, out, lse, nb, scale)
+        return out, lse
+    if main_loop != "gather":
+        raise ValueError(f"main_loop must be 'tma', 'gather' or None, got {main_loop!r}")
+    from . import triton_kernels as tk
+
     (kx, ky), dilation, (cx, cy) = nb
     tk.na2d_fwd[tile_grid(X, Y, dilation, B * H)](
         q, k, v, out, lse,
@@ -81,6 +116,30 @@ def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None
         PRECISION=dot_precision(q.dtype),
     )
     return out, lse
+
+
+def _forward_tma(q, k, v, out, lse, nb: Neighborhood, scale: float) -> None:
+    from triton.tools.tensor_descriptor import TensorDescriptor
+
+    from . import tma_kernels as tk
+
+    B, X, Y, H, D = q.shape
+    # Boxes are set per autotuning config by the kernel's pre-hook; this one is a placeholder.
+    descs = [TensorDescriptor(t, list(t.shape), list(t.stride()), [1, 1, 1, 1, D]) for t in (q, k, v, out)]
+    (kx, ky), _, (cx, cy) = nb
+
+    def grid(meta):
+        tiles = B * H * math.ceil(X / meta["TX"]) * math.ceil(Y / meta["TY"])
+        return (min(tiles, tk.PROGRAMS_PER_SM * multiprocessors(q.device)) if meta["PERSISTENT"] else tiles,)
+
+    tk.na2d_fwd_tma[grid](
+        *descs, lse, X, Y, H, H // k.shape[3], scale * tk.LOG2E, B * H,
+        D=D, KX=kx, KY=ky, CX=cx, CY=cy, PRECISION=dot_precision(q.dtype),
+    )
+
+
+def multiprocessors(device) -> int:
+    return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 1
 
 
 def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, grads=None):

@@ -79,13 +79,13 @@ def bounds_checked():
         memory.launched_with(names, [*args_hst, *kwargs_hst.values()])
         return args_hst, kwargs_hst
 
-    def checked_load(self, ptrs, mask, other, *args):
+    def checked_load(self, ptrs, mask, other, *args, **kwargs):
         memory.check("load", ptrs, mask, np.dtype(_np_dtype(ptrs)).itemsize)
-        return load(self, ptrs, mask, other, *args)
+        return load(self, ptrs, mask, other, *args, **kwargs)
 
-    def checked_store(self, ptrs, value, mask, *args):
+    def checked_store(self, ptrs, value, mask, *args, **kwargs):
         memory.check("store", ptrs, mask, value.data.dtype.itemsize)
-        return store(self, ptrs, value, mask, *args)
+        return store(self, ptrs, value, mask, *args, **kwargs)
 
     GridExecutor._init_args_hst = recorded_arguments
     builder.create_masked_load, builder.create_masked_store = checked_load, checked_store

@@ -1,0 +1,148 @@
+"""The Hopper (TMA + wgmma) main loop of the Triton na2d forward against the float64 reference.
+
+On the CPU the kernel runs in Triton's interpreter, which executes its tensor-descriptor loads and
+stores (zero fill outside the tensor included); every tile the GPU may autotune to runs
+bounds-checked, the persistent ones included. Outputs come from NaN-poisoned buffers, so an element
+the kernel fails to write is a NaN. The ``cuda`` tests repeat the comparison at the NAD stage shapes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from surge_ops._checks import neighborhood
+from surge_ops.na2d import triton as na2d_triton
+from surge_ops.na2d.reference import na2d_reference
+from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, matmul_tf32, poison_empty, rel_err
+from .test_na2d_triton import make_inputs
+from .triton_bounds import bounds_checked, interpreter_builder
+
+pytestmark = pytest.mark.skipif(
+    na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
+)
+requires_hopper = pytest.mark.skipif(
+    not (torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 9), reason="needs a Hopper GPU"
+)
+interpreted = pytest.mark.skipif(interpreter_builder() is None, reason="runs the kernel in Triton's interpreter")
+
+
+@pytest.fixture(autouse=True)
+def poisoned_buffers(monkeypatch):
+    poison_empty(monkeypatch, na2d_triton)
+
+
+def tma_forward(q, k, v, kernel_size, is_causal=False, scale=None, out=None):
+    nb = neighborhood(kernel_size, 1, is_causal, q.shape[1:3])
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    if out is not None:
+        out.fill_(float("nan"))
+    return na2d_triton.forward(q, k, v, nb, scale, out=out, main_loop="tma"), nb, scale
+
+
+def errors_against_float64(q, k, v, kernel_size, is_causal=False, scale=None, out=None):
+    (out, lse), nb, scale = tma_forward(q, k, v, kernel_size, is_causal, scale, out)
+    ref_out, ref_lse = na2d_reference(q.double(), k.double(), v.double(), nb, scale)
+    assert out.dtype == q.dtype and lse.dtype == torch.float32 and lse.shape == q.shape[:4]
+    return {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse)}
+
+
+CPU_CASES = {
+    # name: (B, X, Y, H, kv_heads, D, kernel_size, is_causal, dtype)
+    "borders-nonsquare-batch-gqa": (2, 13, 11, 2, 1, 16, 5, False, torch.float32),
+    "k9-nad-window": (1, 20, 19, 1, 1, 32, 9, False, torch.float32),
+    "k13-bands-of-4-rows": (1, 15, 14, 1, 1, 16, 13, False, torch.float32),
+    "even-per-axis-kernel": (1, 10, 12, 2, 2, 16, (4, 6), False, torch.float32),
+    "causal-one-axis": (1, 11, 10, 2, 2, 16, 5, (True, False), torch.float32),
+    "causal-both": (1, 9, 17, 1, 1, 16, (3, 7), True, torch.float32),
+    "map-smaller-than-tile": (2, 5, 6, 1, 1, 16, (5, 3), False, torch.float32),
+    "head-dim-128": (1, 9, 9, 1, 1, 128, 7, False, torch.bfloat16),
+    "bf16": (2, 11, 13, 2, 2, 64, 9, False, torch.bfloat16),
+    "fp16-causal": (1, 10, 9, 2, 1, 32, 3, True, torch.float16),
+}
+
+
+@interpreted
+@pytest.mark.parametrize("case", CPU_CASES, ids=list(CPU_CASES))
+def test_matches_float64(case):
+    B, X, Y, H, kv_heads, D, kernel_size, causal, dtype = CPU_CASES[case]
+    q, k, v = make_inputs(B, X, Y, H, D, dtype, kv_heads=kv_heads)
+    errors = errors_against_float64(q, k, v, kernel_size, causal)
+    assert max(errors.values()) < TOLERANCE[dtype], errors
+
+
+@interpreted
+def test_every_gpu_tile_stays_in_bounds_and_matches_float64(monkeypatch):
+    """Each config the GPU autotunes over, the persistent walk included (one program here, so it
+    walks every tile), with every load and store checked against the launch's tensors."""
+    from surge_ops.na2d import tma_kernels as tk
+
+    q, k, v = make_inputs(2, 21, 13, 2, 16, torch.float32, kv_heads=1)
+    for tile in tk.TILES:
+        monkeypatch.setattr(tk.na2d_fwd_tma, "configs", [tk.config(tile)])
+        for kernel_size, causal in ((9, False), (5, (False, True))):
+            with bounds_checked():
+                errors = errors_against_float64(q, k, v, kernel_size, causal)
+            assert max(errors.values()) < TOLERANCE[torch.float32], (tile, kernel_size, errors)
+
+
+@interpreted
+def test_strided_views_in_and_out():
+    """q, k, v as views of a packed qkv and the output written into a strided view, as the fused
+    attention core calls it; scale=0 gives the window mean."""
+    packed = torch.randn(1, 9, 11, 3, 2, 16)
+    q, k, v = packed.unbind(3)
+    out_storage = torch.empty(1, 9, 11, 2, 2, 16)
+    errors = errors_against_float64(q, k, v, 5, out=out_storage[:, :, :, 1])
+    assert max(errors.values()) < TOLERANCE[torch.float32], errors
+    errors = errors_against_float64(q, k, v, 3, scale=0.0)
+    assert max(errors.values()) < TOLERANCE[torch.float32], errors
+
+
+def test_refusals_name_the_reason():
+    q = torch.randn(1, 8, 8, 1, 16)
+    assert "dilation" in na2d_triton.tma_refusal(q, q, q, q, neighborhood(3, 2, False, (8, 8)))
+    odd = torch.randn(1, 8, 8, 1, 17)[..., :16]  # rows of 17 channels: strides not 16-byte multiples
+    assert "query" in na2d_triton.tma_refusal(odd, q, q, q, neighborhood(3, 1, False, (8, 8)))
+    with pytest.raises(ValueError, match="main_loop"):
+        na2d_triton.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0, main_loop="wgmma")
+    with pytest.raises(ValueError, match="fused prologue"):
+        na2d_triton.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0, main_loop="tma",
+                            norm_args=na2d_triton.no_norm_args(q))
+
+
+@pytest.mark.cuda
+@requires_hopper
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32], ids=["bf16", "fp16", "tf32"])
+@pytest.mark.parametrize("side,heads", NAD_STAGES, ids=[f"{s}x{s}x{h}" for s, h in NAD_STAGES])
+def test_nad_stage_shapes_cuda(side, heads, dtype):
+    q, k, v = make_inputs(1, side, side, heads, 64, dtype, device="cuda", seed=side)
+    with matmul_tf32(dtype == torch.float32):
+        errors = errors_against_float64(q, k, v, 9)
+    if dtype == torch.float32:  # TF32 accuracy, and not better: the tensor cores ran
+        assert TF32_EXACT_BELOW < errors["out"] < TF32_TOLERANCE, errors
+    else:
+        assert max(errors.values()) < TOLERANCE[dtype], errors
+
+
+@pytest.mark.cuda
+@requires_hopper
+@pytest.mark.parametrize("case", CPU_CASES, ids=list(CPU_CASES))
+def test_odd_shapes_cuda(case):
+    B, X, Y, H, kv_heads, D, kernel_size, causal, dtype = CPU_CASES[case]
+    dtype = torch.bfloat16 if dtype == torch.float32 else dtype
+    q, k, v = make_inputs(B, X, Y, H, D, dtype, device="cuda", kv_heads=kv_heads)
+    errors = errors_against_float64(q, k, v, kernel_size, causal)
+    assert max(errors.values()) < TOLERANCE[dtype], errors
+
+
+@pytest.mark.cuda
+@requires_hopper
+def test_automatic_choice_is_the_tma_loop_on_hopper():
+    """backend=None's forward takes the TMA loop here: its result is bit-identical to naming it."""
+    q, k, v = make_inputs(1, 64, 48, 2, 64, torch.bfloat16, device="cuda")
+    nb = neighborhood(9, 1, False, q.shape[1:3])
+    assert na2d_triton.tma_refusal(q, k, v, q, nb) is None
+    auto = na2d_triton.forward(q, k, v, nb, 0.125)
+    named = na2d_triton.forward(q, k, v, nb, 0.125, main_loop="tma")
+    assert torch.equal(auto[0], named[0]) and torch.equal(auto[1], named[1])
