@@ -36,6 +36,7 @@ from .triton_kernels import LOG2E, _window_start
 TILES = [
     (8, 8, 128, 4, 3, False),
     (8, 8, 128, 4, 2, False),
+    (8, 8, 128, 8, 3, False),
     (16, 8, 128, 8, 3, False),
     (8, 8, 128, 4, 3, True),
     (16, 8, 128, 8, 3, True),
