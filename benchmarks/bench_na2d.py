@@ -12,7 +12,8 @@ fastest backend on this machine, compiled flex attention where natten has no com
 torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``, and ``autograd-only``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
-``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly;
+``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly (``fused-triton-tma-kernels``:
+a LayerNorm + RoPE row pass, then the TMA main loop);
 ``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
 forward (the default), ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile
 normalised in the kernel) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
@@ -53,7 +54,8 @@ NA2D_IMPLS = ("triton", "triton-kernels", "triton-tma-kernels", "triton-tma-pack
               "cuda", "cuda-kernels", "cuda-packed-kernels", "reference", "natten", "flex", "autograd-only")
 MAIN_LOOPS = ("tma", "gather")  # triton-<main loop>-kernels: surge_ops.na2d.triton.forward(..., main_loop=...)
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
-FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-cuda-kernels", "fused-cuda-prepass-kernels",
+FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-triton-tma-kernels", "fused-cuda-kernels",
+               "fused-cuda-prepass-kernels",
                "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "fused-cuda-group-rows-kernels",
                "fused-cuda-warp-rows-kernels", "unfused-natten")
 
@@ -299,6 +301,13 @@ def fused_impl(name: str, heads: int, kernel_size: int):
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
         if reason is not None:
             return None, reason
+        if backend == "triton" and cuda_variant:  # fused-triton-tma-kernels: a row pass, then the TMA main loop
+            from surge_ops.qknorm_rope.triton import TritonBackend
+
+            reason = main_loop_refusal(cuda_variant, kernel_size, 64, torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+            if reason is not None:
+                return None, reason
+            return FusedKernelsOnly(TritonBackend(main_loop=cuda_variant), heads, kernel_size), None
         if cuda_variant:
             from surge_ops.qknorm_rope.cuda import NORM_BACKWARDS, CudaBackend
 

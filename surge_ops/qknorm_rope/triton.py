@@ -1,8 +1,10 @@
 """The ``triton`` backend of ``na2d_qknorm_rope``.
 
-Forward: one kernel (the na2d forward kernel with its QK-norm prologue switched on) reads q, k and
-v straight out of the packed ``qkv`` through strided views, applies LayerNorm and RoPE to the
-query tile and to every key chunk of the halo as it is loaded, and attends.
+Forward (``main_loop="gather"``, the default): one kernel (the na2d forward kernel with its QK-norm
+prologue switched on) reads q, k and v straight out of the packed ``qkv`` through strided views,
+applies LayerNorm and RoPE to the query tile and to every key chunk of the halo as it is loaded, and
+attends. ``main_loop="tma"`` (Hopper): a row kernel materialises the normalised, rotated q and k, then
+the na2d forward's TMA main loop attends over them and v (more bytes, faster dots).
 
 Backward: the normalised, rotated q and k are materialised once by a small row kernel, the na2d
 backward kernels run on them (dv lands directly in the packed dqkv), and a second row kernel
@@ -41,15 +43,24 @@ def split_heads(qkv: torch.Tensor, heads: int):
     return qkv.view(B, X, Y, 3, heads, C // (3 * heads)).unbind(3)
 
 
-def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float):
+def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float, main_loop="gather"):
     qkv = qkv.contiguous()
     B, X, Y, C = qkv.shape
     D = C // (3 * heads)
     q, k, v = split_heads(qkv, heads)
     sin, cos = rope_tables(X, Y, D, nb, qkv.device)
     out = na2d_triton.empty((B, X, Y, heads * D), qkv.dtype, qkv.device)
+    out_heads = out.view(B, X, Y, heads, D)
+    if main_loop == "tma":
+        q_weight, q_bias, k_weight, k_bias = norm_params
+        q_n = _normalise_rows(q, q_weight, q_bias, (sin, cos), eps, rope)
+        k_n = _normalise_rows(k, k_weight, k_bias, (sin, cos), eps, rope)
+        _, lse = na2d_triton.forward(q_n, k_n, v, nb, scale, out=out_heads, main_loop="tma")
+        return out, lse
+    if main_loop != "gather":
+        raise ValueError(f"main_loop must be 'gather' or 'tma', got {main_loop!r}")
     _, lse = na2d_triton.forward(
-        q, k, v, nb, scale, out=out.view(B, X, Y, heads, D), norm_args=(*norm_params, sin, cos, eps), rope=rope
+        q, k, v, nb, scale, out=out_heads, norm_args=(*norm_params, sin, cos, eps), rope=rope, main_loop="gather"
     )
     return out, lse
 
@@ -112,7 +123,12 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
 
 
 class TritonBackend:
+    """``main_loop`` picks the forward (module docstring); the registered backend runs ``"gather"``."""
+
     name = "triton"
+
+    def __init__(self, main_loop: str = "gather"):
+        self.main_loop = main_loop
 
     def unavailable(self) -> str | None:
         return na2d_triton.triton_unavailable()
@@ -125,7 +141,7 @@ class TritonBackend:
         return na2d_triton.interpreter_refusal(qkv)
 
     def forward(self, qkv, norm_params, heads, nb, eps, rope, scale):
-        return forward(qkv, norm_params, heads, nb, eps, rope, scale)
+        return forward(qkv, norm_params, heads, nb, eps, rope, scale, self.main_loop)
 
     def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale):
         return backward(grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale)

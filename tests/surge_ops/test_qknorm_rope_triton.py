@@ -38,13 +38,13 @@ def make_inputs(B, X, Y, H, D, dtype, device="cpu", seed=0):
     return qkv, params
 
 
-def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True):
+def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=True, backend=fused_triton.BACKEND):
     nb = neighborhood(kernel_size, dilation, False, qkv.shape[1:3])
     D = qkv.shape[-1] // (3 * heads)
     args = (heads, nb, 1e-6, rope, D**-0.5)
-    out, lse = fused_triton.BACKEND.forward(qkv, params, *args)
+    out, lse = backend.forward(qkv, params, *args)
     grad_out = torch.randn_like(out)
-    grads = fused_triton.BACKEND.backward(grad_out, qkv, params, out, lse, *args)
+    grads = backend.backward(grad_out, qkv, params, out, lse, *args)
 
     qkv64, params64 = qkv.double(), [p.double() for p in params]
     ref_out, ref_lse = na2d_qknorm_rope_reference(qkv64, params64, *args)
@@ -71,6 +71,20 @@ def test_matches_reference(case):
     B, X, Y, H, D, kernel_size, dilation, rope, dtype = CPU_CASES[case]
     qkv, params = make_inputs(B, X, Y, H, D, dtype)
     check_against_reference(qkv, params, H, kernel_size, dilation, rope)
+
+
+@pytest.mark.parametrize("case", ["borders-batch-heads", "kernel-bigger-than-tile", "no-rope", "bf16"])
+def test_row_pass_then_tma_main_loop_matches_reference(case):
+    """main_loop="tma": q and k normalised by the row kernel, then the TMA forward (interpreted here)."""
+    B, X, Y, H, D, kernel_size, dilation, rope, dtype = CPU_CASES[case]
+    qkv, params = make_inputs(B, X, Y, H, D, dtype)
+    check_against_reference(qkv, params, H, kernel_size, dilation, rope, backend=fused_triton.TritonBackend("tma"))
+
+
+def test_unknown_main_loop_is_refused():
+    qkv, params = make_inputs(1, 8, 8, 1, 16, torch.float32)
+    with pytest.raises(ValueError, match="main_loop"):
+        fused_triton.TritonBackend("wgmma").forward(qkv, params, 1, neighborhood(3, 1, False, (8, 8)), 1e-6, True, 0.25)
 
 
 @pytest.mark.parametrize("tiles", PARTS)
@@ -119,3 +133,12 @@ def test_nad_stage_shapes_cuda(side, heads, dtype):
     qkv, params = make_inputs(1, side, side, heads, 64, dtype, device="cuda", seed=side)
     with matmul_tf32(False):
         check_against_reference(qkv, params, heads, 9)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not (torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 9),
+                    reason="needs a Hopper GPU")
+@pytest.mark.parametrize("side,heads", NAD_STAGES, ids=[f"{s}x{s}x{h}" for s, h in NAD_STAGES])
+def test_nad_stage_shapes_tma_main_loop_cuda(side, heads):
+    qkv, params = make_inputs(1, side, side, heads, 64, torch.bfloat16, device="cuda", seed=side)
+    check_against_reference(qkv, params, heads, 9, backend=fused_triton.TritonBackend("tma"))
