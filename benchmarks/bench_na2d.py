@@ -199,7 +199,7 @@ class KernelsOnly:
 
 
 class MainLoop:
-    """The Triton backend with its forward's main loop named (its backward is the backend's)."""
+    """The Triton backend with its main loop named, forward and backward."""
 
     def __init__(self, main_loop: str, module):
         self.main_loop, self.module = main_loop, module
@@ -208,7 +208,7 @@ class MainLoop:
         return self.module.forward(q, k, v, nb, scale, main_loop=self.main_loop)
 
     def backward(self, *args):
-        return self.module.backward(*args)
+        return self.module.backward(*args, main_loop=self.main_loop)
 
 
 def na2d_impl(name: str, kernel_size: int, side: int, device):

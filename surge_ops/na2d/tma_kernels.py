@@ -27,7 +27,7 @@ import triton
 import triton.language as tl
 
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
-from .triton_kernels import LOG2E, _window_start
+from .triton_kernels import LOG2E, _first_query_seeing, _last_query_seeing, _window_start
 
 # (TX, TY, BAND, num_warps, num_stages, persistent): query tile TX x TY, halo bands of about BAND
 # keys (whole rows of the halo's width). M = TX * TY queries a program: 64 is one warpgroup's wgmma
@@ -42,6 +42,24 @@ TILES = [
     (16, 8, 128, 8, 3, True),
 ]
 INTERPRETER_TILE = (8, 8, 128, 4, 1, False)
+# The backward kernels hold two [M, N] score tiles (P and dP) beside their accumulators (ptxas,
+# sm_90a, D = 64, bf16): dq 158 registers with 64-key bands, 214-230 with 128; dk/dv (two
+# accumulators, K and V as A operands) 233-249 with 32- or 64-key bands and spills with 128, so it
+# gets none. At D = 128 dk/dv spills 40-212 bytes (correct, slower).
+DQ_TILES = [
+    (8, 8, 64, 4, 2, None),
+    (8, 8, 64, 8, 2, None),
+    (8, 8, 128, 8, 2, None),
+    (8, 8, 32, 4, 3, None),
+]
+DKDV_TILES = [
+    (8, 8, 64, 4, 2, None),
+    (8, 8, 64, 8, 2, None),
+    (8, 8, 32, 4, 3, None),
+]
+BACKWARD_INTERPRETER_TILE = (8, 8, 64, 4, 1, None)
+DQ_BOXES = {"tile_boxes": ("q_desc", "o_desc", "do_desc", "dq_desc"), "halo_boxes": ("k_desc", "v_desc")}
+DKDV_BOXES = {"tile_boxes": ("k_desc", "v_desc", "dk_desc", "dv_desc"), "halo_boxes": ("q_desc", "do_desc")}
 # Programs resident per multiprocessor for the persistent grid (registers allow two of 4 warps).
 PROGRAMS_PER_SM = 2
 
@@ -57,37 +75,36 @@ def band_rows(band: int, ty: int, ky: int) -> int:
     return (band + hc - 1) // hc
 
 
-def config(tile) -> triton.Config:
+def config(tile, tile_boxes=("q_desc", "o_desc"), halo_boxes=("k_desc", "v_desc")) -> triton.Config:
+    """A config whose pre-hook gives the descriptors named in ``tile_boxes`` the program's own tile
+    as their box and those in ``halo_boxes`` one band of its halo (autotuning tries several)."""
     tx, ty, band, warps, stages, persistent = tile
-    return triton.Config({"TX": tx, "TY": ty, "BAND": band, "PERSISTENT": persistent},
-                         num_warps=warps, num_stages=stages, pre_hook=_set_block_shapes)
+
+    def set_boxes(nargs) -> None:
+        d, ky = nargs["D"], nargs["KY"]
+        for name in tile_boxes:
+            nargs[name].block_shape = [1, tx, ty, 1, d]
+        for name in halo_boxes:
+            nargs[name].block_shape = [1, band_rows(band, ty, ky), halo_width(ty, ky), 1, d]
+
+    kwargs = {"TX": tx, "TY": ty, "BAND": band}
+    if persistent is not None:
+        kwargs["PERSISTENT"] = persistent
+    return triton.Config(kwargs, num_warps=warps, num_stages=stages, pre_hook=set_boxes)
 
 
 def tile_of(cfg: triton.Config) -> tuple:
     kw = cfg.kwargs
-    return (kw["TX"], kw["TY"], kw["BAND"], cfg.num_warps, cfg.num_stages, kw["PERSISTENT"])
-
-
-def _set_block_shapes(nargs) -> None:
-    """The descriptors' boxes follow the config being run (autotuning tries several)."""
-    tx, ty, d = nargs["TX"], nargs["TY"], nargs["D"]
-    hc = halo_width(ty, nargs["KY"])
-    hr = band_rows(nargs["BAND"], ty, nargs["KY"])
-    nargs["q_desc"].block_shape = [1, tx, ty, 1, d]
-    nargs["o_desc"].block_shape = [1, tx, ty, 1, d]
-    nargs["k_desc"].block_shape = [1, hr, hc, 1, d]
-    nargs["v_desc"].block_shape = [1, hr, hc, 1, d]
+    return (kw["TX"], kw["TY"], kw["BAND"], cfg.num_warps, cfg.num_stages, kw.get("PERSISTENT"))
 
 
 @triton.jit
-def _attend_tile(q_desc, k_desc, v_desc, o_desc, LSE, tile, X, Y, H, KV_GROUP, qk_scale,
-                 D: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
-                 PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BAND: tl.constexpr):
-    """Output and lse of query tile ``tile`` (row-major over (batch * heads, tile x, tile y))."""
-    HC: tl.constexpr = triton.next_power_of_2(TY + KY - 1)
-    HR: tl.constexpr = (BAND + HC - 1) // HC
-    M: tl.constexpr = TX * TY
-    N: tl.constexpr = HR * HC
+def _query_tile(tile, X, Y, H, KV_GROUP, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
+                TX: tl.constexpr, TY: tl.constexpr):
+    """Query tile ``tile`` (row-major over (batch * heads, tile x, tile y)): batch, head, key/value
+    head, origin, the halo's first row and column and its end row (the first query's window start to
+    the last query's window end, per axis), and each query's coordinates (qi, qj) and window start
+    relative to the halo origin (wx, wy)."""
     tiles_y = tl.cdiv(Y, TY)
     tiles_x = tl.cdiv(X, TX)
     ty = tile % tiles_y
@@ -95,21 +112,40 @@ def _attend_tile(q_desc, k_desc, v_desc, o_desc, LSE, tile, X, Y, H, KV_GROUP, q
     bh = tile // (tiles_y * tiles_x)
     b = bh // H
     h = bh % H
-    hk = h // KV_GROUP
     x0 = tx * TX
     y0 = ty * TY
-    # The halo: from the first query's window start to the last query's window end, per axis.
     first_x = tl.maximum(_window_start(x0, X, KX, CX), 0)
     first_y = tl.maximum(_window_start(y0, Y, KY, CY), 0)
     end_x = _window_start(tl.minimum(x0 + TX, X) - 1, X, KX, CX) + KX
-    m = tl.arange(0, M)
+    m = tl.arange(0, TX * TY)
     qi = x0 + m // TY
     qj = y0 + m % TY
-    # Each query's window start relative to the halo origin; keys are tested as unsigned offsets.
     wx = _window_start(qi, X, KX, CX) - first_x
     wy = _window_start(qj, Y, KY, CY) - first_y
+    return b, h, h // KV_GROUP, x0, y0, first_x, first_y, end_x, qi, qj, wx, wy
+
+
+@triton.jit
+def _band_visible(r0, first_x, wx, in_y, HC: tl.constexpr, N: tl.constexpr, KX: tl.constexpr):
+    """[M, N] mask of the band starting at halo row r0: key in the query's window (keys are tested as
+    offsets from the query's window start; ``in_y`` is the column test, the same for every band)."""
     n = tl.arange(0, N)
-    ry = (n % HC)[None, :] - wy[:, None]
+    rx = (r0 - first_x + n // HC)[None, :] - wx[:, None]
+    return in_y & (rx >= 0) & (rx < KX)
+
+
+@triton.jit
+def _attend_tile(q_desc, k_desc, v_desc, o_desc, LSE, tile, X, Y, H, KV_GROUP, qk_scale,
+                 D: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
+                 PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BAND: tl.constexpr):
+    """Output and lse of one query tile."""
+    HC: tl.constexpr = triton.next_power_of_2(TY + KY - 1)
+    HR: tl.constexpr = (BAND + HC - 1) // HC
+    M: tl.constexpr = TX * TY
+    N: tl.constexpr = HR * HC
+    b, h, hk, x0, y0, first_x, first_y, end_x, qi, qj, wx, wy = _query_tile(
+        tile, X, Y, H, KV_GROUP, KX, KY, CX, CY, TX, TY)
+    ry = (tl.arange(0, N) % HC)[None, :] - wy[:, None]
     in_y = (ry >= 0) & (ry < KY)
 
     q = q_desc.load([b, x0, y0, h, 0]).reshape(M, D)
@@ -119,8 +155,7 @@ def _attend_tile(q_desc, k_desc, v_desc, o_desc, LSE, tile, X, Y, H, KV_GROUP, q
     for r0 in range(first_x, end_x, HR):
         k = k_desc.load([b, r0, first_y, hk, 0]).reshape(N, D)
         v = v_desc.load([b, r0, first_y, hk, 0]).reshape(N, D)
-        rx = (r0 - first_x + n // HC)[None, :] - wx[:, None]
-        visible = in_y & (rx >= 0) & (rx < KX)
+        visible = _band_visible(r0, first_x, wx, in_y, HC, N, KX)
         # Scaled before masking: scale = 0 is honoured (uniform weights), -inf * 0 never arises.
         s = tl.where(visible, _dot(q, tl.trans(k), PRECISION) * qk_scale, float("-inf"))
         m_new = tl.maximum(m_i, tl.max(s, 1))
@@ -156,8 +191,118 @@ def _na2d_fwd_tma_kernel(
                      D, KX, KY, CX, CY, PRECISION, TX, TY, BAND)
 
 
-def _configs() -> list[triton.Config]:
-    return [config(INTERPRETER_TILE)] if INTERPRET else [config(tile) for tile in TILES]
+# ----------------------------------------------------------------------------------------------
+# Backward: dq (query tiles over their key halo) and dk/dv (key tiles over their query halo)
+# ----------------------------------------------------------------------------------------------
 
 
-na2d_fwd_tma = triton.autotune(configs=_configs(), key=["D", "KX", "KY", "PRECISION", "X", "Y"])(_na2d_fwd_tma_kernel)
+@triton.jit
+def _na2d_bwd_dq_tma_kernel(
+    q_desc, k_desc, v_desc, o_desc, do_desc, dq_desc, LSE, DELTA, X, Y, H, KV_GROUP, qk_scale, scale,
+    D: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
+    PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BAND: tl.constexpr,
+):
+    """dq of one query tile, and delta = rowsum(dO * O) for the key-centric kernel."""
+    HC: tl.constexpr = triton.next_power_of_2(TY + KY - 1)
+    HR: tl.constexpr = (BAND + HC - 1) // HC
+    M: tl.constexpr = TX * TY
+    N: tl.constexpr = HR * HC
+    b, h, hk, x0, y0, first_x, first_y, end_x, qi, qj, wx, wy = _query_tile(
+        tl.program_id(0), X, Y, H, KV_GROUP, KX, KY, CX, CY, TX, TY)
+    ry = (tl.arange(0, N) % HC)[None, :] - wy[:, None]
+    in_y = (ry >= 0) & (ry < KY)
+
+    q = q_desc.load([b, x0, y0, h, 0]).reshape(M, D)
+    do = do_desc.load([b, x0, y0, h, 0]).reshape(M, D)
+    o = o_desc.load([b, x0, y0, h, 0]).reshape(M, D)
+    delta = tl.sum(do.to(tl.float32) * o.to(tl.float32), 1)
+    q_valid = (qi < X) & (qj < Y)
+    rows = ((b.to(tl.int64) * X + qi) * Y + qj) * H + h
+    tl.store(DELTA + rows, delta, mask=q_valid)
+    lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * 1.4426950408889634
+
+    dq = tl.zeros((M, D), tl.float32)
+    for r0 in range(first_x, end_x, HR):
+        k = k_desc.load([b, r0, first_y, hk, 0]).reshape(N, D)
+        v = v_desc.load([b, r0, first_y, hk, 0]).reshape(N, D)
+        visible = _band_visible(r0, first_x, wx, in_y, HC, N, KX)
+        p = tl.where(visible, tl.exp2(_dot(q, tl.trans(k), PRECISION) * qk_scale - lse2[:, None]), 0.0)
+        dp = _dot(do, tl.trans(v), PRECISION)
+        ds = p * (dp - delta[:, None])
+        dq += _dot(_to(ds, k.dtype), k, PRECISION)
+    dq_desc.store([b, x0, y0, h, 0], _to(dq * scale, dq_desc.dtype).reshape(1, TX, TY, 1, D))
+
+
+@triton.jit
+def _na2d_bwd_dkdv_tma_kernel(
+    q_desc, k_desc, v_desc, do_desc, dk_desc, dv_desc, LSE, DELTA, X, Y, H, KV_GROUP, qk_scale, scale,
+    D: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
+    PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BAND: tl.constexpr,
+):
+    """dk and dv of one key tile (one key/value head), summed over the queries that see it: the
+    tile's inverse neighbourhood, again one contiguous range per axis, walked in boxes of HR x HC
+    queries (wider than one box on maps barely larger than the window, where one key is in many
+    windows)."""
+    HC: tl.constexpr = triton.next_power_of_2(TY + KY - 1)
+    HR: tl.constexpr = (BAND + HC - 1) // HC
+    M: tl.constexpr = TX * TY
+    N: tl.constexpr = HR * HC
+    H_KV = H // KV_GROUP
+    tiles_y = tl.cdiv(Y, TY)
+    tiles_x = tl.cdiv(X, TX)
+    tile = tl.program_id(0)
+    ty = tile % tiles_y
+    tx = (tile // tiles_y) % tiles_x
+    bh = tile // (tiles_y * tiles_x)
+    b = bh // H_KV
+    hk = bh % H_KV
+    x0 = tx * TX
+    y0 = ty * TY
+    m = tl.arange(0, M)
+    ki = x0 + m // TY
+    kj = y0 + m % TY
+    first_x = _first_query_seeing(x0, X, KX, CX)
+    first_y = _first_query_seeing(y0, Y, KY, CY)
+    end_x = _last_query_seeing(tl.minimum(x0 + TX, X) - 1, X, KX, CX) + 1
+    end_y = _last_query_seeing(tl.minimum(y0 + TY, Y) - 1, Y, KY, CY) + 1
+
+    k = k_desc.load([b, x0, y0, hk, 0]).reshape(M, D)
+    v = v_desc.load([b, x0, y0, hk, 0]).reshape(M, D)
+    n = tl.arange(0, N)
+    dk = tl.zeros((M, D), tl.float32)
+    dv = tl.zeros((M, D), tl.float32)
+    for g in range(0, KV_GROUP):
+        h = hk * KV_GROUP + g
+        for r0 in range(first_x, end_x, HR):
+            for c0 in range(first_y, end_y, HC):
+                qi = r0 + n // HC
+                qj = c0 + n % HC
+                q_valid = (qi < end_x) & (qj < end_y)
+                rx = ki[:, None] - _window_start(qi, X, KX, CX)[None, :]
+                ry = kj[:, None] - _window_start(qj, Y, KY, CY)[None, :]
+                visible = (rx >= 0) & (rx < KX) & (ry >= 0) & (ry < KY) & q_valid[None, :]
+                q = q_desc.load([b, r0, c0, h, 0]).reshape(N, D)
+                do = do_desc.load([b, r0, c0, h, 0]).reshape(N, D)
+                rows = ((b.to(tl.int64) * X + qi) * Y + qj) * H + h
+                lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * 1.4426950408889634
+                delta = tl.load(DELTA + rows, mask=q_valid, other=0.0)
+                # Transposed scores [keys, queries]: the key tile is the wgmma M side.
+                p = tl.where(visible, tl.exp2(_dot(k, tl.trans(q), PRECISION) * qk_scale - lse2[None, :]), 0.0)
+                dv += _dot(_to(p, do.dtype), do, PRECISION)
+                dp = _dot(v, tl.trans(do), PRECISION)
+                ds = p * (dp - delta[None, :])
+                dk += _dot(_to(ds, q.dtype), q, PRECISION)
+    dk_desc.store([b, x0, y0, hk, 0], _to(dk * scale, dk_desc.dtype).reshape(1, TX, TY, 1, D))
+    dv_desc.store([b, x0, y0, hk, 0], _to(dv, dv_desc.dtype).reshape(1, TX, TY, 1, D))
+
+
+def _configs(tiles, interpreter_tile, **boxes) -> list[triton.Config]:
+    return [config(interpreter_tile, **boxes)] if INTERPRET else [config(tile, **boxes) for tile in tiles]
+
+
+_KEY = ["D", "KX", "KY", "CX", "CY", "PRECISION", "X", "Y"]
+na2d_fwd_tma = triton.autotune(configs=_configs(TILES, INTERPRETER_TILE), key=_KEY)(_na2d_fwd_tma_kernel)
+na2d_bwd_dq_tma = triton.autotune(configs=_configs(DQ_TILES, BACKWARD_INTERPRETER_TILE, **DQ_BOXES),
+                                  key=_KEY)(_na2d_bwd_dq_tma_kernel)
+na2d_bwd_dkdv_tma = triton.autotune(configs=_configs(DKDV_TILES, BACKWARD_INTERPRETER_TILE, **DKDV_BOXES),
+                                    key=_KEY)(_na2d_bwd_dkdv_tma_kernel)

@@ -62,13 +62,17 @@ def no_norm_args(q: torch.Tensor) -> tuple:
     return (q, q, q, q, q, q, 0.0)
 
 
+# What main_loop=None runs where the TMA loop could: the gather kernels until the TMA loop has been
+# timed and tested on a GPU (docs/kernels.md, "the Hopper main loop").
+TMA_BY_DEFAULT = False
 # The TMA main loop's shared-memory ring must fit Hopper's 227 KiB a block (two stages at least).
 TMA_SHARED_BYTES = 227 * 1024
 TMA_BAND_KEYS = 128
 
 
-def tma_refusal(q, k, v, out, nb: Neighborhood) -> str | None:
-    """Why the Hopper main loop (``tma_kernels.py``) cannot run this forward, or None."""
+def tma_refusal(q, k, v, out, nb: Neighborhood, **more) -> str | None:
+    """Why the Hopper main loop (``tma_kernels.py``) cannot run this call, or None. ``more`` names the
+    backward's other tensors (grad_out, dq, dk, dv), which must be TMA-compatible views too."""
     if not interpreting() and not (q.is_cuda and torch.cuda.get_device_capability(q.device)[0] >= 9):
         return "the TMA main loop needs a Hopper (sm_90) or newer GPU"
     if nb.dilation != (1, 1):
@@ -78,24 +82,28 @@ def tma_refusal(q, k, v, out, nb: Neighborhood) -> str | None:
     D = q.shape[-1]
     if 2 * 2 * TMA_BAND_KEYS * D * q.element_size() > TMA_SHARED_BYTES:
         return f"two stages of {TMA_BAND_KEYS}-key bands of head_dim {D} in {q.dtype} exceed {TMA_SHARED_BYTES} bytes"
-    for name, t in (("query", q), ("key", k), ("value", v), ("out", out)):
+    for name, t in (("query", q), ("key", k), ("value", v), ("out", out), *more.items()):
         if t.stride(-1) != 1 or t.data_ptr() % 16 or any(s * t.element_size() % 16 for s in t.stride()[:-1]):
             return f"{name} is not a TMA-compatible view (16-byte aligned base and strides, unit channel stride)"
     return None
+
+
+def automatic_tma(q, k, v, out, nb: Neighborhood, **more) -> bool:
+    return TMA_BY_DEFAULT and not interpreting() and tma_refusal(q, k, v, out, nb, **more) is None
 
 
 def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None, rope=False, main_loop=None):
     """(out, lse). ``norm_args`` (q/k LayerNorm parameters, RoPE tables, eps) switches on the fused
     prologue of na2d_qknorm_rope; ``out`` may be a strided view to write into. ``main_loop`` is
     ``"tma"`` (the Hopper main loop), ``"gather"`` (the pointer-gather kernel, any GPU and dilation)
-    or None: the TMA loop where ``tma_refusal`` allows it (the fused prologue runs in the gather
-    kernel only)."""
+    or None: the TMA loop where ``tma_refusal`` allows it and ``TMA_BY_DEFAULT`` (the fused prologue
+    runs in the gather kernel only)."""
     q, k, v = unit_last_dim(q), unit_last_dim(k), unit_last_dim(v)
     B, X, Y, H, D = q.shape
     out = empty_like(q) if out is None else out
     lse = empty((B, X, Y, H), torch.float32, q.device)
     if main_loop is None:
-        main_loop = "tma" if norm_args is None and not interpreting() and tma_refusal(q, k, v, out, nb) is None else "gather"
+        main_loop = "tma" if norm_args is None and automatic_tma(q, k, v, out, nb) else "gather"
     if main_loop == "tma":
         reason = "the fused prologue runs in the gather kernel only" if norm_args is not None else tma_refusal(q, k, v, out, nb)
         if reason is not None:
@@ -118,19 +126,32 @@ def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None
     return out, lse
 
 
-def _forward_tma(q, k, v, out, lse, nb: Neighborhood, scale: float) -> None:
+def descriptors(*tensors):
+    """Host tensor descriptors of [B, X, Y, H, D] tensors; each kernel config's pre-hook sets their
+    boxes, so the one given here is a placeholder."""
     from triton.tools.tensor_descriptor import TensorDescriptor
 
+    return [TensorDescriptor(t, list(t.shape), list(t.stride()), [1, 1, 1, 1, t.shape[-1]]) for t in tensors]
+
+
+def tma_grid(tiles_of, rows: int):
+    """One program per (row, tile x, tile y), rows = batch * heads (query heads or key/value heads)."""
+    X, Y = tiles_of
+    return lambda meta: (rows * math.ceil(X / meta["TX"]) * math.ceil(Y / meta["TY"]),)
+
+
+def _forward_tma(q, k, v, out, lse, nb: Neighborhood, scale: float) -> None:
     from . import tma_kernels as tk
 
     B, X, Y, H, D = q.shape
-    # Boxes are set per autotuning config by the kernel's pre-hook; this one is a placeholder.
-    descs = [TensorDescriptor(t, list(t.shape), list(t.stride()), [1, 1, 1, 1, D]) for t in (q, k, v, out)]
+    descs = descriptors(q, k, v, out)
     (kx, ky), _, (cx, cy) = nb
 
+    tiles = tma_grid((X, Y), B * H)
+
     def grid(meta):
-        tiles = B * H * math.ceil(X / meta["TX"]) * math.ceil(Y / meta["TY"])
-        return (min(tiles, tk.PROGRAMS_PER_SM * multiprocessors(q.device)) if meta["PERSISTENT"] else tiles,)
+        count = tiles(meta)[0]
+        return (min(count, tk.PROGRAMS_PER_SM * multiprocessors(q.device)) if meta["PERSISTENT"] else count,)
 
     tk.na2d_fwd_tma[grid](
         *descs, lse, X, Y, H, H // k.shape[3], scale * tk.LOG2E, B * H,
@@ -142,10 +163,9 @@ def multiprocessors(device) -> int:
     return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 1
 
 
-def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, grads=None):
-    """(dq, dk, dv). ``grads`` may supply the three output tensors (any strides, any float dtype)."""
-    from . import triton_kernels as tk
-
+def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, grads=None, main_loop=None):
+    """(dq, dk, dv). ``grads`` may supply the three output tensors (any strides, any float dtype).
+    ``main_loop`` as for ``forward``: the TMA kernels where ``tma_refusal`` allows them."""
     q, k, v = unit_last_dim(q), unit_last_dim(k), unit_last_dim(v)
     out = out.contiguous()
     grad_out = grad_out.contiguous()
@@ -154,6 +174,19 @@ def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, gra
     H_kv = k.shape[3]
     dq, dk, dv = grads if grads is not None else (empty_like(q), empty_like(k), empty_like(v))
     delta = empty_like(lse)
+    tensors = dict(grad_out=grad_out, dq=dq, dk=dk, dv=dv)
+    if main_loop is None:
+        main_loop = "tma" if automatic_tma(q, k, v, out, nb, **tensors) else "gather"
+    if main_loop == "tma":
+        reason = tma_refusal(q, k, v, out, nb, **tensors)
+        if reason is not None:
+            raise ValueError(f"main_loop='tma': {reason}")
+        _backward_tma(q, k, v, out, grad_out, lse, delta, dq, dk, dv, nb, scale)
+        return dq, dk, dv
+    if main_loop != "gather":
+        raise ValueError(f"main_loop must be 'tma', 'gather' or None, got {main_loop!r}")
+    from . import triton_kernels as tk
+
     (kx, ky), dilation, (cx, cy) = nb
     common = dict(D=D, KX=kx, KY=ky, CX=cx, CY=cy, PRECISION=dot_precision(q.dtype))
     tk.na2d_bwd_dq[tile_grid(X, Y, dilation, B * H)](
@@ -167,6 +200,21 @@ def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, gra
         X, Y, H, H // H_kv, *dilation, scale * tk.LOG2E, scale, **common,
     )
     return dq, dk, dv
+
+
+def _backward_tma(q, k, v, out, grad_out, lse, delta, dq, dk, dv, nb: Neighborhood, scale: float) -> None:
+    from . import tma_kernels as tk
+
+    B, X, Y, H, D = q.shape
+    H_kv = k.shape[3]
+    (kx, ky), _, (cx, cy) = nb
+    common = dict(D=D, KX=kx, KY=ky, CX=cx, CY=cy, PRECISION=dot_precision(q.dtype))
+    tk.na2d_bwd_dq_tma[tma_grid((X, Y), B * H)](
+        *descriptors(q, k, v, out, grad_out, dq), lse, delta, X, Y, H, H // H_kv, scale * tk.LOG2E, scale, **common,
+    )
+    tk.na2d_bwd_dkdv_tma[tma_grid((X, Y), B * H_kv)](
+        *descriptors(q, k, v, grad_out, dk, dv), lse, delta, X, Y, H, H // H_kv, scale * tk.LOG2E, scale, **common,
+    )
 
 
 class TritonBackend:

@@ -4,7 +4,8 @@ Forward (``main_loop="gather"``, the default): one kernel (the na2d forward kern
 prologue switched on) reads q, k and v straight out of the packed ``qkv`` through strided views,
 applies LayerNorm and RoPE to the query tile and to every key chunk of the halo as it is loaded, and
 attends. ``main_loop="tma"`` (Hopper): a row kernel materialises the normalised, rotated q and k, then
-the na2d forward's TMA main loop attends over them and v (more bytes, faster dots).
+the na2d forward's TMA main loop attends over them and v (more bytes, faster dots); its backward
+runs the TMA backward kernels.
 
 Backward: the normalised, rotated q and k are materialised once by a small row kernel, the na2d
 backward kernels run on them (dv lands directly in the packed dqkv), and a second row kernel
@@ -98,7 +99,8 @@ def _norm_rope_backward(x_view, grad, dx_view, weight, tables, eps, rope):
     return partials[0].sum(0), partials[1].sum(0)
 
 
-def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float):
+def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float,
+             main_loop="gather"):
     qkv = qkv.contiguous()
     B, X, Y, C = qkv.shape
     D = C // (3 * heads)
@@ -114,7 +116,8 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
     dk_n = na2d_triton.empty_like(dq_n)
     shape5 = (B, X, Y, heads, D)
     na2d_triton.backward(
-        grad_out.reshape(shape5), q_n, k_n, v, out.reshape(shape5), lse, nb, scale, grads=(dq_n, dk_n, dv_view)
+        grad_out.reshape(shape5), q_n, k_n, v, out.reshape(shape5), lse, nb, scale, grads=(dq_n, dk_n, dv_view),
+        main_loop=main_loop,
     )
     dq_weight, dq_bias = _norm_rope_backward(q, dq_n, dq_view, q_weight, tables, eps, rope)
     dk_weight, dk_bias = _norm_rope_backward(k, dk_n, dk_view, k_weight, tables, eps, rope)
@@ -144,7 +147,7 @@ class TritonBackend:
         return forward(qkv, norm_params, heads, nb, eps, rope, scale, self.main_loop)
 
     def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale):
-        return backward(grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale)
+        return backward(grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale, self.main_loop)
 
 
 BACKEND = TritonBackend()

@@ -1,4 +1,5 @@
-"""The Hopper (TMA + wgmma) main loop of the Triton na2d forward against the float64 reference.
+"""The Hopper (TMA + wgmma) main loop of the Triton na2d forward and backward against the float64
+reference.
 
 On the CPU the kernel runs in Triton's interpreter, which executes its tensor-descriptor loads and
 stores (zero fill outside the tensor included); every tile the GPU may autotune to runs
@@ -13,7 +14,7 @@ import torch
 
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
-from surge_ops.na2d.reference import na2d_reference
+from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
 from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, matmul_tf32, poison_empty, rel_err
 from .test_na2d_triton import make_inputs
 from .triton_bounds import bounds_checked, interpreter_builder
@@ -40,11 +41,23 @@ def tma_forward(q, k, v, kernel_size, is_causal=False, scale=None, out=None):
     return na2d_triton.forward(q, k, v, nb, scale, out=out, main_loop="tma"), nb, scale
 
 
-def errors_against_float64(q, k, v, kernel_size, is_causal=False, scale=None, out=None):
+def errors_against_float64(q, k, v, kernel_size, is_causal=False, scale=None, out=None, grads=None):
+    """rel_err of out, lse and (with the TMA backward) dq, dk, dv; ``grads`` may give the gradient
+    buffers (strided views, as the fused core's packed dqkv)."""
     (out, lse), nb, scale = tma_forward(q, k, v, kernel_size, is_causal, scale, out)
-    ref_out, ref_lse = na2d_reference(q.double(), k.double(), v.double(), nb, scale)
+    q64, k64, v64 = (t.double() for t in (q, k, v))
+    ref_out, ref_lse = na2d_reference(q64, k64, v64, nb, scale)
     assert out.dtype == q.dtype and lse.dtype == torch.float32 and lse.shape == q.shape[:4]
-    return {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse)}
+    errors = {"out": rel_err(out, ref_out), "lse": rel_err(lse, ref_lse)}
+    grad_out = torch.randn_like(out)
+    if grads is not None:
+        for g in grads:
+            g.fill_(float("nan"))
+    dq, dk, dv = na2d_triton.backward(grad_out, q, k, v, out, lse, nb, scale, grads=grads, main_loop="tma")
+    ref_grads = na2d_reference_backward(grad_out.double(), q64, k64, v64, nb, scale)
+    assert all(g.shape == t.shape for g, t in zip((dq, dk, dv), (q, k, v)))
+    errors.update({name: rel_err(g, r) for name, g, r in zip(("dq", "dk", "dv"), (dq, dk, dv), ref_grads)})
+    return errors
 
 
 CPU_CASES = {
@@ -73,13 +86,16 @@ def test_matches_float64(case):
 
 @interpreted
 def test_every_gpu_tile_stays_in_bounds_and_matches_float64(monkeypatch):
-    """Each config the GPU autotunes over, the persistent walk included (one program here, so it
-    walks every tile), with every load and store checked against the launch's tensors."""
+    """Each config the GPU autotunes over, forward (the persistent walk included: one program here, so
+    it walks every tile) and backward, with every load and store checked against the launch's tensors."""
     from surge_ops.na2d import tma_kernels as tk
 
     q, k, v = make_inputs(2, 21, 13, 2, 16, torch.float32, kv_heads=1)
-    for tile in tk.TILES:
+    for i, tile in enumerate(tk.TILES):  # each list cycled until the longest has run every tile
+        dq_tile, dkdv_tile = tk.DQ_TILES[i % len(tk.DQ_TILES)], tk.DKDV_TILES[i % len(tk.DKDV_TILES)]
         monkeypatch.setattr(tk.na2d_fwd_tma, "configs", [tk.config(tile)])
+        monkeypatch.setattr(tk.na2d_bwd_dq_tma, "configs", [tk.config(dq_tile, **tk.DQ_BOXES)])
+        monkeypatch.setattr(tk.na2d_bwd_dkdv_tma, "configs", [tk.config(dkdv_tile, **tk.DKDV_BOXES)])
         for kernel_size, causal in ((9, False), (5, (False, True))):
             with bounds_checked():
                 errors = errors_against_float64(q, k, v, kernel_size, causal)
@@ -93,7 +109,8 @@ def test_strided_views_in_and_out():
     packed = torch.randn(1, 9, 11, 3, 2, 16)
     q, k, v = packed.unbind(3)
     out_storage = torch.empty(1, 9, 11, 2, 2, 16)
-    errors = errors_against_float64(q, k, v, 5, out=out_storage[:, :, :, 1])
+    grad_storage = torch.empty(1, 9, 11, 3, 2, 16)
+    errors = errors_against_float64(q, k, v, 5, out=out_storage[:, :, :, 1], grads=grad_storage.unbind(3))
     assert max(errors.values()) < TOLERANCE[torch.float32], errors
     errors = errors_against_float64(q, k, v, 3, scale=0.0)
     assert max(errors.values()) < TOLERANCE[torch.float32], errors
@@ -138,11 +155,11 @@ def test_odd_shapes_cuda(case):
 
 @pytest.mark.cuda
 @requires_hopper
-def test_automatic_choice_is_the_tma_loop_on_hopper():
-    """backend=None's forward takes the TMA loop here: its result is bit-identical to naming it."""
+def test_automatic_choice_follows_the_default():
+    """main_loop=None runs the TMA loop exactly when TMA_BY_DEFAULT says so: bit-identical to naming it."""
     q, k, v = make_inputs(1, 64, 48, 2, 64, torch.bfloat16, device="cuda")
     nb = neighborhood(9, 1, False, q.shape[1:3])
     assert na2d_triton.tma_refusal(q, k, v, q, nb) is None
     auto = na2d_triton.forward(q, k, v, nb, 0.125)
-    named = na2d_triton.forward(q, k, v, nb, 0.125, main_loop="tma")
+    named = na2d_triton.forward(q, k, v, nb, 0.125, main_loop="tma" if na2d_triton.TMA_BY_DEFAULT else "gather")
     assert torch.equal(auto[0], named[0]) and torch.equal(auto[1], named[1])
