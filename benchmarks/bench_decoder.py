@@ -1258,6 +1258,12 @@ def plot_ratio(rows: list[dict], path: pathlib.Path):
 # ---------------------------------------------------------------------------------------------
 
 
+def surge_ops_backends() -> dict:
+    import surge_ops
+
+    return surge_ops.backends()
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
@@ -1333,8 +1339,9 @@ def parse_args(argv=None):
             attention = Attention.parse(backend)
         except ValueError as error:
             parser.error(f"--backends: {error}")
-        if attention.backend not in ("cuda", "triton", "torch", "natten"):
-            parser.error(f"--backends: unknown backend {backend!r}")
+        known = set(surge_ops_backends().get("na2d_qknorm_rope" if attention.fused else "na2d", ()))
+        if attention.backend not in known:
+            parser.error(f"--backends: unknown backend {backend!r} (known: {', '.join(sorted(known))})")
     if args.weights is not None and not (args.weights / "config.json").is_file():
         parser.error(f"--weights: {args.weights} holds no config.json (expected a SurGe folder: config.json + "
                      "model.safetensors)")

@@ -176,8 +176,10 @@ def records_grad(*tensors: torch.Tensor) -> bool:
 
 # Order of the kernel backends for backend=None: the CUDA kernels pass their GPU test suite
 # (tests/surge_ops/test_*_cuda.py) and are faster than the Triton ones at every NAD stage shape on an
-# H100 (benchmarks/results/bench_na2d_*, pgm_*); Triton covers what they refuse.
-KERNEL_PREFERENCE = ("cuda", "triton")
+# H100 (benchmarks/results/bench_na2d_*, pgm_*); Triton covers what they refuse. ``triton_tma`` (the
+# Triton kernels on their Hopper TMA main loop, na2d and the fused core) refuses automatic selection
+# until it has been measured.
+KERNEL_PREFERENCE = ("cuda", "triton", "triton_tma")
 
 
 def kernel_backends(package: str, modules: Sequence[str] = KERNEL_PREFERENCE) -> list[Backend]:

@@ -62,9 +62,6 @@ def no_norm_args(q: torch.Tensor) -> tuple:
     return (q, q, q, q, q, q, 0.0)
 
 
-# What main_loop=None runs where the TMA loop could: the gather kernels until the TMA loop has been
-# timed and tested on a GPU (docs/kernels.md, "the Hopper main loop").
-TMA_BY_DEFAULT = False
 # The TMA main loop's shared-memory ring must fit Hopper's 227 KiB a block (two stages at least).
 TMA_SHARED_BYTES = 227 * 1024
 TMA_BAND_KEYS = 128
@@ -88,22 +85,15 @@ def tma_refusal(q, k, v, out, nb: Neighborhood, **more) -> str | None:
     return None
 
 
-def automatic_tma(q, k, v, out, nb: Neighborhood, **more) -> bool:
-    return TMA_BY_DEFAULT and not interpreting() and tma_refusal(q, k, v, out, nb, **more) is None
-
-
-def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None, rope=False, main_loop=None):
+def forward(q, k, v, nb: Neighborhood, scale: float, *, out=None, norm_args=None, rope=False, main_loop="gather"):
     """(out, lse). ``norm_args`` (q/k LayerNorm parameters, RoPE tables, eps) switches on the fused
     prologue of na2d_qknorm_rope; ``out`` may be a strided view to write into. ``main_loop`` is
-    ``"tma"`` (the Hopper main loop), ``"gather"`` (the pointer-gather kernel, any GPU and dilation)
-    or None: the TMA loop where ``tma_refusal`` allows it and ``TMA_BY_DEFAULT`` (the fused prologue
-    runs in the gather kernel only)."""
+    ``"gather"`` (the pointer-gather kernel: any GPU, any dilation, the fused prologue) or ``"tma"``
+    (the Hopper main loop, where ``tma_refusal`` allows it: the ``triton-tma`` backend)."""
     q, k, v = unit_last_dim(q), unit_last_dim(k), unit_last_dim(v)
     B, X, Y, H, D = q.shape
     out = empty_like(q) if out is None else out
     lse = empty((B, X, Y, H), torch.float32, q.device)
-    if main_loop is None:
-        main_loop = "tma" if norm_args is None and automatic_tma(q, k, v, out, nb) else "gather"
     if main_loop == "tma":
         reason = "the fused prologue runs in the gather kernel only" if norm_args is not None else tma_refusal(q, k, v, out, nb)
         if reason is not None:
@@ -163,9 +153,9 @@ def multiprocessors(device) -> int:
     return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 1
 
 
-def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, grads=None, main_loop=None):
-    """(dq, dk, dv). ``grads`` may supply the three output tensors (any strides, any float dtype).
-    ``main_loop`` as for ``forward``: the TMA kernels where ``tma_refusal`` allows them."""
+def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, grads=None, main_loop="gather"):
+    """(dq, dk, dv). ``grads`` may supply the three output tensors (any strides, any float dtype);
+    ``main_loop`` as for ``forward``."""
     q, k, v = unit_last_dim(q), unit_last_dim(k), unit_last_dim(v)
     out = out.contiguous()
     grad_out = grad_out.contiguous()
@@ -175,8 +165,6 @@ def backward(grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float, *, gra
     dq, dk, dv = grads if grads is not None else (empty_like(q), empty_like(k), empty_like(v))
     delta = empty_like(lse)
     tensors = dict(grad_out=grad_out, dq=dq, dk=dk, dv=dv)
-    if main_loop is None:
-        main_loop = "tma" if automatic_tma(q, k, v, out, nb, **tensors) else "gather"
     if main_loop == "tma":
         reason = tma_refusal(q, k, v, out, nb, **tensors)
         if reason is not None:

@@ -126,12 +126,12 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
 
 
 class TritonBackend:
-    """``main_loop`` picks the forward (module docstring); the registered backend runs ``"gather"``."""
-
-    name = "triton"
+    """``main_loop`` picks the kernels (module docstring): ``"gather"`` is the ``triton`` backend,
+    ``"tma"`` the ``triton-tma`` one (``triton_tma.py``)."""
 
     def __init__(self, main_loop: str = "gather"):
         self.main_loop = main_loop
+        self.name = "triton" if main_loop == "gather" else f"triton-{main_loop}"
 
     def unavailable(self) -> str | None:
         return na2d_triton.triton_unavailable()

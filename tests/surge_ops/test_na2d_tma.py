@@ -153,13 +153,49 @@ def test_odd_shapes_cuda(case):
     assert max(errors.values()) < TOLERANCE[dtype], errors
 
 
+@interpreted
+def test_public_op_by_name_with_autograd():
+    """surge_ops.na2d(..., backend="triton-tma") runs these kernels, gradients included."""
+    import surge_ops
+
+    q, k, v = (t.requires_grad_() for t in make_inputs(1, 10, 9, 2, 16, torch.float32, kv_heads=1))
+    out = surge_ops.na2d(q, k, v, 5, backend="triton-tma")
+    grad = torch.randn_like(out)
+    out.backward(grad)
+    nb = neighborhood(5, 1, False, q.shape[1:3])
+    detached = [t.detach().double() for t in (q, k, v)]
+    ref = na2d_reference(*detached, nb, 16**-0.5)[0]
+    assert rel_err(out.detach(), ref) < TOLERANCE[torch.float32]
+    for t, r in zip((q, k, v), na2d_reference_backward(grad.double(), *detached, nb, 16**-0.5)):
+        assert rel_err(t.grad, r) < TOLERANCE[torch.float32]
+
+
+def test_never_chosen_automatically_until_measured():
+    from surge_ops.na2d.op import dispatcher
+    from surge_ops.na2d.triton_tma import NOT_MEASURED
+
+    q = torch.randn(1, 8, 8, 1, 16)
+    nb = neighborhood(3, 1, False, (8, 8))
+    assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
+    assert dispatcher.get("triton-tma").auto_refusal(q.cuda() if torch.cuda.is_available() else q, q, q, nb, 1.0)
+    if torch.cuda.is_available():
+        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == NOT_MEASURED
+
+
+def test_dilation_is_refused_by_name():
+    from surge_ops.na2d.op import dispatcher
+
+    q = torch.randn(1, 8, 8, 1, 16)
+    assert "dilation" in dispatcher.get("triton-tma").unsupported(q, q, q, neighborhood(3, 2, False, (8, 8)), 1.0)
+
+
 @pytest.mark.cuda
 @requires_hopper
-def test_automatic_choice_follows_the_default():
-    """main_loop=None runs the TMA loop exactly when TMA_BY_DEFAULT says so: bit-identical to naming it."""
+def test_public_op_by_name_cuda():
+    import surge_ops
+
     q, k, v = make_inputs(1, 64, 48, 2, 64, torch.bfloat16, device="cuda")
     nb = neighborhood(9, 1, False, q.shape[1:3])
-    assert na2d_triton.tma_refusal(q, k, v, q, nb) is None
-    auto = na2d_triton.forward(q, k, v, nb, 0.125)
-    named = na2d_triton.forward(q, k, v, nb, 0.125, main_loop="tma" if na2d_triton.TMA_BY_DEFAULT else "gather")
-    assert torch.equal(auto[0], named[0]) and torch.equal(auto[1], named[1])
+    out = surge_ops.na2d(q, k, v, 9, backend="triton-tma")
+    ref = na2d_reference(q.double(), k.double(), v.double(), nb, 0.125)[0]
+    assert rel_err(out, ref) < TOLERANCE[torch.bfloat16]

@@ -81,6 +81,15 @@ def test_row_pass_then_tma_main_loop_matches_reference(case):
     check_against_reference(qkv, params, H, kernel_size, dilation, rope, backend=fused_triton.TritonBackend("tma"))
 
 
+def test_triton_tma_is_registered_and_refuses_dilation():
+    from surge_ops.qknorm_rope.op import dispatcher
+
+    backend = dispatcher.get("triton-tma")
+    assert backend.main_loop == "tma"
+    qkv, params = make_inputs(1, 8, 8, 1, 16, torch.float32)
+    assert "dilation" in backend.unsupported(qkv, params, 1, neighborhood(3, 2, False, (8, 8)), 1e-6, True, 0.25)
+
+
 def test_unknown_main_loop_is_refused():
     qkv, params = make_inputs(1, 8, 8, 1, 16, torch.float32)
     with pytest.raises(ValueError, match="main_loop"):
