@@ -65,10 +65,10 @@ def add_infer_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder; each image gets its own sub-folder named after it (its file name "
                              "where the stem is taken, e.g. x.jpg beside x.png)")
     parser.add_argument("--tokens", default="max", type=_tokens, metavar="N",
-                        help="encoder token budget: an int (the paper uses 1024..2802), 'min' or 'max' "
-                             "(the checkpoint's range; default: max). More tokens: finer detail, slower. The "
-                             "token grid must hold the decoder's window and fit in memory: a wrong budget is "
-                             "refused with the range allowed for the image")
+                        help="encoder token budget: an int up to the top of the checkpoint's num_tokens_range "
+                             "(the paper's 1024..2802), 'min' or 'max' (that range's ends; default: max). More "
+                             "tokens: finer detail, slower. The token grid must hold the decoder's window and fit "
+                             "in memory: a wrong budget is refused with the range allowed for the image")
     parser.add_argument("--fov-x", type=_fov_degrees, default=None, metavar="DEG",
                         help="known horizontal field of view in degrees, in (0, 180); default: recovered from the prediction")
     parser.add_argument("--device", default="auto", help="torch device: auto (cuda if present, else cpu), cpu, cuda, cuda:1, ...")

@@ -187,24 +187,56 @@ def largest_budget(fits) -> int:
     return low
 
 
+def budget_in_range(budget: int, token_range: tuple[int, int], needed: Callable[[int], int], size: tuple[int, int]) -> None:
+    """ValueError for a budget above the model's ``num_tokens_range``, with what it would cost: ``needed(n)``
+    is the lower bound of the memory a budget takes (:func:`needed_bytes`). Stage l of the decoder holds
+    ``4^l`` times the encoder's tokens, so memory grows with the budget at a rate that the device's total
+    (what the memory check knows) says little about: a budget far above the range passed that check and
+    then ended in the allocator instead of in a message."""
+    low, high = (int(v) for v in token_range)
+    if budget <= high:
+        return
+    raise ValueError(f"num_tokens={budget} is above the model's num_tokens_range {low}..{high}: num_tokens must be <= "
+                     f"{high} ('max'). For a {size[0]} x {size[1]} image it would take at least "
+                     f"{format_bytes(needed(budget))} of activations, against {format_bytes(needed(high))} at {high}")
+
+
+def format_bytes(count: int) -> str:
+    for unit, scale in (("PiB", 2**50), ("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if count >= scale:
+            value = count / scale
+            return f"{value:,.0f} {unit}" if value >= 1000 else f"{value:.3g} {unit}"
+    return f"{count} bytes"
+
+
 def check_token_grid(rows: int, cols: int, min_grid: tuple[int, int], budget: int, grid_aspect: float,
-                     size: tuple[int, int], fits: Callable[[int], bool] | None) -> None:
+                     size: tuple[int, int], fits: Callable[[int], bool] | None,
+                     token_range: tuple[int, int] | None = None) -> None:
     """ValueError naming the allowed budgets when the grid (sized for ``grid_aspect``, the image's
     aspect ratio or its bucket's) is smaller than the decoder's window, or ``fits(budget)`` (does a
-    budget fit in memory; None: unknown) is false. The range is only searched for the message."""
+    budget fit in memory; None: unknown) is false. The range is only searched for the message, and
+    capped at ``token_range``'s high end (``infer``'s ceiling, :func:`budget_in_range`) where given."""
     too_small = rows < min_grid[0] or cols < min_grid[1]
     too_large = fits is not None and not fits(budget)
     if not (too_small or too_large):
         return
     smallest = smallest_budget(min_grid, grid_aspect)
-    largest = largest_budget(fits) if fits is not None else None
+    by_memory = largest_budget(fits) if fits is not None else None
+    ceiling = int(token_range[1]) if token_range is not None else None
+    bounds = [b for b in (by_memory, ceiling) if b is not None]
+    largest = min(bounds) if bounds else None
     allowed = f"in {smallest}..{largest}" if largest is not None else f">= {smallest}"
     image_aspect = size[1] / size[0]
     where = f"a {size[0]} x {size[1]} image (aspect ratio {image_aspect:.3g}"
     where += f", token grid for its bucket {grid_aspect:.3g})" if grid_aspect != image_aspect else ")"
-    if largest is not None and smallest > largest:
+    if by_memory is not None and smallest > by_memory:
         raise ValueError(f"{where} needs more memory than this device has even at the smallest num_tokens that holds "
-                         f"the decoder's {min_grid[0]} x {min_grid[1]} window ({smallest}; memory allows up to {largest})")
+                         f"the decoder's {min_grid[0]} x {min_grid[1]} window ({smallest}; memory allows up to {by_memory})")
+    if ceiling is not None and smallest > ceiling:
+        raise ValueError(f"num_tokens={budget} gives a {rows} x {cols} token grid for {where}; the decoder needs at least "
+                         f"{min_grid[0]} x {min_grid[1]}, which takes num_tokens >= {smallest}, above the model's "
+                         f"num_tokens_range {token_range[0]}..{ceiling}: the image is too elongated for this model "
+                         "(crop it nearer to square)")
     if too_small:
         raise ValueError(f"num_tokens={budget} gives a {rows} x {cols} token grid for {where}; the decoder needs at least "
                          f"{min_grid[0]} x {min_grid[1]}: num_tokens must be {allowed} for this image")

@@ -306,8 +306,9 @@ class SurGe(nn.Module):
     ) -> tuple[int, int]:
         """The (rows, cols) token grid ``infer`` runs an H x W image on, given the same arguments (with
         CUDA graphs in use, the grid of the image's aspect-ratio bucket). ValueError when ``num_tokens``
-        gives a grid smaller than the decoder's window or needs more memory than the device has; the
-        message names the range allowed for this image."""
+        is above the model's ``num_tokens_range`` (the message says what it would cost), gives a grid
+        smaller than the decoder's window or needs more memory than the device has; the message names
+        the range allowed for this image."""
         height, width = checks.image_size(height, width)
         budget = self.resolve_num_tokens(num_tokens)
         precision = resolve_decoder_precision(decoder_precision, self.device)
@@ -315,11 +316,13 @@ class SurGe(nn.Module):
         min_grid, widths = self._decoder_limits()
         memory = checks.memory_bytes(self.device)
 
-        def fits(n: int) -> bool:
-            return checks.needed_bytes(widths, *token_grid(n, aspect_ratio), batch, precision.element_size, height * width) <= memory
+        def needed(n: int) -> int:
+            return checks.needed_bytes(widths, *token_grid(n, aspect_ratio), batch, precision.element_size, height * width)
 
+        checks.budget_in_range(budget, self.num_tokens_range, needed, (height, width))
         rows, cols = token_grid(budget, aspect_ratio)
-        checks.check_token_grid(rows, cols, min_grid, budget, aspect_ratio, (height, width), fits if memory else None)
+        checks.check_token_grid(rows, cols, min_grid, budget, aspect_ratio, (height, width),
+                                (lambda n: needed(n) <= memory) if memory else None, self.num_tokens_range)
         return rows, cols
 
     def _graphs_for(self, cuda_graphs: bool) -> GraphCache | None:
@@ -361,8 +364,9 @@ class SurGe(nn.Module):
         * ``intrinsics`` [B, 3, 3]: normalised (fx, cx in image widths, fy, cy in image heights; cx = cy = 0.5);
         * ``mask`` [B, H, W] bool: finite points with positive depth.
 
-        ``num_tokens``: the encoder's budget (an int, or the checkpoint's ``"min"``/``"max"``); the token
-        grid must hold the decoder's attention window and fit in memory (:meth:`token_grid_for`).
+        ``num_tokens``: the encoder's budget (an int up to the high end of the checkpoint's
+        ``num_tokens_range``, or its ``"min"``/``"max"``); the token grid must hold the decoder's attention
+        window and fit in memory (:meth:`token_grid_for`).
         Focal and z shift are recovered from the predicted map (:func:`recover_focal_shift`), or only
         the shift when ``fov_x`` (degrees, horizontal, in (0, 180); a number or one per image) is given.
         ``force_projection`` recomputes the points from depth and intrinsics (exactly pinhole).

@@ -10,7 +10,7 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._checks import Neighborhood
-from .._validation import InvalidValue
+from .._validation import InvalidType, InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
 from .backends import TorchBackend
 
@@ -36,6 +36,13 @@ def check_inputs(qkv: Tensor, norm_params: dict[str, Tensor], heads: int, rope: 
                            shown=f"head_dim {head_dim}")
     for name, p in norm_params.items():
         _checks.floating(p, name)
+        # The op computes in qkv's precision (fp32 at least) and returns qkv's dtype: float64 parameters ask
+        # for a precision it would not deliver, and once got a float32 result without a word. fp32 or
+        # narrower parameters beside a 16-bit qkv are what autocast hands over: those stay.
+        if p.dtype == torch.float64 and qkv.dtype != torch.float64:
+            raise InvalidType(name, f"must not be float64 beside qkv of dtype {qkv.dtype} (the op computes in qkv's "
+                              "precision and returns its dtype): cast the parameter to qkv's dtype, or qkv to "
+                              "float64", p, shown=f"{p.dtype}")
         if p.shape != (head_dim,):
             raise InvalidValue(name, f"must have shape ({head_dim},) (the head dim)", p, shown=f"shape {tuple(p.shape)}")
         if p.device != qkv.device:
@@ -64,9 +71,11 @@ def na2d_qknorm_rope(
     LayerNormed per head over D (affine parameters of shape ``[D]``), rotated by axial 2-D RoPE
     (timm's ``RotaryEmbeddingCat``, temperature ``max(1, (dilation * (kernel_size - 1) + 1) / pi)``),
     and attend to their neighbourhood as :func:`surge_ops.na2d`. Returns ``[B, X, Y, heads * D]``.
-    The LayerNorm parameters may have another floating dtype than ``qkv``: LayerNorm runs in fp32 (at
-    least) with them as they are, its output rounded to ``qkv``'s dtype, their gradients in their own
-    dtypes. ``eps`` > 0 (finite), ``rope`` a bool; an empty batch gives an empty output.
+    The LayerNorm parameters may have another floating dtype than ``qkv`` (autocast hands fp32 ones
+    beside bf16 / fp16 ``qkv``): LayerNorm runs in fp32 (at least) with them as they are, its output
+    rounded to ``qkv``'s dtype, their gradients in their own dtypes. float64 parameters need a float64
+    ``qkv`` (TypeError otherwise, naming the parameter: the op would compute and return in ``qkv``'s
+    precision). ``eps`` > 0 (finite), ``rope`` a bool; an empty batch gives an empty output.
     """
     norm_params = {
         "q_norm_weight": q_norm_weight, "q_norm_bias": q_norm_bias,

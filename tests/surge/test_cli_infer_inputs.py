@@ -291,15 +291,28 @@ def test_bad_flag_values_are_one_line_usage_errors(checkpoint, tmp_path, capsys,
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("tokens, fragment", [("1", "num_tokens=1 gives a 0 x 1 token grid"),
-                                              ("1000000", "num_tokens=1000000 needs more memory than this device has")])
-def test_token_budgets_the_model_cannot_run_name_the_allowed_range(checkpoint, tmp_path, capsys, monkeypatch, tokens, fragment):
-    monkeypatch.setattr(checks, "memory_bytes", lambda device: 2**30)
+@pytest.mark.parametrize("tokens, memory, fragment", [
+    ("1", 2**30, "num_tokens=1 gives a 0 x 1 token grid"),
+    ("36", 400_000, "num_tokens=36 needs more memory than this device has"),  # 20 tokens fit, 36 do not
+])
+def test_token_budgets_the_model_cannot_run_name_the_allowed_range(checkpoint, tmp_path, capsys, monkeypatch, tokens,
+                                                                  memory, fragment):
+    monkeypatch.setattr(checks, "memory_bytes", lambda device: memory)
     image = save(tmp_path / "photo.png")
     code, _, err = run(capsys, image, "--checkpoint", checkpoint, "--out", tmp_path / "out", tokens=tokens)
     assert code == 2
     smallest = next(n for n in range(1, 100) if min(token_grid(n, 40 / 30)) >= 3)
     one_line_error(err, "photo.png", fragment, f"num_tokens must be in {smallest}..")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_token_budget_above_the_checkpoints_range_is_refused_before_any_work(checkpoint, tmp_path, capsys):
+    tokens = int(torch.randint(37, 10**7, ()))  # the tiny checkpoint's num_tokens_range is 16..36
+    image = save(tmp_path / "photo.png")
+    code, _, err = run(capsys, image, "--checkpoint", checkpoint, "--out", tmp_path / "out", tokens=str(tokens))
+    assert code == 2
+    one_line_error(err, "photo.png", f"num_tokens={tokens} is above the model's num_tokens_range 16..36",
+                   "num_tokens must be <= 36 ('max')", "For a 30 x 40 image it would take at least")
     assert not (tmp_path / "out").exists()
 
 

@@ -144,17 +144,55 @@ def test_budget_below_the_decoders_window_names_the_smallest_that_runs(model, he
         model.infer(values, num_tokens=smallest - 1)
 
 
+def needed(model, n, height, width, element_size=4):
+    """The memory lower bound of budget ``n`` on an H x W image, from the model's own layer widths."""
+    return checks.needed_bytes(model._decoder_limits()[1], *token_grid(n, width / height), 1, element_size, height * width)
+
+
 def test_a_budget_too_large_for_memory_names_the_allowed_range(model, monkeypatch):
-    monkeypatch.setattr(checks, "memory_bytes", lambda device: 2**30)  # a device with 1 GiB
-    values = torch.rand(3, 20, 24)
-    with pytest.raises(ValueError, match=r"num_tokens=1000000 needs more memory than this device has .*"
-                                         r"num_tokens must be in (\d+)\.\.(\d+)") as error:
-        model.infer(values, num_tokens=10**6)
-    largest = int(re.search(r"must be in \d+\.\.(\d+)", str(error.value)).group(1))
-    assert 36 < largest < 10**6
-    widths = model._decoder_limits()[1]
-    fits = [checks.needed_bytes(widths, *token_grid(n, 24 / 20), 1, 4, 20 * 24) <= 2**30 for n in (largest, largest + 1)]
-    assert fits == [True, False]
+    height, width = (int(v) for v in torch.randint(20, 40, (2,)))
+    high = model.num_tokens_range[1]
+    smallest = checks.smallest_budget((3, 3), width / height)
+    # A device whose memory ends between two random consecutive costs of the budgets that run.
+    costs = sorted({needed(model, n, height, width) for n in range(smallest, high + 1)})
+    pick = int(torch.randint(0, len(costs) - 1, ()))
+    memory = (costs[pick] + costs[pick + 1]) // 2
+    monkeypatch.setattr(checks, "memory_bytes", lambda device: memory)
+    fitting = [n for n in range(smallest, high + 1) if needed(model, n, height, width) <= memory]
+    with pytest.raises(ValueError, match=rf"num_tokens={high} needs more memory than this device has .*"
+                                         rf"num_tokens must be in {smallest}\.\.(\d+) for this image") as error:
+        model.infer(torch.rand(3, height, width), num_tokens="max")
+    assert int(re.search(r"must be in \d+\.\.(\d+)", str(error.value)).group(1)) == max(fitting) < high
+    assert model.infer(torch.rand(3, height, width), num_tokens=max(fitting))["points"].shape == (height, width, 3)
+
+
+@pytest.mark.parametrize("budget", [37, 10**6, 2**40])
+def test_a_budget_above_the_models_range_is_refused_with_its_cost(model, budget):
+    """A budget above num_tokens_range once passed the memory bound and ended in the allocator
+    (10**6 on a 20 x 24 image: "DefaultCPUAllocator: can't allocate 2046697472 bytes")."""
+    height, width = (int(v) for v in torch.randint(20, 40, (2,)))
+    low, high = model.num_tokens_range
+    with pytest.raises(ValueError, match=rf"num_tokens={budget} is above the model's num_tokens_range {low}\.\.{high}: "
+                                         rf"num_tokens must be <= {high} \('max'\)\. For a {height} x {width} image it "
+                                         r"would take at least ([\d.,]+) (\w+) of activations, against ([\d.,]+) (\w+) at "
+                                         rf"{high}$") as error:
+        model.infer(torch.rand(3, height, width), num_tokens=budget)
+    cost, cost_unit, at_high, high_unit = re.search(r"at least ([\d.,]+) (\w+) .* against ([\d.,]+) (\w+)", str(error.value)).groups()
+    units = {"bytes": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30, "TiB": 2**40, "PiB": 2**50}
+    for shown, unit, n in ((cost, cost_unit, budget), (at_high, high_unit, high)):
+        assert float(shown.replace(",", "")) * units[unit] == pytest.approx(needed(model, n, height, width), rel=6e-3)
+    with pytest.raises(ValueError, match=rf"num_tokens={budget} is above"):
+        model.token_grid_for(height, width, budget)
+    assert model.infer(torch.rand(3, height, width), num_tokens=high)["points"].shape == (height, width, 3)
+
+
+def test_an_image_whose_window_needs_more_than_the_range_names_both(model):
+    height, width = 20, 20 * int(torch.randint(5, 12, ()))  # aspect ratio 5..11: the 3 x 3 window takes > 36 tokens
+    smallest = checks.smallest_budget((3, 3), width / height)
+    assert smallest > model.num_tokens_range[1]
+    with pytest.raises(ValueError, match=rf"the decoder needs at least 3 x 3, which takes num_tokens >= {smallest}, above "
+                                         r"the model's num_tokens_range 16\.\.36: the image is too elongated"):
+        model.infer(torch.rand(3, height, width), num_tokens="max")
 
 
 @pytest.mark.slow  # builds the released model's modules (on the meta device)
@@ -163,9 +201,15 @@ def test_released_model_on_an_80_gib_card_refuses_a_million_tokens(monkeypatch):
     with torch.device("meta"):
         released = SurGe.from_config(surge_config())
     assert released.token_grid_for(480, 640, 2802, decoder_precision="fp32") == token_grid(2802, 640 / 480)
-    with pytest.raises(ValueError, match=r"num_tokens=1000000 needs more memory .*num_tokens must be in 108\.\.(\d+)") as error:
+    with pytest.raises(ValueError, match=r"num_tokens=1000000 is above the model's num_tokens_range 1024\.\.2802: .*"
+                                         r"at least ([\d.]+) GiB of activations") as error:
         released.token_grid_for(480, 640, 10**6, decoder_precision="fp32")
-    assert 2802 < int(re.search(r"must be in \d+\.\.(\d+)", str(error.value)).group(1)) < 10**6
+    assert float(re.search(r"at least ([\d.]+) GiB", str(error.value)).group(1)) > 80
+    # Within the range, a card too small for the budget still names what fits.
+    monkeypatch.setattr(checks, "memory_bytes", lambda device: 2**29)
+    with pytest.raises(ValueError, match=r"num_tokens=2802 needs more memory .*num_tokens must be in 108\.\.(\d+)") as error:
+        released.token_grid_for(480, 640, 2802, decoder_precision="fp32")
+    assert 108 <= int(re.search(r"must be in \d+\.\.(\d+)", str(error.value)).group(1)) < 2802
 
 
 def test_smallest_grid_follows_every_stages_window():

@@ -101,6 +101,7 @@ CASES = [
     ("na2d_qknorm_rope", "type", {"backend": "fast"}, ValueError, "unknown backend='fast'"),
     ("na2d_qknorm_rope", "dtype", replace("qkv", lambda a: a["qkv"].int()), TypeError, "qkv must be a floating-point tensor, got dtype torch.int32"),
     ("na2d_qknorm_rope", "dtype", replace("q_norm_weight", lambda a: a["q_norm_weight"].long()), TypeError, "q_norm_weight must be a floating-point tensor"),
+    ("na2d_qknorm_rope", "dtype", replace("k_norm_bias", lambda a: a["k_norm_bias"].double()), TypeError, r"k_norm_bias must not be float64 beside qkv of dtype torch.float32 .*, got torch.float64"),
     ("na2d_qknorm_rope", "shape", replace("qkv", lambda a: a["qkv"][None]), ValueError, r"qkv must be \[batch, X, Y, 3 \* heads \* head_dim\] \(4-D\), got shape \(1, 1, 7, 9, 48\)"),
     ("na2d_qknorm_rope", "shape", replace("qkv", lambda a: a["qkv"][..., :40]), ValueError, r"qkv must have a last dim divisible by 3 \* heads = 6, got shape \(1, 7, 9, 40\)"),
     ("na2d_qknorm_rope", "shape", lambda a: {"qkv": a["qkv"][..., :0], **{n: a[n][:0] for n in ("q_norm_weight", "q_norm_bias", "k_norm_weight", "k_norm_bias")}}, ValueError, "qkv must have head_dim = last dim / .3 \\* heads. >= 1"),

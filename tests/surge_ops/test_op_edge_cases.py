@@ -105,7 +105,7 @@ def test_natten_is_not_picked_automatically_where_it_would_run_flex_attention():
 # ---- LayerNorm parameters of another dtype than qkv -----------------------------------------------
 
 
-MIXED = [(torch.bfloat16, torch.float32), (torch.float32, torch.bfloat16), (torch.float32, torch.float64),
+MIXED = [(torch.bfloat16, torch.float32), (torch.float32, torch.bfloat16), (torch.float64, torch.float32),
          (torch.float16, torch.float32)]
 
 
@@ -118,6 +118,8 @@ ROUNDING = {torch.float64: 1e-12, torch.float32: 1e-6, torch.bfloat16: 8e-3, tor
 def test_norm_parameters_of_another_dtype_are_used_as_they_are(backend, qkv_dtype, param_dtype):
     """LayerNorm in fp32 (at least) with the parameters as given, output in qkv's dtype; each
     gradient in its tensor's dtype. Compared with the float64 computation of the same numbers."""
+    if backend == "triton" and qkv_dtype == torch.float64:
+        pytest.skip("the triton backend runs fp32, bf16 and fp16")
     qkv = (torch.randn(1, 8, 9, 3 * 2 * 16) * 2).to(qkv_dtype)
     params = [(torch.randn(16) * 0.3 + (1.0 if i % 2 == 0 else 0.0)).to(param_dtype) for i in range(4)]
     mixed_qkv, mixed_params = qkv.clone().requires_grad_(), [p.clone().requires_grad_() for p in params]
@@ -134,6 +136,23 @@ def test_norm_parameters_of_another_dtype_are_used_as_they_are(backend, qkv_dtyp
     for got, want in zip([mixed_qkv.grad, *(p.grad for p in mixed_params)], [exact_qkv.grad, *(p.grad for p in exact_params)]):
         # The computation's error (qkv's precision) plus the rounding of the result to its own dtype.
         torch.testing.assert_close(got.double(), want, rtol=ROUNDING[got.dtype], atol=8 * tolerance * want.abs().max().item())
+
+
+@pytest.mark.parametrize("backend", [None, "torch", pytest.param("triton", marks=needs_triton)])
+@pytest.mark.parametrize("qkv_dtype", [torch.float32, torch.bfloat16, torch.float16], ids=lambda d: str(d).replace("torch.", ""))
+def test_float64_norm_parameters_beside_a_narrower_qkv_are_refused_by_name(backend, qkv_dtype):
+    """The op computes in qkv's precision: float64 parameters beside a float32 qkv once gave a float32
+    result without a word. Which of the four is float64 is drawn at random."""
+    names = ["q_norm_weight", "q_norm_bias", "k_norm_weight", "k_norm_bias"]
+    wide = names[int(torch.randint(0, 4, ()))]
+    qkv = torch.randn(1, 8, 9, 3 * 2 * 16).to(qkv_dtype)
+    params = {n: (torch.randn(16) * 0.3 + (1.0 if "weight" in n else 0.0)).to(torch.float64 if n == wide else torch.float32)
+              for n in names}
+    with pytest.raises(TypeError, match=rf"^{wide} must not be float64 beside qkv of dtype {qkv_dtype} .*got torch.float64$"):
+        na2d_qknorm_rope(qkv, *params.values(), heads=2, kernel_size=3, backend=backend)
+    # The same numbers with qkv in float64 run, in float64.
+    out = na2d_qknorm_rope(qkv.double(), *params.values(), heads=2, kernel_size=3, backend="torch")
+    assert out.dtype == torch.float64 and torch.isfinite(out).all()
 
 
 # ---- non-finite inputs ---------------------------------------------------------------------------
