@@ -17,13 +17,15 @@ Ground-truth points that are not finite are treated as invalid whatever the mask
 ``protocol`` (``"moge"``, the default, or ``"surge"``) picks the rule of the alignment grids of L_glob
 and L_loc (``surge.geometry.grids``): MoGe's overlapping windows, which MoGe's training code uses and
 so, as far as can be known, the paper's training did; or cells that own the pixels whose centres
-they hold. The solvers are the same under both.
+they hold. It also picks how many valid points an L_loc patch needs: MoGe's 32 under ``"moge"``;
+``min(32, half the patch window)`` under ``"surge"``, so that small training images keep their finest
+level (the two agree from windows of 9 x 9 pixels up; at level 16 on a 64 x 64 map the windows are
+7 x 7 and balls hold about 25 pixels, which MoGe drops). The solvers are the same under both.
 
 ``LossSet`` weighs these per label type (synthetic / sfm / lidar) as the paper's training recipe.
-Differences to MoGe, all at the edges: local patches are drawn per sample from a per-sample random
-generator (MoGe draws the batch's patches from one pool), so a sample's loss does not depend on the
-batch it is in; the minimum number of points in a patch is ``min(32, half the patch window)`` so that
-small training images keep their finest level (MoGe's 32 holds from windows of 9 x 9 pixels up).
+One difference to MoGe under both protocols, at the edges: local patches are drawn per sample from a
+per-sample random generator (MoGe draws the batch's patches from one pool), so a sample's loss does
+not depend on the batch it is in.
 """
 
 from __future__ import annotations
@@ -154,12 +156,21 @@ def local_point_loss(
     return torch.stack(losses)
 
 
+MOGE_PATCH_POINTS = 32  # the valid points MoGe's affine_invariant_local_loss needs in a patch
+
+
 @dataclass(frozen=True)
 class _PatchGrid:
-    """The alignment grid of the local patches: its side and rule."""
+    """The alignment grid of the local patches: its side and rule (the protocol's name)."""
 
     resolution: int
     rule: str
+
+    def min_points(self, window: int) -> int:
+        """The valid points a patch of ``window`` pixels needs to be kept (module docstring)."""
+        if self.rule == "moge":
+            return MOGE_PATCH_POINTS
+        return min(MOGE_PATCH_POINTS, math.ceil(window / 2))
 
 
 def _local_loss_one(pred, gt, mask, focal, global_scale, level, grid: _PatchGrid, num_patches, trunc, generator):
@@ -186,7 +197,7 @@ def _local_loss_one(pred, gt, mask, focal, global_scale, level, grid: _PatchGrid
     patch_mask &= _squared_distance(gt_patch, anchor_points[:, None, None]) <= patch_radius[:, None, None].square()
 
     window = (2 * radius_2d + 1) ** 2
-    keep = patch_mask.sum((1, 2)) >= min(32, math.ceil(window / 2))
+    keep = patch_mask.sum((1, 2)) >= grid.min_points(window)
     if not bool(keep.any()):
         return zero
     patch_i, patch_j, patch_mask = patch_i[keep], patch_j[keep], patch_mask[keep]

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import surge_ops
+from tests.seeding import fresh_seed
 from tests.surge.metric_reference import CELLS
 from surge.data.synthetic import render_scene
 from surge.geometry.alignment import align_points_scale_z_shift
@@ -185,6 +186,64 @@ def test_loss_grids_follow_the_protocol_and_moge_is_the_default():
         LossSet(protocol="exact")
     with pytest.raises(ValueError, match="protocol"):
         global_point_loss(pred, gt, mask, protocol="MoGe")
+
+
+def plane_whose_balls_hold(side: int, level: int, spread: float, seed: int):
+    """(gt [1, side, side, 3], focal [1]) of a fronto-parallel plane at a random depth and pixel pitch,
+    where L_loc's 3-D ball of ``level`` has a radius of ``0.5 / level * diagonal / spread`` pixels: the
+    focal handed to the loss is ``spread`` times the plane's own."""
+    g = torch.Generator().manual_seed(seed)
+    depth, pitch = 1 + 4 * torch.rand((), generator=g, dtype=D), 0.01 + 0.04 * torch.rand((), generator=g, dtype=D)
+    offsets = torch.arange(side, dtype=D) + 0.5 - side / 2
+    rows, cols = torch.meshgrid(offsets, offsets, indexing="ij")
+    gt = torch.stack([cols * pitch, rows * pitch, torch.full_like(rows, float(depth))], -1)[None]
+    focal = depth / (pitch * math.hypot(side, side)) * spread
+    return gt, focal.reshape(1)
+
+
+def jittered(gt, seed):
+    """``gt`` moved by a fifth of its pixel pitch at random: noise on the scale of a patch, not of the depth."""
+    pitch = gt[0, 0, 1, 0] - gt[0, 0, 0, 0]
+    return gt + 0.2 * pitch * torch.randn(gt.shape, generator=torch.Generator().manual_seed(seed), dtype=D)
+
+
+def test_loc16_on_a_64_map_needs_32_points_under_moge_and_half_the_window_under_surge():
+    """Level 16 on 64 x 64: 7 x 7 windows. A ball of radius 2.83 / spread pixels holds the 25 pixels
+    within sqrt(8) of its anchor for spread in (0.943, 1): MoGe's affine_invariant_local_loss needs 32
+    valid points and keeps none of these patches, "surge" keeps them (ceil(49 / 2) = 25)."""
+    spread = 0.95 + 0.045 * float(torch.rand(()))
+    gt, focal = plane_whose_balls_hold(64, 16, spread, fresh_seed(1))
+    mask = torch.ones(1, 64, 64, dtype=torch.bool)
+    kwargs = dict(level=16, align_resolution=8, num_patches=64)
+    loss = {}
+    for protocol in ("moge", "surge"):
+        pred = jittered(gt, fresh_seed(2)).requires_grad_()
+        loss[protocol] = local_point_loss(pred, gt, mask, focal, torch.ones(1, dtype=D), generators=gens(1, fresh_seed(3)),
+                                          protocol=protocol, **kwargs)
+        loss[protocol].sum().backward()
+        if protocol == "moge":
+            assert torch.equal(loss["moge"], torch.zeros(1, dtype=D)) and torch.equal(pred.grad, torch.zeros_like(pred))
+        else:
+            assert loss["surge"] > 0 and pred.grad.abs().sum() > 0
+    # Balls that hold the whole 7 x 7 window (radius > 3 sqrt(2)): MoGe's rule keeps them too.
+    gt, focal = plane_whose_balls_hold(64, 16, 0.6, fresh_seed(4))
+    pred = jittered(gt, fresh_seed(5))
+    assert local_point_loss(pred, gt, mask, focal, torch.ones(1, dtype=D), generators=gens(1), protocol="moge", **kwargs) > 0
+
+
+def test_protocols_agree_where_the_grids_pick_the_same_pixels_and_windows_hold_32_points():
+    """At an integer window-to-grid ratio both grid rules pick the same pixels, and a 25 x 25 window
+    (level 4 on 64 x 64) needs 32 points under both: the two protocols give the same loss."""
+    seed = fresh_seed(6)
+    gt, mask, K = batch(seeds=(seed % 1000, seed % 1000 + 1), size=(64, 64))
+    pred = noisy(gt, mask, seed=seed)
+    focal = focal_from_intrinsics(K)
+    radius = math.ceil(0.5 / 4 * math.hypot(64, 64))
+    kwargs = dict(level=4, align_resolution=2 * radius + 1, num_patches=8)
+    moge, surge = (local_point_loss(pred, gt, mask, focal, torch.ones(2, dtype=D), generators=gens(2, seed), protocol=p, **kwargs)
+                   for p in ("moge", "surge"))
+    assert (moge > 0).all()
+    torch.testing.assert_close(moge, surge, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("protocol", ["moge", "surge"])
