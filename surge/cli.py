@@ -129,6 +129,9 @@ def run_infer(args: argparse.Namespace) -> int:
     base = args.input if args.input.is_dir() else args.input.parent
     created = CreatedFolders()
     ensure_writable(args.out, created)
+    # Before planning: a result an interrupted run had set aside comes back first, and staging folders
+    # whose writers are gone go whether or not this run gets to its end.
+    remove_leftovers_below(args.out)
     try:
         plan = plan_result_folders(images, base, args.out)
         model = load_model(args.checkpoint, device)

@@ -8,22 +8,27 @@ in the place of another input's result.
   ``camera.json`` names the image it came from: ``x.png`` there, ``x.jpg`` now), or by something in
   ``OUT`` that is not a result. Then it is named after the whole file name (``OUT/x.jpg``,
   ``OUT/a.png``). A result is replaced only by a new result of the same image (same relative path).
-* Writes (:func:`write_atomically`): into a hidden ``.NAME.partial-PID-*`` folder beside the target,
-  renamed into place when complete; an older result of the same name is set aside as
-  ``.NAME.old-PID-*`` and deleted only once the new one is in place.
-* Leftovers of an interrupted run (:func:`remove_leftovers`): a later run removes the ``.partial-``
-  folders of processes that no longer run, and puts back an ``.old-`` result whose replacement never
-  arrived.
+* Writes (:func:`write_atomically`): into a hidden ``.NAME.partial-PID-HOST-*`` folder beside the
+  target (``HOST``: a tag of the writer's host name), renamed into place when complete; an older
+  result of the same name is set aside as ``.NAME.old-PID-HOST-*`` and deleted only once the new one
+  is in place.
+* Leftovers of an interrupted run (:func:`remove_leftovers`): a later run (``surge infer`` cleans its
+  output folder when it starts and when it ends) removes the ``.partial-`` folders whose writer no
+  longer runs on this host, and puts back an ``.old-`` result whose replacement never arrived. A
+  folder of a live writer, of one on another host (whose processes cannot be seen from here), or one
+  holding anything that is not a result file is never touched.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import hashlib
 import json
 import os
 import re
 import shutil
+import socket
 import tempfile
 from pathlib import Path
 from typing import Callable, Iterable
@@ -33,7 +38,8 @@ RESULT_FILES = frozenset({"depth_map_colorized.png", "point_map.npy", "point_map
                           "point_cloud.ply", "mesh.glb", "camera.json"})
 COMPLETE_MARKER = "camera.json"  # written last
 SOURCE_KEY = "image"  # camera.json's record of the image (relative to the input folder) the result is of
-_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[^/]*$")
+# Names of earlier releases lack the host tag, the first ones the pid too: such a writer counts as this host's.
+_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-(?:h(?P<host>[0-9a-f]{8})-)?)?[^/-]*$")
 
 
 class ResultFolderError(Exception):
@@ -128,6 +134,11 @@ class CreatedFolders:
                 path.rmdir()  # only succeeds when empty
 
 
+def host_tag(name: str | None = None) -> str:
+    """8 hex digits of the host name: a writer's pid means something only on its own host."""
+    return hashlib.sha1((socket.gethostname() if name is None else name).encode()).hexdigest()[:8]
+
+
 def _process_alive(pid: int) -> bool:
     if pid == os.getpid():
         return False  # ours, from this run's own earlier, failed attempt: nothing writes it now
@@ -140,18 +151,36 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
+def _writer_gone(match: re.Match) -> bool:
+    if match["host"] is not None and match["host"] != host_tag():
+        return False  # another host's process: alive or not, it cannot be seen from here
+    return match["pid"] is None or not _process_alive(int(match["pid"]))
+
+
+def _holds_only_ours(entry: Path, kind: str, name: str) -> bool:
+    """A staging folder holds result files only; a retired one nothing, or the result it set aside."""
+    try:
+        inside = list(entry.iterdir())
+    except OSError:
+        return False
+    if kind == "partial":
+        return all(item.name in RESULT_FILES and not item.is_dir() for item in inside)
+    return all(item.name == name and not item.is_symlink() and is_result_folder(item) for item in inside)
+
+
 def remove_leftovers(folder: Path, name: str | None = None) -> None:
-    """Deletes the ``.partial-`` folders in ``folder`` (of result ``name``, or of any) that no live
-    process writes; puts an ``.old-`` result back where its replacement never arrived, else deletes it."""
+    """Deletes the ``.partial-`` folders in ``folder`` (of result ``name``, or of any) whose writer is
+    gone from this host; puts an ``.old-`` result back where its replacement never arrived, else deletes
+    it. Folders of the leftover names that hold anything else are left alone."""
     try:
         entries = list(folder.iterdir())
     except OSError:
         return
     for entry in entries:
         match = _LEFTOVER.match(entry.name)
-        if not match or not entry.is_dir() or (name is not None and match["name"] != name):
+        if not match or entry.is_symlink() or not entry.is_dir() or (name is not None and match["name"] != name):
             continue
-        if match["pid"] is not None and _process_alive(int(match["pid"])):
+        if not _writer_gone(match) or not _holds_only_ours(entry, match["kind"], match["name"]):
             continue
         target = folder / match["name"]
         retired = entry / match["name"]
@@ -173,7 +202,7 @@ def write_atomically(target: Path, write: Callable[[Path], None], created: Creat
     leaves ``target`` as it was."""
     created.make(target.parent)
     remove_leftovers(target.parent, target.name)
-    prefix = f".{target.name}.%s-{os.getpid()}-"
+    prefix = f".{target.name}.%s-{os.getpid()}-h{host_tag()}-"
     staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=prefix % "partial"))
     staging.chmod(0o777 & ~_umask())  # mkdtemp makes it private; a result folder should not be
     retired = None

@@ -139,6 +139,56 @@ def test_leftovers_of_an_interrupted_run_are_cleaned_by_the_next(checkpoint, tmp
     assert no_leftovers(out) and result_folders(out) == ["photo"]
 
 
+WRITER = """
+import sys, time
+from surge import cli
+
+def write_outputs(folder, *args):
+    (folder / "point_map.npy").write_bytes(b"half")
+    print(folder.name, flush=True)
+    time.sleep(120)
+
+cli.write_outputs = write_outputs
+cli.main(sys.argv[1:])
+"""
+
+
+def test_a_killed_writers_staging_folder_is_kept_while_it_runs_and_removed_after(checkpoint, tmp_path, capsys, monkeypatch):
+    """A real `surge infer` process, killed while it writes: its hidden staging folder stays while the
+    process lives, whatever another run does, and the next run removes it even if that run fails."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import surge
+
+    first, second = save(tmp_path / "in" / "first.png"), save(tmp_path / "in2" / "second.png")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(surge.__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, "infer", str(first), "--checkpoint", str(checkpoint), "--out",
+                               str(out), "--tokens", "16", "--device", "cpu"], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        staging = out / writer.stdout.readline().strip()
+        assert staging.name.startswith(".first.partial-") and (staging / "point_map.npy").is_file()
+        assert run(capsys, second, "--checkpoint", checkpoint, "--out", out)[0] == 0
+        assert staging.is_dir() and result_folders(out) == ["second"]  # its writer lives
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait(timeout=60)
+        writer.stdout.close()
+    assert staging.is_dir()  # nothing of a killed process cleans up after it
+
+    def failing_infer(self, image, **options):
+        raise RuntimeError("a fault after the start")
+
+    monkeypatch.setattr(SurGe, "infer", failing_infer)
+    code, _, err = run(capsys, first, "--checkpoint", checkpoint, "--out", out)
+    assert code == 2 and "a fault after the start" in err
+    assert no_leftovers(out) and result_folders(out) == ["second"]
+
+
 @pytest.mark.parametrize("fault", [KeyboardInterrupt, MemoryError])
 def test_a_fault_while_writing_leaves_no_partial_folder(checkpoint, tmp_path, capsys, monkeypatch, fault):
     images = tmp_path / "images"

@@ -142,6 +142,34 @@ def test_leftovers_of_dead_runs_are_removed_and_live_ones_kept(tmp_path):
     assert (tmp_path / "z" / "camera.json").is_file() and (tmp_path / ".notes.partial").is_file()
 
 
+def test_staging_folders_name_their_writer_and_its_host(tmp_path, monkeypatch):
+    seen = []
+    write_atomically(tmp_path / "x", lambda folder: seen.append(folder.name) or ok_write()(folder), CreatedFolders())
+    match = result_folders._LEFTOVER.match(seen[0])
+    assert (match["name"], match["kind"], int(match["pid"]), match["host"]) == ("x", "partial", os.getpid(), result_folders.host_tag())
+    assert result_folders.host_tag("another-host") != result_folders.host_tag()
+
+
+def test_only_our_staging_folders_of_writers_gone_from_this_host_are_removed(tmp_path):
+    dead, live, here = dead_pid(), os.getppid(), result_folders.host_tag()
+    elsewhere = result_folders.host_tag(f"elsewhere-{os.urandom(4).hex()}")
+    files(tmp_path, [f".a.partial-{dead}-h{here}-k3j4/point_map.npy",  # gone from this host: removed
+                     f".b.partial-{live}-h{here}-k3j4/point_map.npy",  # alive: kept
+                     f".c.partial-{dead}-h{elsewhere}-k3j4/point_map.npy",  # another host's: cannot tell, kept
+                     f".d.partial-{dead}-h{here}-k3j4/notes.txt",  # not a result file: not ours, kept
+                     f".e.old-{dead}-h{here}-k3j4/e/camera.json",  # a result set aside and never replaced: put back
+                     f".f.old-{dead}-h{here}-k3j4/f/mine/notes.txt",  # set aside, but not a result: kept
+                     f".g.partial-{dead}-h{here}-k3j4-x/camera.json"])  # not a name we make: kept
+    (tmp_path / f".h.partial-{dead}-h{here}-k3j4").symlink_to(tmp_path / f".a.partial-{dead}-h{here}-k3j4")
+    (tmp_path / f".i.partial-{dead}-h{here}-k3j4" / "camera.json").mkdir(parents=True)  # a folder of a file's name
+    remove_leftovers(tmp_path)
+    assert leftovers(tmp_path) == sorted([f".b.partial-{live}-h{here}-k3j4", f".c.partial-{dead}-h{elsewhere}-k3j4",
+                                          f".d.partial-{dead}-h{here}-k3j4", f".f.old-{dead}-h{here}-k3j4",
+                                          f".g.partial-{dead}-h{here}-k3j4-x", f".h.partial-{dead}-h{here}-k3j4",
+                                          f".i.partial-{dead}-h{here}-k3j4"])
+    assert (tmp_path / "e" / "camera.json").is_file() and not (tmp_path / "f").exists()
+
+
 def test_created_folders_that_stay_empty_are_removed(tmp_path):
     created = CreatedFolders()
     created.make(tmp_path / "a" / "b" / "c")
