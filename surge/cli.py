@@ -24,8 +24,8 @@ import numpy as np
 
 from .inference.checks import FOV_RANGE_DEGREES, MIN_IMAGE_SIDE
 from .inference.precision import DECODER_PRECISIONS, DEFAULT_DECODER_PRECISION
-from .result_folders import (SOURCE_KEY, CreatedFolders, ResultFolderError, is_complete, plan_result_folders,
-                             remove_leftovers_below, source_name, write_atomically)
+from .result_folders import (COMPLETE_MARKER, SOURCE_KEY, CreatedFolders, ResultFolderError, is_complete,
+                             plan_result_folders, remove_leftovers_below, source_name, write_atomically)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 # Point maps and normal maps are in OpenCV camera space (RDF); PLY and GLB in the glTF/trimesh
@@ -173,27 +173,33 @@ def check_token_grids(model, sizes: dict[Path, tuple[int, int]], options: dict) 
 def infer_images(model, plan: dict[Path, Path], base: Path, args, options: dict, created: CreatedFolders) -> None:
     from tqdm import tqdm
 
+    missing = MissingFiles()  # one per run: each optional file is warned about once
     with tqdm(plan.items(), desc="surge infer", unit="image", disable=len(plan) < 2) as progress:  # closed before any error
         for done, (path, target) in enumerate(progress):
-            infer_image(model, path, source_name(path.relative_to(base)), target, done, args, options, created)
+            infer_image(model, path, source_name(path.relative_to(base)), target, done, args, options, created, missing)
 
 
 def infer_image(model, path: Path, source: str, target: Path, done: int, args, options: dict,
-                created: CreatedFolders) -> None:
+                created: CreatedFolders, missing: MissingFiles) -> None:
     import torch
 
     colors, pixels = read_image(path)
+    not_written: dict[str, NotWritten] = {}
     try:
         result = model.infer(torch.from_numpy(pixels).permute(2, 0, 1), **options)
         if not bool(result["mask"].any()):
             raise ValueError("the prediction has no valid point (every depth is non-finite or <= 0)")
-        write_atomically(target, lambda folder: write_outputs(folder, colors, result, args.mesh_edge_tolerance, source),
-                         created)
+
+        def write(folder: Path) -> None:
+            not_written.update(write_outputs(folder, colors, result, args.mesh_edge_tolerance, source) or {})
+
+        write_atomically(target, write, created)
     except CLIError:
         raise
     except Exception as error:  # noqa: BLE001 -- one line for the user, whatever the cause
         kept = f"; the {done} result(s) before it are in {args.out}" if done else ""
         raise CLIError(f"{path}: {_one_line(error)}{kept}") from None
+    missing.report(not_written, source)
 
 
 def _one_line(error: BaseException) -> str:
@@ -315,9 +321,11 @@ def load_model(checkpoint: Path, device):
         raise CLIError(str(error)) from None
 
 
-def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_tolerance: float, source: str | None = None) -> None:
-    """The result files of one image into ``folder``; camera.json (written last) records ``source``, the
-    image's path relative to the input folder, so that a later run never replaces it with another image's."""
+def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_tolerance: float,
+                  source: str | None = None) -> dict[str, NotWritten]:
+    """The result files of one image into ``folder``; returns the optional ones it could not write, by
+    name. camera.json (written last) records ``source``, the image's path relative to the input folder,
+    so that a later run never replaces it with another image's result, and which files the folder holds."""
     from PIL import Image
 
     from .geometry import intrinsics_to_fov, normals_to_rgb, point_map_normals
@@ -331,13 +339,23 @@ def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_toler
         image = np.asarray(Image.fromarray(image).resize(points_np.shape[1::-1], Image.BILINEAR))
 
     masked_points = np.where(mask_np[..., None], points_np, np.nan).astype(np.float32)
-    np.save(folder / "point_map.npy", masked_points)
-    write_exr(folder / "point_map.exr", masked_points)
-    Image.fromarray(colorize_depth(depth_np, mask_np)).save(folder / "depth_map_colorized.png")
-    Image.fromarray(normals_to_rgb(normals, normal_mask).cpu().numpy()).save(folder / "point_normals_map.png")
     keep = mask_np & normal_mask_np
-    write_ply(folder / "point_cloud.ply", points_np[keep] * RDF_TO_RUB, normals_np[keep] * RDF_TO_RUB, image[keep])
-    write_glb(folder / "mesh.glb", points_np, depth_np, keep, image, normals_np, mesh_edge_tolerance)
+    writes = {
+        "point_map.npy": lambda path: np.save(path, masked_points),
+        "point_map.exr": lambda path: write_exr(path, masked_points),
+        "depth_map_colorized.png": lambda path: Image.fromarray(colorize_depth(depth_np, mask_np)).save(path),
+        "point_normals_map.png": lambda path: Image.fromarray(normals_to_rgb(normals, normal_mask).cpu().numpy()).save(path),
+        "point_cloud.ply": lambda path: write_ply(path, points_np[keep] * RDF_TO_RUB, normals_np[keep] * RDF_TO_RUB, image[keep]),
+        "mesh.glb": lambda path: write_glb(path, points_np, depth_np, keep, image, normals_np, mesh_edge_tolerance),
+    }
+    written, not_written = [], {}
+    for name, write in writes.items():
+        try:
+            write(folder / name)
+        except NotWritten as why:  # only the optional writers raise it: a result never fails for them
+            not_written[name] = why
+        else:
+            written.append(name)
 
     K = result["intrinsics"].double().cpu()
     fov_x, fov_y = (np.degrees(v.item()) for v in intrinsics_to_fov(K))
@@ -348,8 +366,11 @@ def write_outputs(folder: Path, image: np.ndarray, result: dict, mesh_edge_toler
         "intrinsics_normalized": K.tolist(),
         "intrinsics_pixels": pixel_intrinsics(K.numpy(), width, height).tolist(),
         "frames": {"point_map": "OpenCV (x right, y down, z forward)", "point_cloud.ply, mesh.glb": "x right, y up, z backward"},
+        "files": sorted([*written, COMPLETE_MARKER]),
+        "files_not_written": {name: why.describe() for name, why in sorted(not_written.items())},
     }
-    (folder / "camera.json").write_text(json.dumps(camera, indent=2) + "\n")
+    (folder / COMPLETE_MARKER).write_text(json.dumps(camera, indent=2) + "\n")
+    return not_written
 
 
 def pixel_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -385,16 +406,114 @@ def colormap(values: np.ndarray) -> np.ndarray:
         return np.stack([np.interp(values, positions, anchors[:, c]) for c in range(3)], axis=-1)
 
 
-def write_exr(path: Path, points: np.ndarray) -> None:
-    """float32 XYZ as an OpenEXR image (R=x, G=y, B=z), where OpenCV is installed with EXR support."""
-    os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+# ------------------------------------------------------------------------- optional result files
+
+
+class NotWritten(Exception):
+    """An optional result file that is left out of a result: why, and the one command that would let it
+    be written (None where no package would: the data gave nothing to write)."""
+
+    def __init__(self, reason: str, install: str | None = None):
+        super().__init__(reason)
+        self.reason, self.install = reason, install
+
+    def describe(self) -> str:
+        return f"{self.reason} ({self.install})" if self.install else self.reason
+
+
+class MissingFiles:
+    """What a run tells about the optional files it leaves out: one warning per file and run, at the
+    first image that lacks it (a folder of images would otherwise repeat it for each); a file the data
+    left nothing to write for (a mesh without a triangle) is noted for each image."""
+
+    def __init__(self):
+        self.warned: set[str] = set()
+
+    def report(self, not_written: dict[str, NotWritten], source: str) -> None:
+        for name, why in not_written.items():
+            if why.install is None:
+                _message(f"surge infer: note: no {name} for {source}: {why.reason}")
+            elif name not in self.warned:
+                self.warned.add(name)
+                _message(f"surge infer: warning: results are written without {name} ({why.reason}); to write it: "
+                         f"{why.install}")
+
+
+def _message(text: str) -> None:
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stderr)  # keeps a running progress bar whole
+
+
+EXR_INSTALL = "pip install openexr"
+GLB_INSTALL = "pip install trimesh"
+
+
+def write_exr(path: Path, points: np.ndarray) -> str:
+    """float32 XYZ as an OpenEXR image (R = x, G = y, B = z; lossless): through the OpenEXR bindings,
+    else through OpenCV where its build has a working EXR codec (OpenCV 5's wheels have none); else
+    NotWritten, naming what each lacks. Returns which of them wrote it."""
+    failures = []
+    for writer in (_exr_by_openexr, _exr_by_opencv):
+        try:
+            return writer(path, points)
+        except _Unusable as why:
+            path.unlink(missing_ok=True)  # a writer that failed half-way leaves no broken file behind
+            failures.append(str(why))
+    raise NotWritten("; ".join(failures), EXR_INSTALL)
+
+
+class _Unusable(Exception):
+    """One way of writing a file that does not work here (its reason is the message)."""
+
+
+def _optional_import(module: str, package: str):
+    """The module, or _Unusable saying that it is missing or broken (a broken install must not fail a result)."""
+    import importlib
+
     try:
-        import cv2
+        return importlib.import_module(module)
     except ImportError:
-        return
-    # OpenCV stores channels as BGR: reverse so that R holds x.
-    if not cv2.imwrite(str(path), points[..., ::-1].copy(), [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT]):
-        raise CLIError(f"OpenCV could not write {path.name} (built without OpenEXR?)")
+        raise _Unusable(f"{package} is not installed") from None
+    except Exception as error:  # noqa: BLE001
+        raise _Unusable(f"{package} fails to import ({_one_line(error)})") from None
+
+
+def _exr_by_openexr(path: Path, points: np.ndarray) -> str:
+    OpenEXR = _optional_import("OpenEXR", "OpenEXR")
+    version = f"OpenEXR {_distribution_version('openexr')}"
+    channels = {name: np.ascontiguousarray(points[..., axis]) for axis, name in enumerate("RGB")}
+    try:
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(header, channels) as exr:
+            exr.write(str(path))
+    except Exception as error:  # noqa: BLE001 -- an API change of a new release skips the file, never the result
+        raise _Unusable(f"{version} could not write it ({_one_line(error)})") from None
+    return version
+
+
+def _exr_by_opencv(path: Path, points: np.ndarray) -> str:
+    # OpenCV 4 keeps its EXR codec off unless this is set before the codec is first used.
+    os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+    cv2 = _optional_import("cv2", "OpenCV")
+    version = getattr(cv2, "__version__", "of unknown version")
+    try:
+        # OpenCV stores channels as BGR: reversed, R holds x.
+        written = cv2.imwrite(str(path), points[..., ::-1].copy(), [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT])
+    except Exception:  # noqa: BLE001 -- cv2.error "could not find a writer for the specified extension"
+        written = False
+    if not written:
+        raise _Unusable(f"OpenCV {version} has no working EXR codec")
+    return f"OpenCV {version}"
+
+
+def _distribution_version(name: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "of unknown version"
 
 
 def write_ply(path: Path, points: np.ndarray, normals: np.ndarray, colors: np.ndarray) -> None:
@@ -432,31 +551,36 @@ def grid_triangles(valid: np.ndarray, depth: np.ndarray, tolerance: float) -> np
 
 
 def write_glb(path: Path, points, depth, valid, image, normals, tolerance: float) -> None:
-    """A vertex-coloured triangle mesh of the point map, where trimesh is installed."""
+    """A vertex-coloured triangle mesh of the point map, where trimesh is installed (else NotWritten)."""
     try:
-        import trimesh
-    except ImportError:
-        return
+        trimesh = _optional_import("trimesh", "trimesh")
+    except _Unusable as why:
+        raise NotWritten(str(why), GLB_INSTALL) from None
     faces = grid_triangles(valid, depth, tolerance)
     if len(faces) == 0:
-        print(f"surge infer: note: no mesh for {path.parent.name.split('.partial-')[0].lstrip('.')}: every 2x2 block "
-              f"is invalid or spans a depth jump above --mesh-edge-tolerance {tolerance}", file=sys.stderr)
-        return
+        raise NotWritten(f"every 2x2 block is invalid or spans a depth jump above --mesh-edge-tolerance {tolerance}")
     used, faces = np.unique(faces, return_inverse=True)
-    mesh = trimesh.Trimesh(
-        vertices=points.reshape(-1, 3)[used] * RDF_TO_RUB, faces=faces.reshape(-1, 3),
-        vertex_colors=image.reshape(-1, 3)[used], vertex_normals=normals.reshape(-1, 3)[used] * RDF_TO_RUB,
-        process=False,
-    )
-    mesh.export(path)
+    try:
+        mesh = trimesh.Trimesh(
+            vertices=points.reshape(-1, 3)[used] * RDF_TO_RUB, faces=faces.reshape(-1, 3),
+            vertex_colors=image.reshape(-1, 3)[used], vertex_normals=normals.reshape(-1, 3)[used] * RDF_TO_RUB,
+            process=False,
+        )
+        mesh.export(path)
+    except Exception as error:  # noqa: BLE001 -- an API change of a new release skips the file, never the result
+        path.unlink(missing_ok=True)
+        raise NotWritten(f"trimesh {getattr(trimesh, '__version__', 'of unknown version')} could not write it "
+                         f"({_one_line(error)})", "pip install --upgrade trimesh") from None
 
 
 INFER = Command(
     help="predict depth, a point map, normals, a point cloud and a mesh for images",
     description="Runs a SurGe checkpoint on one image or a folder of images. Per image it writes a folder with "
                 "depth_map_colorized.png, point_map.npy (float32 H x W x 3, NaN where invalid), point_map.exr "
-                "(with OpenCV), point_normals_map.png, point_cloud.ply (binary, with normals and colours), "
-                "mesh.glb (with trimesh) and camera.json (intrinsics, field of view).",
+                "(with OpenEXR: pip install openexr; or an OpenCV with an EXR codec), point_normals_map.png, "
+                "point_cloud.ply (binary, with normals and colours), mesh.glb (with trimesh: pip install trimesh) "
+                "and camera.json (intrinsics, field of view, the files written). An optional file that cannot "
+                "be written here is left out with one warning per run.",
     epilog=textwrap.dedent("""\
         examples:
           surge infer photo.jpg --checkpoint checkpoints/surge-large --out results
@@ -486,8 +610,11 @@ def run_info(args: argparse.Namespace) -> int:
     from . import __version__
 
     print(f"surge {__version__}  (python {platform.python_version()}, {platform.platform()})")
-    for name in ("torch", "triton", "natten", "numpy", "safetensors", "PIL", "cv2", "trimesh", "matplotlib"):
+    for name in ("torch", "triton", "natten", "numpy", "safetensors", "PIL", "OpenEXR", "cv2", "trimesh", "matplotlib"):
         print(f"  {name:12s} {_version(name)}")
+    print("optional result files of surge infer:")
+    for name, writer in optional_writers().items():
+        print(f"  {name:13s} {writer}")
     print("devices:")
     print("  cpu")
     if torch.cuda.is_available():
@@ -503,6 +630,23 @@ def run_info(args: argparse.Namespace) -> int:
         for backend, reason in backends.items():
             print(f"    {backend:8s} {'available' if reason is None else 'unavailable: ' + reason}")
     return 0
+
+
+def optional_writers() -> dict[str, str]:
+    """Each optional result file: what writes it here, or why nothing does and the command that would.
+    EXR is probed by writing one, since an installed OpenCV may lack the codec."""
+    writers = {}
+    with tempfile.TemporaryDirectory() as folder:
+        try:
+            writers["point_map.exr"] = f"written by {write_exr(Path(folder) / 'probe.exr', np.zeros((2, 2, 3), np.float32))}"
+        except NotWritten as why:
+            writers["point_map.exr"] = f"not written: {why.describe()}"
+    try:
+        trimesh = _optional_import("trimesh", "trimesh")
+        writers["mesh.glb"] = f"written by trimesh {getattr(trimesh, '__version__', 'of unknown version')}"
+    except _Unusable as why:
+        writers["mesh.glb"] = f"not written: {why} ({GLB_INSTALL})"
+    return writers
 
 
 def _version(module: str) -> str:

@@ -77,10 +77,13 @@ def check_result(folder, height, width):
     if "mesh.glb" in names:
         trimesh = pytest.importorskip("trimesh")
         assert len(trimesh.load(folder / "mesh.glb").geometry) == 1
+    # The manifest lists what the folder holds; each optional file is either there or said to be missing.
+    assert set(camera["files"]) == names
+    assert set(camera["files_not_written"]) == {"point_map.exr", "mesh.glb"} - names
     try:
-        import cv2  # noqa: F401
+        import OpenEXR  # noqa: F401
     except ImportError:
-        assert "point_map.exr" not in names
+        pass
     else:
         assert "point_map.exr" in names
 

@@ -43,9 +43,11 @@ def run(capsys, *args, tokens="16"):
 
 
 def messages(err: str) -> list[str]:
-    """stderr without the progress bar's lines."""
+    """stderr without the progress bar's lines and the warnings about optional files this environment
+    cannot write (tests/surge/test_cli_outputs.py checks those)."""
     bar = re.compile(r"\| *\d+/\d+ \[")  # tqdm's "| 1/2 [00:01<00:01, ...]"
-    return [line for line in err.replace("\r", "\n").splitlines() if line.strip() and not bar.search(line)]
+    return [line for line in err.replace("\r", "\n").splitlines()
+            if line.strip() and not bar.search(line) and not line.startswith("surge infer: warning: results are written without")]
 
 
 def one_line_error(err: str, *fragments: str) -> None:
