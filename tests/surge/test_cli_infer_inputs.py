@@ -43,9 +43,11 @@ def run(capsys, *args, tokens="16"):
 
 
 def messages(err: str) -> list[str]:
-    """stderr without the progress bar's lines."""
+    """stderr without the progress bar's lines and the warnings about optional files this environment
+    cannot write (tests/surge/test_cli_outputs.py checks those)."""
     bar = re.compile(r"\| *\d+/\d+ \[")  # tqdm's "| 1/2 [00:01<00:01, ...]"
-    return [line for line in err.replace("\r", "\n").splitlines() if line.strip() and not bar.search(line)]
+    return [line for line in err.replace("\r", "\n").splitlines()
+            if line.strip() and not bar.search(line) and not line.startswith("surge infer: warning: results are written without")]
 
 
 def one_line_error(err: str, *fragments: str) -> None:
@@ -137,6 +139,56 @@ def test_leftovers_of_an_interrupted_run_are_cleaned_by_the_next(checkpoint, tmp
     (out / "sub" / ".other.partial-q1w2e3").mkdir(parents=True)  # an older run's naming, another image
     assert run(capsys, image, "--checkpoint", checkpoint, "--out", out)[0] == 0
     assert no_leftovers(out) and result_folders(out) == ["photo"]
+
+
+WRITER = """
+import sys, time
+from surge import cli
+
+def write_outputs(folder, *args):
+    (folder / "point_map.npy").write_bytes(b"half")
+    print(folder.name, flush=True)
+    time.sleep(120)
+
+cli.write_outputs = write_outputs
+cli.main(sys.argv[1:])
+"""
+
+
+def test_a_killed_writers_staging_folder_is_kept_while_it_runs_and_removed_after(checkpoint, tmp_path, capsys, monkeypatch):
+    """A real `surge infer` process, killed while it writes: its hidden staging folder stays while the
+    process lives, whatever another run does, and the next run removes it even if that run fails."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import surge
+
+    first, second = save(tmp_path / "in" / "first.png"), save(tmp_path / "in2" / "second.png")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(surge.__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, "infer", str(first), "--checkpoint", str(checkpoint), "--out",
+                               str(out), "--tokens", "16", "--device", "cpu"], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        staging = out / writer.stdout.readline().strip()
+        assert staging.name.startswith(".first.partial-") and (staging / "point_map.npy").is_file()
+        assert run(capsys, second, "--checkpoint", checkpoint, "--out", out)[0] == 0
+        assert staging.is_dir() and result_folders(out) == ["second"]  # its writer lives
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait(timeout=60)
+        writer.stdout.close()
+    assert staging.is_dir()  # nothing of a killed process cleans up after it
+
+    def failing_infer(self, image, **options):
+        raise RuntimeError("a fault after the start")
+
+    monkeypatch.setattr(SurGe, "infer", failing_infer)
+    code, _, err = run(capsys, first, "--checkpoint", checkpoint, "--out", out)
+    assert code == 2 and "a fault after the start" in err
+    assert no_leftovers(out) and result_folders(out) == ["second"]
 
 
 @pytest.mark.parametrize("fault", [KeyboardInterrupt, MemoryError])
@@ -291,15 +343,28 @@ def test_bad_flag_values_are_one_line_usage_errors(checkpoint, tmp_path, capsys,
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("tokens, fragment", [("1", "num_tokens=1 gives a 0 x 1 token grid"),
-                                              ("1000000", "num_tokens=1000000 needs more memory than this device has")])
-def test_token_budgets_the_model_cannot_run_name_the_allowed_range(checkpoint, tmp_path, capsys, monkeypatch, tokens, fragment):
-    monkeypatch.setattr(checks, "memory_bytes", lambda device: 2**30)
+@pytest.mark.parametrize("tokens, memory, fragment", [
+    ("1", 2**30, "num_tokens=1 gives a 0 x 1 token grid"),
+    ("36", 400_000, "num_tokens=36 needs more memory than this device has"),  # 20 tokens fit, 36 do not
+])
+def test_token_budgets_the_model_cannot_run_name_the_allowed_range(checkpoint, tmp_path, capsys, monkeypatch, tokens,
+                                                                  memory, fragment):
+    monkeypatch.setattr(checks, "memory_bytes", lambda device: memory)
     image = save(tmp_path / "photo.png")
     code, _, err = run(capsys, image, "--checkpoint", checkpoint, "--out", tmp_path / "out", tokens=tokens)
     assert code == 2
     smallest = next(n for n in range(1, 100) if min(token_grid(n, 40 / 30)) >= 3)
     one_line_error(err, "photo.png", fragment, f"num_tokens must be in {smallest}..")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_token_budget_above_the_checkpoints_range_is_refused_before_any_work(checkpoint, tmp_path, capsys):
+    tokens = int(torch.randint(37, 10**7, ()))  # the tiny checkpoint's num_tokens_range is 16..36
+    image = save(tmp_path / "photo.png")
+    code, _, err = run(capsys, image, "--checkpoint", checkpoint, "--out", tmp_path / "out", tokens=str(tokens))
+    assert code == 2
+    one_line_error(err, "photo.png", f"num_tokens={tokens} is above the model's num_tokens_range 16..36",
+                   "num_tokens must be <= 36 ('max')", "For a 30 x 40 image it would take at least")
     assert not (tmp_path / "out").exists()
 
 
