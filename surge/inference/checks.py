@@ -15,7 +15,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor, nn
 
-from ..models.encoder import token_grid
+from ..models.token_grid import decoder_levels, minimum_token_grid, token_grid  # noqa: F401 (re-exported)
 
 MIN_IMAGE_SIDE = 2  # the camera is fitted to the output's pixel grid: a single pixel fixes no focal
 AUTOCAST_DTYPES = (torch.bfloat16, torch.float16)
@@ -103,30 +103,6 @@ def num_tokens(value: Any, token_range: tuple[int, int]) -> int:
 
 
 # ---------------------------------------------------------------------------------- token budget
-
-
-def decoder_levels(decoder: nn.Module) -> list[nn.Module]:
-    """The decoder's modules per resolution level (``PointDecoder.level_modules``), or the decoder as one."""
-    levels = getattr(decoder, "level_modules", None)
-    return list(levels()) if callable(levels) else [decoder]
-
-
-def minimum_token_grid(decoder: nn.Module) -> tuple[int, int]:
-    """The smallest (rows, cols) the decoder runs on: level l works on the grid times 2^l, and each
-    neighborhood attention there needs ``kernel_size * dilation`` tokens per axis (a reflect-padded
-    convolution needs more than its padding)."""
-    need = [1, 1]
-    for level, stage in enumerate(decoder_levels(decoder)):
-        for module in stage.modules():
-            if hasattr(module, "kernel_size") and hasattr(module, "dilation") and not isinstance(module, nn.modules.conv._ConvNd):
-                extents = [k * d for k, d in zip(module.kernel_size, module.dilation)]
-            elif isinstance(module, nn.Conv2d) and module.padding_mode == "reflect":
-                extents = [p + 1 for p in module.padding]
-            else:
-                continue
-            for axis in (0, 1):
-                need[axis] = max(need[axis], math.ceil(extents[axis] / 2**level))
-    return need[0], need[1]
 
 
 def smallest_budget(min_grid: tuple[int, int], aspect_ratio: float) -> int:

@@ -22,17 +22,13 @@ from torch import Tensor, nn
 
 from .. import validation as check
 from .layers import optional_width, per_stage
+from .token_grid import token_grid  # noqa: F401 (re-exported: the encoder's grid rule)
 from .vit import DinoVisionTransformer, remap_dinov2_state_dict, vit_config
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 _DTYPES = {"bfloat16": torch.bfloat16, "bf16": torch.bfloat16, "float16": torch.float16, "fp16": torch.float16}
-
-
-def token_grid(num_tokens: int, aspect_ratio: float) -> tuple[int, int]:
-    """(rows, cols) of the token grid for a budget of ``num_tokens`` and width / height ``aspect_ratio``."""
-    return int((num_tokens / aspect_ratio) ** 0.5), int((num_tokens * aspect_ratio) ** 0.5)
 
 
 def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:

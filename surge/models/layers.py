@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .. import validation as check
+from .token_grid import minimum_token_grid
 
 UPSAMPLE_MODES = ("conv_transpose", "pixel_shuffle", "nearest", "bilinear")
 PADDING_MODES = ("zeros", "reflect", "replicate", "circular")
@@ -226,9 +227,7 @@ class PointDecoder(nn.Module):
     def smallest_grid(self) -> tuple[int, int]:
         """The smallest stage-1 token grid (rows, cols) the decoder runs on: every neighbourhood
         attention of level l needs ``kernel_size * dilation`` tokens per axis of the grid times 2^l
-        (``surge.inference.checks.minimum_token_grid``)."""
-        from ..inference.checks import minimum_token_grid
-
+        (``surge.models.token_grid.minimum_token_grid``)."""
         return minimum_token_grid(self)
 
     def _check_features(self, features: Sequence[Tensor | None]) -> None:
