@@ -11,13 +11,10 @@ iterations after 10 warm-ups, device-synchronised, ``torch.compile(dynamic=True)
   in the backward, for both decoders).
 * precision policies: ``fp32-strict`` (no TF32 anywhere), ``fp32`` (torch defaults: cuDNN TF32 on,
   matmul TF32 off -- the paper's decoder setting), ``tf32`` (both on), ``bf16`` (autocast).
-* NAD attention backends: ``cuda`` / ``triton`` / ``torch`` run the fused ``na2d_qknorm_rope`` op with
-  that backend; ``natten`` runs the unfused chain the released model runs (LayerNorm + RoPE +
-  ``natten.na2d``); ``unfused-<backend>`` runs that chain on ``surge_ops.na2d`` with <backend>;
-  ``cuda-staged`` / ``cuda-prepass`` / ``cuda-key-prepass`` pick where the CUDA fused core's forward
-  applies LayerNorm + RoPE (q and every key row while staging them / a row pass over q and k before
-  a plain na2d forward, the default that ``cuda`` runs / a row pass over k only); a ``+tail`` suffix
-  also fuses every block's proj + MLP.
+* NAD attention backends: ``cuda`` / ``triton`` / ``triton-tma`` / ``torch`` (any backend the op
+  registers) run the fused ``na2d_qknorm_rope`` op with that backend; ``natten`` runs the unfused chain
+  the released model runs (LayerNorm + RoPE + ``natten.na2d``); ``unfused-<backend>`` runs that chain on
+  ``surge_ops.na2d`` with <backend>; a ``+tail`` suffix also fuses every block's proj + MLP.
   Backends that cannot run here are listed with their reason instead of a time.
 * sizes: the output side in pixels. The decoder's output is 16x its token grid, so a size S runs the
   decoder on an (S/16) x (S/16) grid (32 x 32 at 512, as the paper's FLOP count); a ``model`` row
@@ -143,7 +140,6 @@ ENCODER_LABEL = {"none": "None", "dinov2-l": "DINOv2-L", "dinov2-g": "DINOv2-g"}
 # "<backend>+tail": that attention, and every NAD block ending in the fused proj_residual_mlp op
 TAIL_SUFFIX = "+tail"
 # the CUDA fused core with a LayerNorm + RoPE row pass (over q and k, or k only) before its forward
-FORWARD_NORM_BACKENDS = {"cuda-staged": "staged", "cuda-prepass": "prepass", "cuda-key-prepass": "key-prepass"}
 # each NAD block one surge_ops.nad_block call (the model's default on a GPU): the whole block in one
 # kernel up to its width, the split ops (cuBLAS qkv, fused core, fused tail) beyond
 BLOCK_BACKEND = "block"
@@ -169,9 +165,6 @@ class Attention:
     fused: bool
     backend: str
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
-    # cuda only: where the fused forward normalises q and k (surge_ops.qknorm_rope.cuda.FORWARD_NORMS);
-    # None: the backend's default
-    forward_norm: str | None = None
     block: bool = False  # each block one surge_ops.nad_block call (backend=None); the rest is then unused
     block_max_width: int | None = None  # the widest block that runs fused (None: the model's default)
 
@@ -184,8 +177,6 @@ class Attention:
                                  "int >= 1, e.g. block-256")
             return cls(fused=True, backend="cuda", block=True, block_max_width=int(width) if width else None)
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
-        if base in FORWARD_NORM_BACKENDS:
-            return cls(fused=True, backend="cuda", tail=tail, forward_norm=FORWARD_NORM_BACKENDS[base])
         if base == "natten":
             return cls(fused=False, backend="natten", tail=tail)  # natten has no fused QK-norm + RoPE
         if base.startswith("unfused-"):
@@ -264,12 +255,7 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
         decoder.set_fused_block(fused=attention.block, max_width=attention.block_max_width or FUSED_BLOCK_MAX_WIDTH)
         decoder.set_attention(fused=attention.fused, backend=attention.backend)
         decoder.set_block_tail(fused=attention.tail)
-        if attention.fused and attention.backend == "cuda":
-            from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM
-            from surge_ops.qknorm_rope.op import dispatcher
 
-            # a process-wide switch of the registered backend, set before every NAD row is built or run
-            dispatcher.get("cuda").forward_norm = attention.forward_norm or DEFAULT_FORWARD_NORM
 
 
 def decoder_inputs(batch: int, grid: int, scale: Scale, device) -> list[Tensor]:
@@ -1278,9 +1264,9 @@ def parse_args(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: block (each block one surge_ops.nad_block call, the model's default "
-                             "on a GPU; block-256 fuses blocks up to 256 channels instead of 128), cuda, triton, torch (fused op), natten (the released unfused chain), "
-                             "unfused-<backend>, cuda-staged / cuda-prepass / cuda-key-prepass (where the CUDA core's forward "
-                             "normalises); a '+tail' suffix "
+                             "on a GPU; block-256 fuses blocks up to 256 channels instead of 128), cuda, triton, triton-tma, torch "
+                             "(the fused op on that backend), natten (the released unfused chain), "
+                             "unfused-<backend>; a '+tail' suffix "
                              "(cuda+tail) also ends every NAD block in the fused proj + MLP + residual op "
                              "(default: %(default)s)")
     parser.add_argument("--encoders", nargs="+", choices=ENCODERS, default=None,

@@ -8,17 +8,16 @@ Variants:
   elementwise ReLU and residual adds;
 * ``compile``: that chain under ``torch.compile`` (the paper's protocol);
 * ``triton``: ``surge_ops.nad_block(backend="triton")``: a row kernel writes every token's normalised,
-  rotated k and v once, and one kernel runs the rest of the block on them (``kv_source="read"``);
-* ``triton-recompute``: the whole block in one kernel, the key/value halo recomputed from x
-  (``kv_source="recompute"``);
+  rotated k and v once, and one kernel runs the rest of the block on them (version 1, the key/value
+  halo recomputed from x in one kernel, lost at every stage and is gone: docs/kernels.md);
 * ``split``: ``nad_block(backend="split")``: qkv Linear + ``na2d_qknorm_rope`` + ``proj_residual_mlp``;
 * ``torch``: the op's reference backend (CPU smoke runs only; O(N k^2) gathers on a GPU are slow).
 
 Shapes are the five stages of a 512 x 512 NAD (32^2 x 1024 ... 512^2 x 64, head dim 64, k = 9,
 MLP ratio 4), batch 1. Each row gives the fused kernel's floors: ``bytes_floor_ms`` (x read once,
 the output written once, the weights once, over the measured copy bandwidth), ``flops_floor_ms``
-(the block's FLOPs including the key/value halo the kernel recomputes, over the measured matmul rate
-of the dtype; ``costs`` has the counts) and ``floor_ms``, their maximum. Forward + backward rows
+(the block's FLOPs including the key/value halo an ideal one-kernel block recomputes, over the
+measured matmul rate of the dtype; ``costs`` has the counts) and ``floor_ms``, their maximum. Forward + backward rows
 recompute the block in the backward: their floor counts two forwards and the backward's 2x.
 
 Examples:
@@ -41,10 +40,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from benchmarks import harness  # noqa: E402
 from benchmarks.roofline import fused_block_cost  # noqa: E402
 import surge_ops  # noqa: E402
-from surge_ops.nad_block.op import dispatcher as block_dispatcher  # noqa: E402
 from surge.models.nad import DEFAULT_ROPE_TEMPERATURE_SCALE, NADBlock, effective_rope_temperature  # noqa: E402
 
-VARIANTS = ("chain", "compile", "triton", "triton-recompute", "split", "torch")
+VARIANTS = ("chain", "compile", "triton", "split", "torch")
 DTYPES = harness.OP_DTYPES
 STAGES = {"32^2x1024": (32, 1024), "64^2x512": (64, 512), "128^2x256": (128, 256), "256^2x128": (256, 128),
           "512^2x64": (512, 64)}
@@ -68,25 +66,14 @@ def variant_fn(variant: str, block: NADBlock):
         return block
     if variant == "compile":
         return torch.compile(block, dynamic=False)
-    backend, _, kv_source = variant.partition("-")
-
-    def run(x):
-        triton_backend = block_dispatcher.get("triton")
-        previous = triton_backend.kv_source
-        triton_backend.kv_source = kv_source or "read"
-        try:
-            return surge_ops.nad_block(x, block.block_weights(), backend=backend, **block.block_arguments())
-        finally:
-            triton_backend.kv_source = previous
-
-    return run
+    return lambda x: surge_ops.nad_block(x, block.block_weights(), backend=variant, **block.block_arguments())
 
 
 def unavailable(variant: str, device: torch.device) -> str | None:
     if variant == "compile" and device.type != "cuda":
         return "torch.compile is timed on GPUs only"
-    if variant.partition("-")[0] in ("triton", "split", "torch"):
-        return surge_ops.backends()["nad_block"][variant.partition("-")[0]]
+    if variant in ("triton", "split", "torch"):
+        return surge_ops.backends()["nad_block"][variant]
     return None
 
 
@@ -129,7 +116,7 @@ def bench_stage(side: int, width: int, dtype_name: str, pass_name: str, args, de
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    harness.add_stage_arguments(parser, STAGES, VARIANTS, ["chain", "compile", "triton", "triton-recompute", "split"])
+    harness.add_stage_arguments(parser, STAGES, VARIANTS, ["chain", "compile", "triton", "split"])
     parser.add_argument("--head-dim", type=int, default=HEAD_DIM, help="head dim (heads = width / head dim)")
     parser.add_argument("--kernel", type=int, default=KERNEL, help="neighbourhood size k (k x k)")
     args = parser.parse_args(argv)

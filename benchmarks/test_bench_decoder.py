@@ -166,24 +166,13 @@ def test_whole_nad_compiles_without_graph_breaks(attention, monkeypatch):
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
 
 
-def test_prepass_names_select_the_cuda_core_with_its_row_passes():
-    """'cuda-staged' / 'cuda-prepass' / 'cuda-key-prepass' pick where the fused CUDA core normalises;
-    the next 'cuda' row restores the default (the switch lives on the registered backend)."""
-    from surge_ops.qknorm_rope.cuda import DEFAULT_FORWARD_NORM
-    from surge_ops.qknorm_rope.op import dispatcher
-
-    assert bench.Attention.parse("cuda-prepass+tail") == bench.Attention(
-        fused=True, backend="cuda", tail=True, forward_norm="prepass")
-    model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
-    try:
-        for name, forward_norm in (("cuda-staged", "staged"), ("cuda-key-prepass", "key-prepass")):
-            bench.set_attention(model, bench.Attention.parse(name))
-            assert dispatcher.get("cuda").forward_norm == forward_norm
-            assert all(m.backend == "cuda" for m in model.decoder.attention_modules())
-        bench.set_attention(model, bench.Attention.parse("cuda"))
-        assert dispatcher.get("cuda").forward_norm == DEFAULT_FORWARD_NORM
-    finally:
-        dispatcher.get("cuda").forward_norm = DEFAULT_FORWARD_NORM
+def test_backend_names_are_the_registered_ones():
+    """Every backend a row names is one the op registers (no process-wide variant switches: a variant
+    is a backend of its own, such as 'triton-tma')."""
+    assert bench.Attention.parse("triton-tma+tail") == bench.Attention(fused=True, backend="triton-tma", tail=True)
+    assert bench.Attention.parse("unfused-triton-tma") == bench.Attention(fused=False, backend="triton-tma")
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--device", "cpu", "--backends", "cuda-staged"])
 
 
 def test_report_lists_the_host_operations_of_a_profile(tmp_path):

@@ -1,12 +1,8 @@
-"""The ``triton`` backend of ``nad_block``: the whole block's forward in one kernel
-(``triton_kernels.py``, imported only when it runs); the backward is the split backend's: it
-recomputes the block through the two fused ops' backends and runs their backward kernels.
-
-``kv_source`` says where the attention's keys and values come from: ``"recompute"`` projects,
-normalises and rotates each query tile's key halo from x inside the kernel (x read once, the output
-written once: the one-kernel block); ``"read"`` has a row kernel write every token's normalised,
-rotated k and v once (2C a token) for the block kernel to read back, so that the halo is never
-projected four times."""
+"""The ``triton`` backend of ``nad_block``: the whole block's forward in two kernels
+(``triton_kernels.py``, imported only when it runs: a row kernel writes every token's normalised,
+rotated k and v once, the block kernel reads them for its halo); the backward is the split
+backend's: it recomputes the block through the two fused ops' backends and runs their backward
+kernels."""
 
 from __future__ import annotations
 
@@ -21,19 +17,18 @@ from .backends import Split
 WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 MAX_KERNEL = 13
-KV_SOURCES = ("recompute", "read")
 # One head's k and v weight slices (2 C x D) sit in shared memory together beside a tile of x; past
 # 128 KiB of them no tile of either kernel fits in a Hopper SM's 227 KiB.
 MAX_HEAD_WEIGHT_BYTES = 128 * 1024
-# backend=None takes this kernel (keys and values read) only where it measured faster than the split
+# backend=None takes this kernel only where it measured faster than the split
 # ops: the 512^2 x 64 stage in 16 bits, device time 0.271 against 0.352 ms on an H100 and 0.266 against
 # 0.347 on an H200 (bf16, batch 1); at 256^2 x 128 the cards disagree, 0.204 against 0.223 on the H100,
 # 0.235 against 0.207 on the H200, so split keeps it (benchmarks/results/nad_block_*,
-# docs/kernels.md). fp32 and tf32 have not been measured with keys and values read.
+# docs/kernels.md). fp32 and tf32 have not been measured.
 AUTO_MAX_WIDTH = 64
 AUTO_DTYPES = (torch.bfloat16, torch.float16)
-NOT_MEASURED_FASTER = ("the one-kernel block measured faster than the split ops only at width <= 64 in bf16/fp16 "
-                       "with kv_source='read' (0.27 against 0.35 ms at 512^2 x 64 on an H100 and an H200); elsewhere "
+NOT_MEASURED_FASTER = ("the Triton block measured faster than the split ops only at width <= 64 in bf16/fp16 "
+                       "(0.27 against 0.35 ms at 512^2 x 64 on an H100 and an H200); elsewhere "
                        "it runs only when backend='triton' is asked for")
 
 
@@ -53,19 +48,8 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
 class TritonBackend:
     name = "triton"
 
-    def __init__(self, kv_source: str = "read"):
+    def __init__(self):
         self.split = Split()
-        self.kv_source = kv_source
-
-    @property
-    def kv_source(self) -> str:
-        return self._kv_source
-
-    @kv_source.setter
-    def kv_source(self, value: str) -> None:
-        if value not in KV_SOURCES:
-            raise ValueError(f"kv_source must be one of {KV_SOURCES}, got {value!r}")
-        self._kv_source = value
 
     def unavailable(self) -> str | None:
         return triton_unavailable()
@@ -93,8 +77,7 @@ class TritonBackend:
     def auto_refusal(self, x, weights, cfg) -> str | None:
         if x.device.type != "cuda":
             return interpreter_refusal(x)
-        measured_faster = (self.kv_source == "read" and x.shape[-1] <= AUTO_MAX_WIDTH
-                           and cfg.compute_dtype in AUTO_DTYPES)
+        measured_faster = x.shape[-1] <= AUTO_MAX_WIDTH and cfg.compute_dtype in AUTO_DTYPES
         return None if measured_faster else NOT_MEASURED_FASTER
 
     def forward(self, x, weights, cfg):
@@ -109,19 +92,17 @@ class TritonBackend:
         sin, cos = rope_tables(X, Y, C // cfg.heads, cfg.nb, x.device)
         w = kernel_weights(weights, cfg.compute_dtype)
         precision = dot_precision(cfg.compute_dtype)
-        kv_read = self.kv_source == "read"
-        kv = empty((B, X, Y, 2 * C), cfg.compute_dtype, x.device) if kv_read else x
-        if kv_read:
-            tk.nad_block_kv[lambda meta: (cdiv(B * X * Y, meta["BLOCK_M"]),)](
-                x, kv, w[0], w[1], w[4], w[5], sin, cos, B * X * Y, X, Y, *x.stride()[:3], cfg.eps,
-                C=C, HEADS=cfg.heads, ROPE=cfg.rope, COMPUTE=tk.TL_DTYPES[cfg.compute_dtype],
-                DTYPES=str(cfg.compute_dtype), PRECISION=precision,
-            )
+        kv = empty((B, X, Y, 2 * C), cfg.compute_dtype, x.device)
+        tk.nad_block_kv[lambda meta: (cdiv(B * X * Y, meta["BLOCK_M"]),)](
+            x, kv, w[0], w[1], w[4], w[5], sin, cos, B * X * Y, X, Y, *x.stride()[:3], cfg.eps,
+            C=C, HEADS=cfg.heads, ROPE=cfg.rope, COMPUTE=tk.TL_DTYPES[cfg.compute_dtype],
+            DTYPES=str(cfg.compute_dtype), PRECISION=precision,
+        )
         (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
             x, out, kv, *w, sin, cos,
             *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
-            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope, KV_READ=kv_read,
+            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope,
             PRECISION=precision, **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
         )
         return out

@@ -1,26 +1,23 @@
-"""The Triton forward of ``nad_block``: a whole NAD block in one kernel, nothing but x read and the
-block's output written.
+"""The Triton forward of ``nad_block``: a whole NAD block in two kernels.
 
-Each program owns one ``TX x TY`` query tile of one dilation group of one image (the tiling and
-the halo of ``na2d.triton_kernels``). For each head it
+``nad_block_kv`` writes every token's normalised, rotated k and v once (2C a token). Then each
+program of ``nad_block_fwd`` owns one ``TX x TY`` query tile of one dilation group of one image (the
+tiling and the halo of ``na2d.triton_kernels``), and for each head it
 
 * projects the tile's tokens to q (``x @ Wq_h^T``), LayerNorms and rotates them;
-* walks the tile's key halo in chunks of ``BLOCK_N`` tokens: loads their x, projects them to k and
-  v (the halo's k and v are recomputed from x, never read: see the count below), LayerNorms and
-  rotates k, and runs the online softmax;
+* walks the tile's key halo in chunks of ``BLOCK_N`` tokens, reading their k and v, and runs the
+  online softmax;
 * multiplies the head's attention output into the proj accumulator (``a_h @ Wproj[:, h]^T``).
 
 Then ``y = x + proj(a)`` and the MLP, its 4C hidden walked in ``BLOCK_H`` slices as in the block
 tail kernel, and ``out = y + mlp(y)`` is written once.
 
-The count that chose recomputation (per token, one block, C channels, k = 9, an 8 x 8 tile whose
-halo is 16 x 16, 4x the tile): reading a materialised k and v instead needs a kernel that writes
-them first (x read, 2C written) and this one reading them back (2C): 5C more elements of memory
-traffic than the 2C of this kernel. Recomputing them costs (4 - 1) * 4 C^2 = 12 C^2 more FLOPs. In
-bf16 on an H100 (3.0 TB/s copy, 800 TFLOP/s dense) that is, per token, 0.21 ns of traffic against
-0.06 ns of arithmetic at C = 64 (the 512^2 stage), 0.43 against 0.25 at C = 128 (256^2) and 0.85
-against 0.98 at C = 256 (128^2): recomputation wins where the block is memory-bound and breaks even
-at C = 256. ``python benchmarks/roofline.py --fused-block`` prints the whole count per stage.
+Version 1 recomputed the halo's k and v from x inside the block kernel (x read once, the output
+written once): by the count it should have won where the block is memory-bound, and it lost at every
+stage it ran (0.42-0.51 ms against 0.16-0.27 at 512^2 x 64 ... 128^2 x 256 on an H100, 2026-12-21/22:
+the projection of the 16 x 16 halo four times over was the cost, docs/kernels.md); it is gone.
+``python benchmarks/roofline.py --fused-block`` still prints that ideal kernel's count per stage: it
+is the block's floor.
 """
 
 from __future__ import annotations
@@ -89,7 +86,7 @@ def _linear_head(x_c, w, Bias, row0, D: tl.constexpr, COMPUTE: tl.constexpr, PRE
     return to_dtype(dot(x_c, w, PRECISION) + tl.load(Bias + row0 + d).to(tl.float32)[None, :], COMPUTE)
 
 
-@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "KV_READ", "DTYPES", "PRECISION"],
+@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def nad_block_fwd(
@@ -97,13 +94,12 @@ def nad_block_fwd(
     sxb, sxx, sxy, sob, sox, soy,
     XS, YS, DX, DY, scale_log2, eps,
     C: tl.constexpr, HEADS: tl.constexpr, HIDDEN: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr,
-    ROPE: tl.constexpr, KV_READ: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
+    ROPE: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
     DTYPES: tl.constexpr, PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr,
     BLOCK_H: tl.constexpr,
 ):
-    """One query tile of one image through the whole block. ``KV_READ``: the halo's normalised,
-    rotated k and v come from ``KV`` (written by ``nad_block_kv``, contiguous ``[B, X, Y, 2C]``),
-    else they are recomputed from x (``KV`` unused)."""
+    """One query tile of one image through the whole block; the halo's normalised, rotated k and v
+    come from ``KV`` (written by ``nad_block_kv``, contiguous ``[B, X, Y, 2C]``)."""
     D: tl.constexpr = C // HEADS
     gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
         XS, YS, DX, DY, KX, KY, False, False, TX, TY)
@@ -119,25 +115,15 @@ def nad_block_fwd(
         q = _linear_head(x_c, _head_weight(QKV_W, h * D, C, D, COMPUTE), QKV_B, h * D, D, COMPUTE, PRECISION)
         q = to_dtype(_norm_rope(q.to(tl.float32), QN_W, QN_B, eps, qx, qy, q_valid, SIN, COS, XS, COMPUTE, D, ROPE),
                      COMPUTE)
-        if not KV_READ:
-            w_k = _head_weight(QKV_W, C + h * D, C, D, COMPUTE)
-            w_v = _head_weight(QKV_W, 2 * C + h * D, C, D, COMPUTE)
 
         m_i = tl.full((TX * TY,), float("-inf"), tl.float32)
         l_i = tl.zeros((TX * TY,), tl.float32)
         acc = tl.zeros((TX * TY, D), tl.float32)
         for n0 in range(0, rows * cols, BLOCK_N):
             k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
-            if KV_READ:
-                kv_rows = kv_base + ((kx * YS + ky) * 2 * C + h * D)[:, None] + d[None, :]
-                k = tl.load(kv_rows, mask=k_valid[:, None], other=0.0)
-                v = tl.load(kv_rows + C, mask=k_valid[:, None], other=0.0)
-            else:
-                x_k = to_dtype(_tokens(x_base, kx, ky, k_valid, sxx, sxy, C), COMPUTE)
-                k = _linear_head(x_k, w_k, QKV_B, C + h * D, D, COMPUTE, PRECISION)
-                k = to_dtype(_norm_rope(k.to(tl.float32), KN_W, KN_B, eps, kx, ky, k_valid, SIN, COS, XS, COMPUTE,
-                                        D, ROPE), COMPUTE)
-                v = _linear_head(x_k, w_v, QKV_B, 2 * C + h * D, D, COMPUTE, PRECISION)
+            kv_rows = kv_base + ((kx * YS + ky) * 2 * C + h * D)[:, None] + d[None, :]
+            k = tl.load(kv_rows, mask=k_valid[:, None], other=0.0)
+            v = tl.load(kv_rows + C, mask=k_valid[:, None], other=0.0)
             visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
             m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, COMPUTE, PRECISION)
 
@@ -176,7 +162,7 @@ def nad_block_kv(
     PRECISION: tl.constexpr, BLOCK_M: tl.constexpr,
 ):
     """k = RoPE(LayerNorm(x @ Wk^T + bk)) and v = x @ Wv^T + bv of BLOCK_M tokens, written once as the
-    contiguous ``[B, X, Y, 2C]`` (k's heads, then v's) that ``nad_block_fwd`` reads with KV_READ."""
+    contiguous ``[B, X, Y, 2C]`` (k's heads, then v's) that ``nad_block_fwd`` reads."""
     D: tl.constexpr = C // HEADS
     token = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
     valid = token < M

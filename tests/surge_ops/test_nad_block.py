@@ -191,34 +191,6 @@ def test_triton_under_autocast_matches_the_module_chain():
     assert got.dtype == torch.float32 and rel_err(got, chain) < 5e-3
 
 
-@pytest.fixture
-def kv_source():
-    """Sets the Triton backend's key/value source for one test, restored after it."""
-    previous = block_triton.BACKEND.kv_source
-    yield lambda source: setattr(block_triton.BACKEND, "kv_source", source)
-    block_triton.BACKEND.kv_source = previous
-
-
-@pytest.mark.slow
-def test_both_key_value_sources_compute_the_same_block(kv_source):
-    """k and v recomputed from x in the block kernel, or written once by the row kernel and read back:
-    the same roundings in the same order, and both at float64's. Under the CPU interpreter a dot is
-    numpy's matmul, whose order of summation depends on the operands' shapes and the CPU's vector
-    unit (bit-identical on some hosts, 7e-8 apart on an AVX2 one), so the two may differ by a few ulps."""
-    backend_device("triton")
-    block, x = make_case((2, 5, 9, 32, 2, 3, 1))
-    with torch.no_grad():
-        want = float64_chain(block)(x.double())
-        outputs = {}
-        for source in block_triton.KV_SOURCES:
-            kv_source(source)
-            outputs[source] = block.call(x, "triton")
-    assert rel_err(outputs["read"], outputs["recompute"]) < 4 * torch.finfo(torch.float32).eps
-    assert rel_err(outputs["read"], want) < TOLERANCE[torch.float32]
-    with pytest.raises(ValueError, match="kv_source must be one of"):
-        kv_source("cached")
-
-
 def triton_kernels():
     import importlib
 
@@ -228,15 +200,13 @@ def triton_kernels():
 @pytest.mark.slow
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("case", [(1, 17, 9, 64, 1, 9, 1), (2, 10, 19, 128, 2, 5, 1)], ids=["stage-5", "stage-4"])
-@pytest.mark.parametrize("source", ["read", "recompute"])
-def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, source, monkeypatch, kv_source):
+def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dtype, monkeypatch):
     """Each tile the GPU may autotune to, interpreted with every load and store checked against the
     kernel's tensor arguments: an index past a tensor fails here before it is an illegal address on a
     GPU. The maps are not multiples of any tile, and k = 9 exceeds the 8-row tile."""
     if surge_ops.backends()["nad_block"]["triton"] is not None or interpreter_builder() is None:
         pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
     tk = triton_kernels()
-    kv_source(source)
     block, x = make_case(case, dtype)
     weights = NADBlockWeights(*(w.detach() for w in block.weights()))
     with torch.no_grad():
@@ -248,12 +218,11 @@ def test_triton_with_every_gpu_tile_stays_in_bounds_and_matches_float64(case, dt
         with bounds_checked(), torch.no_grad():
             got = block.call(x, "triton", weights)
         assert rel_err(got, want) < TOLERANCE[dtype], tile
-    if source == "read":  # and each row-kernel tile that writes the keys and values it reads
-        for kv_tile in tk.kv_gpu_configs():
-            monkeypatch.setattr(tk.nad_block_kv, "configs", [kv_tile])
-            with bounds_checked(), torch.no_grad():
-                got = block.call(x, "triton", weights)
-            assert rel_err(got, want) < TOLERANCE[dtype], kv_tile
+    for kv_tile in tk.kv_gpu_configs():  # and each row-kernel tile that writes the keys and values it reads
+        monkeypatch.setattr(tk.nad_block_kv, "configs", [kv_tile])
+        with bounds_checked(), torch.no_grad():
+            got = block.call(x, "triton", weights)
+        assert rel_err(got, want) < TOLERANCE[dtype], kv_tile
 
 
 @pytest.mark.parametrize("C, hidden", [(16, 64), (32, 128), (64, 256), (128, 512), (256, 1024)])
@@ -323,13 +292,12 @@ def test_compiled_block_asks_nothing_that_breaks_the_graph(autocast, monkeypatch
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("C, dtype, source, want", [
-    (64, torch.bfloat16, "read", "triton"), (64, torch.float16, "read", "triton"),
-    (64, torch.bfloat16, "recompute", "split"), (128, torch.bfloat16, "read", "split"), (64, torch.float32, "read", "split"),
-], ids=["64-bf16-read", "64-fp16-read", "64-bf16-recompute", "128-bf16-read", "64-fp32-read"])
-def test_gpu_auto_selection_takes_the_one_kernel_block_only_where_it_measured_faster(C, dtype, source, want, kv_source):
+@pytest.mark.parametrize("C, dtype, want", [
+    (64, torch.bfloat16, "triton"), (64, torch.float16, "triton"), (128, torch.bfloat16, "split"),
+    (64, torch.float32, "split"),
+], ids=["64-bf16", "64-fp16", "128-bf16", "64-fp32"])
+def test_gpu_auto_selection_takes_the_one_kernel_block_only_where_it_measured_faster(C, dtype, want):
     backend_device("triton")
-    kv_source(source)
     block, x = make_case((1, 12, 12, C, C // 32, 9, 1), device="cuda")
     cfg = config_of(block, x)._replace(compute_dtype=dtype)
     assert dispatcher.select(None, x.to(dtype), block.weights(), cfg).name == want
@@ -409,22 +377,20 @@ def test_is_listed():
 
 
 POLICIES = {"bf16": (torch.bfloat16, False), "tf32": (torch.float32, True), "fp32": (torch.float32, False)}
-# (side, C, policy, kv source): the default source at every policy where the block is memory-bound, the
-# other source and the compute-bound 128^2 stage in bf16 (each row autotunes its own kernels)
-STAGE_CASES = [(512, 64, "bf16", "read"), (512, 64, "tf32", "read"), (512, 64, "fp32", "read"),
-               (256, 128, "bf16", "read"), (256, 128, "tf32", "read"), (128, 256, "bf16", "read"),
-               (512, 64, "bf16", "recompute"), (256, 128, "bf16", "recompute")]
+# (side, C, policy): every policy where the block is memory-bound, and the compute-bound 128^2 stage in
+# bf16 (each row autotunes its own kernels)
+STAGE_CASES = [(512, 64, "bf16"), (512, 64, "tf32"), (512, 64, "fp32"), (256, 128, "bf16"), (256, 128, "tf32"),
+               (128, 256, "bf16")]
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("side, C, policy, source", STAGE_CASES, ids=["-".join(map(str, c)) for c in STAGE_CASES])
-def test_triton_at_the_nad_stage_shapes(side, C, policy, source, kv_source):
+@pytest.mark.parametrize("side, C, policy", STAGE_CASES, ids=["-".join(map(str, c)) for c in STAGE_CASES])
+def test_triton_at_the_nad_stage_shapes(side, C, policy):
     """The stages the fused block runs at in a 512 x 512 NAD (batch 1), forward against the float64
     chain; the backward (through the split ops' kernels) against the chain's autograd."""
     from .kernel_checks import TF32_TOLERANCE, matmul_tf32
 
     backend_device("triton")
-    kv_source(source)
     dtype, tf32 = POLICIES[policy]
     torch.manual_seed(side + C)
     block, x = make_case((1, side, side, C, C // 64, 9, 1), dtype, "cuda")
