@@ -855,7 +855,8 @@ def priority(case: Case, best: str | None):
             _POLICY_RANK.get(case.policy, 9), case.size, case.batch, case.decoder, case.backend)
 
 
-def run_matrix(args, settings: Settings) -> list[dict]:
+def run_matrix(args, settings: Settings, ceilings_measured: dict | None = None) -> tuple[list[dict], list[dict], list[dict]]:
+    """(rows, kernel profiles, part times); the part times (``--by-part``) need ``ceilings_measured``."""
     from tqdm import tqdm
 
     compiler = Compiler(args.compile, args.compile_budget_s, args.compile_mode)
@@ -874,9 +875,15 @@ def run_matrix(args, settings: Settings) -> list[dict]:
     except KeyboardInterrupt:
         tqdm.write("interrupted while profiling: reporting the timings without profiles", file=sys.stderr)
         profiles, args.scenes = [], 0
+    parts = []
+    if args.by_part:
+        try:
+            parts = part_times(args, settings, models, ceilings_measured)
+        except KeyboardInterrupt:
+            tqdm.write("interrupted while timing the decoder parts: reporting the rest", file=sys.stderr)
     models.switch(None)
     add_ratios(rows)
-    return sorted(rows, key=table_order), profiles
+    return sorted(rows, key=table_order), profiles, parts
 
 
 def measure_cases(args, settings: Settings, bar, models: ModelCache, compiler: Compiler, rows: list[dict]) -> None:
@@ -1096,6 +1103,63 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
     return results
 
 
+def part_times(args, settings: Settings, models: ModelCache, ceilings_measured: dict, calls: int = 5) -> list[dict]:
+    """Device time of each decoder part (every stage's input projection, blocks, output projection,
+    upsampling: ``roofline.decoder_parts``) in one eager forward at 512 px, batch 1, beside its floor
+    from ``roofline.part_floors`` at this run's measured ceilings, for both decoders and each policy.
+    On a CPU the times are the parts' host times (device time is NaN)."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    from benchmarks import roofline
+
+    device = settings.device
+    size = 512 if 512 in args.sizes else args.sizes[0]
+    rows = []
+    for decoder in DECODERS:
+        backend = NO_BACKEND if decoder == "convstack-l" else best_backend(args.backends)
+        attention = None if backend in (None, NO_BACKEND) else Attention.parse(backend)
+        from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
+
+        fused_block = (attention.block_max_width or FUSED_BLOCK_MAX_WIDTH) if attention and attention.block else 0
+        block_tail = bool(attention and attention.tail)
+        for policy in args.policies:
+            case = Case("decoder", "none", decoder, backend or "torch", policy, size, 1)
+            if backend is None or skip_reason(case, settings.scale) or policy not in roofline.POLICY_DTYPES:
+                continue
+            floors = {r["part"]: r for r in roofline.part_floors(
+                decoder, size, 1, policy, settings.scale, ceilings_measured, block_tail, fused_block)}
+            with POLICIES[policy].flags():
+                workload = make_workload(case, settings.scale, device, models)
+            ranges: list = []
+
+            def enter(label):
+                ranges.append(record_function(label))
+                ranges[-1].__enter__()
+
+            def leave(label):
+                ranges.pop().__exit__(None, None, None)
+
+            activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+            with POLICIES[policy].flags(), POLICIES[policy].autocast_scope(device), torch.inference_mode():
+                for _ in range(3):
+                    workload.once()
+                harness.synchronize(device)
+                with roofline.entering_parts(workload.module, enter, leave), profile(activities=activities) as prof:
+                    for _ in range(calls):
+                        workload.once()
+                    harness.synchronize(device)
+            measured = {e.key: e for e in prof.key_averages() if e.key in floors}
+            for part, floor in floors.items():
+                event = measured.get(part)
+                device_ms = harness.event_device_ms(event) / calls if event is not None and device.type == "cuda" \
+                    else float("nan")
+                host_ms = event.cpu_time_total / 1e3 / calls if event is not None else float("nan")
+                rows.append({"decoder": decoder, "backend": backend, "policy": policy, "size": size, "part": part,
+                             "floor_ms": floor["floor_ms"], "device_ms": device_ms, "host_ms": host_ms,
+                             "x_floor": device_ms / floor["floor_ms"] if floor["floor_ms"] else float("nan")})
+    return rows
+
+
 # ---------------------------------------------------------------------------------------------
 # report: markdown and plots
 # ---------------------------------------------------------------------------------------------
@@ -1188,6 +1252,11 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     if result.get("quality"):
         parts += [f"## Quality cost of each policy against fp32-strict\n\n{result.get('quality_source', '')}\n",
                   harness.markdown_table(result["quality"]), ""]
+    if result.get("parts"):
+        parts += ["## Decoder parts against their floors (eager, device time per forward)\n",
+                  "Floors: `benchmarks/roofline.py --by-part` at this run's measured ceilings (each op a kernel that "
+                  "reads its inputs and writes its outputs once; NAD's fused blocks charged as one kernel).\n",
+                  harness.markdown_table(parts_table(result["parts"])), ""]
     for prof in result.get("profiles", []):
         if "kernels" not in prof:
             parts += [f"## Top kernels: {DECODER_LABEL[prof['decoder']]}, {prof['policy']}: {prof.get('error')}\n"]
@@ -1200,6 +1269,26 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     md = json_path.with_suffix(".md")
     md.write_text("\n".join(parts))
     return md
+
+
+def parts_table(parts: list[dict]) -> list[dict]:
+    """One row per (policy, part): each decoder's floor, device time and their ratio side by side, then
+    each decoder's total."""
+    by_key: dict[tuple, dict] = {}
+    for r in parts:
+        label = DECODER_LABEL[r["decoder"]]
+        row = by_key.setdefault((r["policy"], r["part"]), {"policy": r["policy"], "part": r["part"]})
+        row.update({f"{label} floor ms": r["floor_ms"], f"{label} ms": r["device_ms"], f"{label} x floor": r["x_floor"]})
+    rows = list(by_key.values())
+    for policy in dict.fromkeys(r["policy"] for r in parts):
+        total = {"policy": policy, "part": "total"}
+        for decoder in dict.fromkeys(r["decoder"] for r in parts):
+            mine = [r for r in parts if r["policy"] == policy and r["decoder"] == decoder]
+            floor, ms = sum(r["floor_ms"] for r in mine), sum(r["device_ms"] for r in mine)
+            label = DECODER_LABEL[decoder]
+            total.update({f"{label} floor ms": floor, f"{label} ms": ms, f"{label} x floor": ms / floor if floor else None})
+        rows.append(total)
+    return rows
 
 
 def ran(row: dict) -> str:
@@ -1303,6 +1392,10 @@ def parse_args(argv=None):
                         help="a trained SurGe (config.json + model.safetensors, the released format) for the "
                              "quality comparison; without it the decoders have random weights, whose point maps "
                              "are no surfaces, so their MAE_normal says little")
+    parser.add_argument("--by-part", action="store_true",
+                        help="also time each decoder part (every stage's input projection, blocks, output projection, "
+                             "upsampling) eagerly at 512 px, batch 1, per policy, beside its floor "
+                             "(benchmarks/roofline.py --by-part at this run's measured ceilings)")
     parser.add_argument("--profile", action="store_true",
                         help="add the top 15 kernels (and, on a GPU, host operations) of each decoder at 512 px, "
                              "bf16 and fp32 (torch profiler)")
@@ -1353,7 +1446,8 @@ def main(argv=None) -> pathlib.Path:
     if device.type == "cuda" and "natten" in args.backends and Attention.parse("natten").unavailable() is None:
         harness.allow_natten_flex_compile()  # eager flex attention runs out of memory at 512^2 tokens
     started = time.perf_counter()
-    rows, profiles = run_matrix(args, settings)
+    measured_ceilings = ceilings(device, args.policies)
+    rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder."}
@@ -1364,7 +1458,9 @@ def main(argv=None) -> pathlib.Path:
             extra["quality_error"] = one_line(error) or type(error).__name__
     if profiles:
         extra["profiles"] = profiles
-    extra["ceilings"] = ceilings(device, args.policies)
+    if parts:
+        extra["parts"] = parts
+    extra["ceilings"] = measured_ceilings
     extra["wall_s"] = time.perf_counter() - started
     path = harness.write_results(NAME, rows, device=device, extra=extra, out_dir=args.out)
     md = write_report(json.loads(path.read_text()), path)

@@ -52,6 +52,11 @@ def time_ms(fn: Callable[[], object], *, warmup: int = 10, iters: int = 50, devi
     return statistics.median(samples)
 
 
+def event_device_ms(event) -> float:
+    """Device time of a profiler range (its kernels, children included), in ms summed over its calls."""
+    return (getattr(event, "device_time_total", None) or getattr(event, "cuda_time_total", 0)) / 1e3
+
+
 def _self_device_us(event) -> float:
     """An event's own device time (the attribute's name changed across torch versions)."""
     return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)

@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import pathlib
 import sys
 import warnings
 import weakref
+from typing import Callable
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -153,14 +155,57 @@ def fused_block_cost(side: int, width: int, head_dim: int, kernel: int, element:
     return {"bytes": bytes_moved, "flops": flops, "kernel_flops": batch * counts["kernel_flops"]}
 
 
+# The parts of a decoder a per-part table reports, each stage's in this order (both decoders' stages
+# have them; what a stage lacks is left out).
+PART_ROLES = ("input_projection", "blocks", "output_projection", "upsample")
+OUTSIDE_PARTS = "outside the stages (UV, output remap)"
+
+
+def decoder_parts(model: torch.nn.Module) -> dict[torch.nn.Module, str]:
+    """Each stage's input projection, blocks, output projection and upsampling, labelled
+    ``"stage <l> <role>"``, inside the stage itself (``"stage <l> rest"``: the sum of the projected
+    feature into the running map, layout changes)."""
+    decoder = getattr(model, "decoder", model)
+    parts = {}
+    for level, stage in enumerate(decoder.stages, 1):
+        parts[stage] = f"stage {level} rest"
+        for role in PART_ROLES:
+            module = getattr(stage, role, None)
+            if not isinstance(module, torch.nn.Module) or isinstance(module, torch.nn.Identity):
+                continue
+            # a stage runs its blocks one by one (not through the Sequential's forward)
+            for part in (module.children() if role == "blocks" else [module]):
+                parts[part] = f"stage {level} {role.replace('_', ' ')}"
+    return parts
+
+
+@contextlib.contextmanager
+def entering_parts(model: torch.nn.Module, enter: Callable[[str], None], leave: Callable[[str], None]):
+    """Within the block, ``enter(label)`` runs as each part's forward starts and ``leave(label)`` as it ends."""
+    handles = []
+    for module, label in decoder_parts(model).items():
+        handles.append(module.register_forward_pre_hook(lambda _m, _a, label=label: enter(label)))
+        handles.append(module.register_forward_hook(lambda _m, _a, _o, label=label: leave(label)))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
 class OpRecorder(TorchDispatchMode):
     """Records (op name, bytes read + written, FLOPs) of every operation that runs, and the peak of
     the bytes held by tensors created under it (``peak_bytes``: a storage counts from the op that
-    creates it until its last view dies, as a caching allocator would see it, less its rounding)."""
+    creates it until its last view dies, as a caching allocator would see it, less its rounding).
+    ``parts[i]`` is the decoder part (:func:`decoder_parts`) that ran ``ops[i]``, where the forward
+    ran under :func:`entering_parts` with this recorder's ``enter`` / ``leave``."""
 
     def __init__(self):
         super().__init__()
         self.ops: list[tuple[str, int, int]] = []
+        self.parts: list[str] = []
+        self.part = OUTSIDE_PARTS
+        self._enclosing: list[str] = []
         self.live_bytes = self.peak_bytes = 0
         self._live: set[int] = set()
 
@@ -190,7 +235,15 @@ class OpRecorder(TorchDispatchMode):
         tensors_in = [t for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor)]
         moved = sum(t.numel() * t.element_size() for t in tensors_in + tensors_out)
         self.ops.append((name, moved, flops_of(name, args, out)))
+        self.parts.append(self.part)
         return out
+
+    def enter(self, label: str) -> None:
+        self._enclosing.append(self.part)
+        self.part = label
+
+    def leave(self, label: str) -> None:
+        self.part = self._enclosing.pop()
 
 
 def record(decoder: str, size: int, batch: int, dtype: torch.dtype, scale: bench.Scale,
@@ -224,7 +277,8 @@ def run_recorded(decoder: str, size: int, batch: int, dtype: torch.dtype, scale:
     """One forward under an OpRecorder (its ops and its peak of bytes created during the forward)."""
     model, features = meta_decoder(decoder, size, batch, dtype, scale, block_tail, fused_block)
     recorder = OpRecorder()
-    with torch.inference_mode(), recorder, warnings.catch_warnings():
+    with torch.inference_mode(), recorder, entering_parts(model, recorder.enter, recorder.leave), \
+            warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model(features)
     return recorder
@@ -294,6 +348,28 @@ def summarise(ops, ceilings: dict, rate_key: str) -> list[dict]:
     return sorted(rows, key=lambda r: -r["floor_ms"])
 
 
+def by_part(ops, parts: list[str], ceilings: dict, rate_key: str) -> list[dict]:
+    """The floor of each decoder part (the ops it ran, each a kernel that reads its inputs and writes
+    its outputs once), in the order the forward first reached them."""
+    bandwidth, rate = ceilings["copy_gbs"] * 1e9, ceilings[rate_key] * 1e12
+    rows: dict[str, dict] = {}
+    for (name, moved, flops), part in zip(ops, parts):
+        row = rows.setdefault(part, {"part": part, "ops": 0, "gb": 0.0, "gflop": 0.0, "floor_ms": 0.0})
+        row["ops"] += 1
+        row["gb"] += moved / 1e9
+        row["gflop"] += flops / 1e9
+        row["floor_ms"] += max(moved / bandwidth, flops / rate) * 1e3
+    return list(rows.values())
+
+
+def part_floors(decoder: str, size: int, batch: int, policy: str, scale: bench.Scale, ceilings: dict,
+                block_tail: bool = False, fused_block: int = 0) -> list[dict]:
+    """:func:`by_part` of one forward: what ``bench_decoder.py --by-part`` measures each part against."""
+    dtype, rate_key = POLICY_DTYPES[policy]
+    recorder = run_recorded(decoder, size, batch, dtype, scale, block_tail, fused_block)
+    return by_part(recorder.ops, recorder.parts, ceilings, rate_key)
+
+
 def fused_block_stages(size: int, batch: int, dtype: torch.dtype, ceilings: dict, rate_key: str,
                        head_dim: int = 64, kernel: int = 9) -> list[dict]:
     """The fused block's floor at each NAD stage of a ``size`` px output (widths 1024 ... 64), and the
@@ -335,6 +411,9 @@ def parse_args(argv=None):
     parser.add_argument("--training", action="store_true",
                         help="also print the bytes a training forward saves for the backward, by module kind, "
                              "without and with gradient checkpointing")
+    parser.add_argument("--by-part", action="store_true",
+                        help="also print each decoder part's floor (every stage's input projection, blocks, output "
+                             "projection and upsampling), what bench_decoder.py --by-part measures against")
     parser.add_argument("--ceilings", type=pathlib.Path, default=None, metavar="RESULT.json",
                         help="a bench_decoder.py result whose measured ceilings to use (default: the H100's)")
     args = parser.parse_args(argv)
@@ -360,6 +439,11 @@ def main(argv=None) -> dict[str, list[dict]]:
         print(f"{'kind':15s} {'ops':>5s} {'GB':>8s} {'GFLOP':>9s} {'floor ms':>9s} {'share':>6s}")
         for r in rows:
             print(f"{r['kind']:15s} {r['ops']:5d} {r['gb']:8.3f} {r['gflop']:9.1f} {r['floor_ms']:9.3f} {r['share']:6.1%}")
+        if args.by_part:
+            parts = report[f"{decoder} by part"] = by_part(ops, recorder.parts, ceilings, rate_key)
+            print(f"{'part':38s} {'ops':>5s} {'GB':>8s} {'GFLOP':>9s} {'floor ms':>9s}")
+            for r in parts:
+                print(f"{r['part']:38s} {r['ops']:5d} {r['gb']:8.3f} {r['gflop']:9.1f} {r['floor_ms']:9.3f}")
     if len(peaks) == 2:
         nad, conv = (peaks[d] for d in bench.DECODERS)
         print(f"\npeak of the forward's own tensors, NAD / ConvStack-L: {nad / conv:.2f} "

@@ -346,3 +346,23 @@ def test_block_backend_names_the_widest_fused_block():
     for bad in ("block-", "block-0", "block-x"):
         with pytest.raises(SystemExit):
             bench.parse_args(["--backends", bad])
+
+
+def test_by_part_rows_and_their_table(tmp_path):
+    """--by-part: one row per decoder part and policy, each with its floor (device time is NaN on a
+    CPU, host time measured), and the report's table with both decoders side by side and a total."""
+    path = bench.main(["--device", "cpu", "--scale", "tiny", "--policies", "fp32-strict", "--backends", "torch",
+                       "--sizes", "64", "--batches", "1", "--encoders", "none", "--no-train", "--scenes", "0",
+                       "--iters", "1", "--warmup", "0", "--by-part", "--out", str(tmp_path)])
+    result = json.loads(path.read_text())
+    parts = result["parts"]
+    assert {r["decoder"] for r in parts} == set(bench.DECODERS)
+    for decoder in bench.DECODERS:
+        mine = [r for r in parts if r["decoder"] == decoder]
+        assert {f"stage {level} blocks" for level in range(1, 6)} <= {r["part"] for r in mine}
+        assert all(r["floor_ms"] > 0 and r["host_ms"] > 0 for r in mine if r["part"].endswith("blocks"))
+    table = bench.parts_table(parts)
+    assert table[-1]["part"] == "total"
+    nad_floor = sum(r["floor_ms"] for r in parts if r["decoder"] == "nad")
+    assert abs(table[-1]["NAD floor ms"] - nad_floor) < 1e-12
+    assert "Decoder parts against their floors" in path.with_suffix(".md").read_text()

@@ -147,3 +147,35 @@ def test_fused_blocks_save_only_their_inputs():
     plain = roofline.saved_for_backward("nad", 64, 2, torch.float32, scale)
     assert 0 < narrow["ReLU"] < plain["ReLU"]
     assert sum(everything.values()) < sum(narrow.values()) < sum(plain.values())
+
+
+def test_parts_cover_every_op_and_every_stage():
+    """Each op is charged to one part; the parts' floors add up to the whole forward's, and every stage
+    has its blocks and its upsampling (the last its output projection) in both decoders, the fused
+    NAD blocks included."""
+    scale = bench.SCALES["paper"]
+    for decoder, fused_block in (("nad", 0), ("nad", 128), ("convstack-l", 0)):
+        recorder = roofline.run_recorded(decoder, 256, 1, torch.bfloat16, scale, fused_block=fused_block)
+        assert len(recorder.parts) == len(recorder.ops)
+        rows = roofline.by_part(recorder.ops, recorder.parts, roofline.H100_CEILINGS, "bfloat16_tflops")
+        whole = roofline.summarise(recorder.ops, roofline.H100_CEILINGS, "bfloat16_tflops")
+        assert abs(sum(r["floor_ms"] for r in rows) - sum(r["floor_ms"] for r in whole)) < 1e-9
+        assert sum(r["ops"] for r in rows) == len(recorder.ops)
+        names = {r["part"] for r in rows}
+        for level in range(1, 6):
+            assert f"stage {level} blocks" in names, (decoder, level)
+            assert (f"stage {level} upsample" if level < 5 else "stage 5 output projection") in names
+        # the fused blocks carry the attention and MLP FLOPs of their stage: far more than a projection
+        blocks = {r["part"]: r["gflop"] for r in rows if r["part"].endswith("blocks")}
+        assert min(blocks.values()) > 10 * max(r["gflop"] for r in rows if "input projection" in r["part"]
+                                                and r["part"] != "stage 1 input projection")
+
+
+def test_a_part_inside_a_part_returns_to_its_enclosing_label():
+    recorder = roofline.OpRecorder()
+    recorder.enter("stage 1 rest")
+    recorder.enter("stage 1 blocks")
+    recorder.leave("stage 1 blocks")
+    assert recorder.part == "stage 1 rest"
+    recorder.leave("stage 1 rest")
+    assert recorder.part == roofline.OUTSIDE_PARTS
