@@ -1,4 +1,5 @@
-"""``surge_ops.na2d``: the public signature, its checks, the custom ops and their autograd."""
+"""``surge_ops.na2d``: the public signature, its checks, and its custom ops and eager path (one
+``OpDef`` declaration, ``surge_ops._opdef``)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from torch import Tensor
 from .. import _checks
 from .._checks import Neighborhood
 from .._validation import InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._opdef import OpDef
 from .backends import NattenBackend, TorchBackend
 
 # Order is preference for backend=None; the kernels register themselves in front of the reference.
@@ -73,74 +75,26 @@ def na2d(
     if hasattr(chosen, "delegate"):
         return chosen.delegate(query, key, value, nb, scale)
     if plain_eager(query, key, value):
-        if records_grad(query, key, value):
-            return EagerNa2d.apply(query, key, value, chosen, nb, scale)
-        return chosen.forward(query, key, value, nb, scale)[0]
-    out, _ = na2d_forward(query, key, value, *_flat(nb), scale, chosen.name)
+        return PLAIN.eager(chosen, (query, key, value), (nb, scale))[0]
+    out, _ = na2d_forward(query, key, value, *PLAIN.params_of(nb, scale), chosen.name)
     return out
 
 
-def _flat(nb: Neighborhood):
-    return list(nb.kernel_size), list(nb.dilation), list(nb.is_causal)
-
-
-@torch.library.custom_op("surge_ops::na2d_forward", mutates_args=())
-def na2d_forward(
-    query: Tensor, key: Tensor, value: Tensor, kernel_size: list[int], dilation: list[int],
-    is_causal: list[bool], scale: float, backend: str,
-) -> tuple[Tensor, Tensor]:
-    nb = Neighborhood(tuple(kernel_size), tuple(dilation), tuple(is_causal))
-    out, lse = dispatcher.get(backend).forward(query, key, value, nb, scale)
-    return out, lse
-
-
-@na2d_forward.register_fake
-def _(query, key, value, kernel_size, dilation, is_causal, scale, backend):
+def attention_fake(query, *rest):
+    """Outputs of an attention op: out like query, lse ``[B, X, Y, heads]`` in fp32."""
     return torch.empty_like(query), query.new_empty(query.shape[:-1], dtype=torch.float32)
 
 
-@torch.library.custom_op("surge_ops::na2d_backward", mutates_args=())
-def na2d_backward(
-    grad_out: Tensor, query: Tensor, key: Tensor, value: Tensor, out: Tensor, lse: Tensor,
-    kernel_size: list[int], dilation: list[int], is_causal: list[bool], scale: float, backend: str,
-) -> tuple[Tensor, Tensor, Tensor]:
-    nb = Neighborhood(tuple(kernel_size), tuple(dilation), tuple(is_causal))
-    dq, dk, dv = dispatcher.get(backend).backward(grad_out, query, key, value, out, lse, nb, scale)
-    return dq, dk, dv
-
-
-@na2d_backward.register_fake
-def _(grad_out, query, key, value, out, lse, kernel_size, dilation, is_causal, scale, backend):
-    return torch.empty_like(query), torch.empty_like(key), torch.empty_like(value)
-
-
-def _setup_context(ctx, inputs, output):
-    query, key, value, *params = inputs
-    ctx.params = params
-    ctx.save_for_backward(query, key, value, *output)
-
-
-def _backward(ctx, grad_out, grad_lse):
-    query, key, value, out, lse = ctx.saved_tensors
-    dq, dk, dv = na2d_backward(grad_out.contiguous(), query, key, value, out, lse, *ctx.params)
-    return dq, dk, dv, None, None, None, None, None
-
-
-na2d_forward.register_autograd(_backward, setup_context=_setup_context)
-
-
-class EagerNa2d(torch.autograd.Function):
-    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
-
-    @staticmethod
-    def forward(ctx, query, key, value, backend, nb: Neighborhood, scale: float):
-        out, lse = backend.forward(query, key, value, nb, scale)
-        ctx.save_for_backward(query, key, value, out, lse)
-        ctx.backend, ctx.nb, ctx.scale = backend, nb, scale
-        return out
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        query, key, value, out, lse = ctx.saved_tensors
-        dq, dk, dv = ctx.backend.backward(grad_out.contiguous(), query, key, value, out, lse, ctx.nb, ctx.scale)
-        return dq, dk, dv, None, None, None
+PLAIN = OpDef(
+    "surge_ops::na2d",
+    tensors=("query", "key", "value"),
+    params={"kernel_size": list[int], "dilation": list[int], "is_causal": list[bool], "scale": float},
+    outputs=("out", "lse"),
+    differentiable=("out",),
+    fake=attention_fake,
+    backend=lambda name, *tensors: dispatcher.get(name),
+    config=lambda kernel_size, dilation, is_causal, scale: (
+        Neighborhood(tuple(kernel_size), tuple(dilation), tuple(is_causal)), scale),
+    params_of=lambda nb, scale: (*map(list, nb), scale),
+)
+na2d_forward, na2d_backward, EagerNa2d = PLAIN.forward_op, PLAIN.backward_op, PLAIN.eager_function
