@@ -109,7 +109,7 @@ def emulated_tf32(model: nn.Module, *, linears: bool, attention: bool) -> Iterat
         return
     import surge_ops
 
-    reference = importlib.import_module("surge_ops.na2d.reference")
+    reference = importlib.import_module("surge_ops.na.reference")  # the rank-generic reference na2d runs
     plain_na2d, plain_weights = surge_ops.na2d, reference.softmax_weights
 
     def na2d(q, k, v, *args, **kwargs):  # q k^T and P v read q, k, v rounded (LayerNorm and RoPE stay fp32)

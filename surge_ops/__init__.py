@@ -1,12 +1,13 @@
-"""SurGe operators: neighborhood attention, the fused NAD attention core, the fused NAD block tail
+"""SurGe operators: neighborhood attention of rank 1, 2 and 3 (NATTEN 0.21's ``na1d``/``na2d``/``na3d``), the fused NAD attention core, the fused NAD block tail
 (proj + residual + MLP + residual), a whole NAD block in one op, the PGM loss.
 
 Each op has one signature and several backends (``cuda``, ``triton``, ``torch`` and, for
-``na2d``, ``natten``); ``backends()`` tells which can run on this machine and why not.
+neighborhood attention, ``natten``); ``backends()`` tells which can run on this machine and why not.
 """
 
 from ._dispatch import BackendUnavailableError
 from ._extension import build_info
+from .na import na1d, na3d
 from .na2d import na2d
 from .nad_block import NADBlockWeights, nad_block
 from .pgm import occlusion_edges, pgm_loss
@@ -16,7 +17,7 @@ from .qknorm_rope import na2d_qknorm_rope
 __version__ = "0.1.0"
 
 
-_OPS = ("na2d", "qknorm_rope", "proj_residual_mlp", "nad_block", "pgm")
+_OPS = ("na2d", "na", "qknorm_rope", "proj_residual_mlp", "nad_block", "pgm")
 
 
 def _dispatchers():
@@ -24,11 +25,12 @@ def _dispatchers():
     import importlib.util
 
     # ``surge_ops.na2d`` is the function here, so reach the op packages by their module names.
-    return [
-        importlib.import_module(f"{__name__}.{op}.op").dispatcher
-        for op in _OPS
-        if importlib.util.find_spec(f"{__name__}.{op}") is not None
-    ]
+    found = []
+    for op in _OPS:
+        if importlib.util.find_spec(f"{__name__}.{op}") is not None:
+            module = importlib.import_module(f"{__name__}.{op}.op")
+            found += getattr(module, "dispatchers", None) or [module.dispatcher]  # na: na1d and na3d
+    return found
 
 
 def backends() -> dict[str, dict[str, str | None]]:
@@ -36,4 +38,4 @@ def backends() -> dict[str, dict[str, str | None]]:
     return {d.op: d.availability() for d in _dispatchers()}
 
 
-__all__ = ["na2d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]
+__all__ = ["na1d", "na2d", "na3d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]

@@ -39,8 +39,9 @@ class Backend(Protocol):
 
 
 class Dispatcher:
-    def __init__(self, op: str):
+    def __init__(self, op: str, aliases: Sequence[str] = ()):
         self.op = op
+        self.aliases = tuple(aliases)  # other names the op accepts for a backend (shown when a name is unknown)
         self._backends: dict[str, Backend] = {}
 
     def register(self, backend: Backend) -> Backend:
@@ -58,7 +59,7 @@ class Dispatcher:
             return self._backends[name]
         except KeyError:
             raise ValueError(
-                f"{self.op}: unknown backend={name!r}; choose one of {self.names} or None"
+                f"{self.op}: unknown backend={name!r}; choose one of {self.names + list(self.aliases)} or None"
             ) from None
 
     def reference(self, requested: str | None) -> Backend:
@@ -76,7 +77,7 @@ class Dispatcher:
         """Backend name -> None if it would run this call, else why it would be skipped."""
         return {name: _refusal(b, args, kwargs) for name, b in self._backends.items()}
 
-    def select(self, requested: str | None, *args, **kwargs) -> Backend:
+    def select(self, requested: str | None, *args, stacklevel: int = 3, **kwargs) -> Backend:
         if requested is not None:
             chosen = self.get(requested)
             reason = chosen.unavailable()
@@ -93,7 +94,7 @@ class Dispatcher:
                 f"{self.op}: backend={requested!r} cannot run this call ({reason}); "
                 f"falling back to {fallback.name!r}",
                 RuntimeWarning,
-                stacklevel=3,
+                stacklevel=stacklevel,
             )
             return fallback
         chosen = self._first(self.names, args, kwargs)
@@ -102,6 +103,30 @@ class Dispatcher:
             raise BackendUnavailableError(f"{self.op}: no backend can run this call ({reasons})")
         _log(self.op, chosen.name, "auto")
         return chosen
+
+    def select_alias(self, alias: str, names: Sequence[str], *args, automatic: bool = True,
+                     stacklevel: int = 3) -> Backend:
+        """For a name that stands for some of ours (NATTEN's backend names): the first of ``names`` that
+        runs this call (``automatic``: as ``backend=None`` would take it, else as an explicit request
+        would); where none does, what ``backend=None`` picks, with a warning naming why."""
+        reasons = {}
+        for name in names:
+            backend = self._backends.get(name)
+            if backend is None:
+                continue
+            reason = _refusal(backend, args, {}) if automatic else backend.unavailable() or backend.unsupported(*args)
+            if reason is None:
+                _log(self.op, name, f"for {alias!r}")
+                return backend
+            reasons[name] = reason
+        fallback = self._first(self.names, args, {})
+        if fallback is None:
+            why = "; ".join(f"{n}: {r}" for n, r in self.explain(*args).items())
+            raise BackendUnavailableError(f"{self.op}: no backend can run this call ({why})")
+        why = "; ".join(f"{n}: {r}" for n, r in reasons.items()) or "none is registered"
+        warnings.warn(f"{self.op}: backend={alias!r} maps to {' or '.join(map(repr, names))}, which cannot run "
+                      f"this call ({why}); falling back to {fallback.name!r}", RuntimeWarning, stacklevel=stacklevel)
+        return fallback
 
     def _first(self, names: Sequence[str], args, kwargs) -> Backend | None:
         for name in names:

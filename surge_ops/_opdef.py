@@ -43,6 +43,11 @@ from torch import Tensor
 from ._dispatch import records_grad
 
 
+def _as_result(outputs):
+    """A custom op returns a Tensor or a tuple of them (a backend may give a list)."""
+    return tuple(outputs) if type(outputs) is list else outputs
+
+
 def call_forward(backend, tensors: tuple, config: tuple):
     return backend.forward(*tensors, *config)
 
@@ -88,6 +93,7 @@ class OpDef:
         self.backward_takes_outputs = backward_takes_outputs
         self._grad_index = tuple(self.outputs.index(o) for o in self.differentiable)
         self._constant_index = tuple(i for i, o in enumerate(self.outputs) if o not in self.differentiable)
+        self._no_grads = (None,) * (len(self.params) + 1)  # for the params and the backend name
         self.forward_op = self._define_forward()
         self.backward_op = self._define_backward()
         self.forward_op.register_autograd(self._op_backward, setup_context=self._setup_context)
@@ -112,7 +118,7 @@ class OpDef:
         def forward(ctx, backend, config, *tensors):
             outputs = op._forward(backend, tensors, config)
             outputs = outputs if type(outputs) is tuple else tuple(outputs) if isinstance(outputs, list) else (outputs,)
-            ctx.save_for_backward(*tensors, *outputs) if op.backward_takes_outputs else ctx.save_for_backward(*tensors)
+            ctx.save_for_backward(*tensors, *(outputs if op.backward_takes_outputs else ()))
             ctx.backend, ctx.config = backend, config
             ctx.set_materialize_grads(False)  # no zeros for the outputs nobody differentiates (the lse)
             if op._constant_index:
@@ -122,7 +128,8 @@ class OpDef:
         def backward(ctx, *grads):
             saved = ctx.saved_tensors
             tensors, outputs = saved[:n], saved[n:]
-            return (None, None, *op._backward(ctx.backend, op._output_grads(grads, outputs), tensors, outputs, ctx.config))
+            grads = op._backward(ctx.backend, op._output_grads(grads, outputs), tensors, outputs, ctx.config)
+            return (None, None, *grads)
 
         title = "".join(part.capitalize() for part in self.name.split("::")[-1].split("_"))
         return type(f"Eager{title}", (torch.autograd.Function,), {
@@ -134,8 +141,8 @@ class OpDef:
     def _output_grads(self, grads, outputs) -> tuple:
         """The incoming gradients of the differentiable outputs, contiguous; zeros where autograd gave
         none (an output that did not reach the loss; needs ``backward_takes_outputs``)."""
-        return tuple(torch.zeros_like(outputs[i]) if grads[i] is None else grads[i].contiguous()
-                     for i in self._grad_index)
+        return tuple([torch.zeros_like(outputs[i]) if grads[i] is None else grads[i].contiguous()
+                      for i in self._grad_index])
 
     # ---- the custom ops -----------------------------------------------------------------------
 
@@ -153,42 +160,32 @@ class OpDef:
         op.register_fake(fake)
         return op
 
-    def _split(self, args: tuple, *counts: int) -> list[tuple]:
-        """``args`` cut into the declared groups (counts from the declaration), then the rest."""
-        groups, start = [], 0
-        for count in counts:
-            groups.append(tuple(args[start:start + count]))
-            start += count
-        groups.append(tuple(args[start:]))
-        return groups
-
     def _define_forward(self):
         n = len(self.tensors)
+        backend_of, config_of, forward, fake_of = self._backend, self._config, self._forward, self._fake
 
-        def impl(*args):
-            tensors, (*params, name) = self._split(args, n)
-            outputs = self._forward(self._backend(name, *tensors), tensors, self._config(*params))
-            return tuple(outputs) if isinstance(outputs, (tuple, list)) else outputs
+        def impl(*args):  # args: the tensors, the params, the backend name (the schema's order)
+            tensors = args[:n]
+            return _as_result(forward(backend_of(args[-1], *tensors), tensors, config_of(*args[n:-1])))
 
         def fake(*args):
-            tensors, (*params, _) = self._split(args, n)
-            outputs = self._fake(*tensors, *params)
-            return tuple(outputs) if isinstance(outputs, (tuple, list)) else outputs
+            return _as_result(fake_of(*args[:-1]))
 
         return self._custom_op("forward", self.tensors, len(self.outputs), impl, fake)
 
     def _define_backward(self):
-        n_grads, n = len(self.differentiable), len(self.tensors)
-        n_outputs = len(self.outputs) if self.backward_takes_outputs else 0
+        g, n = len(self.differentiable), len(self.tensors)
+        o = g + n + (len(self.outputs) if self.backward_takes_outputs else 0)
+        backend_of, config_of, backward = self._backend, self._config, self._backward
 
-        def impl(*args):
-            grads, tensors, outputs, (*params, name) = self._split(args, n_grads, n, n_outputs)
-            result = self._backward(self._backend(name, *tensors), grads, tensors, outputs, self._config(*params))
+        def impl(*args):  # args: the output grads, the tensors, the outputs, the params, the backend name
+            tensors = args[g:g + n]
+            result = backward(backend_of(args[-1], *tensors), args[:g], tensors, args[g + n:o],
+                              config_of(*args[o:-1]))
             return tuple(result) if n > 1 else result[0]
 
         def fake(*args):
-            _, tensors, _, _ = self._split(args, n_grads, n, n_outputs)
-            grads = tuple(torch.empty_like(t) for t in tensors)
+            grads = tuple([torch.empty_like(t) for t in args[g:g + n]])
             return grads if n > 1 else grads[0]
 
         leading = (*(f"grad_{o}" for o in self.differentiable), *self.tensors,
@@ -196,16 +193,14 @@ class OpDef:
         return self._custom_op("backward", leading, n, impl, fake)
 
     def _setup_context(self, ctx, inputs, output):
+        n = len(self.tensors)
         outputs = output if isinstance(output, tuple) else (output,)
-        tensors, params = self._split(inputs, len(self.tensors))
-        ctx.params = params  # the schema values and the backend name
-        ctx.save_for_backward(*tensors, *(outputs if self.backward_takes_outputs else ()))
+        ctx.params = inputs[n:]  # the schema values and the backend name
+        ctx.save_for_backward(*inputs[:n], *(outputs if self.backward_takes_outputs else ()))
         if self._constant_index:
             ctx.mark_non_differentiable(*(outputs[i] for i in self._constant_index))
 
     def _op_backward(self, ctx, *grads):
         saved = ctx.saved_tensors
-        tensors, outputs = saved[: len(self.tensors)], saved[len(self.tensors):]
-        result = self.backward_op(*self._output_grads(grads, outputs), *tensors, *outputs, *ctx.params)
-        result = result if isinstance(result, tuple) else (result,)
-        return (*result, *(None for _ in ctx.params))
+        result = self.backward_op(*self._output_grads(grads, saved[len(self.tensors):]), *saved, *ctx.params)
+        return (*result, *self._no_grads) if isinstance(result, tuple) else (result, *self._no_grads)

@@ -122,6 +122,8 @@ def in_range(name: str, value, low: float, high: float, *, inclusive: bool | tup
 
 def integer(name: str, value) -> int:
     """An int (numpy integers too; not a bool, not a float such as 3.0)."""
+    if type(value) is int:  # the common case, without the ABC checks below (host time per op call)
+        return value
     if not isinstance(value, numbers.Integral) or _is_bool(value):
         raise InvalidType(name, "must be an int", value)
     return int(value)
@@ -141,6 +143,8 @@ def at_least(minimum: int) -> Callable[[str, Any], int]:
 
 def boolean(name: str, value) -> bool:
     """True or False (numpy bools too). Strings such as "no" and numbers such as 0 are refused."""
+    if type(value) is bool:
+        return value
     if not _is_bool(value):
         raise InvalidType(name, "must be a bool (true or false)", value)
     return bool(value)

@@ -133,7 +133,7 @@ class NeighborhoodAttention2d(nn.Module):
         if self.rope_temperature is not None:
             sin, cos = rope if rope is not None else rope_tables(h, w, self.head_dim, self.rope_temperature, qkv.device)
             q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
-        out = surge_ops.na2d(q, k, v, self.kernel_size, self.dilation, scale=self.scale, backend=self.backend)
+        out = surge_ops.na2d(q, k, v, self.kernel_size, dilation=self.dilation, scale=self.scale, backend=self.backend)
         return out.reshape(b, h, w, self.embed_dim)
 
     def extra_repr(self) -> str:

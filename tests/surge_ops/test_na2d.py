@@ -55,7 +55,7 @@ SWEEP = [random_case(random.Random(i)) for i in range(220)]
 @pytest.mark.parametrize("case", quick_first(SWEEP, 5), ids=lambda c: "b{batch}h{heads}/{kv_heads}d{dim}s{spatial}k{kernel}d{dilation}c{causal}".format(**c).replace(" ", ""))
 def test_reference_matches_natten_fp32(case):
     q, k, v = make_qkv(case)
-    out = na2d(q, k, v, case["kernel"], case["dilation"], case["causal"], backend="torch")
+    out = na2d(q, k, v, case["kernel"], dilation=case["dilation"], is_causal=case["causal"], backend="torch")
     torch.testing.assert_close(out, call_natten(q, k, v, case), rtol=1e-5, atol=1e-5)
 
 
@@ -65,7 +65,7 @@ def test_reference_matches_natten_bf16(case):
     # elements agree to about 2^-8 relative, and natten's flex path may round its intermediate
     # probabilities to bf16 too: tolerance 2e-2 relative to the output scale.
     q, k, v = make_qkv(case, torch.bfloat16)
-    out = na2d(q, k, v, case["kernel"], case["dilation"], case["causal"], backend="torch")
+    out = na2d(q, k, v, case["kernel"], dilation=case["dilation"], is_causal=case["causal"], backend="torch")
     expected = call_natten(q, k, v, case)
     assert out.dtype == torch.bfloat16
     torch.testing.assert_close(out.float(), expected.float(), rtol=2e-2, atol=2e-2)
@@ -75,7 +75,7 @@ def test_reference_matches_natten_bf16(case):
 def test_reference_forward_matches_dense_oracle(case):
     small = dict(case, spatial=tuple(min(s, max(k * d, 14)) for s, k, d in zip(case["spatial"], case["kernel"], case["dilation"])))
     q, k, v = make_qkv(small, torch.float64)
-    out = na2d(q, k, v, small["kernel"], small["dilation"], small["causal"], backend="torch")
+    out = na2d(q, k, v, small["kernel"], dilation=small["dilation"], is_causal=small["causal"], backend="torch")
     expected = dense_na2d(q, k, v, small["kernel"], small["dilation"], small["causal"])
     torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
 
@@ -91,7 +91,7 @@ def test_reference_gradcheck(spatial, kernel, dilation, causal, heads):
     q = torch.randn(1, X, Y, heads[0], 4, dtype=torch.float64, requires_grad=True)
     k = torch.randn(1, X, Y, heads[1], 4, dtype=torch.float64, requires_grad=True)
     v = torch.randn(1, X, Y, heads[1], 4, dtype=torch.float64, requires_grad=True)
-    torch.autograd.gradcheck(lambda *t: na2d(*t, kernel, dilation, causal, backend="torch"), (q, k, v))
+    torch.autograd.gradcheck(lambda *t: na2d(*t, kernel, dilation=dilation, is_causal=causal, backend="torch"), (q, k, v))
 
 
 @pytest.mark.parametrize("case", SWEEP[40:100:6], ids=lambda c: f"k{c['kernel']}d{c['dilation']}c{c['causal']}".replace(" ", ""))
@@ -99,7 +99,7 @@ def test_reference_backward_matches_dense_oracle(case):
     # The op's analytic backward against autograd through the float64 dense oracle.
     small = dict(case, spatial=tuple(min(s, max(k * d, 16)) for s, k, d in zip(case["spatial"], case["kernel"], case["dilation"])))
     q, k, v = (t.requires_grad_() for t in make_qkv(small, torch.float64))
-    out = na2d(q, k, v, small["kernel"], small["dilation"], small["causal"], backend="torch")
+    out = na2d(q, k, v, small["kernel"], dilation=small["dilation"], is_causal=small["causal"], backend="torch")
     expected = dense_na2d(q, k, v, small["kernel"], small["dilation"], small["causal"])
     cotangent = torch.randn_like(out)
     grads = torch.autograd.grad(out, (q, k, v), cotangent)
@@ -111,7 +111,7 @@ def test_reference_backward_matches_dense_oracle(case):
 def test_fp32_backward_matches_float64():
     case = dict(batch=2, heads=4, kv_heads=2, dim=16, spatial=(19, 23), kernel=(7, 5), dilation=(2, 1), causal=(False, False))
     q, k, v = (t.requires_grad_() for t in make_qkv(case))
-    out = na2d(q, k, v, case["kernel"], case["dilation"], backend="torch")
+    out = na2d(q, k, v, case["kernel"], dilation=case["dilation"], backend="torch")
     cotangent = torch.randn_like(out)
     grads = torch.autograd.grad(out, (q, k, v), cotangent)
     q64, k64, v64 = (t.detach().double().requires_grad_() for t in (q, k, v))

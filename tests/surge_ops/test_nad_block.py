@@ -57,7 +57,7 @@ class ReleasedBlock(nn.Module):
         dil = (self.dilation,) * 2 if isinstance(self.dilation, int) else self.dilation
         sin, cos = rope_tables(X, Y, C // self.heads, neighborhood_temperature(nb, dil), x.device)
         q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
-        a = surge_ops.na2d(q, k, v, self.kernel_size, self.dilation, backend="torch").reshape(B, X, Y, C)
+        a = surge_ops.na2d(q, k, v, self.kernel_size, dilation=self.dilation, backend="torch").reshape(B, X, Y, C)
         y = x + self.proj(a)
         return y + self.fc2(F.relu(self.fc1(y)))
 
