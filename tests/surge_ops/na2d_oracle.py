@@ -1,4 +1,5 @@
-"""A float64 dense-mask neighborhood attention, written from the window rules with plain loops.
+"""A float64 dense-mask 2-D neighborhood attention, written from the window rules with plain loops
+(``na_oracle``'s per-axis rule; ``na_oracle.dense_na`` is the same for every rank, stride and additional keys).
 
 Independent of ``surge_ops.na2d.reference`` on purpose: it builds the full N x N mask per axis with
 Python loops straight from DESIGN section 1 and runs ordinary masked softmax attention.
@@ -8,20 +9,7 @@ from __future__ import annotations
 
 import torch
 
-
-def axis_mask(length: int, kernel: int, dilation: int, causal: bool) -> torch.Tensor:
-    mask = torch.zeros(length, length, dtype=torch.bool)
-    for i in range(length):
-        group, local = i % dilation, i // dilation
-        group_length = len(range(group, length, dilation))
-        if causal:
-            lo, hi = max(local - kernel + 1, 0), local + 1
-        else:
-            start = min(max(local - kernel // 2, 0), group_length - kernel)
-            lo, hi = start, start + kernel
-        for j in range(lo, hi):
-            mask[i, group + dilation * j] = True
-    return mask
+from .na_oracle import axis_mask  # noqa: F401  (the rank-generic oracle's rule, stride 1 here)
 
 
 def dense_mask(X, Y, kernel_size, dilation, is_causal) -> torch.Tensor:
