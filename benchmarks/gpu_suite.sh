@@ -18,8 +18,50 @@
 # LIMIT_BENCH seconds) so that one hung step cannot eat the whole run; rc=124 means it hit the limit.
 # SUITE_DEADLINE (seconds from the start) caps them all: a step gets at most what is left of it, and
 # the steps after it are recorded as skipped.
+#
+# SUITE_PRESET names a whole run whose variables it fills where unset (`SUITE_PRESET=tma bash ...`):
+#   tma       the Hopper main loop (triton-tma): its cuda tests, na2d forward and forward + backward per
+#             stage against the gather and CUDA kernels (every autotuning tile), the fused core, the
+#             decoder on it, the TF32 rows (~9.5 min on an H100)
+#   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
+#   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
+#             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
+#             the per-part table (~9.5 min)
 set -u
 cd "$(dirname "$0")/.."
+case "${SUITE_PRESET:-}" in
+  tma)
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=110}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda}"
+    : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma na2d@tf32}"
+    : "${BENCH_ARGS_BF16:=--stages 32 64 128 256 512 --dtypes bf16 --impls triton-tma-kernels triton-tma-packed-kernels triton-gather-kernels cuda-kernels cuda-packed-kernels --passes fwd fwd+bwd --no-fused --tma-tiles --iters 20}"
+    : "${LIMIT_BENCH_BF16:=200}"
+    : "${BENCH_ARGS_FUSED:=--stages 128 512 --dtypes bf16 --impls fused-triton-tma-kernels fused-triton-kernels fused-cuda-kernels --fused-passes fwd fwd+bwd --iters 20}"
+    : "${LIMIT_BENCH_FUSED:=50}"
+    : "${BENCH_ARGS_TMA:=--policies bf16 --backends block cuda+tail triton-tma+tail --compile none --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2 --by-part}"
+    : "${LIMIT_BENCH_TMA:=90}"
+    : "${BENCH_ARGS_TF32:=--stages 64 256 512 --dtypes fp32 --tf32 --impls triton-tma-kernels triton-gather-kernels cuda-kernels --passes fwd fwd+bwd --no-fused --iters 20}"
+    : "${LIMIT_BENCH_TF32:=60}" ;;
+  baseline)
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
+    : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"
+    : "${BENCH_ARGS_GRAPHS:=--policies bf16 fp32-strict tf32 --backends block --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none dinov2-l --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_GRAPHS:=110}"
+    : "${BENCH_ARGS_COMPILED:=--policies bf16 tf32 fp32-strict --backends block --compile all --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --compile-budget-s 210}"
+    : "${LIMIT_BENCH_COMPILED:=230}"
+    : "${BENCH_ARGS_TRAIN:=--policies bf16 --sizes 512 --batches 1 --backends block block-256 --encoders none --compile none --scenes 0 --by-part}"
+    : "${LIMIT_BENCH_TRAIN:=100}"
+    : "${BENCH_ARGS_TF32:=--stages 512x64 256x128 --variants split triton --dtypes fp32 --tf32 --passes fwd --iters 20}"
+    : "${LIMIT_BENCH_TF32:=60}" ;;
+  "") ;;
+  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, baseline)" >&2; exit 2 ;;
+esac
+if [ -n "${SUITE_DRY_RUN:-}" ]; then  # what would run, and with which arguments; nothing runs
+  for name in SUITE_STEPS SUITE_DEADLINE TEST_PATHS BENCHES $(compgen -v BENCH_ARGS_) $(compgen -v LIMIT_); do
+    echo "$name=${!name:-}"
+  done
+  exit 0
+fi
 PACK=${OUT:-}
 OUT=${SUITE_DIR:-$PWD/gpu_out}
 mkdir -p "$OUT"
