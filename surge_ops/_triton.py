@@ -10,6 +10,12 @@ import torch
 from ._dispatch import cached
 
 
+# What the Triton attention kernels take: power-of-two head dims (tl.arange) of at least 16 (the
+# tensor-core dot's smallest side), and these dtypes.
+HEAD_DIMS = (16, 32, 64, 128)
+DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
+
 def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 

@@ -66,21 +66,44 @@ def plain_only(name: str, window: Window, extra_keys) -> str:
 class PlainKernel:
     """A 2-D kernel backend (``na2d/cuda.py``, ``na2d/triton.py``) in na2d's dispatcher: the plain case
     goes to it unchanged (its methods bound as they are, so dispatch costs no extra call but
-    ``unsupported``'s); any other call it refuses, saying why."""
+    ``unsupported``'s). Any other call goes to ``general`` (the same backend's general kernels,
+    ``na/triton.py``) where there is one, else it is refused, saying why."""
 
-    def __init__(self, kernel):
-        self.kernel = kernel
+    def __init__(self, kernel, general=None):
+        self.kernel, self.general = kernel, general
         self.name = kernel.name
         self.unavailable = kernel.unavailable
-        self.forward = kernel.forward
-        self.backward = kernel.backward
+        self.forward = kernel.forward if general is None else self._forward
+        self.backward = kernel.backward if general is None else self._backward
         if hasattr(kernel, "auto_refusal"):
             self.auto_refusal = kernel.auto_refusal
 
     def unsupported(self, q, k, v, nb, scale, extra_keys=None, extra_values=None) -> str | None:
         if type(nb) is not Neighborhood:
+            if self.general is not None:
+                return self.general.unsupported(q, k, v, nb, scale, extra_keys, extra_values)
             return plain_only(self.name, nb, extra_keys)
         return self.kernel.unsupported(q, k, v, nb, scale)
+
+    def _forward(self, q, k, v, nb, scale, *extra):
+        if type(nb) is Neighborhood:
+            return self.kernel.forward(q, k, v, nb, scale)
+        return self.general.forward(q, k, v, nb, scale, *extra)
+
+    def _backward(self, grad_out, q, k, v, out, lse, nb, scale, *extra):
+        if type(nb) is Neighborhood:
+            return self.kernel.backward(grad_out, q, k, v, out, lse, nb, scale)
+        return self.general.backward(grad_out, q, k, v, out, lse, nb, scale, *extra)
+
+
+def kernel_backend(name: str, op: str):
+    """The backend called ``name`` of the general op ``op`` (rank 1 or 3): the general kernels where
+    they exist, else a :class:`NotYet` that says so."""
+    if name == "triton":
+        from .triton import BACKEND
+
+        return BACKEND
+    return NotYet(name, op)
 
 
 class NotYet:

@@ -26,7 +26,7 @@ from .._dispatch import KERNEL_PREFERENCE, Dispatcher, plain_eager
 from .._opdef import OpDef
 from .._validation import InvalidValue
 from . import natten_args
-from .backends import NattenBackend, NotYet, TorchBackend
+from .backends import NattenBackend, TorchBackend, kernel_backend
 from .reference import accumulation_dtype
 
 AXES = {1: ("L",), 2: ("X", "Y"), 3: ("X", "Y", "Z")}
@@ -35,7 +35,8 @@ AXES = {1: ("L",), 2: ("X", "Y"), 3: ("X", "Y", "Z")}
 DISPATCHERS: dict[int, Dispatcher] = {}
 for _rank in (1, 3):
     DISPATCHERS[_rank] = Dispatcher(f"na{_rank}d", aliases=natten_args.NATTEN_NAMES)
-    for _backend in (*(NotYet(name, f"na{_rank}d") for name in KERNEL_PREFERENCE), NattenBackend(), TorchBackend()):
+    for _backend in (*(kernel_backend(name, f"na{_rank}d") for name in KERNEL_PREFERENCE), NattenBackend(),
+                     TorchBackend()):
         DISPATCHERS[_rank].register(_backend)
 dispatchers = [DISPATCHERS[1], DISPATCHERS[3]]
 

@@ -44,6 +44,16 @@ def axis_window(length: int, kernel: int, dilation: int, causal: bool, device=No
     shifted inward at the borders. Causal: leader = min(group start + stride - 1, L_g - 1), window
     [leader - kernel + 1, leader] cut to [0, i']: never a key after the query itself.
     """
+    group, in_group, start = window_starts(length, kernel, dilation, causal, device, stride=stride)
+    slots = start[:, None] + torch.arange(kernel, device=device)
+    valid = (slots >= 0) & (slots <= in_group[:, None]) if causal else torch.ones_like(slots, dtype=torch.bool)
+    index = group[:, None] + dilation * slots.clamp(min=0)
+    return index, valid
+
+
+def window_starts(length: int, kernel: int, dilation: int, causal: bool, device=None, *, stride: int = 1):
+    """(group, in-group index, window start in group coordinates) of every position of one axis: the
+    rule of :func:`axis_window` (a causal start may be negative; the slots before 0 are not keys)."""
     i = torch.arange(length, device=device)
     group, in_group = i % dilation, i // dilation
     group_length = (length - group + dilation - 1) // dilation
@@ -54,10 +64,7 @@ def axis_window(length: int, kernel: int, dilation: int, causal: bool, device=No
     else:
         leader = torch.minimum(first + stride // 2, group_length - 1)
         start = torch.minimum((leader - kernel // 2).clamp(min=0), group_length - kernel)
-    slots = start[:, None] + torch.arange(kernel, device=device)
-    valid = (slots >= 0) & (slots <= in_group[:, None]) if causal else torch.ones_like(slots, dtype=torch.bool)
-    index = group[:, None] + dilation * slots.clamp(min=0)
-    return index, valid
+    return group, in_group, start
 
 
 def query_chunks(spatial, window: Window, bytes_per_slot: int,

@@ -12,10 +12,15 @@ from ..na import natten_args
 from ..na import op as na_op
 from ..na.backends import NattenBackend, PlainKernel, TorchBackend
 from ..na.op import attention_fake
+from ..na.triton import BACKEND as GENERAL_TRITON
+
+# The kernel backends with general kernels too (stride, additional keys/values): they take every 2-D call.
+GENERAL_KERNELS = {"triton": GENERAL_TRITON}
 
 # Order is preference for backend=None; the kernels register themselves in front of the reference.
 dispatcher = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
-for _backend in (*map(PlainKernel, kernel_backends(__package__)), NattenBackend(), TorchBackend()):
+for _backend in (*(PlainKernel(b, general=GENERAL_KERNELS.get(b.name)) for b in kernel_backends(__package__)),
+                 NattenBackend(), TorchBackend()):
     dispatcher.register(_backend)
 na_op.DISPATCHERS[2] = dispatcher
 

@@ -9,10 +9,8 @@ import math
 import torch
 
 from .._checks import Neighborhood
-from .._triton import device_refusal, dot_precision, interpreter_refusal, interpreting, triton_unavailable  # noqa: F401
-
-HEAD_DIMS = (16, 32, 64, 128)
-DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+from .._triton import (DTYPES, HEAD_DIMS, device_refusal, dot_precision, interpreter_refusal,  # noqa: F401
+                       interpreting, triton_unavailable)
 MAX_KERNEL = 13
 
 

@@ -247,26 +247,35 @@ def general_args(q, window, extra=0):
     return (q, q, q, window, 0.3, e, e.clone())
 
 
-def test_the_kernels_take_the_plain_case_only_and_say_why():
+def test_the_kernels_that_take_the_general_case_and_those_that_say_why_not():
+    """The CUDA kernels take the plain case only and say why not the rest; the Triton backend takes
+    every call (na1d/na2d/na3d, stride, additional keys: na/triton.py); on the CPU backend=None runs
+    the reference."""
     q = torch.randn(1, 9, 9, 1, 16)
     args = general_args(q, Window((3, 3), (2, 1), (1, 1), (False, False)), 5)
-    for name in ("cuda", "triton"):  # what they say of the call, wherever they are available
-        reason = na2d_op.dispatcher.get(name).unsupported(*args)
-        assert "stride (2, 1)" in reason and "5 additional keys/values" in reason and "torch reference runs it" in reason
+    reason = na2d_op.dispatcher.get("cuda").unsupported(*args)
+    assert "stride (2, 1)" in reason and "5 additional keys/values" in reason and "torch reference runs it" in reason
+    assert na2d_op.dispatcher.get("triton").unsupported(*args) is None
     assert na2d_op.dispatcher.explain(*args)["torch"] is None
     assert na2d_op.dispatcher.select(None, *args).name == "torch"
     na1d_reasons = na_op.DISPATCHERS[1].explain(*general_args(q[:, 0], Window((3,), (1,), (1,), (False,))))
-    assert "no na1d yet" in na1d_reasons["triton"] and na1d_reasons["torch"] is None
+    assert "no na1d yet" in na1d_reasons["cuda"] and na1d_reasons["torch"] is None
+    assert na_op.DISPATCHERS[1].get("triton").unsupported(*general_args(q[:, 0], Window((3,), (1,), (1,), (False,)))) \
+        is None
     report = surge_ops.backends()
     assert set(report) >= {"na1d", "na2d", "na3d"} and "no na3d yet" in report["na3d"]["cuda"]
 
 
 @needs_triton
-def test_explicit_kernel_falls_back_visibly_for_a_general_call():
+def test_explicit_triton_runs_a_general_call():
+    """backend="triton" on a strided call runs the general kernels (no fallback): the reference's result."""
+    import warnings
+
     q = torch.randn(1, 9, 9, 1, 16)
-    with pytest.warns(RuntimeWarning, match="stride \\(2, 2\\).*falling back to 'torch'"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
         out = na2d(q, q, q, 3, 2, backend="triton")
-    torch.testing.assert_close(out, na2d(q, q, q, 3, 2, backend="torch"), rtol=0, atol=0)
+    torch.testing.assert_close(out, na2d(q, q, q, 3, 2, backend="torch"), rtol=1e-5, atol=1e-6)
 
 
 @needs_triton
