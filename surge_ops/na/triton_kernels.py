@@ -27,14 +27,19 @@ from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 LOG2E = 1.4426950408889634
 # The three tables of an axis (``triton.py``, ``axis_tables``): window start of each query, first and
 # last query seeing each key. TABLES is [3 kinds, 3 axes, length] int32.
-START, FIRST_QUERY, LAST_QUERY = 0, 1, 2
+START, FIRST_QUERY, LAST_QUERY = tl.constexpr(0), tl.constexpr(1), tl.constexpr(2)
 
-# (TX, TY, TZ, BLOCK, num_warps, num_stages) per rank: a query (or key) tile of 64 tokens.
-TILES = {1: [(1, 1, 64, 64, 4, 2), (1, 1, 32, 32, 4, 2)],
-         2: [(8, 8, 1, 64, 4, 2), (4, 8, 1, 32, 4, 2)],
-         3: [(4, 4, 4, 64, 4, 2), (2, 4, 4, 32, 4, 2)]}
+# (TX, TY, TZ, BLOCK, num_warps, num_stages) per rank: query (or key) tiles of 32 or 16 tokens. Their
+# index vectors and the tables' loads hold many registers: 64-token tiles (or 32 with 64-key chunks)
+# spill in bf16 (ptxas, sm_90a, D = 64: 255 registers, 104-944 bytes), 32-token ones use 200-255 and do
+# not; exact fp32 (FMA dots) spills in dk/dv even at 16 (260-940 bytes: correct, slower).
+TILES = {1: [(1, 1, 32, 32, 4, 2), (1, 1, 16, 16, 2, 2)],
+         2: [(4, 8, 1, 32, 4, 2), (4, 4, 1, 16, 2, 2)],
+         3: [(2, 4, 4, 32, 4, 2), (2, 2, 4, 16, 2, 2)]}
 INTERPRETER_TILES = {1: (1, 1, 16, 16, 1, 1), 2: (4, 4, 1, 16, 1, 1), 3: (2, 2, 4, 16, 1, 1)}
-EXTRA_TILE = (16, 64, 4, 1)  # (BLOCK_E extra keys, BLOCK_M queries, num_warps, num_stages)
+# (BLOCK_E extra keys, BLOCK_M queries, num_warps, num_stages): 255 registers and spills at 64 queries
+# (ptxas, sm_90a, D = 64), none at 32.
+EXTRA_TILE = (16, 32, 4, 1)
 
 
 @triton.jit
@@ -79,8 +84,7 @@ def _tile(pid, X, Y, Z, DX, DY, DZ, TX: tl.constexpr, TY: tl.constexpr, TZ: tl.c
 
 
 @triton.jit
-def _key_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_: tl.constexpr, K: tl.constexpr,
-              axis: tl.constexpr):
+def _key_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_, K: tl.constexpr, axis: tl.constexpr):
     """[first, end) in group coordinates of the keys a query tile's windows hold on one axis (empty
     where the tile holds no query: length - t0 <= 0)."""
     last = tl.minimum(t0 + T, length) - 1
@@ -90,7 +94,7 @@ def _key_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_: tl.constexpr, K:
 
 
 @triton.jit
-def _query_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_: tl.constexpr, axis: tl.constexpr):
+def _query_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_, axis: tl.constexpr):
     """[first, end) in group coordinates of the queries whose windows hold a key of a key tile."""
     last = tl.minimum(t0 + T, length) - 1
     first = _table(TABLES, FIRST_QUERY, axis, LMAX, g + D_ * t0)

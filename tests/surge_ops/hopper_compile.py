@@ -1,0 +1,123 @@
+"""Compiles surge_ops' Triton kernels for Hopper (sm_90) without a GPU and prints, as JSON, each
+compile's kernel, config, registers, local (spill) bytes and whether its PTX holds warpgroup MMAs and
+bulk tensor copies. Run by test_triton_compiles_for_hopper.py in a process without TRITON_INTERPRET
+(under the interpreter, @triton.jit gives functions Triton's compiler cannot take).
+
+    python tests/surge_ops/hopper_compile.py tma general-1 general-2 general-3 [--all-tiles]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+
+
+def nvidia_tools():
+    import triton
+
+    tools = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin")
+    cuobjdump = os.path.join(tools, "cuobjdump")
+    return cuobjdump if os.path.exists(cuobjdump) else None
+
+
+def compile_for_hopper(fn, constexprs: dict, warps: int, stages: int, pointers=None, descriptors=None,
+                       floats=("qk_scale", "scale")):
+    """(ptx, registers, local bytes) of ``fn`` compiled for sm_90. Arguments not named are int32;
+    ``pointers``: name -> element type; ``descriptors``: name -> (element type, block shape)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    pointers, descriptors = pointers or {}, descriptors or {}
+    signature = {}
+    for name in fn.arg_names:
+        if name in constexprs:
+            signature[name] = "constexpr"
+        elif name in descriptors:
+            dtype, block = descriptors[name]
+            signature[name] = f"tensordesc<{dtype}[{','.join(map(str, block))}]>"
+        elif name in pointers:
+            signature[name] = f"*{pointers[name]}"
+        elif name in floats:
+            signature[name] = "fp32"
+        else:
+            signature[name] = "i32"
+    source = triton.compiler.ASTSource(fn=fn, signature=signature, constexprs=constexprs)
+    kernel = triton.compile(source, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": stages})
+    cubin = kernel.asm["cubin"]
+    path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"surge_ops_{fn.__name__}_{os.getpid()}.cubin")
+    with open(path, "wb") as f:
+        f.write(cubin)
+    try:
+        usage = subprocess.run([nvidia_tools(), "--dump-resource-usage", path], capture_output=True, text=True,
+                               check=True).stdout
+    finally:
+        os.remove(path)
+    registers = int(re.search(r"REG:(\d+)", usage).group(1))
+    local = int(re.search(r"LOCAL:(\d+)", usage).group(1))
+    return kernel.asm["ptx"], registers, local
+
+
+def tma_cases(all_tiles: bool):
+    from surge_ops.na2d import tma_kernels as tk
+
+    def boxes(tile, boxes_of):
+        tx, ty, band, *_ = tile
+        hr, hc = tk.band_rows(band, ty, 9), tk.halo_width(ty, 9)
+        tile_names, halo_names = boxes_of
+        return {**{n: ("bf16", [1, tx, ty, 1, 64]) for n in tile_names},
+                **{n: ("bf16", [1, hr, hc, 1, 64]) for n in halo_names}}
+
+    forward = (("q_desc", "o_desc"), ("k_desc", "v_desc"))
+    dq = (tk.DQ_BOXES["tile_boxes"], tk.DQ_BOXES["halo_boxes"])
+    dkdv = (tk.DKDV_BOXES["tile_boxes"], tk.DKDV_BOXES["halo_boxes"])
+    families = ((tk._na2d_fwd_tma_kernel, tk.TILES, forward, True), (tk._na2d_bwd_dq_tma_kernel, tk.DQ_TILES, dq, False),
+                (tk._na2d_bwd_dkdv_tma_kernel, tk.DKDV_TILES, dkdv, False))
+    for fn, tiles, boxes_of, persistent in families:
+        for tile in (tiles if all_tiles else tiles[:1]):
+            constexprs = dict(D=64, KX=9, KY=9, CX=False, CY=False, PRECISION="ieee", TX=tile[0], TY=tile[1], BAND=tile[2])
+            if persistent:
+                constexprs["PERSISTENT"] = tile[5]
+            yield fn, constexprs, tile[3], tile[4], boxes(tile, boxes_of)
+
+
+GENERAL_POINTERS = {name: "bf16" for name in ("Q", "K", "V", "EK", "EV", "O", "DO", "DQ", "DK", "DV")}
+GENERAL_POINTERS.update(LSE="fp32", DELTA="fp32", DK_PART="fp32", DV_PART="fp32", TABLES="i32")
+
+
+def general_cases(rank: int, all_tiles: bool):
+    from surge_ops.na import triton_kernels as tk
+
+    for tile in (tk.TILES[rank] if all_tiles else tk.TILES[rank][:1]):
+        tx, ty, tz, block, warps, stages = tile
+        for fn in (tk._na_fwd_kernel, tk._na_bwd_dq_kernel, tk._na_bwd_dkdv_kernel):
+            constexprs = dict(D=64, KX=3, KY=3, KZ=3, CX=False, CY=False, CZ=True, PRECISION="ieee",
+                              TX=tx, TY=ty, TZ=tz, BLOCK=block)
+            yield fn, constexprs, warps, stages, GENERAL_POINTERS, None
+    block_e, block_m, warps, stages = tk.EXTRA_TILE
+    yield (tk._na_bwd_extra_kernel, dict(D=64, PRECISION="ieee", BLOCK_E=block_e, BLOCK_M=block_m), warps, stages,
+           GENERAL_POINTERS, None)
+
+
+def main(argv: list[str]) -> list[dict]:
+    all_tiles = "--all-tiles" in argv
+    results = []
+    for family in (a for a in argv if not a.startswith("--")):
+        if family == "tma":
+            cases = ((fn, c, w, s, {"LSE": "fp32", "DELTA": "fp32"}, d) for fn, c, w, s, d in tma_cases(all_tiles))
+        else:
+            cases = general_cases(int(family.removeprefix("general-")), all_tiles)
+        for fn, constexprs, warps, stages, pointers, descriptors in cases:
+            ptx, registers, local = compile_for_hopper(fn, constexprs, warps, stages, pointers=pointers,
+                                                       descriptors=descriptors)
+            results.append({"family": family, "kernel": fn.__name__, "config": {**constexprs, "warps": warps,
+                            "stages": stages}, "registers": registers, "local": local,
+                            "wgmma": "wgmma.mma_async" in ptx, "bulk_copy": "cp.async.bulk.tensor" in ptx})
+    return results
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+    print(json.dumps(main(sys.argv[1:])))
