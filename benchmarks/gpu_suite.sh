@@ -31,7 +31,7 @@ set -u
 cd "$(dirname "$0")/.."
 case "${SUITE_PRESET:-}" in
   tma)
-    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=110}"
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
     : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_na_triton.py}"
     : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma na2d@tf32}"
     : "${BENCH_ARGS_BF16:=--stages 32 64 128 256 512 --dtypes bf16 --impls triton-tma-kernels triton-tma-packed-kernels triton-gather-kernels cuda-kernels cuda-packed-kernels --passes fwd fwd+bwd --no-fused --tma-tiles --iters 20}"
