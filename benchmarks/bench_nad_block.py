@@ -10,6 +10,8 @@ Variants:
 * ``triton``: ``surge_ops.nad_block(backend="triton")``: a row kernel writes every token's normalised,
   rotated k and v once, and one kernel runs the rest of the block on them (version 1, the key/value
   halo recomputed from x in one kernel, lost at every stage and is gone: docs/kernels.md);
+* ``triton-tma``: the same block kernel with the key/value halo fetched in bands by the tensor memory
+  accelerator for the tensor cores (Hopper, dilation 1);
 * ``split``: ``nad_block(backend="split")``: qkv Linear + ``na2d_qknorm_rope`` + ``proj_residual_mlp``;
 * ``torch``: the op's reference backend (CPU smoke runs only; O(N k^2) gathers on a GPU are slow).
 
@@ -42,7 +44,7 @@ from benchmarks.roofline import fused_block_cost  # noqa: E402
 import surge_ops  # noqa: E402
 from surge.models.nad import DEFAULT_ROPE_TEMPERATURE_SCALE, NADBlock, effective_rope_temperature  # noqa: E402
 
-VARIANTS = ("chain", "compile", "triton", "split", "torch")
+VARIANTS = ("chain", "compile", "triton", "triton-tma", "split", "torch")
 DTYPES = harness.OP_DTYPES
 STAGES = {"32^2x1024": (32, 1024), "64^2x512": (64, 512), "128^2x256": (128, 256), "256^2x128": (256, 128),
           "512^2x64": (512, 64)}
@@ -72,7 +74,7 @@ def variant_fn(variant: str, block: NADBlock):
 def unavailable(variant: str, device: torch.device) -> str | None:
     if variant == "compile" and device.type != "cuda":
         return "torch.compile is timed on GPUs only"
-    if variant in ("triton", "split", "torch"):
+    if variant in ("triton", "triton-tma", "split", "torch"):
         return surge_ops.backends()["nad_block"][variant]
     return None
 

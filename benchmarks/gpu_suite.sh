@@ -22,7 +22,8 @@
 # SUITE_PRESET names a whole run whose variables it fills where unset (`SUITE_PRESET=tma bash ...`):
 #   tma       the Hopper main loop (triton-tma) and the general Triton kernels: their cuda tests, na2d forward and forward + backward per
 #             stage against the gather and CUDA kernels (every autotuning tile), the fused core, the
-#             decoder on it, the TF32 rows (~9.5 min on an H100)
+#             decoder on it, nad_block with TMA key/values, the TF32 rows (~10 min on an H100; the
+#             deadline drops what does not fit)
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -33,13 +34,15 @@ case "${SUITE_PRESET:-}" in
   tma)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
     : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_na_triton.py}"
-    : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma na2d@tf32}"
+    : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma nad_block@blocktma na2d@tf32}"
     : "${BENCH_ARGS_BF16:=--stages 32 64 128 256 512 --dtypes bf16 --impls triton-tma-kernels triton-tma-packed-kernels triton-gather-kernels cuda-kernels cuda-packed-kernels --passes fwd fwd+bwd --no-fused --tma-tiles --iters 20}"
     : "${LIMIT_BENCH_BF16:=200}"
     : "${BENCH_ARGS_FUSED:=--stages 128 512 --dtypes bf16 --impls fused-triton-tma-kernels fused-triton-kernels fused-cuda-kernels --fused-passes fwd fwd+bwd --iters 20}"
     : "${LIMIT_BENCH_FUSED:=50}"
     : "${BENCH_ARGS_TMA:=--policies bf16 --backends block cuda+tail triton-tma+tail --compile none --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2 --by-part}"
     : "${LIMIT_BENCH_TMA:=90}"
+    : "${BENCH_ARGS_BLOCKTMA:=--stages 512x64 256x128 --variants split triton triton-tma --passes fwd --iters 20}"
+    : "${LIMIT_BENCH_BLOCKTMA:=60}"
     : "${BENCH_ARGS_TF32:=--stages 64 256 512 --dtypes fp32 --tf32 --impls triton-tma-kernels triton-gather-kernels cuda-kernels --passes fwd fwd+bwd --no-fused --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
   baseline)

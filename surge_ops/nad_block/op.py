@@ -23,7 +23,7 @@ from .backends import SplitBackend, TorchBackend
 from .reference import BlockConfig, NADBlockWeights
 
 dispatcher = Dispatcher("nad_block")
-for _backend in (*kernel_backends(__package__, ("triton",)), SplitBackend(), TorchBackend()):
+for _backend in (*kernel_backends(__package__, ("triton", "triton_tma")), SplitBackend(), TorchBackend()):
     dispatcher.register(_backend)
 
 

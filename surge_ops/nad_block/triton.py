@@ -48,6 +48,8 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
 class TritonBackend:
     name = "triton"
 
+    kv_tma = False  # the triton-tma backend (triton_tma.py) fetches the key/value halo by TMA
+
     def __init__(self):
         self.split = Split()
 
@@ -99,10 +101,17 @@ class TritonBackend:
             DTYPES=str(cfg.compute_dtype), PRECISION=precision,
         )
         (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
+        kv_desc = kv
+        if self.kv_tma:
+            from triton.tools.tensor_descriptor import TensorDescriptor
+
+            heads_view = kv.view(B, X, Y, 2 * cfg.heads, C // cfg.heads)
+            kv_desc = TensorDescriptor(heads_view, list(heads_view.shape), list(heads_view.stride()),
+                                       [1, 1, 1, 1, C // cfg.heads])  # the config's pre-hook sets the box
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
-            x, out, kv, *w, sin, cos,
+            x, out, kv, kv_desc, *w, sin, cos,
             *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
-            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope,
+            C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope, KV_TMA=self.kv_tma,
             PRECISION=precision, **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
         )
         return out

@@ -26,7 +26,8 @@ import triton
 import triton.language as tl
 
 from .._triton_math import INTERPRET, dot, to_dtype
-from ..na2d.triton_kernels import _attend_chunk, _halo_chunk, _in_window, _norm_rope, _query_tile
+from ..na2d.tma_kernels import _band_visible, halo_width, band_rows
+from ..na2d.triton_kernels import _attend_chunk, _halo_chunk, _in_window, _norm_rope, _query_tile, _window_start
 from ..proj_residual_mlp.triton_kernels import TL_DTYPES, _plus_mlp, dtype_arguments  # noqa: F401
 
 # (TX, TY, BLOCK_N, BLOCK_H, num_warps, num_stages). The query tile is 8 x 8 or 8 x 16 tokens: the
@@ -38,10 +39,22 @@ TILES = [(8, 8, 64, 32, 4, 2), (8, 8, 64, 64, 8, 2), (8, 8, 32, 32, 4, 2), (8, 8
 MAX_ACCUMULATOR = 128 * 128
 
 
+# The key/value bands the TMA form (KV_TMA) fetches: about this many keys, whole rows of the halo.
+TMA_BAND = 128
+_TMA_BAND = tl.constexpr(TMA_BAND)  # the same, readable inside a kernel
+
+
 def _config(tile) -> triton.Config:
     tx, ty, block_n, block_h, warps, stages = tile
     return triton.Config({"TX": tx, "TY": ty, "BLOCK_N": block_n, "BLOCK_H": block_h}, num_warps=warps,
-                         num_stages=stages)
+                         num_stages=stages, pre_hook=_set_kv_box)
+
+
+def _set_kv_box(nargs) -> None:
+    """With KV_TMA, the key/value descriptor's box is one band of this config's halo."""
+    if nargs.get("KV_TMA"):
+        ty, ky, d = nargs["TY"], nargs["KY"], nargs["C"] // nargs["HEADS"]
+        nargs["KV_DESC"].block_shape = [1, band_rows(TMA_BAND, ty, ky), halo_width(ty, ky), 1, d]
 
 
 def _configs() -> list[triton.Config]:
@@ -86,23 +99,33 @@ def _linear_head(x_c, w, Bias, row0, D: tl.constexpr, COMPUTE: tl.constexpr, PRE
     return to_dtype(dot(x_c, w, PRECISION) + tl.load(Bias + row0 + d).to(tl.float32)[None, :], COMPUTE)
 
 
-@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION"],
+@triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION", "KV_TMA"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def nad_block_fwd(
-    X, OUT, KV, QKV_W, QKV_B, QN_W, QN_B, KN_W, KN_B, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, SIN, COS,
+    X, OUT, KV, KV_DESC, QKV_W, QKV_B, QN_W, QN_B, KN_W, KN_B, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, FC2_B, SIN, COS,
     sxb, sxx, sxy, sob, sox, soy,
     XS, YS, DX, DY, scale_log2, eps,
     C: tl.constexpr, HEADS: tl.constexpr, HIDDEN: tl.constexpr, KX: tl.constexpr, KY: tl.constexpr,
     ROPE: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr,
-    DTYPES: tl.constexpr, PRECISION: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, BLOCK_N: tl.constexpr,
-    BLOCK_H: tl.constexpr,
+    DTYPES: tl.constexpr, PRECISION: tl.constexpr, KV_TMA: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr,
+    BLOCK_N: tl.constexpr, BLOCK_H: tl.constexpr,
 ):
     """One query tile of one image through the whole block; the halo's normalised, rotated k and v
-    come from ``KV`` (written by ``nad_block_kv``, contiguous ``[B, X, Y, 2C]``)."""
+    come from ``KV`` (written by ``nad_block_kv``, contiguous ``[B, X, Y, 2C]``). ``KV_TMA`` (dilation
+    1): they come through ``KV_DESC``, a descriptor of that buffer as ``[B, X, Y, 2 * HEADS, D]``, in
+    bands of the halo's rows fetched by the tensor memory accelerator (``na2d/tma_kernels.py``'s main
+    loop); else by per-token gathers."""
     D: tl.constexpr = C // HEADS
     gx, gy, lx, ly, qi, qj, qx, qy, q_valid, first_x, first_y, rows, cols = _query_tile(
         XS, YS, DX, DY, KX, KY, False, False, TX, TY)
+    if KV_TMA:
+        HC: tl.constexpr = triton.next_power_of_2(TY + KY - 1)
+        HR: tl.constexpr = (_TMA_BAND + HC - 1) // HC
+        wx = _window_start(qi, lx, KX, False) - first_x
+        wy = _window_start(qj, ly, KY, False) - first_y
+        ry = (tl.arange(0, HR * HC) % HC)[None, :] - wy[:, None]
+        in_y = (ry >= 0) & (ry < KY)
     b = tl.program_id(1).to(tl.int64)
     x_base = X + b * sxb
     kv_base = KV + b * XS * YS * 2 * C
@@ -119,13 +142,20 @@ def nad_block_fwd(
         m_i = tl.full((TX * TY,), float("-inf"), tl.float32)
         l_i = tl.zeros((TX * TY,), tl.float32)
         acc = tl.zeros((TX * TY, D), tl.float32)
-        for n0 in range(0, rows * cols, BLOCK_N):
-            k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
-            kv_rows = kv_base + ((kx * YS + ky) * 2 * C + h * D)[:, None] + d[None, :]
-            k = tl.load(kv_rows, mask=k_valid[:, None], other=0.0)
-            v = tl.load(kv_rows + C, mask=k_valid[:, None], other=0.0)
-            visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
-            m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, COMPUTE, PRECISION)
+        if KV_TMA:
+            for r0 in range(first_x, first_x + rows, HR):
+                k = KV_DESC.load([tl.program_id(1), r0, first_y, h, 0]).reshape(HR * HC, D)
+                v = KV_DESC.load([tl.program_id(1), r0, first_y, HEADS + h, 0]).reshape(HR * HC, D)
+                visible = _band_visible(r0, first_x, wx, in_y, HC, HR * HC, KX)
+                m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, COMPUTE, PRECISION)
+        else:
+            for n0 in range(0, rows * cols, BLOCK_N):
+                k_valid, ki, kj, kx, ky = _halo_chunk(n0, rows, cols, first_x, first_y, gx, gy, DX, DY, BLOCK_N)
+                kv_rows = kv_base + ((kx * YS + ky) * 2 * C + h * D)[:, None] + d[None, :]
+                k = tl.load(kv_rows, mask=k_valid[:, None], other=0.0)
+                v = tl.load(kv_rows + C, mask=k_valid[:, None], other=0.0)
+                visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, False, False) & k_valid[None, :]
+                m_i, l_i, acc = _attend_chunk(q, k, v, visible, m_i, l_i, acc, scale_log2, COMPUTE, PRECISION)
 
         # Rows past the map's edge saw no keys; keep their (unstored) values finite.
         l_i = tl.where(q_valid, l_i, 1.0)

@@ -3,7 +3,7 @@ compile's kernel, config, registers, local (spill) bytes and whether its PTX hol
 bulk tensor copies. Run by test_triton_compiles_for_hopper.py in a process without TRITON_INTERPRET
 (under the interpreter, @triton.jit gives functions Triton's compiler cannot take).
 
-    python tests/surge_ops/hopper_compile.py tma general-1 general-2 general-3 [--all-tiles]
+    python tests/surge_ops/hopper_compile.py tma block-tma general-1 general-2 general-3 [--all-tiles]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def compile_for_hopper(fn, constexprs: dict, warps: int, stages: int, pointers=N
             signature[name] = f"tensordesc<{dtype}[{','.join(map(str, block))}]>"
         elif name in pointers:
             signature[name] = f"*{pointers[name]}"
-        elif name in floats:
+        elif name in floats or name in ("scale_log2", "eps"):
             signature[name] = "fp32"
         else:
             signature[name] = "i32"
@@ -101,12 +101,33 @@ def general_cases(rank: int, all_tiles: bool):
            GENERAL_POINTERS, None)
 
 
+def block_cases(all_tiles: bool):
+    """nad_block's kernel with its TMA key/value loop, at the 512^2 x 64 stage's widths in bf16."""
+    import triton.language as tl
+
+    from surge_ops.na2d.tma_kernels import band_rows, halo_width
+    from surge_ops.nad_block import triton_kernels as tk
+
+    pointers = {name: "bf16" for name in ("X", "OUT", "KV", "QKV_W", "PROJ_W", "FC1_W", "FC2_W")}
+    pointers.update({name: "fp32" for name in ("QKV_B", "QN_W", "QN_B", "KN_W", "KN_B", "PROJ_B", "FC1_B", "FC2_B",
+                                                 "SIN", "COS")})
+    configs = tk.gpu_configs(64, 256)
+    for cfg in (configs if all_tiles else configs[:1]):
+        kw = cfg.kwargs
+        box = [1, band_rows(tk.TMA_BAND, kw["TY"], 9), halo_width(kw["TY"], 9), 1, 64]
+        constexprs = dict(C=64, HEADS=1, HIDDEN=256, KX=9, KY=9, ROPE=True, COMPUTE=tl.bfloat16, OUT_DTYPE=tl.bfloat16,
+                          DTYPES="torch.bfloat16", PRECISION="ieee", KV_TMA=True, **kw)
+        yield (tk.nad_block_fwd.fn, constexprs, cfg.num_warps, cfg.num_stages, pointers, {"KV_DESC": ("bf16", box)})
+
+
 def main(argv: list[str]) -> list[dict]:
     all_tiles = "--all-tiles" in argv
     results = []
     for family in (a for a in argv if not a.startswith("--")):
         if family == "tma":
             cases = ((fn, c, w, s, {"LSE": "fp32", "DELTA": "fp32"}, d) for fn, c, w, s, d in tma_cases(all_tiles))
+        elif family == "block-tma":
+            cases = block_cases(all_tiles)
         else:
             cases = general_cases(int(family.removeprefix("general-")), all_tiles)
         for fn, constexprs, warps, stages, pointers, descriptors in cases:
@@ -120,4 +141,4 @@ def main(argv: list[str]) -> list[dict]:
 
 if __name__ == "__main__":
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
-    print(json.dumps(main(sys.argv[1:])))
+    print(json.dumps(main(sys.argv[1:]), default=str))

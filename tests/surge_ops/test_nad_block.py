@@ -373,7 +373,7 @@ def test_other_bad_inputs_name_the_argument():
 
 
 def test_is_listed():
-    assert set(surge_ops.backends()["nad_block"]) == {"triton", "split", "torch"}
+    assert set(surge_ops.backends()["nad_block"]) == {"triton", "triton-tma", "split", "torch"}
 
 
 POLICIES = {"bf16": (torch.bfloat16, False), "tf32": (torch.float32, True), "fp32": (torch.float32, False)}
@@ -397,6 +397,81 @@ def test_triton_at_the_nad_stage_shapes(side, C, policy):
     weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
     with matmul_tf32(tf32), torch.no_grad():
         got = block.call(x, "triton", weights)
+    with torch.no_grad():
+        want = float64_chain(block)(x.double())
+    assert rel_err(got, want) < (TF32_TOLERANCE if tf32 else TOLERANCE[dtype])
+
+
+# The triton-tma backend: the block kernel with the key/value halo fetched in TMA bands (dilation 1).
+TMA_CASES = {name: CASES[name] for name in ("small", "map-smaller-than-a-tile")}
+TMA_SLOW_CASES = {"kernel-bigger-than-a-tile": (1, 10, 12, 32, 2, 9, 1), "odd-map-batch": (2, 11, 13, 32, 2, 5, 1),
+                  "head-dim-16": (1, 7, 9, 64, 4, 5, 1), "width-128": (1, 6, 7, 128, 2, 3, 1)}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("case", [*TMA_CASES.values(), *(pytest.param(c, marks=pytest.mark.slow)
+                                                         for c in TMA_SLOW_CASES.values())],
+                         ids=[*TMA_CASES, *TMA_SLOW_CASES])
+def test_triton_tma_matches_the_released_chain_in_float64(case, dtype):
+    device = backend_device("triton-tma")
+    if device == "cuda" and torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("the TMA main loop needs a Hopper GPU")
+    block, x = make_case(case, dtype, device)
+    weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
+    with torch.no_grad():
+        got = block.call(x, "triton-tma", weights)
+        want = float64_chain(block)(x.double())
+    assert got.shape == x.shape and got.dtype == dtype
+    assert rel_err(got, want) < TOLERANCE[dtype]
+
+
+@pytest.mark.slow
+def test_triton_tma_with_every_gpu_tile_stays_in_bounds_and_matches_float64(monkeypatch):
+    if surge_ops.backends()["nad_block"]["triton-tma"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter (the GPU runs these tiles under -m cuda)")
+    tk = triton_kernels()
+    block, x = make_case((1, 17, 9, 64, 1, 9, 1))
+    weights = NADBlockWeights(*(w.detach() for w in block.weights()))
+    with torch.no_grad():
+        want = float64_chain(block)(x.double())
+    tiles = tk.gpu_configs(64, 256)
+    for tile in tiles:
+        monkeypatch.setattr(tk.nad_block_fwd, "configs", [tile])
+        with bounds_checked(), torch.no_grad():
+            got = block.call(x, "triton-tma", weights)
+        assert rel_err(got, want) < TOLERANCE[torch.float32], tile
+
+
+def test_triton_tma_refuses_dilation_and_is_never_chosen_automatically():
+    from surge_ops.na2d.triton_tma import NOT_MEASURED
+
+    block, x = make_case(CASES["small"])
+    backend = dispatcher.get("triton-tma")
+    dilated = config_of(block, x)._replace(nb=config_of(block, x).nb._replace(dilation=(2, 1)))
+    if backend.unavailable() is None:
+        assert "dilation" in backend.unsupported(x, block.weights(), dilated)
+    assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name != "triton-tma"
+    if torch.cuda.is_available():
+        cfg = config_of(block, x.cuda())
+        assert backend.auto_refusal(x.cuda(), block.weights(), cfg) is not None
+        assert NOT_MEASURED in (backend.auto_refusal(x.cuda().bfloat16(), block.weights(), cfg._replace(
+            compute_dtype=torch.bfloat16)) or "")
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("side, C, policy", [(512, 64, "bf16"), (512, 64, "tf32"), (256, 128, "bf16")],
+                         ids=["512-64-bf16", "512-64-tf32", "256-128-bf16"])
+def test_triton_tma_at_the_nad_stage_shapes(side, C, policy):
+    from .kernel_checks import TF32_TOLERANCE, matmul_tf32
+
+    backend_device("triton-tma")
+    if torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("the TMA main loop needs a Hopper GPU")
+    dtype, tf32 = POLICIES[policy]
+    block, x = make_case((1, side, side, C, C // 64, 9, 1), dtype, "cuda")
+    weights = NADBlockWeights(*(w.detach().to(dtype) for w in block.weights()))
+    with matmul_tf32(tf32), torch.no_grad():
+        got = block.call(x, "triton-tma", weights)
     with torch.no_grad():
         want = float64_chain(block)(x.double())
     assert rel_err(got, want) < (TF32_TOLERANCE if tf32 else TOLERANCE[dtype])

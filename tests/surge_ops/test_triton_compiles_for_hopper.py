@@ -59,3 +59,11 @@ def test_general_kernels_compile_without_spills_in_bf16(all_tiles):
     assert len({r["kernel"] for r in results}) == 4
     for r in results:
         assert r["local"] == 0, r
+
+
+@pytest.mark.parametrize("all_tiles", ALL_TILES, ids=["first-tile", "every-tile"])
+def test_block_kernel_with_tma_key_values_compiles_to_wgmma_and_bulk_copies(all_tiles):
+    results = compiled("block-tma", all_tiles=all_tiles)
+    assert results and {r["kernel"] for r in results} == {"nad_block_fwd"}
+    for r in results:
+        assert r["wgmma"] and r["bulk_copy"] and r["local"] == 0, r

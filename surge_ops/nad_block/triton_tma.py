@@ -1,0 +1,36 @@
+"""The ``triton-tma`` backend of ``nad_block``: the Triton block kernel with its key/value halo fetched
+in bands by the tensor memory accelerator into a pipelined shared-memory ring for the tensor cores
+(``triton_kernels.py``, ``KV_TMA``; the main loop of ``na2d/tma_kernels.py``), the rest of the block
+as the ``triton`` backend runs it. sm_90+, dilation 1, 16-bit or TF32; until it has been timed on a
+GPU, only when asked for by name."""
+
+from __future__ import annotations
+
+import torch
+
+from .._triton import dot_precision, interpreting
+from ..na2d.triton_tma import NOT_MEASURED
+from .triton import TritonBackend
+
+
+class TritonTmaBackend(TritonBackend):
+    name = "triton-tma"
+    kv_tma = True
+
+    def unsupported(self, x, weights, cfg) -> str | None:
+        reason = super().unsupported(x, weights, cfg)
+        if reason is not None:
+            return reason
+        if not interpreting() and not (x.is_cuda and torch.cuda.get_device_capability(x.device)[0] >= 9):
+            return "the TMA main loop needs a Hopper (sm_90) or newer GPU"
+        if cfg.nb.dilation != (1, 1):
+            return f"the TMA main loop runs dilation 1 only, got {cfg.nb.dilation}"
+        if cfg.compute_dtype == torch.float32 and dot_precision(cfg.compute_dtype) != "tf32" and not interpreting():
+            return "exact fp32 runs FMA dots, not the tensor cores the TMA main loop feeds"
+        return None
+
+    def auto_refusal(self, x, weights, cfg) -> str | None:
+        return super().auto_refusal(x, weights, cfg) or NOT_MEASURED
+
+
+BACKEND = TritonTmaBackend()
