@@ -20,10 +20,10 @@
 # the steps after it are recorded as skipped.
 #
 # SUITE_PRESET names a whole run whose variables it fills where unset (`SUITE_PRESET=tma bash ...`):
-#   tma       the Hopper main loop (triton-tma) and the general Triton kernels: their cuda tests, na2d forward and forward + backward per
-#             stage against the gather and CUDA kernels (every autotuning tile), the fused core, the
-#             decoder on it, nad_block with TMA key/values, the TF32 rows (~10 min on an H100; the
-#             deadline drops what does not fit)
+#   tma       the Hopper main loop (triton-tma) and the general Triton kernels: their cuda tests;
+#             na2d forward and forward + backward per stage against the gather and CUDA kernels (every
+#             autotuning tile), the fused core, the decoder on it, nad_block with TMA key/values, the
+#             TF32 rows (~10 min on an H100; the deadline drops what does not fit)
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -33,7 +33,7 @@ cd "$(dirname "$0")/.."
 case "${SUITE_PRESET:-}" in
   tma)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
-    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_na_triton.py}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_na_triton.py tests/surge_ops/test_nad_block.py::test_triton_tma_at_the_nad_stage_shapes}"
     : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma nad_block@blocktma na2d@tf32}"
     : "${BENCH_ARGS_BF16:=--stages 32 64 128 256 512 --dtypes bf16 --impls triton-tma-kernels triton-tma-packed-kernels triton-gather-kernels cuda-kernels cuda-packed-kernels --passes fwd fwd+bwd --no-fused --tma-tiles --iters 20}"
     : "${LIMIT_BENCH_BF16:=200}"
