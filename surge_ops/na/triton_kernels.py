@@ -103,6 +103,26 @@ def _query_halo(TABLES, LMAX, g, length, t0, T: tl.constexpr, D_, axis: tl.const
 
 
 @triton.jit
+def _query_tile_and_halo(TABLES, LMAX, X, Y, Z, H, KV_GROUP, DX, DY, DZ, KX: tl.constexpr, KY: tl.constexpr,
+                         KZ: tl.constexpr, TX: tl.constexpr, TY: tl.constexpr, TZ: tl.constexpr):
+    """The query tile of this program (axis 0: group and tile; axis 1: batch * heads), its batch, head
+    and key/value head, its key halo (first key and extent per axis) and each query's window start
+    ([queries, 1] per axis, group coordinates; queries past the map read the group origin's)."""
+    (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, lx, ly, lz, t0x, t0y, t0z) = _tile(
+        tl.program_id(0), X, Y, Z, DX, DY, DZ, TX, TY, TZ)
+    bh = tl.program_id(1)
+    h = bh % H
+    first_x, end_x = _key_halo(TABLES, LMAX, gx, lx, t0x, TX, DX, KX, 0)
+    first_y, end_y = _key_halo(TABLES, LMAX, gy, ly, t0y, TY, DY, KY, 1)
+    first_z, end_z = _key_halo(TABLES, LMAX, gz, lz, t0z, TZ, DZ, KZ, 2)
+    sx = _table(TABLES, START, 0, LMAX, tl.where(q_valid, qx, gx))[:, None]
+    sy = _table(TABLES, START, 1, LMAX, tl.where(q_valid, qy, gy))[:, None]
+    sz = _table(TABLES, START, 2, LMAX, tl.where(q_valid, qz, gz))[:, None]
+    return (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, (bh // H).to(tl.int64), h, h // KV_GROUP,
+            first_x, first_y, first_z, end_x - first_x, end_y - first_y, end_z - first_z, sx, sy, sz)
+
+
+@triton.jit
 def _box(n, first_x, first_y, first_z, cols, deps):
     """Group coordinates of the flattened box positions ``n`` (rows x cols x deps, row-major)."""
     return first_x + n // (cols * deps), first_y + (n // deps) % cols, first_z + n % deps
@@ -153,21 +173,9 @@ def _na_fwd_kernel(
     TX: tl.constexpr, TY: tl.constexpr, TZ: tl.constexpr, BLOCK: tl.constexpr,
 ):
     """Output and lse of one query tile of one (batch, head): its key halo, then the additional keys."""
-    (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, lx, ly, lz, t0x, t0y, t0z) = _tile(
-        tl.program_id(0), X, Y, Z, DX, DY, DZ, TX, TY, TZ)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = bh % H
-    hk = h // KV_GROUP
+    (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, b, h, hk, first_x, first_y, first_z, rows, cols, deps,
+     sx, sy, sz) = _query_tile_and_halo(TABLES, LMAX, X, Y, Z, H, KV_GROUP, DX, DY, DZ, KX, KY, KZ, TX, TY, TZ)
     dtype = Q.dtype.element_ty
-    first_x, end_x = _key_halo(TABLES, LMAX, gx, lx, t0x, TX, DX, KX, 0)
-    first_y, end_y = _key_halo(TABLES, LMAX, gy, ly, t0y, TY, DY, KY, 1)
-    first_z, end_z = _key_halo(TABLES, LMAX, gz, lz, t0z, TZ, DZ, KZ, 2)
-    rows, cols, deps = end_x - first_x, end_y - first_y, end_z - first_z
-    # each query's window start (group coordinates); clamped loads for queries past the map
-    sx = _table(TABLES, START, 0, LMAX, tl.where(q_valid, qx, gx))[:, None]
-    sy = _table(TABLES, START, 1, LMAX, tl.where(q_valid, qy, gy))[:, None]
-    sz = _table(TABLES, START, 2, LMAX, tl.where(q_valid, qz, gz))[:, None]
 
     q = _to(_rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy + qz * sqz, q_valid, D), dtype)
     m_i = tl.full((TX * TY * TZ,), float("-inf"), tl.float32)
@@ -214,20 +222,9 @@ def _na_bwd_dq_kernel(
 ):
     """dq of one query tile (its halo and the additional keys) and delta = rowsum(dO * O).
     ``O`` and ``DO`` share the strides ``so*`` (both contiguous)."""
-    (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, lx, ly, lz, t0x, t0y, t0z) = _tile(
-        tl.program_id(0), X, Y, Z, DX, DY, DZ, TX, TY, TZ)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = bh % H
-    hk = h // KV_GROUP
+    (qi, qj, qk, qx, qy, qz, q_valid, gx, gy, gz, b, h, hk, first_x, first_y, first_z, rows, cols, deps,
+     sx, sy, sz) = _query_tile_and_halo(TABLES, LMAX, X, Y, Z, H, KV_GROUP, DX, DY, DZ, KX, KY, KZ, TX, TY, TZ)
     dtype = Q.dtype.element_ty
-    first_x, end_x = _key_halo(TABLES, LMAX, gx, lx, t0x, TX, DX, KX, 0)
-    first_y, end_y = _key_halo(TABLES, LMAX, gy, ly, t0y, TY, DY, KY, 1)
-    first_z, end_z = _key_halo(TABLES, LMAX, gz, lz, t0z, TZ, DZ, KZ, 2)
-    rows, cols, deps = end_x - first_x, end_y - first_y, end_z - first_z
-    sx = _table(TABLES, START, 0, LMAX, tl.where(q_valid, qx, gx))[:, None]
-    sy = _table(TABLES, START, 1, LMAX, tl.where(q_valid, qy, gy))[:, None]
-    sz = _table(TABLES, START, 2, LMAX, tl.where(q_valid, qz, gz))[:, None]
 
     q = _rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy + qz * sqz, q_valid, D)
     o_offsets = b * sob + h * soh + qx * sox + qy * soy + qz * soz

@@ -99,27 +99,30 @@ def tile_of(cfg: triton.Config) -> tuple:
 
 
 @triton.jit
+def _tile_origin(tile, X, Y, TX: tl.constexpr, TY: tl.constexpr):
+    """(batch * heads row, tile origin x, y, and the tile's [TX * TY] coordinates) of tile number
+    ``tile``, row-major over (row, tile x, tile y)."""
+    tiles_y = tl.cdiv(Y, TY)
+    tiles_x = tl.cdiv(X, TX)
+    x0 = (tile // tiles_y) % tiles_x * TX
+    y0 = tile % tiles_y * TY
+    m = tl.arange(0, TX * TY)
+    return tile // (tiles_y * tiles_x), x0, y0, x0 + m // TY, y0 + m % TY
+
+
+@triton.jit
 def _query_tile(tile, X, Y, H, KV_GROUP, KX: tl.constexpr, KY: tl.constexpr, CX: tl.constexpr, CY: tl.constexpr,
                 TX: tl.constexpr, TY: tl.constexpr):
     """Query tile ``tile`` (row-major over (batch * heads, tile x, tile y)): batch, head, key/value
     head, origin, the halo's first row and column and its end row (the first query's window start to
     the last query's window end, per axis), and each query's coordinates (qi, qj) and window start
     relative to the halo origin (wx, wy)."""
-    tiles_y = tl.cdiv(Y, TY)
-    tiles_x = tl.cdiv(X, TX)
-    ty = tile % tiles_y
-    tx = (tile // tiles_y) % tiles_x
-    bh = tile // (tiles_y * tiles_x)
+    bh, x0, y0, qi, qj = _tile_origin(tile, X, Y, TX, TY)
     b = bh // H
     h = bh % H
-    x0 = tx * TX
-    y0 = ty * TY
     first_x = tl.maximum(_window_start(x0, X, KX, CX), 0)
     first_y = tl.maximum(_window_start(y0, Y, KY, CY), 0)
     end_x = _window_start(tl.minimum(x0 + TX, X) - 1, X, KX, CX) + KX
-    m = tl.arange(0, TX * TY)
-    qi = x0 + m // TY
-    qj = y0 + m % TY
     wx = _window_start(qi, X, KX, CX) - first_x
     wy = _window_start(qj, Y, KY, CY) - first_y
     return b, h, h // KV_GROUP, x0, y0, first_x, first_y, end_x, qi, qj, wx, wy
@@ -248,19 +251,9 @@ def _na2d_bwd_dkdv_tma_kernel(
     M: tl.constexpr = TX * TY
     N: tl.constexpr = HR * HC
     H_KV = H // KV_GROUP
-    tiles_y = tl.cdiv(Y, TY)
-    tiles_x = tl.cdiv(X, TX)
-    tile = tl.program_id(0)
-    ty = tile % tiles_y
-    tx = (tile // tiles_y) % tiles_x
-    bh = tile // (tiles_y * tiles_x)
+    bh, x0, y0, ki, kj = _tile_origin(tl.program_id(0), X, Y, TX, TY)
     b = bh // H_KV
     hk = bh % H_KV
-    x0 = tx * TX
-    y0 = ty * TY
-    m = tl.arange(0, M)
-    ki = x0 + m // TY
-    kj = y0 + m % TY
     first_x = _first_query_seeing(x0, X, KX, CX)
     first_y = _first_query_seeing(y0, Y, KY, CY)
     end_x = _last_query_seeing(tl.minimum(x0 + TX, X) - 1, X, KX, CX) + 1
