@@ -24,6 +24,8 @@
 #             na2d forward and forward + backward per stage against the gather and CUDA kernels (every
 #             autotuning tile), the fused core, the decoder on it, nad_block with TMA key/values, the
 #             TF32 rows (~10 min on an H100; the deadline drops what does not fit)
+#   general   na1d / na2d / na3d beyond the plain case (stride, additional keys, ranks 1 and 3) on the
+#             general Triton kernels: their cuda tests, bench_na against natten (~7 min)
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -45,6 +47,12 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_BLOCKTMA:=60}"
     : "${BENCH_ARGS_TF32:=--stages 64 256 512 --dtypes fp32 --tf32 --impls triton-tma-kernels triton-gather-kernels cuda-kernels --passes fwd fwd+bwd --no-fused --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
+  general)
+    : "${SUITE_DEADLINE:=420}" "${SUITE_STEPS:=test bench}" "${LIMIT_TEST:=200}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na_triton.py}"
+    : "${BENCHES:=na@general}"
+    : "${BENCH_ARGS_GENERAL:=--dtypes bf16 --passes fwd fwd+bwd --variants triton natten}"
+    : "${LIMIT_BENCH_GENERAL:=200}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
     : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"
@@ -57,7 +65,7 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_TF32:=--stages 512x64 256x128 --variants split triton --dtypes fp32 --tf32 --passes fwd --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
   "") ;;
-  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, baseline)" >&2; exit 2 ;;
+  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, general, baseline)" >&2; exit 2 ;;
 esac
 if [ -n "${SUITE_DRY_RUN:-}" ]; then  # what would run, and with which arguments; nothing runs
   for name in SUITE_STEPS SUITE_DEADLINE TEST_PATHS BENCHES $(compgen -v BENCH_ARGS_) $(compgen -v LIMIT_); do
