@@ -240,7 +240,7 @@ def main_loop_refusal(main_loop: str, kernel_size: int, side: int, device) -> st
     from surge_ops._checks import neighborhood
     from surge_ops.na2d import triton as na2d_triton
 
-    probe = torch.empty(1, side, side, 1, 64, device=device)
+    probe = torch.empty(1, side, side, 1, 64, device=device, dtype=torch.bfloat16)  # fp32 rows say why at call time
     return na2d_triton.tma_refusal(probe, probe, probe, probe, neighborhood(kernel_size, 1, False, (side, side)))
 
 

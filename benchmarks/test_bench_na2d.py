@@ -182,3 +182,12 @@ def test_flex_rows_may_compile_once_per_stage_and_dtype(monkeypatch):
     monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 8)
     harness.allow_many_compiles()
     assert torch._dynamo.config.recompile_limit >= 2 * len(bench.NAD_STAGES) * len(bench.DTYPES)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not (torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 9),
+                    reason="needs a Hopper GPU")
+def test_tma_rows_run_on_hopper():
+    """The TMA rows' refusal probe is a 16-bit tensor: on a Hopper GPU nothing refuses them (an fp32
+    probe once refused them as exact fp32 in a bf16 run)."""
+    assert bench.main_loop_refusal("tma", 9, 64, torch.device("cuda")) is None
