@@ -9,6 +9,8 @@ from ._dispatch import BackendUnavailableError
 from ._extension import build_info
 from .na import na1d, na3d
 from .na2d import na2d
+from .na_unfused import *  # noqa: F401,F403  NATTEN 0.17's na{1,2,3}d_qk / _av and older names
+from .na_unfused import __all__ as _UNFUSED
 from .nad_block import NADBlockWeights, nad_block
 from .pgm import occlusion_edges, pgm_loss
 from .proj_residual_mlp import proj_residual_mlp
@@ -17,7 +19,7 @@ from .qknorm_rope import na2d_qknorm_rope
 __version__ = "0.1.0"
 
 
-_OPS = ("na2d", "na", "qknorm_rope", "proj_residual_mlp", "nad_block", "pgm")
+_OPS = ("na2d", "na", "na_unfused", "qknorm_rope", "proj_residual_mlp", "nad_block", "pgm")
 
 
 def _dispatchers():
@@ -38,4 +40,4 @@ def backends() -> dict[str, dict[str, str | None]]:
     return {d.op: d.availability() for d in _dispatchers()}
 
 
-__all__ = ["na1d", "na2d", "na3d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__"]
+__all__ = ["na1d", "na2d", "na3d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__", *_UNFUSED]
