@@ -3,7 +3,7 @@ compile's kernel, config, registers, local (spill) bytes and whether its PTX hol
 bulk tensor copies. Run by test_triton_compiles_for_hopper.py in a process without TRITON_INTERPRET
 (under the interpreter, @triton.jit gives functions Triton's compiler cannot take).
 
-    python tests/surge_ops/hopper_compile.py tma block-tma general-1 general-2 general-3 [--all-tiles]
+    python tests/surge_ops/hopper_compile.py tma block-tma general-1 general-2 general-3 unfused [--all-tiles]
 """
 
 from __future__ import annotations
@@ -120,6 +120,26 @@ def block_cases(all_tiles: bool):
         yield (tk.nad_block_fwd.fn, constexprs, cfg.num_warps, cfg.num_stages, pointers, {"KV_DESC": ("bf16", box)})
 
 
+def unfused_cases(all_tiles: bool):
+    """NATTEN 0.17's unfused ops' kernels (surge_ops/na_unfused), 2-D, k = 7, with rpb, in fp32."""
+    from surge_ops.na_unfused import triton_kernels as tk
+
+    geometry = dict(KX=7, KY=7, KZ=1, CX=False, CY=False, CZ=False)
+    fp32 = lambda *names: {name: "fp32" for name in names}  # noqa: E731
+    for tile in (tk.DOT_TILES if all_tiles else tk.DOT_TILES[:1]):
+        bm, bs, bd, warps = tile
+        yield (tk._window_dot_kernel, dict(**geometry, HAS_BIAS=True, MASK_NEG_INF=True, BM=bm, BS=bs, BD=bd), warps,
+               2, fp32("A", "R", "BIAS", "E", "OUT"), None)
+    for tile in (tk.SUM_TILES if all_tiles else tk.SUM_TILES[:1]):
+        bm, bs, bd, warps = tile
+        yield tk._window_sum_kernel, dict(**geometry, BM=bm, BS=bs, BD=bd), warps, 2, fp32("W", "R", "E", "OUT"), None
+        yield tk._inverse_sum_kernel, dict(**geometry, BM=bm, BS=bs, BD=bd), warps, 2, fp32("W", "A", "OUT"), None
+    bn, bm, bd = tk.EXTRA_TILE
+    yield tk._extra_sum_kernel, dict(BN=bn, BM=bm, BD=bd), 4, 2, fp32("W", "A", "OUT"), None
+    bm, br = tk.BIAS_TILE
+    yield tk._bias_grad_kernel, dict(KX=7, KY=7, KZ=1, BM=bm, BR=br), 4, 2, fp32("W", "PART"), None
+
+
 def main(argv: list[str]) -> list[dict]:
     all_tiles = "--all-tiles" in argv
     results = []
@@ -128,6 +148,8 @@ def main(argv: list[str]) -> list[dict]:
             cases = ((fn, c, w, s, {"LSE": "fp32", "DELTA": "fp32"}, d) for fn, c, w, s, d in tma_cases(all_tiles))
         elif family == "block-tma":
             cases = block_cases(all_tiles)
+        elif family == "unfused":
+            cases = unfused_cases(all_tiles)
         else:
             cases = general_cases(int(family.removeprefix("general-")), all_tiles)
         for fn, constexprs, warps, stages, pointers, descriptors in cases:

@@ -67,3 +67,11 @@ def test_block_kernel_with_tma_key_values_compiles_to_wgmma_and_bulk_copies(all_
     assert results and {r["kernel"] for r in results} == {"nad_block_fwd"}
     for r in results:
         assert r["wgmma"] and r["bulk_copy"] and r["local"] == 0, r
+
+
+@pytest.mark.parametrize("all_tiles", ALL_TILES, ids=["first-tile", "every-tile"])
+def test_unfused_ops_kernels_compile_without_spills(all_tiles):
+    results = compiled("unfused", all_tiles=all_tiles)
+    assert len({r["kernel"] for r in results}) == 5
+    for r in results:
+        assert r["local"] == 0, r
