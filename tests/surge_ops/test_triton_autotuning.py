@@ -20,17 +20,24 @@ pytestmark = pytest.mark.skipif(
     na2d_triton.triton_unavailable() is not None, reason=str(na2d_triton.triton_unavailable())
 )
 
-KERNEL_MODULES = ("surge_ops.na2d.triton_kernels", "surge_ops.proj_residual_mlp.triton_kernels",
+KERNEL_MODULES = ("surge_ops.na2d.triton_kernels", "surge_ops.na2d.tma_kernels", "surge_ops.na.triton_kernels",
+                  "surge_ops.na_unfused.triton_kernels", "surge_ops.proj_residual_mlp.triton_kernels",
                   "surge_ops.nad_block.triton_kernels")
 
 
 def autotuned_kernels() -> dict[str, object]:
+    """name -> Autotuner of every module-level autotuned kernel (and of dicts of them, one per rank)."""
     from triton.runtime.autotuner import Autotuner
 
-    for name in KERNEL_MODULES:
-        __import__(name)
-    return {f"{module}.{attr}": value for module in KERNEL_MODULES
-            for attr, value in vars(sys.modules[module]).items() if isinstance(value, Autotuner)}
+    found = {}
+    for module in KERNEL_MODULES:
+        __import__(module)
+        for attr, value in vars(sys.modules[module]).items():
+            if isinstance(value, Autotuner):
+                found[f"{module}.{attr}"] = value
+            elif isinstance(value, dict):
+                found.update({f"{module}.{attr}[{k}]": v for k, v in value.items() if isinstance(v, Autotuner)})
+    return found
 
 
 @pytest.fixture
@@ -90,6 +97,21 @@ def test_every_autotuning_key_encodes_as_json(tuning_keys, dtype, device):
     block = block_tail_weights(32, 128, dtype, device)
     block = [randn(96, 32), randn(96), *norms, *block]
     surge_ops.nad_block(block_in, block, heads=2, kernel_size=3, backend="triton").sum().backward()
+    if dtype != torch.float32 or device == "cpu":  # the TMA main loop takes 16-bit (and TF32) inputs on a GPU
+        surge_ops.na2d(q, k, v, 3, backend="triton-tma").sum().backward()
+        surge_ops.nad_block(block_in, block, heads=2, kernel_size=3, backend="triton-tma").sum()
+
+    # the general kernels, every rank (stride and additional tokens), and NATTEN 0.17's unfused ops
+    extra = randn(1, 3, 2, 16)
+    surge_ops.na1d(randn(1, 9, 2, 16), randn(1, 9, 2, 16), randn(1, 9, 2, 16), 3, stride=2, additional_keys=extra,
+                   additional_values=randn(1, 3, 2, 16), backend="triton").sum().backward()
+    surge_ops.na2d(q, k, v, 3, 2, backend="triton").sum().backward()
+    volume = [randn(1, 4, 5, 6, 2, 16) for _ in range(3)]
+    surge_ops.na3d(*volume, 3, backend="triton").sum().backward()
+    heads_first = [randn(1, 2, 6, 7, 16) for _ in range(3)]
+    rpb = randn(2, 5, 5)
+    weights = surge_ops.na2d_qk(heads_first[0], heads_first[1], 3, rpb=rpb, backend="triton").softmax(-1)
+    surge_ops.na2d_av(weights, heads_first[2], 3, backend="triton").sum().backward()
 
     # every autotuned kernel ran (a new one is covered by this test only once it runs here)
     assert set(tuning_keys) == set(autotuned_kernels()), set(autotuned_kernels()) - set(tuning_keys)
