@@ -26,7 +26,7 @@ PLAIN = OpDef(
     outputs=("out", "lse"),
     differentiable=("out",),
     fake=attention_fake,
-    backend=lambda name, *tensors: dispatcher.get(name),
+    backend=dispatcher,
     config=lambda kernel_size, dilation, is_causal, scale: (
         Neighborhood(tuple(kernel_size), tuple(dilation), tuple(is_causal)), scale),
     params_of=lambda nb, scale: (*map(list, nb), scale),
