@@ -7,13 +7,25 @@ packed qkv [B, X, Y, 3 * heads * D] -> q, k, v -> LayerNorm(q), LayerNorm(k) per
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
+from torch import Tensor
 
 from .._checks import Neighborhood
 from ..na2d.reference import na2d_reference, na2d_reference_backward
 from .rope import apply_rope, neighborhood_temperature, rope_tables
+
+
+class NormParams(NamedTuple):
+    """The LayerNorm parameters of q and k, ``[D]`` each (``nn.LayerNorm``'s): the ``norm_params`` every
+    backend takes (any sequence of the four in this order serves)."""
+
+    q_norm_weight: Tensor
+    q_norm_bias: Tensor
+    k_norm_weight: Tensor
+    k_norm_bias: Tensor
 
 
 def split_qkv(qkv: torch.Tensor, heads: int):
