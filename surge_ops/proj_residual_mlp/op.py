@@ -13,7 +13,8 @@ from torch import Tensor
 
 from .. import _checks
 from .._validation import InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._opdef import OpDef
 from .backends import TorchBackend
 from .reference import BlockTailWeights, residual_dtype
 
@@ -96,68 +97,29 @@ def proj_residual_mlp(
     check_inputs(attn, x, weights)
     compute_dtype = compute_dtype_of(attn)
     chosen = dispatcher.select(backend, attn, x, weights, compute_dtype)
-    if plain_eager(attn, x, *weights):
-        if records_grad(attn, x, *weights):
-            return EagerProjResidualMlp.apply(attn, x, *weights, chosen, compute_dtype)
-        return chosen.forward(attn, x, weights, compute_dtype)
-    return proj_residual_mlp_forward(attn, x, *weights, compute_dtype, chosen.name)
+    tensors = (attn, x, *weights)
+    if plain_eager(*tensors):
+        return OP.eager(chosen, tensors, (compute_dtype,))
+    return proj_residual_mlp_forward(*tensors, compute_dtype, chosen.name)
 
 
-@torch.library.custom_op("surge_ops::proj_residual_mlp_forward", mutates_args=())
-def proj_residual_mlp_forward(
-    attn: Tensor, x: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor, fc1_bias: Tensor,
-    fc2_weight: Tensor, fc2_bias: Tensor, compute_dtype: torch.dtype, backend: str,
-) -> Tensor:
-    weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-    return dispatcher.get(backend).forward(attn, x, weights, compute_dtype)
-
-
-@proj_residual_mlp_forward.register_fake
-def _(attn, x, proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, compute_dtype, backend):
+def tail_fake(attn, x, proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, compute_dtype):
+    """out: x's shape, in the residual stream's dtype."""
     return x.new_empty(x.shape, dtype=residual_dtype(x, compute_dtype))
 
 
-@torch.library.custom_op("surge_ops::proj_residual_mlp_backward", mutates_args=())
-def proj_residual_mlp_backward(
-    grad_out: Tensor, attn: Tensor, x: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor,
-    fc1_bias: Tensor, fc2_weight: Tensor, fc2_bias: Tensor, compute_dtype: torch.dtype, backend: str,
-) -> list[Tensor]:
-    weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-    return list(dispatcher.get(backend).backward(grad_out, attn, x, weights, compute_dtype))
-
-
-@proj_residual_mlp_backward.register_fake
-def _(grad_out, attn, x, *rest):
-    return [torch.empty_like(t) for t in (attn, x, *rest[:6])]
-
-
-def _setup_context(ctx, inputs, output):
-    *tensors, compute_dtype, backend = inputs
-    ctx.args = (compute_dtype, backend)
-    ctx.save_for_backward(*tensors)
-
-
-def _backward(ctx, grad_out):
-    return (*proj_residual_mlp_backward(grad_out, *ctx.saved_tensors, *ctx.args), None, None)
-
-
-proj_residual_mlp_forward.register_autograd(_backward, setup_context=_setup_context)
-
-
-class EagerProjResidualMlp(torch.autograd.Function):
-    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
-
-    @staticmethod
-    def forward(ctx, attn, x, proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, backend,
-                compute_dtype):
-        weights = BlockTailWeights(proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-        ctx.save_for_backward(attn, x, *weights)
-        ctx.args = (backend, compute_dtype)
-        return backend.forward(attn, x, weights, compute_dtype)
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        attn, x, *weights = ctx.saved_tensors
-        backend, compute_dtype = ctx.args
-        grads = backend.backward(grad_out, attn, x, BlockTailWeights(*weights), compute_dtype)
-        return (*grads, None, None)
+# Backends: forward(attn, x, weights, compute_dtype) -> out and
+# backward(grad_out, attn, x, weights, compute_dtype) -> (d attn, d x, d weights...).
+OP = OpDef(
+    "surge_ops::proj_residual_mlp",
+    tensors=("attn", "x", BlockTailWeights),
+    params={"compute_dtype": torch.dtype},
+    outputs=("out",),
+    fake=tail_fake,
+    backend=dispatcher,
+    config=lambda compute_dtype: (compute_dtype,),
+    params_of=lambda compute_dtype: (compute_dtype,),
+    backward_takes_outputs=False,
+)
+proj_residual_mlp_forward, proj_residual_mlp_backward = OP.forward_op, OP.backward_op
+EagerProjResidualMlp = OP.eager_function
