@@ -13,6 +13,7 @@ from .. import _checks
 from .. import _validation as check
 from .._validation import InvalidType, InvalidValue
 from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .._opdef import OpDef
 from .backends import TorchBackend
 
 dispatcher = Dispatcher("pgm")
@@ -86,65 +87,42 @@ def pgm_loss(
     if hasattr(chosen, "delegate"):
         return chosen.delegate(pred, gt, valid, edge_mask, eps, reduction)
     edge = None if edge_mask is None else edge_mask.contiguous()
-    inputs = (pred.contiguous(), gt.contiguous(), valid.contiguous(), edge)
-    compute_grad = records_grad(pred)
-    if plain_eager(*(t for t in inputs if t is not None)):
-        if compute_grad:
-            per_sample = EagerPgm.apply(*inputs, chosen, float(eps), reduction == "none")
-        else:
-            per_sample, _ = chosen.forward(*inputs, float(eps), reduction == "none", False)
+    tensors = (pred.contiguous(), gt.contiguous(), valid.contiguous(), edge)
+    if plain_eager(*(t for t in tensors if t is not None)):
+        # compute_grad: the forward computes d loss / d pred only where autograd records (then through
+        # the eager Function, which keeps it for the backward)
+        per_sample, _ = OP.eager(chosen, tensors, (float(eps), reduction == "none", records_grad(pred)))
     else:
-        per_sample, _ = pgm_forward(*inputs, float(eps), reduction == "none", compute_grad, chosen.name)
+        per_sample, _ = pgm_forward(*tensors, float(eps), reduction == "none", records_grad(pred), chosen.name)
     return per_sample if reduction == "none" else per_sample.sum()
 
 
-@torch.library.custom_op("surge_ops::pgm_forward", mutates_args=())
-def pgm_forward(
-    pred: Tensor, gt: Tensor, valid: Tensor, edge_mask: Tensor | None, eps: float,
-    per_sample: bool, compute_grad: bool, backend: str,
-) -> tuple[Tensor, Tensor]:
-    return dispatcher.get(backend).forward(pred, gt, valid, edge_mask, eps, per_sample, compute_grad)
-
-
-@pgm_forward.register_fake
-def _(pred, gt, valid, edge_mask, eps, per_sample, compute_grad, backend):
+def pgm_fake(pred, gt, valid, edge_mask, eps, per_sample, compute_grad):
     loss = pred.new_empty(pred.shape[:1], dtype=torch.float32)
     return loss, pred.new_empty(pred.shape if compute_grad else (0,))
 
 
-def _setup_context(ctx, inputs, output):
-    ctx.pred_dtype = inputs[0].dtype
-    ctx.mark_non_differentiable(output[1])
-    ctx.save_for_backward(output[1])
-
-
-def _scaled_grad(ctx, grad_loss):
-    """d loss / d pred, from the gradient the kernel saved, times the incoming gradient (per sample)."""
-    (grad,) = ctx.saved_tensors
-    if not ctx.needs_input_grad[0]:
-        return None
+def scaled_grad(grads, outputs):
+    """d loss / d pred: the gradient the forward computed, times the incoming one (per sample)."""
+    (grad_loss,), (_, grad) = grads, outputs
     if grad.numel() == 0 and grad_loss.numel() > 0:
         raise RuntimeError("pgm_forward ran with compute_grad=False, so it saved no gradient for pred")
-    return (grad * grad_loss.to(torch.float32).view(-1, 1, 1, 1)).to(ctx.pred_dtype)
+    return ((grad * grad_loss.to(torch.float32).view(-1, 1, 1, 1)).to(grad.dtype),)  # grad is in pred's dtype
 
 
-def _backward(ctx, grad_loss, _grad_of_grad):
-    return _scaled_grad(ctx, grad_loss), None, None, None, None, None, None, None
-
-
-pgm_forward.register_autograd(_backward, setup_context=_setup_context)
-
-
-class EagerPgm(torch.autograd.Function):
-    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
-
-    @staticmethod
-    def forward(ctx, pred, gt, valid, edge_mask, backend, eps: float, per_sample: bool):
-        loss, grad = backend.forward(pred, gt, valid, edge_mask, eps, per_sample, True)
-        ctx.pred_dtype = pred.dtype
-        ctx.save_for_backward(grad)
-        return loss
-
-    @staticmethod
-    def backward(ctx, grad_loss):
-        return _scaled_grad(ctx, grad_loss), None, None, None, None, None, None
+# Backends: forward(pred, gt, valid, edge_mask, eps, per_sample, compute_grad) -> (loss [B] fp32, d loss / d pred).
+OP = OpDef(
+    "surge_ops::pgm",
+    tensors=("pred", "gt", "valid", "edge_mask"),
+    optional=("edge_mask",),
+    grad_inputs=("pred",),
+    params={"eps": float, "per_sample": bool, "compute_grad": bool},
+    outputs=("loss", "grad"),
+    differentiable=("loss",),
+    fake=pgm_fake,
+    backend=dispatcher,
+    config=lambda eps, per_sample, compute_grad: (eps, per_sample, compute_grad),
+    params_of=lambda eps, per_sample, compute_grad: (eps, per_sample, compute_grad),
+    formula=scaled_grad,
+)
+pgm_forward, EagerPgm = OP.forward_op, OP.eager_function
