@@ -16,7 +16,8 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._validation import InvalidType, InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._opdef import OpDef
 from ..proj_residual_mlp.op import compute_dtype_of
 from ..proj_residual_mlp.reference import residual_dtype
 from .backends import SplitBackend, TorchBackend
@@ -105,81 +106,40 @@ def nad_block(
     scale = _checks.resolve_scale(scale, head_dim)
     cfg = BlockConfig(heads, nb, float(eps), rope, scale, compute_dtype_of(x))
     chosen = dispatcher.select(backend, x, weights, cfg)
-    if plain_eager(x, *weights):
-        if records_grad(x, *weights):
-            return EagerNADBlock.apply(x, chosen, cfg, *weights)
-        return chosen.forward(x, weights, cfg)
-    return nad_block_forward(x, *weights, heads, list(nb.kernel_size), list(nb.dilation), cfg.eps, rope, scale,
-                             cfg.compute_dtype, chosen.name)
+    tensors = (x, *weights)
+    if plain_eager(*tensors):
+        return OP.eager(chosen, tensors, (cfg,))
+    return nad_block_forward(*tensors, *OP.params_of(cfg), chosen.name)
 
 
-def _config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype) -> BlockConfig:
+def block_fake(*args):
+    """out: x's shape, in the residual stream's dtype."""
+    named = OP.arguments(*args)
+    x = named["x"]
+    return x.new_empty(x.shape, dtype=residual_dtype(x, named["compute_dtype"]))
+
+
+def block_config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype) -> tuple[BlockConfig]:
     nb = _checks.Neighborhood(tuple(kernel_size), tuple(dilation), (False, False))
-    return BlockConfig(heads, nb, eps, rope, scale, compute_dtype)
+    return (BlockConfig(heads, nb, eps, rope, scale, compute_dtype),)
 
 
-@torch.library.custom_op("surge_ops::nad_block_forward", mutates_args=())
-def nad_block_forward(
-    x: Tensor, qkv_weight: Tensor, qkv_bias: Tensor, q_norm_weight: Tensor, q_norm_bias: Tensor,
-    k_norm_weight: Tensor, k_norm_bias: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor,
-    fc1_bias: Tensor, fc2_weight: Tensor, fc2_bias: Tensor, heads: int, kernel_size: list[int], dilation: list[int],
-    eps: float, rope: bool, scale: float, compute_dtype: torch.dtype, backend: str,
-) -> Tensor:
-    weights = NADBlockWeights(qkv_weight, qkv_bias, q_norm_weight, q_norm_bias, k_norm_weight, k_norm_bias,
-                              proj_weight, proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-    cfg = _config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype)
-    return dispatcher.get(backend).forward(x, weights, cfg)
+def block_params(cfg: BlockConfig) -> tuple:
+    return (cfg.heads, list(cfg.nb.kernel_size), list(cfg.nb.dilation), cfg.eps, cfg.rope, cfg.scale,
+            cfg.compute_dtype)
 
 
-@nad_block_forward.register_fake
-def _(x, *args):
-    compute_dtype = args[-2]
-    return x.new_empty(x.shape, dtype=residual_dtype(x, compute_dtype))
-
-
-@torch.library.custom_op("surge_ops::nad_block_backward", mutates_args=())
-def nad_block_backward(
-    grad_out: Tensor, x: Tensor, qkv_weight: Tensor, qkv_bias: Tensor, q_norm_weight: Tensor, q_norm_bias: Tensor,
-    k_norm_weight: Tensor, k_norm_bias: Tensor, proj_weight: Tensor, proj_bias: Tensor, fc1_weight: Tensor,
-    fc1_bias: Tensor, fc2_weight: Tensor, fc2_bias: Tensor, heads: int, kernel_size: list[int], dilation: list[int],
-    eps: float, rope: bool, scale: float, compute_dtype: torch.dtype, backend: str,
-) -> list[Tensor]:
-    tensors = (x, qkv_weight, qkv_bias, q_norm_weight, q_norm_bias, k_norm_weight, k_norm_bias, proj_weight,
-               proj_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-    cfg = _config(heads, kernel_size, dilation, eps, rope, scale, compute_dtype)
-    return dispatcher.get(backend).backward(grad_out, x, NADBlockWeights(*tensors[1:]), cfg)
-
-
-@nad_block_backward.register_fake
-def _(grad_out, *args):
-    return [torch.empty_like(t) for t in args[:13]]
-
-
-def _setup_context(ctx, inputs, output):
-    ctx.save_for_backward(*inputs[:13])
-    ctx.args = inputs[13:]
-
-
-def _backward(ctx, grad_out):
-    grads = nad_block_backward(grad_out.contiguous(), *ctx.saved_tensors, *ctx.args)
-    return (*grads, *([None] * len(ctx.args)))
-
-
-nad_block_forward.register_autograd(_backward, setup_context=_setup_context)
-
-
-class EagerNADBlock(torch.autograd.Function):
-    """The custom op's autograd, straight onto the backend: for plain eager calls (see plain_eager)."""
-
-    @staticmethod
-    def forward(ctx, x, backend, cfg, *weights):
-        ctx.save_for_backward(x, *weights)
-        ctx.args = (backend, cfg)
-        return backend.forward(x, NADBlockWeights(*weights), cfg)
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        x, *weights = ctx.saved_tensors
-        backend, cfg = ctx.args
-        d_x, *d_weights = backend.backward(grad_out.contiguous(), x, NADBlockWeights(*weights), cfg)
-        return (d_x, None, None, *d_weights)
+# Backends: forward(x, weights, cfg) -> out and backward(grad_out, x, weights, cfg) -> (d x, d weights...).
+OP = OpDef(
+    "surge_ops::nad_block",
+    tensors=("x", NADBlockWeights),
+    params={"heads": int, "kernel_size": list[int], "dilation": list[int], "eps": float, "rope": bool,
+            "scale": float, "compute_dtype": torch.dtype},
+    outputs=("out",),
+    fake=block_fake,
+    backend=dispatcher,
+    config=block_config,
+    params_of=block_params,
+    backward_takes_outputs=False,
+)
+nad_block_forward, nad_block_backward, EagerNADBlock = OP.forward_op, OP.backward_op, OP.eager_function
