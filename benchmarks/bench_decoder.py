@@ -183,6 +183,14 @@ class Attention:
             return cls(fused=False, backend=base.removeprefix("unfused-"), tail=tail)
         return cls(fused=True, backend=base, tail=tail)
 
+    def execution(self):
+        """The NAD's :class:`~surge.models.nad.NADExecution` for this row: every field set (backends the
+        row does not name: automatic)."""
+        from surge.models.nad import FUSED_BLOCK_MAX_WIDTH, NADExecution
+
+        return NADExecution(fused_block=self.block, block_max_width=self.block_max_width or FUSED_BLOCK_MAX_WIDTH,
+                            fused_attention=self.fused, attention_backend=self.backend, fused_tail=self.tail)
+
     def unavailable(self) -> str | None:
         import surge_ops
 
@@ -249,12 +257,8 @@ def set_attention(model: nn.Module, attention: Attention | None) -> None:
     """The NAD's runtime choice of attention and block tail, on a decoder or on a ``Head`` /
     ``FullModel`` around one (a no-op for ConvStack-L)."""
     decoder = getattr(model, "decoder", model)
-    if attention is not None and hasattr(decoder, "set_attention"):
-        from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
-
-        decoder.set_fused_block(fused=attention.block, max_width=attention.block_max_width or FUSED_BLOCK_MAX_WIDTH)
-        decoder.set_attention(fused=attention.fused, backend=attention.backend)
-        decoder.set_block_tail(fused=attention.tail)
+    if attention is not None and hasattr(decoder, "set_execution"):
+        decoder.set_execution(attention.execution())
 
 
 

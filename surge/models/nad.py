@@ -11,20 +11,22 @@ upsampler's convs see a channels-last NCHW view. ``NAD.forward`` takes and retur
 the released module (permuted views, no copies for channels-last inputs);
 ``forward_channels_last`` is the same without the permutes.
 
-On a GPU the blocks of the wide-map stages (up to ``FUSED_BLOCK_MAX_WIDTH`` channels) run as one
-``surge_ops.nad_block`` call each (:meth:`NAD.set_fused_block`): at 64 channels in 16 bits one Triton
-kernel for the whole block, otherwise cuBLAS's qkv Linear, the fused attention core and the fused
-block tail; either way a backward that recomputes the block from its input, so
-that training keeps one tensor per block there. With the fused block off (the per-op path, and the default on the CPU), the
+How the blocks run is one frozen setting, :class:`NADExecution`, set at once with
+:meth:`NAD.set_execution` (``dataclasses.replace(nad.execution, ...)`` for a change). On a GPU the
+blocks of the wide-map stages (up to ``block_max_width`` channels, ``FUSED_BLOCK_MAX_WIDTH`` by
+default) run as one ``surge_ops.nad_block`` call each: at 64 channels in 16 bits one Triton kernel
+for the whole block, otherwise cuBLAS's qkv Linear, the fused attention core and the fused block
+tail; either way a backward that recomputes the block from its input, so that training keeps one
+tensor per block there. With the fused block off (the per-op path, and the default on the CPU), the
 block is its modules: attention through the fused ``surge_ops.na2d_qknorm_rope``
-(``fused_attention=True``) or the unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``,
-``surge_ops.na2d``), switchable with :meth:`NAD.set_attention`; with :meth:`NAD.set_block_tail` a
-block's ``proj``, MLP and both residual sums run as one ``surge_ops.proj_residual_mlp`` call.
-Parameter names are the released ones.
+(``fused_attention``) or the unfused path (LayerNorm modules, ``surge_ops.qknorm_rope.rope``,
+``surge_ops.na2d``); with ``fused_tail`` a block's ``proj``, MLP and both residual sums run as one
+``surge_ops.proj_residual_mlp`` call. Parameter names are the released ones.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Callable, Sequence
 
@@ -56,6 +58,43 @@ DEFAULT_ROPE_TEMPERATURE_SCALE = 1.0 / math.pi
 # its recomputing backward (2.31 against 2.82, 1.46 against 1.53 ms); at 128^2 x 256 and 64^2 x 512 the
 # recompute made training slower (0.93 against 0.81, 0.60 against 0.48 ms) for no forward gain.
 FUSED_BLOCK_MAX_WIDTH = 128
+
+
+@dataclasses.dataclass(frozen=True)
+class NADExecution:
+    """How a NAD runs its blocks: runtime choices, not part of the checkpoint (one value for the whole
+    decoder, :meth:`NAD.set_execution`). A backend of ``None`` is the op's automatic choice.
+
+    * ``fused_block``: each block as one ``surge_ops.nad_block`` call (``block_backend``), for the
+      blocks it can compute up to ``block_max_width`` channels, where it measured faster (a GPU) or
+      wherever ``block_backend`` names a backend (on the CPU its recomputing backward would cost a
+      forward for nothing). 256 also fuses the 128^2 stage: one tensor per block there in training
+      instead of the per-op path's qkv, attention output and MLP hidden, for a slower backward.
+    * the per-op path of the other blocks: ``fused_attention`` (``surge_ops.na2d_qknorm_rope``, else
+      LayerNorm + RoPE + ``surge_ops.na2d``) on ``attention_backend``, and ``fused_tail`` (proj +
+      residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call, for blocks without norms,
+      LayerScales or another activation) on ``tail_backend``.
+    """
+
+    fused_block: bool = True
+    block_backend: str | None = None
+    block_max_width: int = FUSED_BLOCK_MAX_WIDTH
+    fused_attention: bool = True
+    attention_backend: str | None = None
+    fused_tail: bool = False
+    tail_backend: str | None = None
+
+    def __post_init__(self):
+        for name in ("fused_block", "fused_attention", "fused_tail"):
+            check.boolean(name, getattr(self, name))
+        for name in ("block_backend", "attention_backend", "tail_backend"):
+            check.optional(check.string, name, getattr(self, name))
+        check.integer_at_least("block_max_width", self.block_max_width, 1)
+
+    def changed(self, **changes) -> "NADExecution":
+        """A copy with the ``changes`` that are not None (the ``set_*`` wrappers' rule: None leaves a field as is)."""
+        changes = {name: value for name, value in changes.items() if value is not None}
+        return dataclasses.replace(self, **changes) if changes else self
 
 
 def effective_rope_temperature(kernel_size, dilation, temperature_scale: float) -> float:
@@ -95,8 +134,15 @@ class NeighborhoodAttention2d(nn.Module):
         self.qkv = nn.Linear(embed_dim, embed_dim * 3, bias=qkv_bias)
         self.proj = nn.Linear(embed_dim, embed_dim)
         self.proj_drop = nn.Dropout(proj_drop)
-        self.fused = True
-        self.backend: str | None = None
+        self.execution = NADExecution()  # set with its block's (NADBlock.set_execution)
+
+    @property
+    def fused(self) -> bool:
+        return self.execution.fused_attention
+
+    @property
+    def backend(self) -> str | None:
+        return self.execution.attention_backend
 
     @property
     def can_fuse(self) -> bool:
@@ -111,10 +157,15 @@ class NeighborhoodAttention2d(nn.Module):
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         return self.proj_drop(self.proj(self.attend(x, rope)))
 
+    @property
+    def runs_fused(self) -> bool:
+        """The fused op computes this module's attention (else the unfused path, which reads the RoPE tables)."""
+        return self.execution.fused_attention and self.can_fuse
+
     def attend(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """The attention core's ``[B, X, Y, C]`` output, before ``proj``."""
         qkv = self.qkv(x)
-        if self.fused and self.can_fuse:
+        if self.runs_fused:
             return self._fused(qkv)
         return self._unfused(qkv, rope)
 
@@ -122,7 +173,8 @@ class NeighborhoodAttention2d(nn.Module):
         return surge_ops.na2d_qknorm_rope(
             qkv, self.q_norm.weight, self.q_norm.bias, self.k_norm.weight, self.k_norm.bias,
             heads=self.num_heads, kernel_size=self.kernel_size, dilation=self.dilation,
-            eps=self.q_norm.eps, rope=self.rope_temperature is not None, scale=self.scale, backend=self.backend,
+            eps=self.q_norm.eps, rope=self.rope_temperature is not None, scale=self.scale,
+            backend=self.execution.attention_backend,
         )
 
     def _unfused(self, qkv: Tensor, rope: tuple[Tensor, Tensor] | None) -> Tensor:
@@ -133,7 +185,8 @@ class NeighborhoodAttention2d(nn.Module):
         if self.rope_temperature is not None:
             sin, cos = rope if rope is not None else rope_tables(h, w, self.head_dim, self.rope_temperature, qkv.device)
             q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
-        out = surge_ops.na2d(q, k, v, self.kernel_size, dilation=self.dilation, scale=self.scale, backend=self.backend)
+        out = surge_ops.na2d(q, k, v, self.kernel_size, dilation=self.dilation, scale=self.scale,
+                             backend=self.execution.attention_backend)
         return out.reshape(b, h, w, self.embed_dim)
 
     def extra_repr(self) -> str:
@@ -169,11 +222,20 @@ class NADBlock(nn.Module):
         hidden = int(dim * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), make_activation(act_layer), nn.Linear(hidden, dim))
         self.ls2 = LayerScale(dim, init_values) if init_values is not None else nn.Identity()
-        self.fused_tail = False
-        self.tail_backend: str | None = None
-        self.fused_block = True
-        self.block_backend: str | None = None
-        self.fused_block_max_width = FUSED_BLOCK_MAX_WIDTH
+        self.execution = NADExecution()
+
+    def set_execution(self, execution: NADExecution) -> "NADBlock":
+        """How this block runs (:class:`NADExecution`; a NAD sets one for all its blocks)."""
+        if not isinstance(execution, NADExecution):
+            raise check.InvalidType("execution", "must be a NADExecution", execution)
+        self.execution = execution
+        self.attn.execution = execution
+        return self
+
+    # read-only views of the setting
+    fused_block = property(lambda self: self.execution.fused_block)
+    fused_block_max_width = property(lambda self: self.execution.block_max_width)
+    fused_tail = property(lambda self: self.execution.fused_tail)
 
     @property
     def can_fuse_tail(self) -> bool:
@@ -206,29 +268,31 @@ class NADBlock(nn.Module):
 
     def set_fused_block(self, fused: bool | None = None, backend: str | None = None,
                         max_width: int | None = None) -> "NADBlock":
-        if fused is not None:
-            self.fused_block = fused
-        if max_width is not None:
-            self.fused_block_max_width = max_width
-        self.block_backend = backend
-        return self
+        """``NAD.set_fused_block`` for this block alone (None leaves a field as is)."""
+        return self.set_execution(self.execution.changed(fused_block=fused, block_backend=backend,
+                                                         block_max_width=max_width))
 
     def runs_fused_block(self, x: Tensor) -> bool:
-        """The fused block is the default on a GPU up to ``fused_block_max_width`` channels
-        (``FUSED_BLOCK_MAX_WIDTH`` unless set), where it measured faster; elsewhere it runs only when a
-        backend is named (on the CPU its recomputing backward would cost a forward for nothing)."""
-        if not (self.fused_block and self.can_fuse_block) or self.attn.embed_dim > self.fused_block_max_width:
+        """Whether this call runs as one ``surge_ops.nad_block`` (:class:`NADExecution`'s rule)."""
+        execution = self.execution
+        if not (execution.fused_block and self.can_fuse_block) or self.attn.embed_dim > execution.block_max_width:
             return False
-        return self.block_backend is not None or x.is_cuda
+        return execution.block_backend is not None or x.is_cuda
+
+    def reads_rope_tables(self, x: Tensor) -> bool:
+        """Whether this call reads the stage's RoPE tables (only the unfused attention does)."""
+        return not self.runs_fused_block(x) and not self.attn.runs_fused
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        execution = self.execution
         if self.runs_fused_block(x):
-            return surge_ops.nad_block(x, self.block_weights(), backend=self.block_backend, **self.block_arguments())
-        if self.fused_tail and self.can_fuse_tail:
+            return surge_ops.nad_block(x, self.block_weights(), backend=execution.block_backend,
+                                       **self.block_arguments())
+        if execution.fused_tail and self.can_fuse_tail:
             fc1, _, fc2 = self.mlp
             return surge_ops.proj_residual_mlp(
                 self.attn.attend(x, rope), x, self.attn.proj.weight, self.attn.proj.bias, fc1.weight, fc1.bias,
-                fc2.weight, fc2.bias, backend=self.tail_backend,
+                fc2.weight, fc2.bias, backend=execution.tail_backend,
             )
         x = x + self.ls1(self.attn(self.norm1(x), rope))
         return x + self.ls2(self.mlp(self.norm2(x)))
@@ -282,9 +346,8 @@ class NADStage(nn.Module):
         )
 
     def _rope_tables(self, x: Tensor) -> tuple[Tensor, Tensor] | None:
-        # Only the unfused path reads the tables; one pair serves every block of the stage.
-        needs_tables = any(not (b.attn.fused and b.attn.can_fuse) for b in self.blocks)
-        if self.rope_temperature is None or not needs_tables:
+        # Only the unfused attention reads the tables; one pair serves every block of the stage.
+        if self.rope_temperature is None or not any(b.reads_rope_tables(x) for b in self.blocks):
             return None
         return rope_tables(x.shape[1], x.shape[2], self.head_dim, self.rope_temperature, x.device)
 
@@ -336,10 +399,11 @@ class NAD(StagedDecoder):
     projection (None: none). SurGe uses ``dim_in=[1026, 2, 2, 2, 2]`` (encoder features + UV, then UV
     only) and ``dim_out=[None, None, None, None, 3]``. Per-stage arguments take a value or a list.
 
-    ``fused_block`` runs each block as one ``surge_ops.nad_block`` call on a GPU
-    (:meth:`set_fused_block`); with it off, ``fused_attention`` / ``attention_backend`` choose the
-    attention implementation and ``fused_block_tail`` whether each block's proj + MLP + residuals
-    run as one op (:meth:`set_block_tail`). Runtime choices, not part of the checkpoint.
+    ``fused_block`` runs each block as one ``surge_ops.nad_block`` call on a GPU; with it off,
+    ``fused_attention`` / ``attention_backend`` choose the attention implementation and
+    ``fused_block_tail`` whether each block's proj + MLP + residuals run as one op. They start the
+    decoder's :class:`NADExecution` (:attr:`execution`, set at once with :meth:`set_execution`).
+    Runtime choices, not part of the checkpoint.
     """
 
     def __init__(
@@ -405,9 +469,8 @@ class NAD(StagedDecoder):
             )
             for i in range(n)
         )
-        self.set_attention(fused=fused_attention, backend=attention_backend)
-        self.set_block_tail(fused=fused_block_tail)
-        self.set_fused_block(fused=fused_block)
+        self.set_execution(NADExecution(fused_block=fused_block, fused_attention=fused_attention,
+                                        attention_backend=attention_backend, fused_tail=fused_block_tail))
 
     def attention_modules(self) -> list[NeighborhoodAttention2d]:
         return [m for m in self.modules() if isinstance(m, NeighborhoodAttention2d)]
@@ -415,40 +478,41 @@ class NAD(StagedDecoder):
     def blocks(self) -> list[NADBlock]:
         return [m for m in self.modules() if isinstance(m, NADBlock)]
 
+    @property
+    def execution(self) -> NADExecution:
+        """How the blocks run (:class:`NADExecution`); change it with :meth:`set_execution`."""
+        return self._execution
+
+    def set_execution(self, execution: NADExecution) -> "NAD":
+        """Every block runs as ``execution`` says, from the next call on (e.g.
+        ``nad.set_execution(dataclasses.replace(nad.execution, fused_block=False))``)."""
+        if not isinstance(execution, NADExecution):
+            raise check.InvalidType("execution", "must be a NADExecution", execution)
+        for block in self.blocks():
+            block.set_execution(execution)
+        self._execution = execution
+        return self
+
+    # Thin wrappers over set_execution, each for a few fields; None leaves a field as it is (to give a
+    # backend back to the automatic choice, set_execution(dataclasses.replace(nad.execution, ...=None))).
+
     def set_fused_block(self, fused: bool | None = None, backend: str | None = None,
                         max_width: int | None = None) -> "NAD":
-        """Each block as one ``surge_ops.nad_block`` call (``fused``; on by default, where a GPU runs
-        it, and for blocks it can compute), its backend (None: automatic; a name also runs it on the
-        CPU), and the widest block that runs fused (``max_width``, default ``FUSED_BLOCK_MAX_WIDTH``;
-        256 also fuses the 128^2 stage, which keeps one tensor per block there in training instead of
-        the per-op path's qkv, attention output and MLP hidden, for a slower backward). Off: the per-op
-        path, configured by :meth:`set_attention` and :meth:`set_block_tail`."""
+        """:class:`NADExecution`'s ``fused_block``, ``block_backend`` and ``block_max_width``."""
         fused = check.optional(check.boolean, "fused", fused)
         backend = check.optional(check.string, "backend", backend)
         max_width = check.optional(check.integer_at_least, "max_width", max_width, 1)
-        for block in self.blocks():
-            block.set_fused_block(fused, backend, max_width)
-        return self
+        return self.set_execution(self.execution.changed(fused_block=fused, block_backend=backend,
+                                                         block_max_width=max_width))
 
     def set_attention(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
-        """The per-op path's attention: fused op or unfused path (``fused``), and the surge_ops backend
-        (None: automatic). Blocks running as one fused block (:meth:`set_fused_block`) ignore it."""
+        """:class:`NADExecution`'s ``fused_attention`` and ``attention_backend`` (the per-op path's)."""
         fused = check.optional(check.boolean, "fused", fused)
         backend = check.optional(check.string, "backend", backend)
-        for module in self.attention_modules():
-            if fused is not None:
-                module.fused = fused
-            module.backend = backend
-        return self
+        return self.set_execution(self.execution.changed(fused_attention=fused, attention_backend=backend))
 
     def set_block_tail(self, fused: bool | None = None, backend: str | None = None) -> "NAD":
-        """The per-op path's block tail: proj + residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call
-        (``fused``; blocks with norms, LayerScales or another activation keep the module chain), and
-        its backend (None: automatic). Off by default."""
+        """:class:`NADExecution`'s ``fused_tail`` and ``tail_backend`` (the per-op path's)."""
         fused = check.optional(check.boolean, "fused", fused)
         backend = check.optional(check.string, "backend", backend)
-        for block in self.blocks():
-            if fused is not None:
-                block.fused_tail = fused
-            block.tail_backend = backend
-        return self
+        return self.set_execution(self.execution.changed(fused_tail=fused, tail_backend=backend))

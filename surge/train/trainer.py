@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -255,10 +256,10 @@ class Trainer:
         self.model.set_grad_checkpointing(config.grad_checkpointing)
         if config.fused_block_max_width:
             head = self.model.points_head
-            if not hasattr(head, "set_fused_block"):
+            if not hasattr(head, "set_execution"):
                 raise ConfigError(f"fused_block_max_width applies to the NAD decoder; this model's is "
                                   f"{type(head).__name__} (set it to 0)")
-            head.set_fused_block(max_width=config.fused_block_max_width)
+            head.set_execution(dataclasses.replace(head.execution, block_max_width=config.fused_block_max_width))
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, config.optim), betas=tuple(config.optim.betas), eps=config.optim.eps,
             weight_decay=config.optim.weight_decay

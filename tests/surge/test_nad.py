@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from surge.models import nad as nad_module
-from surge.models.nad import NAD
+from surge.models.nad import NAD, NADExecution
 from ..torch_flags import untraceable_autocast_probe
 
 KEYS_FILE = Path(__file__).parent / "data" / "released_nad_keys.txt"
@@ -293,7 +293,7 @@ def test_block_with_fused_attention_and_tail_compiles_without_graph_breaks(monke
     untraceable_autocast_probe(monkeypatch)
 
     block = NADBlock(32, num_heads=2, qk_norm=True, kernel_size=5, rope_temperature=5 / math.pi).eval()
-    block.attn.backend, block.fused_tail, block.tail_backend = "torch", True, "torch"
+    block.set_execution(NADExecution(attention_backend="torch", fused_tail=True, tail_backend="torch"))
     randomize_(block)
     x = torch.randn(2, 7, 6, 32)
     torch._dynamo.reset()
@@ -477,3 +477,59 @@ def test_fused_block_max_width_picks_which_blocks_run_fused(monkeypatch):
             torch.testing.assert_close(out, chain, rtol=1e-5, atol=1e-5 * chain.abs().max().item())
     with pytest.raises(ValueError, match="max_width must be an int >= 1"):
         model.set_fused_block(max_width=0)
+
+
+def test_one_frozen_execution_setting_reaches_every_block_and_attention_module():
+    import dataclasses
+
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch", fused_block_tail=True)
+    assert model.execution == NADExecution(attention_backend="torch", fused_tail=True)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        model.execution.fused_block = False
+    wanted = NADExecution(fused_block=False, block_backend="split", block_max_width=256, fused_attention=False,
+                          attention_backend="torch", fused_tail=True, tail_backend="torch")
+    assert model.set_execution(wanted) is model and model.execution is wanted
+    assert all(b.execution is wanted and b.attn.execution is wanted for b in model.blocks())
+    changed = dataclasses.replace(model.execution, attention_backend=None)
+    model.set_execution(changed)
+    assert all(m.backend is None and not m.fused for m in model.attention_modules())
+    with pytest.raises(TypeError, match="execution must be a NADExecution"):
+        model.set_execution({"fused_block": False})
+    with pytest.raises(TypeError, match="fused_tail must be a bool"):
+        NADExecution(fused_tail=1)
+    with pytest.raises(ValueError, match="block_max_width must be an int >= 1"):
+        NADExecution(block_max_width=0)
+
+
+def test_set_wrappers_leave_the_fields_they_are_not_given():
+    """None means "leave as is": a width set after a backend keeps the backend (it dropped it once), and
+    the same for the attention's and the block tail's backends."""
+    model = NAD(**tiny_nad_kwargs())
+    model.set_fused_block(backend="triton").set_fused_block(max_width=256)
+    assert (model.execution.block_backend, model.execution.block_max_width) == ("triton", 256)
+    model.set_fused_block(fused=False)
+    assert (model.execution.fused_block, model.execution.block_backend) == (False, "triton")
+    model.set_attention(backend="torch").set_attention(fused=False)
+    assert (model.execution.fused_attention, model.execution.attention_backend) == (False, "torch")
+    model.set_block_tail(backend="torch").set_block_tail(fused=True)
+    assert (model.execution.fused_tail, model.execution.tail_backend) == (True, "torch")
+    block = model.blocks()[0]
+    block.set_fused_block(True, "split").set_fused_block(max_width=64)
+    assert (block.execution.fused_block, block.execution.block_backend, block.fused_block_max_width) == (
+        True, "split", 64)
+
+
+def test_rope_tables_are_built_only_where_the_unfused_attention_reads_them(monkeypatch):
+    built = []
+    real = nad_module.rope_tables
+    monkeypatch.setattr(nad_module, "rope_tables", lambda *args: built.append(args) or real(*args))
+    model = NAD(**tiny_nad_kwargs(), attention_backend="torch")
+    features = random_features(1, 3, 4, [12, 2, 2])
+    with torch.no_grad():
+        model(features)  # fused attention
+        assert built == []
+        model.set_attention(fused=False)(features)
+        assert len(built) == 3  # one pair per stage
+        built.clear()
+        model.set_fused_block(backend="split")(features)  # every block one nad_block call
+        assert built == []
