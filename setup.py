@@ -11,6 +11,7 @@ that fails, also installs the pure-Python package, with one line saying why.
 ``SURGE_OPS_NO_CUDA=1`` skips the extension; ``TORCH_CUDA_ARCH_LIST`` picks targets (default 9.0);
 ``SURGE_OPS_NA2D_STAGES=N`` sets the na2d kernels' pipeline depth (default 3, for tuning).
 The outcome lands in ``surge_ops/_build_info.py`` (``surge_ops.build_info()``) of the installed package.
+Before compiling, ``csrc/common/limits.h`` is regenerated from ``surge_ops/_limits.py`` (``tools/gen_limits.py``).
 """
 
 import glob
@@ -27,6 +28,7 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 COMPILE_COMMAND = "pip install --no-build-isolation ."
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 from cxx_standard import compiler_refusal, required_standard  # noqa: E402  (the path above)
+import gen_limits  # noqa: E402  (the path above)
 
 
 def forced() -> bool:
@@ -97,6 +99,7 @@ def toolchain_refusal(cpp_extension, standard: str | None) -> str | None:
 
 def extension_modules(cpp_extension, standard: str | None):
     os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
+    gen_limits.main([])  # csrc/common/limits.h from surge_ops/_limits.py, the one table of the kernels' limits
     sources = sorted(
         os.path.relpath(p, ROOT)
         for pattern in ("csrc/**/*.cpp", "csrc/**/*.cu")

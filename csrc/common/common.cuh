@@ -11,6 +11,9 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
+#include <utility>
+
+#include "common/limits.h"  // generated from surge_ops/_limits.py (tools/gen_limits.py)
 
 // c10/cuda's headers need files that a CPU build of torch does not ship; the sources must compile
 // there too (tools/compile_check.py), so fall back to the same checks in plain CUDA.
@@ -30,7 +33,7 @@
 
 namespace surge {
 
-constexpr float kLog2e = 1.4426950408889634f;
+constexpr float kLog2e = limits::kLog2e;
 constexpr float kLn2 = 0.6931471805599453f;
 
 // Runs `body` with `scalar_t` bound to the C++ element type of `dtype` (fp32, bf16, fp16).
@@ -44,9 +47,9 @@ void dispatch_floating(at::ScalarType dtype, const char* what, Body&& body) {
   }
 }
 
-// Runs `body` with a compile-time head dim; `head_dim` must be one of `Dims...`.
+// Runs `body` with a compile-time head dim; `head_dim` must be one of `Dims...` (a list of limits.h).
 template <int... Dims, typename Body>
-void dispatch_head_dim(int head_dim, const char* what, Body&& body) {
+void dispatch_head_dim(std::integer_sequence<int, Dims...>, int head_dim, const char* what, Body&& body) {
   bool found = ((head_dim == Dims ? (body(std::integral_constant<int, Dims>{}), true) : false) || ...);
   TORCH_CHECK(found, what, ": unsupported head_dim ", head_dim);
 }

@@ -32,7 +32,7 @@ void backward_mma_typed(const Problem& p, const BackwardViews& v) {
 
 template <typename T>
 void launch_backward(const Problem& p, const BackwardViews& v) {
-  dispatch_head_dim<16, 32, 64, 128>(p.head_dim, "na2d backward", [&](auto dim) {
+  dispatch_head_dim(limits::Na2dHeadDims{}, p.head_dim, "na2d backward", [&](auto dim) {
     constexpr int D = decltype(dim)::value;
     if (v.fp32_qk_grads) backward_mma_typed<T, float, D>(p, v);
     else backward_mma_typed<T, T, D>(p, v);

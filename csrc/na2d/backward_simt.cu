@@ -38,7 +38,7 @@ void delta_typed(const Problem& p, const BackwardViews& v) {
 }  // namespace
 
 void launch_backward_simt(const Problem& p, const BackwardViews& v) {
-  dispatch_head_dim<16, 32, 64, 128>(p.head_dim, "na2d backward", [&](auto dim) {
+  dispatch_head_dim(limits::Na2dHeadDims{}, p.head_dim, "na2d backward", [&](auto dim) {
     constexpr int D = decltype(dim)::value;
     TORCH_CHECK(p.dtype == at::kFloat, "na2d backward: the FMA kernels take float32, got ", p.dtype);
     backward_simt_typed<float, float, D>(p, v);
@@ -46,7 +46,7 @@ void launch_backward_simt(const Problem& p, const BackwardViews& v) {
 }
 
 void launch_delta(const Problem& p, const BackwardViews& v) {
-  dispatch_head_dim<16, 32, 64, 128>(p.head_dim, "na2d delta", [&](auto dim) {
+  dispatch_head_dim(limits::Na2dHeadDims{}, p.head_dim, "na2d delta", [&](auto dim) {
     constexpr int D = decltype(dim)::value;
     dispatch_floating(p.dtype, "na2d delta", [&](auto tag) { delta_typed<decltype(tag), D>(p, v); });
   });

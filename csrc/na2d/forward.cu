@@ -34,7 +34,7 @@ void forward_mma(const Problem& p, const ForwardViews& v) {
 template <typename T>
 void forward_typed(const Problem& p, const ForwardViews& v) {
   const bool norm = v.norm.params != nullptr;
-  dispatch_head_dim<16, 32, 64, 128>(p.head_dim, "na2d forward", [&](auto dim) {
+  dispatch_head_dim(limits::Na2dHeadDims{}, p.head_dim, "na2d forward", [&](auto dim) {
     constexpr int D = decltype(dim)::value;
     constexpr bool kCanNorm = !std::is_same_v<T, float> && D >= 32;
     TORCH_CHECK(!norm || kCanNorm, "na2d forward: the staged QK-norm prologue needs 16-bit inputs and head_dim >= 32");

@@ -9,7 +9,7 @@ namespace surge::na2d {
 
 // Tokens are 8 x 8 tiles in dilation-group coordinates: one CTA = one tile of one (batch, head, group).
 constexpr int kTile = 8;
-constexpr int kMaxKernel = 13;
+constexpr int kMaxKernel = limits::kMaxKernel;
 
 // [B, X, Y, H, D] with the head dim contiguous; strides in elements.
 struct TokenView {

@@ -15,8 +15,8 @@ void check_token_tensor(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.dim() == 5, name, " must be [batch, X, Y, heads, head_dim], got ", t.sizes());
   TORCH_CHECK(t.stride(4) == 1, name, " must have a contiguous head dim (stride 1), got strides ", t.strides());
   const int64_t element = t.element_size();
-  bool aligned = reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0;
-  for (int d = 0; d < 4; ++d) aligned = aligned && (t.stride(d) * element) % 16 == 0;
+  bool aligned = reinterpret_cast<uintptr_t>(t.data_ptr()) % limits::kAlignmentBytes == 0;
+  for (int d = 0; d < 4; ++d) aligned = aligned && (t.stride(d) * element) % limits::kAlignmentBytes == 0;
   TORCH_CHECK(aligned, name, " must be 16-byte aligned with 16-byte multiple strides, got strides ", t.strides());
 }
 
@@ -63,7 +63,8 @@ Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef k
               "na2d (cuda): kernel_size * dilation must fit the map, got kernel_size ", kernel_size, ", dilation ",
               dilation, " for a ", g.X, " x ", g.Y, " map");
   TORCH_CHECK(g.heads % g.kv_heads == 0, "na2d (cuda): kv heads must divide query heads");
-  TORCH_CHECK(g.batch <= 65535 && g.heads <= 65535, "na2d (cuda): batch and heads must be < 65536");
+  TORCH_CHECK(g.batch <= limits::kMaxGrid && g.heads <= limits::kMaxGrid, "na2d (cuda): batch and heads must be <= ",
+              limits::kMaxGrid);
   g.tiles_x = ceil_div(group_length(g.X, g.dx, 0), kTile);
   g.tiles_y = ceil_div(group_length(g.Y, g.dy, 0), kTile);
   g.scale = static_cast<float>(scale);

@@ -239,7 +239,7 @@ __global__ void __launch_bounds__(kGradThreads) grad_groups_kernel(GradArgs a) {
 template <typename Body>
 void dispatch_row_pass(at::ScalarType dtype, int head_dim, Body&& body) {
   dispatch_floating(dtype, "na2d_qknorm_rope", [&](auto tag) {
-    dispatch_head_dim<32, 64, 128>(head_dim, "na2d_qknorm_rope", [&](auto dim) {
+    dispatch_head_dim(limits::QkNormRopeHeadDims{}, head_dim, "na2d_qknorm_rope", [&](auto dim) {
       body(decltype(tag){}, std::integral_constant<int, decltype(dim)::value>{});
     });
   });
@@ -258,7 +258,8 @@ Fused make_fused(const at::Tensor& qkv, const at::Tensor& qw, const at::Tensor& 
   TORCH_CHECK(heads > 0 && qkv.size(3) % (3 * heads) == 0, "qkv's last dim must be divisible by 3 * heads");
   Fused f;
   f.qkv = qkv.contiguous();
-  TORCH_CHECK(reinterpret_cast<uintptr_t>(f.qkv.data_ptr()) % 16 == 0, "qkv must be 16-byte aligned");
+  TORCH_CHECK(reinterpret_cast<uintptr_t>(f.qkv.data_ptr()) % limits::kAlignmentBytes == 0, "qkv must be ",
+              limits::kAlignmentBytes, "-byte aligned");
   f.B = qkv.size(0), f.X = qkv.size(1), f.Y = qkv.size(2), f.heads = heads, f.D = qkv.size(3) / (3 * heads);
   f.params = at::stack({qw, qb, kw, kb}).to(at::kFloat).contiguous();
   TORCH_CHECK(f.params.size(1) == f.D, "LayerNorm parameters must have shape (head_dim,)");

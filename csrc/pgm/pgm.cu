@@ -31,7 +31,7 @@ constexpr int kTileW = 32;
 constexpr int kThreads = 256;  // 8 warps: a warp spans a tile row, each thread two pixels
 constexpr int kHaloH = kTileH + 2;
 constexpr int kHaloW = kTileW + 2;
-constexpr int kVectorBytes = 16;
+constexpr int kVectorBytes = surge::limits::kAlignmentBytes;
 
 // A staged row holds elements [3*w0 - VW, 3*(w0 + TW) + VW) of the global row: the tile's pixels plus
 // the neighbours on both sides, padded to whole vectors. Pixel w sits at element 3*(w - w0) + VW.

@@ -12,18 +12,16 @@ import torch
 
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
+from .._limits import ALIGNMENT_BYTES, MAX_GRID, MAX_KERNEL, NA2D_HEAD_DIMS as HEAD_DIMS  # noqa: F401 (MAX_GRID: users)
 
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
-HEAD_DIMS = (16, 32, 64, 128)
-MAX_KERNEL = 13
-MAX_GRID = 65535  # batch and heads are grid dimensions
 
 
 def aligned(t: torch.Tensor) -> torch.Tensor:
     """``t`` itself when the kernels can read it in place (contiguous head dim, 16-byte rows), else a
     fresh contiguous copy (a clone: ``contiguous()`` would return a contiguous but misaligned view as is)."""
-    element = t.element_size()
-    ok = t.stride(-1) == 1 and t.data_ptr() % 16 == 0 and all((s * element) % 16 == 0 for s in t.stride()[:-1])
+    element, rule = t.element_size(), ALIGNMENT_BYTES
+    ok = t.stride(-1) == 1 and t.data_ptr() % rule == 0 and all((s * element) % rule == 0 for s in t.stride()[:-1])
     return t if ok else t.clone(memory_format=torch.contiguous_format)
 
 

@@ -9,11 +9,10 @@ import math
 import torch
 
 from .._checks import Neighborhood
+from .._limits import MAX_KERNEL, NA2D_HEAD_DIMS as HEAD_DIMS
 from .._triton import device_refusal, dot_precision, interpreter_refusal, interpreting, triton_unavailable  # noqa: F401
 
-HEAD_DIMS = (16, 32, 64, 128)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
-MAX_KERNEL = 13
 
 
 def kernel_shape_refusal(head_dim: int, dtype: torch.dtype, kernel_size) -> str | None:

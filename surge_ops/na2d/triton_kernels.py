@@ -25,9 +25,11 @@ import torch
 import triton
 import triton.language as tl
 
+from .._limits import LOG2E
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 
-LOG2E = 1.4426950408889634
+# LOG2E inside the kernels (a global they read must be a constexpr)
+LOG2E_C = tl.constexpr(LOG2E)
 # The fp32 backward at 512^2 x 1 head ran 12x slower per element than at 256^2 x 2 heads (H100): the
 # only compile-time difference is Triton's specialisation of H == 1, so the backward kernels do not
 # specialise on the head counts (unconfirmed on the GPU at the time of writing; see docs/kernels.md).
@@ -274,7 +276,7 @@ def _na2d_fwd_kernel(
     o_offsets = qx * sox + qy * soy
     d = tl.arange(0, D)
     tl.store(O + b * sob + h * soh + o_offsets[:, None] + d[None, :], _to(out, dtype), mask=q_valid[:, None])
-    lse = (m_i + tl.log2(l_i)) / 1.4426950408889634
+    lse = (m_i + tl.log2(l_i)) / LOG2E_C
     tl.store(LSE + ((b * X + qx) * Y + qy) * H + h, lse, mask=q_valid)
 
 
@@ -310,7 +312,7 @@ def _na2d_bwd_dq_kernel(
     delta = tl.sum(do.to(tl.float32) * o.to(tl.float32), 1)
     row = ((b * X + qx) * Y + qy) * H + h
     tl.store(DELTA + row, delta, mask=q_valid)
-    lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
+    lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * LOG2E_C
 
     k_base = K + b * skb + hk * skh
     v_base = V + b * svb + hk * svh
@@ -382,7 +384,7 @@ def _na2d_bwd_dkdv_kernel(
             q = _load_rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy, q_valid, D)
             do = _load_rows(DO + b * sob + h * soh, qx * sox + qy * soy, q_valid, D)
             row = ((b * X + qx) * Y + qy) * H + h
-            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
+            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * LOG2E_C
             delta = tl.load(DELTA + row, mask=q_valid, other=0.0)
             s = _dot(q, tl.trans(k), PRECISION) * scale_log2
             visible = _in_window(qi, qj, ki, kj, lx, ly, KX, KY, CX, CY) & q_valid[:, None] & k_valid[None, :]

@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import torch
 
+from .._limits import LOG2E, MAX_KERNEL, TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from ..na2d.triton import tile_grid
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.triton import rope_tables
 from .backends import Split
 
-WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
-MAX_KERNEL = 13
 # One head's k and v weight slices (2 C x D) sit in shared memory together beside a tile of x; past
 # 128 KiB of them no tile of either kernel fits in a Hopper SM's 227 KiB.
 MAX_HEAD_WEIGHT_BYTES = 128 * 1024
@@ -101,7 +100,7 @@ class TritonBackend:
         (kx, ky), dilation = cfg.nb.kernel_size, cfg.nb.dilation
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
             x, out, kv, *w, sin, cos,
-            *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
+            *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * LOG2E, cfg.eps,
             C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope,
             PRECISION=precision, **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
         )

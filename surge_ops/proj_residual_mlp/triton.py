@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import torch
 
+from .._limits import TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import proj_residual_mlp_reference_backward, residual_dtype
 
-WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 # From this width on, the row kernel writes h and d z and the fc1 / fc2 weight gradients are two
 # matmuls: the weight kernel, which recomputes both per hidden slice, re-reads y and the incoming

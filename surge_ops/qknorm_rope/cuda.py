@@ -10,10 +10,10 @@ import torch
 
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
+from .._limits import QKNORM_ROPE_CUDA_HEAD_DIMS as HEAD_DIMS
 from ..na2d.cuda import aligned, allow_tf32, grid_refusal, neighborhood_refusal, tensor_refusal
 from .rope import band_frequencies, neighborhood_temperature
 
-HEAD_DIMS = (32, 64, 128)
 # Where the 16-bit forward applies QK-LayerNorm + RoPE (csrc/na2d/qknorm_rope.cu; fp32 is always
 # "prepass"): "staged" normalises the query tile and every staged key row in shared memory, so the
 # normalised q and k never reach global memory; "key-prepass" writes the normalised k with a row pass
