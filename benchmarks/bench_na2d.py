@@ -13,13 +13,9 @@ torch ``flex`` attention with a neighbourhood block mask under ``torch.compile``
 (no attention: ``q + k + v``, whose fwd+bwd row is autograd's own cost per call) -- and the fused
 core (QK-LayerNorm + RoPE + na2d) against the unfused chain (F.layer_norm + RoPE + natten.na2d);
 ``fused-<backend>-kernels`` rows call the fused backend's forward/backward directly (``fused-triton-tma-kernels``:
-a LayerNorm + RoPE row pass, then the TMA main loop);
-``fused-cuda-prepass-kernels`` is the CUDA backend with a LayerNorm + RoPE row pass before a plain na2d
-forward (the default), ``fused-cuda-key-prepass-kernels`` with a row pass over k only (the query tile
-normalised in the kernel) and ``fused-cuda-staged-kernels`` normalising q and every staged key row
-inside the kernel; ``fused-cuda-group-rows-kernels`` runs the backward's LayerNorm/RoPE gradient pass
-with D/8 threads a row (the default) and ``fused-cuda-warp-rows-kernels`` with a warp a row
-(``CudaBackend(norm_backward="warp-rows")``).
+a LayerNorm + RoPE row pass, then the TMA main loop). (The CUDA core's losing variants and their rows,
+``fused-cuda-staged/-key-prepass/-warp-rows-kernels`` beside ``-prepass``/``-group-rows``, were deleted
+on 2026-12-24; their numbers stay in docs/kernels.md and benchmarks/results/.)
 
 Each row has the median time, the floor (max of bytes-once / measured copy bandwidth and
 FLOPs / measured matmul rate for the dtype; FLOPs = 4 N k^2 D heads forward, 14 N k^2 D heads
@@ -55,9 +51,7 @@ NA2D_IMPLS = ("triton", "triton-kernels", "triton-tma-kernels", "triton-tma-pack
 MAIN_LOOPS = ("tma", "gather")  # triton-<main loop>-kernels: surge_ops.na2d.triton.forward(..., main_loop=...)
 PACKED = "-packed"  # q, k, v as the strided slots of one [B, X, Y, 3, H, D] tensor, as the NAD's Linear makes them
 FUSED_IMPLS = ("fused-triton", "fused-cuda", "fused-triton-kernels", "fused-triton-tma-kernels", "fused-cuda-kernels",
-               "fused-cuda-prepass-kernels",
-               "fused-cuda-key-prepass-kernels", "fused-cuda-staged-kernels", "fused-cuda-group-rows-kernels",
-               "fused-cuda-warp-rows-kernels", "unfused-natten")
+               "unfused-natten")
 
 
 def parse_args(argv=None):
@@ -296,23 +290,17 @@ def fused_impl(name: str, heads: int, kernel_size: int):
         from surge_ops.qknorm_rope.op import dispatcher
 
         variant = name.removeprefix("fused-").removesuffix("-kernels")
-        # cuda-key-prepass: CudaBackend(forward_norm="key-prepass"); cuda-group-rows: norm_backward="group-rows"
-        backend, _, cuda_variant = variant.partition("-")
+        backend, _, main_loop = variant.partition("-")
         reason = surge_ops.backends()["na2d_qknorm_rope"].get(backend, f"no {backend} backend")
         if reason is not None:
             return None, reason
-        if backend == "triton" and cuda_variant:  # fused-triton-tma-kernels: a row pass, then the TMA main loop
+        if main_loop:  # fused-triton-tma-kernels: a row pass, then the TMA main loop
             from surge_ops.qknorm_rope.triton import TritonBackend
 
-            reason = main_loop_refusal(cuda_variant, kernel_size, 64, torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+            reason = main_loop_refusal(main_loop, kernel_size, 64, torch.device("cuda" if torch.cuda.is_available() else "cpu"))
             if reason is not None:
                 return None, reason
-            return FusedKernelsOnly(TritonBackend(main_loop=cuda_variant), heads, kernel_size), None
-        if cuda_variant:
-            from surge_ops.qknorm_rope.cuda import NORM_BACKWARDS, CudaBackend
-
-            option = "norm_backward" if cuda_variant in NORM_BACKWARDS else "forward_norm"
-            return FusedKernelsOnly(CudaBackend(**{option: cuda_variant}), heads, kernel_size), None
+            return FusedKernelsOnly(TritonBackend(main_loop=main_loop), heads, kernel_size), None
         return FusedKernelsOnly(dispatcher.get(backend), heads, kernel_size), None
     if name.startswith("fused-"):
         backend = name.removeprefix("fused-")

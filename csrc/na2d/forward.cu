@@ -19,28 +19,24 @@ void forward_simt(const Problem& p, const ForwardViews& v) {
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-template <typename T, int D, bool Norm>
+template <typename T, int D>
 void forward_mma(const Problem& p, const ForwardViews& v) {
   using S = mma::Shape<T, D>;
   const int slots = round_up(max_key_cols(p.g.ky), mma::kChunk);
   const size_t smem = static_cast<size_t>(kTile * kTile) * S::kStride + static_cast<size_t>(kStages) * 2 * slots * S::kStride;
-  auto kernel = mma::forward_kernel<T, D, Norm>;
+  auto kernel = mma::forward_kernel<T, D>;
   allow_dynamic_smem(kernel, smem);
-  const mma::ForwardArgs args{v.q, v.k, v.v, v.out, v.lse, v.stats, p.g, v.norm};
+  const mma::ForwardArgs args{v.q, v.k, v.v, v.out, v.lse, v.stats, p.g};
   kernel<<<tile_grid(p.g, p.g.heads), mma::kThreads, smem, p.stream>>>(args);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 template <typename T>
 void forward_typed(const Problem& p, const ForwardViews& v) {
-  const bool norm = v.norm.params != nullptr;
   dispatch_head_dim(limits::Na2dHeadDims{}, p.head_dim, "na2d forward", [&](auto dim) {
     constexpr int D = decltype(dim)::value;
-    constexpr bool kCanNorm = !std::is_same_v<T, float> && D >= 32;
-    TORCH_CHECK(!norm || kCanNorm, "na2d forward: the staged QK-norm prologue needs 16-bit inputs and head_dim >= 32");
-    if constexpr (std::is_same_v<T, float>) p.simt ? forward_simt<T, D>(p, v) : forward_mma<T, D, false>(p, v);
-    else if constexpr (kCanNorm) norm ? forward_mma<T, D, true>(p, v) : forward_mma<T, D, false>(p, v);
-    else forward_mma<T, D, false>(p, v);
+    if constexpr (std::is_same_v<T, float>) p.simt ? forward_simt<T, D>(p, v) : forward_mma<T, D>(p, v);
+    else forward_mma<T, D>(p, v);
   });
 }
 

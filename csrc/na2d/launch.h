@@ -2,7 +2,6 @@
 // compile in parallel). The ops in ops.cu and qknorm_rope.cu build a Problem and call these.
 #pragma once
 
-#include "na2d/qk_norm.cuh"
 #include "na2d/stage.cuh"
 
 namespace surge::na2d {
@@ -21,7 +20,6 @@ struct ForwardViews {
   MutableTokenView out;
   float* lse;
   RowStats stats;
-  NormArgs norm;  // norm.params set: q and k are raw qkv slots, normalised as they are staged (16-bit, D >= 32)
 };
 
 // `dq`, `dk` are written in fp32 when `fp32_qk_grads`, else in the input dtype; `dv` always in it.

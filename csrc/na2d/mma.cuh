@@ -17,7 +17,6 @@
 
 #include <type_traits>
 
-#include "na2d/qk_norm.cuh"
 #include "na2d/stage.cuh"
 
 namespace surge::na2d::mma {
@@ -198,12 +197,9 @@ struct ForwardArgs {
   float* lse;
   RowStats stats;
   Geometry g;
-  NormArgs norm;  // used when the kernel is instantiated with Norm (the fused NAD attention core)
 };
 
-// Norm: q (and k unless a.norm.keys is false) are the raw slots of the packed qkv; the query tile (and
-// every staged key row) is LayerNormed and rotated in shared memory before the tensor cores read it.
-template <typename T, int D, bool Norm>
+template <typename T, int D>
 __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   using S = Shape<T, D>;
   extern __shared__ __align__(16) char smem[];
@@ -241,19 +237,6 @@ __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   auto compute = [&](int step, int buf) {
     const int row = span.row0 + step;
     char* keys = stages + buf * stage_bytes;
-    if constexpr (Norm) {
-      if (step == 0)
-        normalize_staged<T, D>(tile, S::kStride, kTile * kTile, a.norm, 0, [&](int r, int& x, int& y) {
-          x = t.x.group + g.dx * min(t.x.first + r / kTile, t.x.length - 1);
-          y = t.y.group + g.dy * min(t.y.first + r % kTile, t.y.length - 1);
-        });
-      if (a.norm.keys)
-        normalize_staged<T, D>(keys, S::kStride, span.cols, a.norm, 1, [&](int c, int& x, int& y) {
-          x = t.x.group + g.dx * row;
-          y = t.y.group + g.dy * (span.col0 + c);
-        });
-      if (step == 0 || a.norm.keys) __syncthreads();
-    }
     if (step == 0) load_a_fragments<T, D>(qf, tile, warp);
     bool row_used[2];
 #pragma unroll

@@ -19,10 +19,9 @@ Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef k
                      double scale, bool allow_tf32);
 void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v);
 
-// (out [B, X, Y, H, D] contiguous, lse [B, X, Y, H] fp32). With `norm`, q and k are normalised (and
-// rotated) as the kernel stages them.
+// (out [B, X, Y, H, D] contiguous, lse [B, X, Y, H] fp32).
 std::tuple<at::Tensor, at::Tensor> forward_into_new(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                                    const Problem& p, const NormArgs& norm = NormArgs{});
+                                                    const Problem& p);
 
 // Writes dq, dk (input dtype or fp32) and dv (input dtype) through their strides.
 void backward_into(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,

@@ -89,11 +89,11 @@ void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v)
 }
 
 std::tuple<at::Tensor, at::Tensor> forward_into_new(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                                    const Problem& p, const NormArgs& norm) {
+                                                    const Problem& p) {
   at::Tensor out = new_output(q.sizes(), q.options());
   at::Tensor lse = new_output({q.size(0), q.size(1), q.size(2), q.size(3)}, q.options().dtype(at::kFloat));
   const ForwardViews views{token_view(q), token_view(k), token_view(v), mutable_token_view(out),
-                           lse.data_ptr<float>(), row_stats(lse), norm};
+                           lse.data_ptr<float>(), row_stats(lse)};
   launch_forward(p, views);
   return {out, lse};
 }

@@ -1,6 +1,6 @@
-// QK-LayerNorm + 2-D RoPE of the fused NAD attention core (DESIGN section 2), shared by the row passes
-// of qknorm_rope.cu and by the tensor-core forward, which applies it to the query tile and to each
-// staged key row in shared memory, so that the normalised q and k never go to global memory.
+// QK-LayerNorm + 2-D RoPE of the fused NAD attention core (DESIGN section 2): the row passes of
+// qknorm_rope.cu. (Until 2026-12-24 the tensor-core forward also applied it to its query tile and staged
+// key rows in shared memory, the "staged" and "key-prepass" variants; the row pass won, docs/kernels.md.)
 //
 // Rounding follows the torch reference: LayerNorm in fp32, rounded to the input dtype (F.layer_norm
 // returns it), the rotation of those rounded values in fp32, rounded again.
@@ -14,7 +14,6 @@ struct NormArgs {
   const float* params = nullptr;  // [4, D] fp32: q weight, q bias, k weight, k bias; nullptr: no normalisation
   const float* freqs = nullptr;   // [D / 4] rotation frequencies; nullptr: no RoPE
   float eps = 0.f;
-  bool keys = true;  // false: k arrives normalised (a row pass wrote it) and only the query tile is normalised
 };
 
 // Rotation angle of the pair holding channel c of the token at map position (x, y): the first D / 4
@@ -63,8 +62,7 @@ __device__ __forceinline__ void group_moments(const float (&v)[N], float eps, fl
 // aligned pointers, possibly the same place), with the q (`which` = 0) or k (1) parameters;
 // `position(r, x, y)` gives token r's map coordinates. D / 8 consecutive threads own a token, 8 channels
 // (4 rotation pairs, one or two 16-byte chunks) each, so 128 threads do 16 tokens of D = 64 per pass.
-// Every thread of the block must call it (warp shuffles over full warps); a caller that reads the
-// tokens back from shared memory synchronises first.
+// Every thread of the block must call it (warp shuffles over full warps).
 template <typename T, int D, typename Src, typename Dst, typename Position>
 __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, int which, Src&& src, Dst&& dst,
                                                  Position&& position) {
@@ -93,14 +91,6 @@ __device__ __forceinline__ void normalize_tokens(int count, const NormArgs& n, i
     }
     if (live) store_eight(reinterpret_cast<T*>(dst(r)) + part * 8, v);
   }
-}
-
-// In place, `count` staged tokens, token r at `tokens + r * stride_bytes` (shared memory).
-template <typename T, int D, typename Position>
-__device__ __forceinline__ void normalize_staged(char* tokens, int stride_bytes, int count, const NormArgs& n,
-                                                 int which, Position&& position) {
-  auto token = [&](int r) { return tokens + r * stride_bytes; };
-  normalize_tokens<T, D>(count, n, which, token, token, position);
 }
 
 }  // namespace surge::na2d

@@ -1,36 +1,25 @@
 // The fused NAD attention core (QK-LayerNorm + 2-D RoPE + na2d), forward and backward.
 //
-// Forward, bf16/fp16, three ways (`forward_norm`, compared in benchmarks/bench_na2d.py):
-//   "staged":      the tensor-core kernel reads q, k and v straight out of the packed qkv through its
-//                  strides and normalises + rotates the query tile and each staged key row in shared
-//                  memory (qk_norm.cuh): the normalised q and k never reach global memory, but each key
-//                  is normalised by every tile whose halo holds it, on the critical path of a row step;
-//   "key-prepass": a row pass writes the normalised + rotated k once; the kernel normalises only its
-//                  query tile, in its prologue;
-//   "prepass":     a row pass writes the normalised + rotated q and k, then the plain na2d kernel.
-// fp32 (the exact FMA kernels and TF32) always takes "prepass".
+// Forward: a row pass (qk_norm.cuh's normalize_tokens, D / 8 threads a row) writes the normalised +
+// rotated q and k, then the plain na2d kernel attends over them and v (every dtype).
 // Backward: the normalised q/k are materialised by that pass, the na2d backward writes dv into dqkv's
 // v slot and fp32 gradients of the normalised q/k, and one more pass inverts the rotation and the
-// LayerNorm, writing dqkv's q/k slots and per-warp partial sums of the parameter gradients (summed in a
-// fixed order: deterministic).
+// LayerNorm, writing dqkv's q/k slots: D / 8 threads a row, 8 channels (4 rotation pairs, one sincos
+// each) per thread, 16-byte accesses, int32 indexing, as normalize_tokens; per-block partials of the
+// parameter gradients reduced in shared memory in a fixed order. The row-to-block split is fixed by
+// the row count alone, so the summation order, hence the result, is the same from run to run.
+// Rounding is the reference's (see qk_norm.cuh).
 //
-// The forward's row pass is qk_norm.cuh's normalize_tokens (D / 8 threads a row). The gradient pass
-// comes two ways (`norm_backward`, timed against each other in benchmarks/bench_na2d.py):
-//   "warp-rows":  one warp per (token, head) row: lane l holds channels [l E, l E + E), E = D / 32 (for
-//                 D = 32 a rotation pair spans two lanes); per-warp parameter partials;
-//   "group-rows": D / 8 threads a row, 8 channels (4 rotation pairs, one sincos each) per thread, 16-byte
-//                 accesses, int32 indexing, as normalize_tokens; per-block partials reduced in shared
-//                 memory in a fixed order.
-// Both fix their row-to-worker split by the row count alone, so the summation order, hence the result, is
-// the same from run to run. Rounding is the reference's (see qk_norm.cuh).
+// Deleted on 2026-12-24, their numbers in docs/kernels.md: the forward's "staged" (q and every staged key
+// row normalised in the tensor-core kernel's shared memory) and "key-prepass" (a row pass over k only)
+// variants, and the gradient pass's "warp-rows" (one warp a row); nothing selected them any more.
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
+#include "na2d/qk_norm.cuh"
 
 namespace surge::na2d {
 namespace {
-
-constexpr int kRowWarps = 8;  // warps per block of the row passes
 
 struct RowPassArgs {
   const void* qkv;  // [B, X, Y, 3, H, D] contiguous
@@ -41,7 +30,7 @@ struct RowPassArgs {
 
 struct PrologueArgs {
   RowPassArgs r;
-  void* q_out;  // [B, X, Y, H, D] contiguous; nullptr: k only
+  void* q_out;  // [B, X, Y, H, D] contiguous (nullptr: k only)
   void* k_out;
 };
 
@@ -50,23 +39,9 @@ struct GradArgs {
   const float* dq_normed;  // [B, X, Y, H, D] fp32
   const float* dk_normed;
   void* dqkv;              // [B, X, Y, 3, H, D]
-  float* partials;         // [workers, 2 (q, k), 2 (weight, bias), D]; a worker is a warp or a block
-  int rows_per_worker;
+  float* partials;         // [blocks, 2 (q, k), 2 (weight, bias), D]
+  int rows_per_worker;     // rows of one block
 };
-
-// The channel paired with element e of this lane (same lane for D >= 64, the neighbour lane for D = 32).
-template <int D>
-__device__ __forceinline__ float partner(const float (&v)[D / 32], int e) {
-  if constexpr (D / 32 == 1) return __shfl_xor_sync(0xffffffffu, v[0], 1);
-  else return v[e ^ 1];
-}
-
-template <typename T, int D>
-__device__ __forceinline__ void load_row(const T* src, float (&v)[D / 32]) {
-  const int lane = threadIdx.x % 32;
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) v[e] = to_float(src[lane * (D / 32) + e]);
-}
 
 // LayerNorm's backward for one row of D channels held N a thread by `Group` consecutive threads (x the
 // input, g the gradient of the normalised row, weight this thread's first channel): d x, and this
@@ -92,23 +67,9 @@ __device__ __forceinline__ void layer_norm_backward(const float (&x)[N], const f
   for (int e = 0; e < N; ++e) dx[e] = rstd * (dnormed[e] - mean_dn - normed[e] * mean_dn_n);
 }
 
-struct RowCoords {
-  int64_t token;
-  int head, x, y;
-};
-
-__device__ __forceinline__ RowCoords row_coords(const RowPassArgs& a, int64_t row) {
-  RowCoords c;
-  c.head = static_cast<int>(row % a.heads);
-  c.token = row / a.heads;
-  c.y = static_cast<int>(c.token % a.Y);
-  c.x = static_cast<int>(c.token / a.Y % a.X);
-  return c;
-}
-
-// The forward's row pass: D / 8 threads per (token, head) row with 16-byte loads and stores, through
-// the very code that normalises staged tokens in the tensor-core forward (qk_norm.cuh), so both round
-// alike. Block (x, y): rows [x R, x R + R) of q (y = 0, when written) or k.
+// The forward's row pass: D / 8 threads per (token, head) row with 16-byte loads and stores
+// (qk_norm.cuh). Block (x, y): rows [x R, x R + R) of q (y = 0) or k (y = 1; k only where q_out is null,
+// which no caller asks for since 2026-12-24: the kernel is kept as it ran).
 constexpr int kPrologueThreads = 256;
 
 template <typename T, int D>
@@ -133,56 +94,10 @@ __global__ void __launch_bounds__(kPrologueThreads) prologue_kernel(PrologueArgs
   normalize_tokens<T, D>(count, a.r.norm, which, src, dst, position);
 }
 
-template <typename T, int D>
-__global__ void __launch_bounds__(32 * kRowWarps) grad_kernel(GradArgs a) {
-  const int warp = (blockIdx.x * blockDim.x + threadIdx.x) / 32;
-  const int lane = threadIdx.x % 32;
-  const int which = blockIdx.y;
-  const int64_t first = static_cast<int64_t>(warp) * a.rows_per_worker;
-  const int64_t last = min(first + a.rows_per_worker, a.r.rows);
-  const int HD = a.r.heads * D;
-  const float* weight = a.r.norm.params + (2 * which) * D;
-  const float* grads = which ? a.dk_normed : a.dq_normed;
-  float dweight[D / 32], dbias[D / 32];
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) dweight[e] = dbias[e] = 0.f;
-
-  for (int64_t row = first; row < last; ++row) {
-    const RowCoords c = row_coords(a.r, row);
-    float g[D / 32], x[D / 32];
-    load_row<float, D>(grads + row * D, g);
-    load_row<T, D>(static_cast<const T*>(a.r.qkv) + c.token * 3 * HD + which * HD + c.head * D, x);
-    if (a.r.norm.freqs != nullptr) {  // the rotation's transpose: rotate by -angle
-      float rotated[D / 32];
-#pragma unroll
-      for (int e = 0; e < D / 32; ++e) {
-        const int ch = lane * (D / 32) + e;
-        float s, co;
-        sincosf(rope_angle<D>(a.r.norm.freqs, ch, c.x, c.y), &s, &co);
-        const float other = partner<D>(g, e);
-        rotated[e] = ch % 2 == 0 ? g[e] * co + other * s : g[e] * co - other * s;
-      }
-#pragma unroll
-      for (int e = 0; e < D / 32; ++e) g[e] = rotated[e];
-    }
-    float dx[D / 32];
-    layer_norm_backward<32, D>(x, g, weight + lane * (D / 32), a.r.norm.eps, dx, dweight, dbias);
-    T* dst = static_cast<T*>(a.dqkv) + c.token * 3 * HD + which * HD + c.head * D;
-#pragma unroll
-    for (int e = 0; e < D / 32; ++e) dst[lane * (D / 32) + e] = from_float<T>(dx[e]);
-  }
-  float* out = a.partials + (static_cast<int64_t>(warp) * 2 + which) * 2 * D;
-#pragma unroll
-  for (int e = 0; e < D / 32; ++e) {
-    out[lane * (D / 32) + e] = dweight[e];
-    out[D + lane * (D / 32) + e] = dbias[e];
-  }
-}
-
 constexpr int kGradThreads = 256;
 
-// "group-rows": block (b, which) owns rows [b R, b R + R) of q (which = 0) or k; R is a multiple of the
-// rows one step of the block covers, so every thread runs the same steps (full-warp shuffles).
+// The gradient pass: block (b, which) owns rows [b R, b R + R) of q (which = 0) or k; R is a multiple of
+// the rows one step of the block covers, so every thread runs the same steps (full-warp shuffles).
 template <typename T, int D>
 __global__ void __launch_bounds__(kGradThreads) grad_groups_kernel(GradArgs a) {
   constexpr int kGroup = D / 8, kRowsPerStep = kGradThreads / kGroup;
@@ -278,16 +193,16 @@ RowPassArgs row_pass_args(const Fused& f) {
                      static_cast<int>(f.heads), f.B * f.X * f.Y * f.heads};
 }
 
-// (normalised + rotated q, k), each [B, X, Y, H, D] in qkv's dtype; q is left undefined unless `with_q`.
-std::pair<at::Tensor, at::Tensor> normalize_and_rotate(const Fused& f, bool with_q = true) {
+// (normalised + rotated q, k), each [B, X, Y, H, D] in qkv's dtype.
+std::pair<at::Tensor, at::Tensor> normalize_and_rotate(const Fused& f) {
   at::Tensor kn = new_output({f.B, f.X, f.Y, f.heads, f.D}, f.qkv.options());
-  at::Tensor qn = with_q ? new_output(kn.sizes(), kn.options()) : at::Tensor();
-  const PrologueArgs args{row_pass_args(f), with_q ? qn.data_ptr() : nullptr, kn.data_ptr()};
+  at::Tensor qn = new_output(kn.sizes(), kn.options());
+  const PrologueArgs args{row_pass_args(f), qn.data_ptr(), kn.data_ptr()};
   TORCH_CHECK(args.r.rows < (int64_t{1} << 31), "na2d_qknorm_rope: batch * X * Y * heads must be < 2^31");
   const cudaStream_t stream = current_stream(f.qkv.device());
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {
     constexpr int kRowsPerBlock = kPrologueThreads / (decltype(dim)::value / 8);
-    const dim3 grid(static_cast<unsigned>((args.r.rows + kRowsPerBlock - 1) / kRowsPerBlock), with_q ? 2 : 1);
+    const dim3 grid(static_cast<unsigned>((args.r.rows + kRowsPerBlock - 1) / kRowsPerBlock), 2);
     prologue_kernel<decltype(tag), decltype(dim)::value><<<grid, kPrologueThreads, 0, stream>>>(args);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
@@ -302,26 +217,13 @@ std::tuple<at::Tensor, at::Tensor> qknorm_rope_fwd(const at::Tensor& qkv, const 
                                                    const at::Tensor& kw, const at::Tensor& kb,
                                                    const c10::optional<at::Tensor>& freqs, int64_t heads,
                                                    at::IntArrayRef kernel_size, at::IntArrayRef dilation, double eps,
-                                                   double scale, bool allow_tf32, c10::string_view forward_norm) {
-  TORCH_CHECK(forward_norm == "staged" || forward_norm == "key-prepass" || forward_norm == "prepass",
-              "na2d_qknorm_rope_fwd: forward_norm must be 'staged', 'key-prepass' or 'prepass', got '", forward_norm,
-              "'");
+                                                   double scale, bool allow_tf32) {
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   const at::Tensor v = slot(f.qkv, f, 2);
-  // Only the 16-bit tensor-core kernel normalises in shared memory (see the top of this file).
-  const bool in_kernel = forward_norm != "prepass" && f.qkv.scalar_type() != at::kFloat;
-  const bool keys_in_kernel = in_kernel && forward_norm == "staged";
-  at::Tensor q = slot(f.qkv, f, 0), k = slot(f.qkv, f, 1);
-  if (!keys_in_kernel) {
-    auto [qn, kn] = normalize_and_rotate(f, /*with_q=*/!in_kernel);
-    k = kn;
-    if (!in_kernel) q = qn;
-  }
-  NormArgs norm = in_kernel ? norm_args(f) : NormArgs{};
-  norm.keys = keys_in_kernel;
+  auto [q, k] = normalize_and_rotate(f);
   const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
-  auto [out, lse] = forward_into_new(q, k, v, p, norm);
+  auto [out, lse] = forward_into_new(q, k, v, p);
   return {out.view({f.B, f.X, f.Y, f.heads * f.D}), lse};
 }
 
@@ -329,9 +231,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
     const at::Tensor& grad_out, const at::Tensor& qkv, const at::Tensor& qw, const at::Tensor& qb,
     const at::Tensor& kw, const at::Tensor& kb, const c10::optional<at::Tensor>& freqs, const at::Tensor& out,
     const at::Tensor& lse, int64_t heads, at::IntArrayRef kernel_size, at::IntArrayRef dilation, double eps,
-    double scale, bool allow_tf32, c10::string_view norm_backward) {
-  TORCH_CHECK(norm_backward == "warp-rows" || norm_backward == "group-rows",
-              "na2d_qknorm_rope_bwd: norm_backward must be 'warp-rows' or 'group-rows', got '", norm_backward, "'");
+    double scale, bool allow_tf32) {
   const c10::DeviceGuard guard(qkv.device());
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   auto [qn, kn] = normalize_and_rotate(f);
@@ -348,25 +248,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
 
   GradArgs args{row_pass_args(f), dq_normed.data_ptr<float>(), dk_normed.data_ptr<float>(), dqkv.data_ptr(),
                 nullptr, 0};
-  const bool groups = norm_backward == "group-rows";
-  // Workers (warps or blocks) enough to fill the GPU; their number is fixed, so the summation order is too.
-  const int64_t target_workers = groups ? 1024 : 4096;
-  const int64_t rows_per_step = groups ? kGradThreads / (f.D / 8) : 1;
-  const int64_t per_worker = std::max<int64_t>(1, (args.r.rows + target_workers - 1) / target_workers);
-  args.rows_per_worker = static_cast<int>((per_worker + rows_per_step - 1) / rows_per_step * rows_per_step);
-  const int64_t workers = (args.r.rows + args.rows_per_worker - 1) / args.rows_per_worker;
-  const int64_t blocks = groups ? workers : (workers + kRowWarps - 1) / kRowWarps;
-  // Every worker of the grid writes its slot (zeros when it has no rows), so no zero-fill is needed.
-  at::Tensor partials =
-      new_output({groups ? blocks : blocks * kRowWarps, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
+  // Blocks enough to fill the GPU; their number is fixed, so the summation order is too.
+  const int64_t target_blocks = 1024;
+  const int64_t rows_per_step = kGradThreads / (f.D / 8);
+  const int64_t per_block = std::max<int64_t>(1, (args.r.rows + target_blocks - 1) / target_blocks);
+  args.rows_per_worker = static_cast<int>((per_block + rows_per_step - 1) / rows_per_step * rows_per_step);
+  const int64_t blocks = (args.r.rows + args.rows_per_worker - 1) / args.rows_per_worker;
+  // Every block of the grid writes its slot (zeros when it has no rows), so no zero-fill is needed.
+  at::Tensor partials = new_output({blocks, 2, 2, f.D}, f.qkv.options().dtype(at::kFloat));
   args.partials = partials.data_ptr<float>();
   const cudaStream_t stream = current_stream(f.qkv.device());
   const dim3 grid(static_cast<unsigned>(blocks), 2);
   dispatch_row_pass(f.qkv.scalar_type(), static_cast<int>(f.D), [&](auto tag, auto dim) {
-    if (groups)
-      grad_groups_kernel<decltype(tag), decltype(dim)::value><<<grid, kGradThreads, 0, stream>>>(args);
-    else
-      grad_kernel<decltype(tag), decltype(dim)::value><<<grid, 32 * kRowWarps, 0, stream>>>(args);
+    grad_groups_kernel<decltype(tag), decltype(dim)::value><<<grid, kGradThreads, 0, stream>>>(args);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   const at::Tensor sums = partials.sum(0);  // [2, 2, D]
@@ -384,11 +278,11 @@ TORCH_LIBRARY_FRAGMENT(surge_ops_C, m) {
   m.def(
       "na2d_qknorm_rope_fwd(Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, Tensor k_norm_weight, "
       "Tensor k_norm_bias, Tensor? rope_freqs, int heads, int[] kernel_size, int[] dilation, float eps, float scale, "
-      "bool allow_tf32, str forward_norm) -> (Tensor, Tensor)");
+      "bool allow_tf32) -> (Tensor, Tensor)");
   m.def(
       "na2d_qknorm_rope_bwd(Tensor grad_out, Tensor qkv, Tensor q_norm_weight, Tensor q_norm_bias, "
       "Tensor k_norm_weight, Tensor k_norm_bias, Tensor? rope_freqs, Tensor out, Tensor lse, int heads, "
-      "int[] kernel_size, int[] dilation, float eps, float scale, bool allow_tf32, str norm_backward) -> (Tensor, "
+      "int[] kernel_size, int[] dilation, float eps, float scale, bool allow_tf32) -> (Tensor, "
       "Tensor, Tensor, Tensor, Tensor)");
 }
 

@@ -37,19 +37,6 @@ FUSED_GRADS = ("dqkv", "dq_weight", "dq_bias", "dk_weight", "dk_bias")
 TF32_EPS = 2.0**-10  # machine epsilon of TF32's 10-bit mantissa
 
 
-def assert_same_sum_rounded(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
-    """a and b are one fp32 sum taken in two orders (1e-5 apart at most), then stored in the parameter's
-    dtype: in fp32 that is all, in 16 bits the two roundings may land one unit in the last place apart
-    (a sum near a rounding midpoint), never more."""
-    if a.dtype == torch.float32:
-        assert rel_err(a, b) < TOLERANCE[torch.float32], name
-        return
-    unit, tiny = torch.finfo(a.dtype).eps, torch.finfo(a.dtype).tiny  # a unit in the last place of x <= eps |x|
-    a, b = a.double(), b.double()
-    assert not (a.isnan().any() or b.isnan().any()), name
-    assert ((a - b).abs() <= unit * torch.maximum(a.abs(), b.abs()) + tiny).all(), name
-
-
 def fused_grad_errors(grads, ref_grads, rope: bool, tf32: bool = False) -> dict[str, float]:
     """rel_err of each gradient of na2d_qknorm_rope; checks the one gradient that is zero in exact math."""
     errors = {}

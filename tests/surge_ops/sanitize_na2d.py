@@ -4,7 +4,7 @@
     compute-sanitizer --tool racecheck python tests/surge_ops/sanitize_na2d.py
 
 The shapes hit borders, a partial tile, dilation, grouped kv heads and a two-chunk key row (k = 13),
-and the fused core runs each of its forward and gradient-pass variants; it exits non-zero if the extension is missing or a result is not finite.
+and the fused core runs its forward and gradient pass; it exits non-zero if the extension is missing or a result is not finite.
 """
 
 from __future__ import annotations
@@ -46,9 +46,7 @@ def main() -> int:
     for dtype in (torch.bfloat16, torch.float32):
         run_na2d(dtype, 9, 1, 2)
         run_na2d(dtype, (13, 5), (1, 3), 1)
-        for forward_norm in fused_cuda.FORWARD_NORMS:  # every forward and gradient pass the backend has
-            for norm_backward in fused_cuda.NORM_BACKWARDS:
-                run_fused(dtype, fused_cuda.CudaBackend(forward_norm, norm_backward))
+        run_fused(dtype, fused_cuda.CudaBackend())
     torch.cuda.synchronize()
     print("sanitize_na2d: ok")
     return 0

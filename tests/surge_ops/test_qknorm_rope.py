@@ -14,7 +14,7 @@ from surge_ops._checks import neighborhood
 from surge_ops.na2d.reference import na2d_reference
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import assert_same_sum_rounded, rel_err
+from .kernel_checks import rel_err
 
 
 def make_inputs(B, X, Y, H, D, dtype=torch.float32, seed=0):
@@ -181,41 +181,3 @@ def test_cuda_backend_frequencies_are_the_reference_tables():
     x, y = torch.meshgrid(torch.arange(5.0), torch.arange(6.0), indexing="ij")
     angles = torch.cat([x[..., None] * freqs, y[..., None] * freqs], -1).repeat_interleave(2, -1)
     torch.testing.assert_close(angles.sin(), sin, rtol=0, atol=0)
-
-
-def test_cuda_backend_refuses_an_unknown_variant():
-    """The forward's normalisation placement and the backward's gradient pass are checked where they
-    are set, not deep in the launcher; a refused value leaves the old one in place."""
-    from surge_ops.qknorm_rope.cuda import (
-        DEFAULT_FORWARD_NORM, DEFAULT_NORM_BACKWARD, FORWARD_NORMS, NORM_BACKWARDS, CudaBackend,
-    )
-
-    backend = CudaBackend()
-    assert backend.forward_norm == DEFAULT_FORWARD_NORM in FORWARD_NORMS
-    assert backend.norm_backward == DEFAULT_NORM_BACKWARD in NORM_BACKWARDS
-    with pytest.raises(ValueError, match="forward_norm"):
-        CudaBackend("in-kernel")
-    with pytest.raises(ValueError, match="forward_norm"):
-        backend.forward_norm = "keys"
-    with pytest.raises(ValueError, match="norm_backward"):
-        CudaBackend(norm_backward="lanes")
-    with pytest.raises(ValueError, match="norm_backward"):
-        backend.norm_backward = "block-rows"
-    assert (backend.forward_norm, backend.norm_backward) == (DEFAULT_FORWARD_NORM, DEFAULT_NORM_BACKWARD)
-    other = CudaBackend("staged", "group-rows")
-    assert (other.forward_norm, other.norm_backward) == ("staged", "group-rows")
-    assert backend.norm_backward == DEFAULT_NORM_BACKWARD  # per instance, not per class
-
-
-
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
-def test_same_sum_rounded_allows_one_unit_in_16_bits_and_no_more(dtype):
-    """The check the CUDA gradient-pass test puts on one parameter-gradient sum taken in two orders."""
-    stored = (torch.randn(64, dtype=torch.float64) * 30).to(dtype)
-    away = torch.where(torch.rand(64) < 0.5, float("inf"), float("-inf")).to(dtype)
-    one_unit, two_units = torch.nextafter(stored, away), torch.nextafter(torch.nextafter(stored, away), away)
-    assert_same_sum_rounded(one_unit, stored, "one unit")
-    with pytest.raises(AssertionError, match="two units"):
-        assert_same_sum_rounded(two_units, stored, "two units")
-    with pytest.raises(AssertionError, match="fp32"):
-        assert_same_sum_rounded(stored.float() * (1 + 1e-4), stored.float(), "fp32")

@@ -12,8 +12,8 @@ from surge_ops._checks import neighborhood
 from surge_ops.qknorm_rope import cuda as fused_cuda
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from .kernel_checks import (  # noqa: F401
-    NAD_STAGES, TF32_EXACT_BELOW, TOLERANCE, assert_fused_within, assert_same_sum_rounded, fused_grad_errors, matmul_tf32,
-    poisoned_and_strict, rel_err,
+    NAD_STAGES, TF32_EXACT_BELOW, TOLERANCE, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_and_strict,
+    rel_err,
 )
 
 REASON = fused_cuda.BACKEND.unavailable()
@@ -58,27 +58,6 @@ def check_against_reference(qkv, params, heads, kernel_size, dilation=1, rope=Tr
 @pytest.mark.parametrize("side,heads", NAD_STAGES, ids=[f"{s}x{s}h{h}" for s, h in NAD_STAGES])
 def test_nad_stage_shapes(side, heads, dtype):
     check_against_reference(*make_inputs(1, side, side, heads, 64, dtype), heads, 9)
-
-
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
-@pytest.mark.parametrize("case", [(1, 64, 64, 8, 64, 9, 1), (2, 19, 23, 3, 32, 7, 2), (1, 21, 19, 2, 128, 13, 1)],
-                         ids=["nad-64x64h8", "odd-dilation2", "d128-k13"])
-def test_prepass_forwards_match_the_staged_forward(case, dtype):
-    """The forwards with a LayerNorm + RoPE row pass (over q and k, or k only) and the one that
-    normalises q and every key row while staging them compute the same roundings of q and k: same
-    output to the attention's fp32 accumulation order, every element written."""
-    B, X, Y, H, D, k, d = case
-    qkv, params = make_inputs(B, X, Y, H, D, dtype)
-    nb = neighborhood(k, d, False, (X, Y))
-    outs = {norm: fused_cuda.CudaBackend(norm).forward(qkv, params, H, nb, EPS, True, D**-0.5)
-            for norm in fused_cuda.FORWARD_NORMS}
-    ref_out, ref_lse = na2d_qknorm_rope_reference(qkv, params, H, nb, EPS, True, D**-0.5)
-    for norm, (out, lse) in outs.items():
-        assert torch.isfinite(out).all() and torch.isfinite(lse).all(), norm
-        assert rel_err(out, ref_out) < TOLERANCE[dtype], norm
-        assert rel_err(lse, ref_lse) < TOLERANCE[dtype], norm
-        assert rel_err(out, outs["staged"][0]) < TOLERANCE[dtype] / 4, norm
-
 
 
 ODD_CASES = {
@@ -126,25 +105,15 @@ GRADIENT_PASS_CASES = {
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
 @pytest.mark.parametrize("case", list(GRADIENT_PASS_CASES), ids=list(GRADIENT_PASS_CASES))
-def test_gradient_passes_agree(case, dtype):
-    """Both LayerNorm/RoPE gradient passes against the reference; on the same inputs they differ only in
-    the order of their fp32 sums (row sums over 32 lanes or D/8 threads, parameter sums over warps or
-    blocks), and each is deterministic."""
+def test_gradient_pass_matches_the_reference_and_is_deterministic(case, dtype):
+    """The LayerNorm/RoPE gradient pass (D/8 threads a row, parameter sums over blocks in a fixed order)
+    against the reference, twice on the same inputs: the same bits."""
     B, X, Y, H, D, kernel_size, dilation, rope = GRADIENT_PASS_CASES[case]
     qkv, params = make_inputs(B, X, Y, H, D, dtype)
     grad_out = torch.randn(B, X, Y, H * D, device="cuda", dtype=dtype)
-    grads = {}
-    for norm_backward in fused_cuda.NORM_BACKWARDS:
-        backend = fused_cuda.CudaBackend(norm_backward=norm_backward)
-        grads[norm_backward] = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out,
-                                                       backend=backend)
-        again = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out, backend=backend)
-        assert all(torch.equal(a, b) for a, b in zip(grads[norm_backward], again)), norm_backward
-    warp, group = grads.values()
-    assert rel_err(group[0], warp[0]) < TOLERANCE[dtype] / 4
-    for name, g, w in zip(["q_weight", "q_bias", "k_weight", "k_bias"], group[1:], warp[1:]):
-        if name != "k_bias" or rope:  # without RoPE d k_bias is 0 in exact math: only rounding is left
-            assert_same_sum_rounded(g, w, name)
+    first = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out)
+    again = check_against_reference(qkv, params, H, kernel_size, dilation, rope, grad_out=grad_out)
+    assert all(torch.equal(a, b) for a, b in zip(first, again))
 
 
 def test_opcheck():
