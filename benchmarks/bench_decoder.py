@@ -185,11 +185,12 @@ class Attention:
 
     def execution(self):
         """The NAD's :class:`~surge.models.nad.NADExecution` for this row: every field set (backends the
-        row does not name: automatic)."""
+        row does not name: automatic; natten's compiled flex attention where natten allows it here)."""
         from surge.models.nad import FUSED_BLOCK_MAX_WIDTH, NADExecution
 
         return NADExecution(fused_block=self.block, block_max_width=self.block_max_width or FUSED_BLOCK_MAX_WIDTH,
-                            fused_attention=self.fused, attention_backend=self.backend, fused_tail=self.tail)
+                            fused_attention=self.fused, attention_backend=self.backend, fused_tail=self.tail,
+                            natten_torch_compile=self.backend == "natten" and harness.natten_flex_compiles())
 
     def unavailable(self) -> str | None:
         import surge_ops
@@ -211,9 +212,7 @@ def natten_note() -> str:
         return "natten not installed"
     if getattr(natten, "HAS_LIBNATTEN", False):
         return f"natten {natten.__version__} with its compiled library"
-    from surge_ops.na2d.op import dispatcher
-
-    how = "compiled (torch_compile=True) for 16-bit inputs, eager for fp32" if dispatcher.get("natten").compile_flex \
+    how = "compiled (torch_compile=True) for 16-bit inputs, eager for fp32" if harness.natten_flex_compiles() \
         else "eager"
     return f"natten {natten.__version__} without its compiled library (flex attention backend, {how})"
 

@@ -91,10 +91,11 @@ def parse_args(argv=None):
 
 
 def natten_na2d(kernel_size: int):
-    """``natten.na2d`` on its fastest path here, through surge_ops' ``natten`` backend (which passes
-    ``torch_compile=True`` for the 16-bit inputs natten compiles; fp32 runs natten eagerly)."""
+    """``natten.na2d`` on its fastest path here, through surge_ops' ``natten`` backend, with NATTEN's
+    ``torch_compile=True`` for the 16-bit inputs natten compiles (fp32 runs natten eagerly)."""
     harness.allow_natten_flex_compile()
-    return surge_na2d("natten", kernel_size)
+    return lambda q, k, v: surge_ops.na2d(q, k, v, kernel_size, backend="natten",
+                                          torch_compile=harness.natten_torch_compile(q.dtype))
 
 
 def neighbourhood_mask_mod(kernel_size: int, side: int):

@@ -133,16 +133,30 @@ def allow_many_compiles(limit: int = 256) -> None:
 
 def allow_natten_flex_compile() -> None:
     """Opts in to natten's compiled flex attention, its fastest backend where it has no compiled
-    library (natten warns that it cannot vouch for it), and has surge_ops' ``natten`` backend use it."""
+    library (natten warns that it cannot vouch for it). The calls that want it pass NATTEN's
+    ``torch_compile`` through the op (:func:`natten_torch_compile`); nothing of surge_ops is switched."""
     import natten
-
-    from surge_ops.na2d.op import dispatcher
 
     allow_many_compiles()
 
     for name in ("allow_flex_compile", "allow_flex_compile_backprop"):
         getattr(natten, name, lambda: None)()
-    dispatcher.get("natten").compile_flex = True
+
+
+def natten_flex_compiles() -> bool:
+    """Whether natten's compiled flex attention is allowed in this process (natten's own opt-in,
+    :func:`allow_natten_flex_compile`)."""
+    try:
+        import natten
+    except ImportError:
+        return False
+    return bool(getattr(natten, "is_flex_compile_allowed", lambda: False)())
+
+
+def natten_torch_compile(dtype: torch.dtype) -> bool:
+    """NATTEN's ``torch_compile`` for a call in ``dtype``: on where natten may compile its flex attention
+    and compiles that dtype (16 bits; fp32 runs natten eagerly)."""
+    return dtype in (torch.float16, torch.bfloat16) and natten_flex_compiles()
 
 
 def peak_memory_mib(fn: Callable[[], object], device="cuda") -> float:

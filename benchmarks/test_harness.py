@@ -27,3 +27,14 @@ def test_peak_memory_runs_the_call_off_a_gpu_too():
     calls = []
     peak = harness.peak_memory_mib(lambda: calls.append(torch.ones(3)), "cpu")
     assert calls and peak != peak
+
+
+def test_natten_compiles_flex_only_where_natten_allows_it_and_for_16_bits(monkeypatch):
+    """The benchmarks pass NATTEN's torch_compile with the call: on for bf16/fp16 once natten's own
+    opt-in is set, never for fp32."""
+    natten = __import__("pytest").importorskip("natten")
+    monkeypatch.setattr(natten, "is_flex_compile_allowed", lambda: False)
+    assert not harness.natten_flex_compiles() and not harness.natten_torch_compile(torch.bfloat16)
+    monkeypatch.setattr(natten, "is_flex_compile_allowed", lambda: True)
+    assert harness.natten_flex_compiles()
+    assert [harness.natten_torch_compile(d) for d in (torch.bfloat16, torch.float16, torch.float32)] == [True, True, False]

@@ -30,6 +30,7 @@ import dataclasses
 import math
 from typing import Callable, Sequence
 
+import torch
 from torch import Tensor, nn
 
 import surge_ops
@@ -74,6 +75,9 @@ class NADExecution:
       LayerNorm + RoPE + ``surge_ops.na2d``) on ``attention_backend``, and ``fused_tail`` (proj +
       residual + MLP + residual as one ``surge_ops.proj_residual_mlp`` call, for blocks without norms,
       LayerScales or another activation) on ``tail_backend``.
+    * ``natten_torch_compile``: NATTEN's ``torch_compile`` for the unfused attention's 16-bit calls
+      (``surge_ops.na2d`` hands it to natten where natten runs the call: its compiled flex attention,
+      which natten makes opt-in with ``natten.allow_flex_compile``; the benchmarks set it).
     """
 
     fused_block: bool = True
@@ -83,9 +87,10 @@ class NADExecution:
     attention_backend: str | None = None
     fused_tail: bool = False
     tail_backend: str | None = None
+    natten_torch_compile: bool = False
 
     def __post_init__(self):
-        for name in ("fused_block", "fused_attention", "fused_tail"):
+        for name in ("fused_block", "fused_attention", "fused_tail", "natten_torch_compile"):
             check.boolean(name, getattr(self, name))
         for name in ("block_backend", "attention_backend", "tail_backend"):
             check.optional(check.string, name, getattr(self, name))
@@ -185,8 +190,10 @@ class NeighborhoodAttention2d(nn.Module):
         if self.rope_temperature is not None:
             sin, cos = rope if rope is not None else rope_tables(h, w, self.head_dim, self.rope_temperature, qkv.device)
             q, k = apply_rope(q, sin, cos), apply_rope(k, sin, cos)
+        execution = self.execution
         out = surge_ops.na2d(q, k, v, self.kernel_size, dilation=self.dilation, scale=self.scale,
-                             backend=self.execution.attention_backend)
+                             backend=execution.attention_backend,
+                             torch_compile=execution.natten_torch_compile and q.dtype in (torch.float16, torch.bfloat16))
         return out.reshape(b, h, w, self.embed_dim)
 
     def extra_repr(self) -> str:

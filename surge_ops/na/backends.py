@@ -130,9 +130,8 @@ class NattenBackend:
     # natten without its compiled library runs torch's flex attention eagerly, which materialises the
     # N x N scores (out of memory on an 80 GB card at the NAD's 512^2 stage). Compiling it is natten's
     # fastest path there, but natten makes it opt-in (natten.allow_flex_compile, with a warning about
-    # correctness); callers that opt in (the benchmarks) set this to pass torch_compile=True for the
-    # 16-bit inputs natten compiles.
-    compile_flex = False
+    # correctness); callers that opt in pass NATTEN's torch_compile=True with the call (the benchmarks:
+    # harness.natten_torch_compile), which reaches natten through ``options``.
 
     def unavailable(self) -> str | None:
         return _natten_missing()
@@ -168,8 +167,6 @@ class NattenBackend:
             kwargs.update(additional_keys=extra_keys, additional_values=extra_values)
         if return_lse:
             kwargs["return_lse"] = True
-        if self.compile_flex and q.dtype in (torch.float16, torch.bfloat16):
-            kwargs["torch_compile"] = True
         kwargs.update(options or {})
         function = {1: natten.na1d, 2: natten.na2d, 3: natten.na3d}[len(nb.kernel_size)]
         with warnings.catch_warnings():

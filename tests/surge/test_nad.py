@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 import os
@@ -480,8 +481,6 @@ def test_fused_block_max_width_picks_which_blocks_run_fused(monkeypatch):
 
 
 def test_one_frozen_execution_setting_reaches_every_block_and_attention_module():
-    import dataclasses
-
     model = NAD(**tiny_nad_kwargs(), attention_backend="torch", fused_block_tail=True)
     assert model.execution == NADExecution(attention_backend="torch", fused_tail=True)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -533,3 +532,17 @@ def test_rope_tables_are_built_only_where_the_unfused_attention_reads_them(monke
         built.clear()
         model.set_fused_block(backend="split")(features)  # every block one nad_block call
         assert built == []
+
+
+def test_natten_torch_compile_reaches_the_unfused_attention_for_16_bit_calls_only(monkeypatch):
+    seen = []
+    real = nad_module.surge_ops.na2d
+    monkeypatch.setattr(nad_module.surge_ops, "na2d",
+                        lambda *args, **kwargs: seen.append((args[0].dtype, kwargs["torch_compile"])) or real(*args, **kwargs))
+    model = NAD(**tiny_nad_kwargs(depth=1), fused_attention=False, attention_backend="torch")
+    features = random_features(1, 3, 4, [12, 2, 2])
+    with torch.no_grad():
+        model(features)
+        model.set_execution(dataclasses.replace(model.execution, natten_torch_compile=True))(features)
+        model.bfloat16()([f.bfloat16() if f is not None else None for f in features])
+    assert seen == [(torch.float32, False)] * 3 + [(torch.float32, False)] * 3 + [(torch.bfloat16, True)] * 3

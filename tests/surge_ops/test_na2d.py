@@ -388,19 +388,16 @@ def test_without_torch_mode_probes_every_call_takes_the_custom_op(monkeypatch):
     torch.testing.assert_close(out, na2d(q, q, q, 3, backend="torch"), rtol=0, atol=0)
 
 
-def test_natten_backend_compiles_flex_only_when_asked_and_only_for_16_bit(monkeypatch):
-    """The natten backend passes torch_compile=True (natten's compiled flex attention) only after a
-    caller opts in, and only for the 16-bit inputs natten compiles."""
+def test_natten_compiles_flex_only_when_the_call_asks(monkeypatch):
+    """natten's compiled flex attention is NATTEN's torch_compile argument of the call (no process-wide
+    switch on the backend): passed to natten as given, absent otherwise."""
     from surge_ops.na2d.op import dispatcher
 
     calls = []
     monkeypatch.setattr(natten, "na2d", lambda *args, **kwargs: calls.append(kwargs.get("torch_compile")) or args[0])
-    backend = dispatcher.get("natten")
-    nb = neighborhood(3, 1, False, (5, 5))
-    q32 = torch.randn(1, 5, 5, 1, 16)
-    backend.delegate(q32, q32, q32, nb, 0.25)
-    monkeypatch.setattr(backend, "compile_flex", True)
-    backend.delegate(q32, q32, q32, nb, 0.25)
-    q16 = q32.bfloat16()
-    backend.delegate(q16, q16, q16, nb, 0.25)
-    assert calls == [None, None, True]
+    monkeypatch.setattr(dispatcher.get("natten"), "unsupported", lambda *args: None)
+    assert not hasattr(dispatcher.get("natten"), "compile_flex")
+    q16 = torch.randn(1, 5, 5, 1, 16).bfloat16()
+    na2d(q16, q16, q16, 3, backend="natten")
+    na2d(q16, q16, q16, 3, backend="natten", torch_compile=True)
+    assert calls == [None, True]
