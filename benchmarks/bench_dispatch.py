@@ -34,6 +34,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from benchmarks import harness  # noqa: E402
 import surge_ops  # noqa: E402
 from surge_ops import _checks  # noqa: E402
+from surge_ops._backend import Backend  # noqa: E402
 from surge_ops.na2d import op as na2d_op  # noqa: E402
 from surge_ops.qknorm_rope import op as fused_op  # noqa: E402
 
@@ -54,16 +55,10 @@ def host_us(fn, iters: int, device: str, blocks: int = 20) -> float:
     return statistics.median(samples)
 
 
-class StubBackend:
+class StubBackend(Backend):
     """Allocates the outputs a backend would return and computes nothing."""
 
     name = "stub"
-
-    def unavailable(self):
-        return None
-
-    def unsupported(self, *args, **kwargs):
-        return None
 
     def forward(self, x, *args):
         if x.dim() == 5:  # na2d: q, k, v, nb, scale
@@ -92,7 +87,7 @@ def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim
     nb = _checks.neighborhood(kernel_size, 1, False, (side, side))
     scale = head_dim**-0.5
     chosen = na2d_op.dispatcher.select(backend, q, q, q, nb, scale)
-    if not hasattr(chosen, "forward"):  # natten runs its own op (no custom op of ours to skip)
+    if chosen.delegate is not None:  # natten runs its own op (no custom op of ours to skip)
         chosen = na2d_op.dispatcher.select("torch", q, q, q, nb, scale)
     leaf = q.clone().requires_grad_()
     flat = (list(nb.kernel_size), list(nb.dilation), list(nb.is_causal), scale, chosen.name)

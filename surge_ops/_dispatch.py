@@ -1,14 +1,16 @@
 """Backend selection shared by every op.
 
-Each op owns a :class:`Dispatcher` and registers its backends on it in order of preference.
+Each op owns a :class:`Dispatcher` and registers its backends on it in order of preference, each
+imported by name in the op's module (``from . import cuda, triton``: a kernel module imports
+without its toolchain and says what is missing through ``unavailable()``). The backend interface is
+``surge_ops._backend`` (a typed protocol per op kind, and the base ``Backend`` with the defaults).
 A backend answers two questions with ``None`` (yes) or a reason (no):
 
 * ``unavailable()``: can it run on this machine at all (extension built, package installed)?
 * ``unsupported(*args)``: can it run *this* call (dtype, head dim, device, causal, ...)?
 
-``backend=None`` takes the first backend that says yes to both (and, where a backend defines it, to
-``auto_refusal(*args)``: a reason it should run only when asked for by name, such as a CPU
-interpreter). An explicit backend that is
+``backend=None`` takes the first backend that says yes to both and to ``auto_refusal(*args)`` (a
+reason it should run only when asked for by name, such as a CPU interpreter). An explicit backend that is
 unavailable raises :class:`BackendUnavailableError` with its reason; an explicit backend that is
 available but does not support the call falls back to the most preferred one that does, with a
 warning naming the reason, so a fallback is never silent. Set ``SURGE_OPS_LOG_DISPATCH=1`` to log every choice.
@@ -19,34 +21,39 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Generic, Sequence, TypeVar
 
 import torch
 
+from ._backend import OPTIONAL, REQUIRED, Backend as _Defaults, BackendProtocol
+
 logger = logging.getLogger("surge_ops")
+B = TypeVar("B", bound=BackendProtocol)
 
 
 class BackendUnavailableError(RuntimeError):
     """The requested backend cannot run on this machine (or for this call)."""
 
 
-class Backend(Protocol):
-    name: str
-
-    def unavailable(self) -> str | None: ...
-
-    def unsupported(self, *args, **kwargs) -> str | None: ...
-
-
-class Dispatcher:
+class Dispatcher(Generic[B]):
     def __init__(self, op: str, aliases: Sequence[str] = ()):
         self.op = op
         self.aliases = tuple(aliases)  # other names the op accepts for a backend (shown when a name is unknown)
-        self._backends: dict[str, Backend] = {}
+        self._backends: dict[str, B] = {}
 
-    def register(self, backend: Backend) -> Backend:
+    def register(self, backend: B) -> B:
+        """Adds ``backend`` (least preferred so far). It must have the protocol's ``name``,
+        ``unavailable`` and ``unsupported``; the optional members it leaves out (``auto_refusal``,
+        ``forward``, ``backward``, ``delegate``: a stub's) are set to ``surge_ops._backend.Backend``'s
+        defaults here, once, so that no call probes for them."""
+        missing = [member for member in REQUIRED if not hasattr(backend, member)]
+        if missing:
+            raise TypeError(f"{self.op}: backend {backend!r} has no {', '.join(missing)} (surge_ops._backend)")
         if backend.name in self._backends:
             raise ValueError(f"{self.op}: backend {backend.name!r} registered twice")
+        for member in OPTIONAL:
+            if not hasattr(backend, member):
+                setattr(backend, member, getattr(_Defaults(), member))
         self._backends[backend.name] = backend
         return backend
 
@@ -54,7 +61,7 @@ class Dispatcher:
     def names(self) -> list[str]:
         return list(self._backends)
 
-    def get(self, name: str) -> Backend:
+    def get(self, name: str) -> B:
         try:
             return self._backends[name]
         except KeyError:
@@ -62,7 +69,7 @@ class Dispatcher:
                 f"{self.op}: unknown backend={name!r}; choose one of {self.names + list(self.aliases)} or None"
             ) from None
 
-    def reference(self, requested: str | None) -> Backend:
+    def reference(self, requested: str | None) -> B:
         """The ``torch`` reference, once ``requested`` is known to name a backend: what an empty batch
         runs whatever was asked for (nothing to compute, and the kernels cannot launch an empty grid)."""
         if requested is not None:
@@ -77,7 +84,7 @@ class Dispatcher:
         """Backend name -> None if it would run this call, else why it would be skipped."""
         return {name: _refusal(b, args, kwargs) for name, b in self._backends.items()}
 
-    def select(self, requested: str | None, *args, stacklevel: int = 3, **kwargs) -> Backend:
+    def select(self, requested: str | None, *args, stacklevel: int = 3, **kwargs) -> B:
         if requested is not None:
             chosen = self.get(requested)
             reason = chosen.unavailable()
@@ -105,7 +112,7 @@ class Dispatcher:
         return chosen
 
     def select_alias(self, alias: str, names: Sequence[str], *args, automatic: bool = True,
-                     stacklevel: int = 3) -> Backend:
+                     stacklevel: int = 3) -> B:
         """For a name that stands for some of ours (NATTEN's backend names): the first of ``names`` that
         runs this call (``automatic``: as ``backend=None`` would take it, else as an explicit request
         would); where none does, what ``backend=None`` picks, with a warning naming why."""
@@ -128,7 +135,7 @@ class Dispatcher:
                       f"this call ({why}); falling back to {fallback.name!r}", RuntimeWarning, stacklevel=stacklevel)
         return fallback
 
-    def _first(self, names: Sequence[str], args, kwargs) -> Backend | None:
+    def _first(self, names: Sequence[str], args, kwargs) -> B | None:
         for name in names:
             backend = self._backends[name]
             if _refusal(backend, args, kwargs) is None:
@@ -136,13 +143,10 @@ class Dispatcher:
         return None
 
 
-def _refusal(backend: Backend, args, kwargs) -> str | None:
+def _refusal(backend: BackendProtocol, args, kwargs) -> str | None:
     """Why automatic selection skips ``backend`` for this call (an explicit request checks only
     ``unavailable`` and ``unsupported``)."""
-    reason = backend.unavailable() or backend.unsupported(*args, **kwargs)
-    if reason is None and hasattr(backend, "auto_refusal"):
-        reason = backend.auto_refusal(*args, **kwargs)
-    return reason
+    return backend.unavailable() or backend.unsupported(*args, **kwargs) or backend.auto_refusal(*args, **kwargs)
 
 
 def _log(op: str, name: str, how: str) -> None:
@@ -203,23 +207,5 @@ def records_grad(*tensors: torch.Tensor) -> bool:
 # (tests/surge_ops/test_*_cuda.py) and are faster than the Triton ones at every NAD stage shape on an
 # H100 (benchmarks/results/bench_na2d_*, pgm_*); Triton covers what they refuse. ``triton_tma`` (the
 # Triton kernels on their Hopper TMA main loop, na2d and the fused core) refuses automatic selection
-# until it has been measured.
+# until it has been measured. Each op registers its kernel modules' ``BACKEND``s in this order.
 KERNEL_PREFERENCE = ("cuda", "triton")
-# The kernel modules an op's package may hold, in that order: the preferred ones, then triton_tma.py.
-KERNEL_MODULES = (*KERNEL_PREFERENCE, "triton_tma")
-
-
-def kernel_backends(package: str, modules: Sequence[str] = KERNEL_MODULES) -> list[Backend]:
-    """The ``BACKEND`` objects of an op's kernel modules (``cuda.py``, ``triton.py``), in order.
-
-    Each module imports without its toolchain (it reports the missing piece through
-    ``unavailable()``), so an op's backend list is the same on every machine.
-    """
-    import importlib
-    import importlib.util
-
-    found = []
-    for name in modules:
-        if importlib.util.find_spec(f"{package}.{name}") is not None:
-            found.append(importlib.import_module(f"{package}.{name}").BACKEND)
-    return found

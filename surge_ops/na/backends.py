@@ -13,7 +13,8 @@ Two call shapes reach a backend (``unsupported`` takes the arguments of ``forwar
   ``backward(grad_out, q, k, v, out, lse, window, scale, extra_keys, extra_values) -> (dq, dk, dv,
   d extra_keys, d extra_values)`` (inside ``surge_ops::na_*``; ``n = 0`` extra tokens when none).
 
-A delegating backend (natten) has ``delegate`` instead and is called as it is, outside our custom ops.
+A delegating backend (natten) has ``delegate`` instead (``forward`` / ``backward`` None) and is called as
+it is, outside our custom ops; the interface is ``surge_ops._backend``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import warnings
 
 import torch
 
+from .._backend import Backend
 from .._checks import Neighborhood, Window
 from .._dispatch import cached
 from .reference import na_reference, na_reference_backward
@@ -31,16 +33,10 @@ NATTEN_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 KERNEL_NAMES = {"cuda": "the CUDA kernels", "triton": "the Triton kernels"}
 
 
-class TorchBackend:
+class TorchBackend(Backend):
     """The reference (``reference.py``): every rank, stride, dilation, causal axis and additional token."""
 
     name = "torch"
-
-    def unavailable(self) -> str | None:
-        return None
-
-    def unsupported(self, *args) -> str | None:
-        return None
 
     def forward(self, q, k, v, nb: Neighborhood | Window, scale: float, extra_keys=None, extra_values=None):
         return na_reference(q, k, v, Window.of(nb), scale, extra_keys, extra_values)
@@ -63,19 +59,18 @@ def plain_only(name: str, window: Window, extra_keys) -> str:
             f"(this call has {', '.join(what) or 'a window they do not take'}); the torch reference runs it")
 
 
-class PlainKernel:
-    """A 2-D kernel backend (``na2d/cuda.py``, ``na2d/triton.py``) in na2d's dispatcher: the plain case
-    goes to it unchanged (its methods bound as they are, so dispatch costs no extra call but
-    ``unsupported``'s); any other call it refuses, saying why."""
+class PlainKernel(Backend):
+    """A 2-D kernel backend (``na2d/cuda.py``, ``na2d/triton.py``, ``Na2dBackend``) in na2d's dispatcher:
+    the plain case goes to it unchanged (its methods bound as they are, so dispatch costs no extra call
+    but ``unsupported``'s); any other call it refuses, saying why."""
 
     def __init__(self, kernel):
         self.kernel = kernel
         self.name = kernel.name
         self.unavailable = kernel.unavailable
+        self.auto_refusal = kernel.auto_refusal
         self.forward = kernel.forward
         self.backward = kernel.backward
-        if hasattr(kernel, "auto_refusal"):
-            self.auto_refusal = kernel.auto_refusal
 
     def unsupported(self, q, k, v, nb, scale, extra_keys=None, extra_values=None) -> str | None:
         if type(nb) is not Neighborhood:
@@ -83,7 +78,7 @@ class PlainKernel:
         return self.kernel.unsupported(q, k, v, nb, scale)
 
 
-class NotYet:
+class NotYet(Backend):
     """A kernel backend of an op it has no kernel for yet: listed (``surge_ops.backends()`` says so) and
     never run."""
 
@@ -113,7 +108,7 @@ def natten_backends(q, k, v) -> list[str]:
     return get_compatible_backends(q, k, v, torch_compile=False)
 
 
-class NattenBackend:
+class NattenBackend(Backend):
     """Delegates to ``natten.na1d`` / ``na2d`` / ``na3d`` (natten's own fastest backend for the device,
     its own autograd), passing every NATTEN argument of the call through.
 

@@ -22,6 +22,7 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._checks import Window
+from .._backend import NaBackend
 from .._dispatch import KERNEL_PREFERENCE, Dispatcher, plain_eager
 from .._opdef import OpDef
 from .._validation import InvalidValue
@@ -32,7 +33,7 @@ from .reference import accumulation_dtype
 AXES = {1: ("L",), 2: ("X", "Y"), 3: ("X", "Y", "Z")}
 
 # Rank -> the op's dispatcher (na2d's is registered by na2d/op.py, which owns the 2-D kernels).
-DISPATCHERS: dict[int, Dispatcher] = {}
+DISPATCHERS: dict[int, Dispatcher[NaBackend]] = {}
 for _rank in (1, 3):
     DISPATCHERS[_rank] = Dispatcher(f"na{_rank}d", aliases=natten_args.NATTEN_NAMES)
     for _backend in (*(NotYet(name, f"na{_rank}d") for name in KERNEL_PREFERENCE), NattenBackend(), TorchBackend()):
@@ -222,7 +223,7 @@ def define(rank: int, dispatcher: Dispatcher, run_plain: Callable | None = None)
         chosen, natten_options = choose(dispatcher, backend, args, empty)
         if options and chosen.name != "natten":
             natten_args.ignored(dispatcher.op, chosen.name, options)
-        if hasattr(chosen, "delegate"):
+        if chosen.delegate is not None:
             if natten_options is not None:
                 options = {**(options or {}), **natten_options}
             return chosen.delegate(*args, return_lse=return_lse, options=options)

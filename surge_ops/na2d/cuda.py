@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
 from .._limits import ALIGNMENT_BYTES, MAX_GRID, MAX_KERNEL, NA2D_HEAD_DIMS as HEAD_DIMS  # noqa: F401 (MAX_GRID: users)
@@ -53,7 +54,7 @@ def allow_tf32() -> bool:
     return bool(torch.backends.cuda.matmul.allow_tf32)
 
 
-class CudaBackend:
+class CudaBackend(Backend):
     name = "cuda"
 
     def unavailable(self) -> str | None:

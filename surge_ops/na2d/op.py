@@ -6,16 +6,20 @@ from __future__ import annotations
 from torch import Tensor
 
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._backend import NaBackend
+from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
 from ..na import natten_args
 from ..na import op as na_op
 from ..na.backends import NattenBackend, PlainKernel, TorchBackend
 from ..na.op import attention_fake
+from . import cuda, triton, triton_tma
 
-# Order is preference for backend=None; the kernels register themselves in front of the reference.
-dispatcher = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
-for _backend in (*map(PlainKernel, kernel_backends(__package__)), NattenBackend(), TorchBackend()):
+# Order is preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop); the
+# kernels in front of natten and the reference.
+dispatcher: Dispatcher[NaBackend] = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
+for _backend in (*map(PlainKernel, (cuda.BACKEND, triton.BACKEND, triton_tma.BACKEND)), NattenBackend(),
+                 TorchBackend()):
     dispatcher.register(_backend)
 na_op.DISPATCHERS[2] = dispatcher
 

@@ -1,7 +1,7 @@
 """The ``split`` and ``torch`` backends of ``nad_block``, and the backward every backend shares.
 
-Every backend has ``unavailable()``, ``unsupported(x, weights, cfg)``, ``forward(x, weights, cfg) -> out``
-and ``backward(grad_out, x, weights, cfg) -> (d x, d weights...)``.
+Every backend (``surge_ops._backend.NADBlockBackend``) has ``unavailable()``, ``unsupported(x, weights, cfg)``,
+``forward(x, weights, cfg) -> out`` and ``backward(grad_out, x, weights, cfg) -> (d x, d weights...)``.
 
 ``split`` runs the block as the ops it is made of: the qkv Linear (cuBLAS on a GPU), then
 ``na2d_qknorm_rope``'s and ``proj_residual_mlp``'s own fastest backends. It is what runs where one
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from ..proj_residual_mlp.op import dispatcher as tail_dispatcher
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.op import dispatcher as core_dispatcher
@@ -58,17 +59,11 @@ class Split:
         return [g.to(t.dtype) for g, t in zip(grads, (x, *weights))]
 
 
-class SplitBackend:
+class SplitBackend(Backend):
     name = "split"
 
     def __init__(self, split: Split | None = None):
         self.split = split or Split()
-
-    def unavailable(self) -> str | None:
-        return None
-
-    def unsupported(self, *args) -> str | None:
-        return None
 
     def forward(self, x, weights, cfg):
         if x.numel() == 0:

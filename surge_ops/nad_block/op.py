@@ -16,15 +16,18 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._validation import InvalidType, InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._backend import NADBlockBackend
+from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
 from ..proj_residual_mlp.op import compute_dtype_of
 from ..proj_residual_mlp.reference import residual_dtype
+from . import triton
 from .backends import SplitBackend, TorchBackend
 from .reference import BlockConfig, NADBlockWeights
 
-dispatcher = Dispatcher("nad_block")
-for _backend in (*kernel_backends(__package__, ("triton",)), SplitBackend(), TorchBackend()):
+# In order of preference for backend=None.
+dispatcher: Dispatcher[NADBlockBackend] = Dispatcher("nad_block")
+for _backend in (triton.BACKEND, SplitBackend(), TorchBackend()):
     dispatcher.register(_backend)
 
 

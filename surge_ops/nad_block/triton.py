@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from .._limits import LOG2E, MAX_KERNEL, TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from ..na2d.triton import tile_grid
@@ -44,7 +45,7 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
     return [t.contiguous() for t in rounded]
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     name = "triton"
 
     def __init__(self):

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from .._extension import cuda_ops, cuda_unavailable
 
 
-class CudaBackend:
+class CudaBackend(Backend):
     name = "cuda"
 
     def unavailable(self) -> str | None:

@@ -12,13 +12,15 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._validation import InvalidType, InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager, records_grad
+from .._backend import PgmBackend
+from .._dispatch import Dispatcher, plain_eager, records_grad
 from .._opdef import OpDef
+from . import cuda, triton
 from .backends import TorchBackend
 
-dispatcher = Dispatcher("pgm")
-
-for _backend in (*kernel_backends(__package__), TorchBackend()):
+# In order of preference for backend=None (_dispatch.KERNEL_PREFERENCE).
+dispatcher: Dispatcher[PgmBackend] = Dispatcher("pgm")
+for _backend in (cuda.BACKEND, triton.BACKEND, TorchBackend()):
     dispatcher.register(_backend)
 
 REDUCTIONS = ("mean", "none")
@@ -84,7 +86,7 @@ def pgm_loss(
         chosen = dispatcher.reference(backend)
     else:
         chosen = dispatcher.select(backend, pred, gt, valid, edge_mask)
-    if hasattr(chosen, "delegate"):
+    if chosen.delegate is not None:  # the torch reference: autograd differentiates it
         return chosen.delegate(pred, gt, valid, edge_mask, eps, reduction)
     edge = None if edge_mask is None else edge_mask.contiguous()
     tensors = (pred.contiguous(), gt.contiguous(), valid.contiguous(), edge)

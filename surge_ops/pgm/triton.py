@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from .._triton import cdiv, device_refusal, interpreter_refusal, triton_unavailable
 
 BLOCK_H, BLOCK_W = 16, 32
@@ -20,7 +21,7 @@ def _launch_shape(pred: torch.Tensor) -> tuple[int, tuple[int, int]]:
     return n_tiles_w, (n_tiles_w * cdiv(H, BLOCK_H), B)
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     name = "triton"
 
     def unavailable(self) -> str | None:

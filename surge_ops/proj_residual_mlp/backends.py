@@ -1,23 +1,18 @@
 """The ``torch`` (reference) backend of ``proj_residual_mlp``.
 
-Every backend has ``unavailable()``, ``unsupported(attn, x, weights, compute_dtype)``,
-``forward(attn, x, weights, compute_dtype) -> out`` and
+Every backend (``surge_ops._backend.BlockTailBackend``) has ``unavailable()``,
+``unsupported(attn, x, weights, compute_dtype)``, ``forward(attn, x, weights, compute_dtype) -> out`` and
 ``backward(grad_out, attn, x, weights, compute_dtype) -> (d attn, d x, d weights...)``.
 """
 
 from __future__ import annotations
 
+from .._backend import Backend
 from .reference import proj_residual_mlp_reference, proj_residual_mlp_reference_backward
 
 
-class TorchBackend:
+class TorchBackend(Backend):
     name = "torch"
-
-    def unavailable(self) -> str | None:
-        return None
-
-    def unsupported(self, *args) -> str | None:
-        return None
 
     def forward(self, attn, x, weights, compute_dtype):
         return proj_residual_mlp_reference(attn, x, weights, compute_dtype)

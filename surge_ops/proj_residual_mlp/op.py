@@ -13,13 +13,16 @@ from torch import Tensor
 
 from .. import _checks
 from .._validation import InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._backend import BlockTailBackend
+from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
+from . import triton
 from .backends import TorchBackend
 from .reference import BlockTailWeights, residual_dtype
 
-dispatcher = Dispatcher("proj_residual_mlp")
-for _backend in (*kernel_backends(__package__, ("triton",)), TorchBackend()):
+# In order of preference for backend=None (no CUDA kernel: cuBLAS runs the wide stages).
+dispatcher: Dispatcher[BlockTailBackend] = Dispatcher("proj_residual_mlp")
+for _backend in (triton.BACKEND, TorchBackend()):
     dispatcher.register(_backend)
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
 from .._limits import TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import proj_residual_mlp_reference_backward, residual_dtype
@@ -45,7 +46,7 @@ def rows_of(t: torch.Tensor) -> torch.Tensor:
     return flat if flat.stride(-1) == 1 else flat.contiguous()
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     name = "triton"
 
     def unavailable(self) -> str | None:

@@ -12,6 +12,7 @@ import functools
 
 import torch
 
+from .._backend import Backend
 from .._checks import Neighborhood
 from .._extension import cuda_ops, cuda_unavailable
 from .._limits import QKNORM_ROPE_CUDA_HEAD_DIMS as HEAD_DIMS
@@ -26,7 +27,7 @@ def rope_frequencies(nb: Neighborhood, head_dim: int, device: torch.device) -> t
     return band_frequencies(head_dim, neighborhood_temperature(nb.kernel_size, nb.dilation), device)
 
 
-class CudaBackend:
+class CudaBackend(Backend):
     name = "cuda"
 
     def unavailable(self) -> str | None:

@@ -11,13 +11,16 @@ from .. import _checks
 from .. import _validation as check
 from .._checks import Neighborhood
 from .._validation import InvalidType, InvalidValue
-from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._backend import QkNormRopeBackend
+from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
+from . import cuda, triton, triton_tma
 from .backends import TorchBackend
 from .reference import NormParams
 
-dispatcher = Dispatcher("na2d_qknorm_rope")
-for _backend in (*kernel_backends(__package__), TorchBackend()):
+# In order of preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop).
+dispatcher: Dispatcher[QkNormRopeBackend] = Dispatcher("na2d_qknorm_rope")
+for _backend in (cuda.BACKEND, triton.BACKEND, triton_tma.BACKEND, TorchBackend()):
     dispatcher.register(_backend)
 
 

@@ -19,6 +19,7 @@ import functools
 
 import torch
 
+from .._backend import Backend
 from .._checks import Neighborhood
 from ..na2d import triton as na2d_triton
 from .rope import band_frequencies, neighborhood_temperature
@@ -125,7 +126,7 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
     return (dqkv, *(g.to(p.dtype) for g, p in zip(grads, norm_params)))
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     """``main_loop`` picks the kernels (module docstring): ``"gather"`` is the ``triton`` backend,
     ``"tma"`` the ``triton-tma`` one (``triton_tma.py``)."""
 
