@@ -7,7 +7,7 @@
 
 namespace surge::na2d {
 
-// at::empty, or NaN-filled when SURGE_OPS_CUDA_POISON=1 (tests: unwritten elements show up).
+// at::empty (NaN-filled under the tests' poisoned_allocations: unwritten elements show up).
 at::Tensor new_output(at::IntArrayRef sizes, const at::TensorOptions& options);
 
 TokenView token_view(const at::Tensor& t);

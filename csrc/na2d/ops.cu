@@ -1,7 +1,4 @@
 // The na2d ops of torch.ops.surge_ops_C: argument checks, output allocation, kernel choice.
-#include <cmath>
-#include <cstdlib>
-
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
@@ -23,9 +20,8 @@ void check_token_tensor(const at::Tensor& t, const char* name) {
 }  // namespace
 
 at::Tensor new_output(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  // Tests set SURGE_OPS_CUDA_POISON=1 so that an element a kernel fails to write reads as NaN.
-  const char* env = std::getenv("SURGE_OPS_CUDA_POISON");
-  if (env != nullptr && env[0] == '1') return at::full(sizes, std::nan(""), options);
+  // Uninitialised. The tests NaN-fill every allocation (torch's fill_uninitialized_memory under its
+  // deterministic mode, which at::empty honours), so an element a kernel fails to write reads as NaN.
   return at::empty(sizes, options);
 }
 

@@ -22,7 +22,8 @@ CHUNK_BYTES = 64 * 2**20
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer the reference leaves unwritten until it fills it comes from here (tests poison it)."""
+    """Every buffer the reference leaves unwritten until it fills it (uninitialised: the tests NaN-fill
+    every allocation, tests/surge_ops/kernel_checks.py poisoned_allocations)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 

@@ -33,7 +33,8 @@ NOT_MEASURED_FASTER = ("the Triton block measured faster than the split ops only
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
+    """Every buffer this backend allocates (uninitialised: the tests NaN-fill every allocation,
+    tests/surge_ops/kernel_checks.py poisoned_allocations, so an element a kernel skips shows)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 

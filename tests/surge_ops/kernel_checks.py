@@ -1,6 +1,9 @@
-"""What every kernel test compares with: relative error against a reference, and the tolerances."""
+"""What every kernel test compares with: relative error against a reference, the tolerances, and
+the one way the tests poison allocations (:func:`poisoned_allocations`)."""
 
 from __future__ import annotations
+
+import contextlib
 
 import pytest
 import torch
@@ -82,15 +85,34 @@ def relu_kink_clearance(z: torch.Tensor, margin: float = 0.02) -> torch.Tensor:
     return torch.tensor(shifts, dtype=z.dtype, device=z.device)
 
 
-def poison_empty(monkeypatch, module) -> None:
-    """A Triton backend module's output allocator NaN-fills, so a kernel that skips an element fails."""
-    monkeypatch.setattr(module, "empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
-                                                                                device=device))
+@contextlib.contextmanager
+def poisoned_allocations():
+    """The tests' one allocation-poisoning mechanism: inside the block every uninitialised allocation
+    (``torch.empty`` & co. in Python, ``at::empty`` in the CUDA extension, whichever backend or
+    reference makes it) comes back NaN-filled (integers: their largest value), so an output element a
+    kernel forgets to write fails the comparison. It is torch's own (``fill_uninitialized_memory``,
+    which acts under ``use_deterministic_algorithms``, here with ``warn_only``: an op without a
+    deterministic version warns instead of raising); both settings are restored after the block."""
+    previous = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+                torch.utils.deterministic.fill_uninitialized_memory)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.utils.deterministic.fill_uninitialized_memory = True
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
+        torch.utils.deterministic.fill_uninitialized_memory = previous[2]
+
+
+@pytest.fixture
+def poisoned():
+    """The test runs inside :func:`poisoned_allocations` (modules make it autouse with their own fixture)."""
+    with poisoned_allocations():
+        yield
 
 
 @pytest.fixture(autouse=True)
-def poisoned_and_strict(monkeypatch):
-    """The CUDA extension NaN-fills every buffer it allocates; fp32 runs without TF32."""
-    monkeypatch.setenv("SURGE_OPS_CUDA_POISON", "1")
-    with matmul_tf32(False):
+def poisoned_and_strict():
+    """Every allocation NaN-filled (:func:`poisoned_allocations`); fp32 runs without TF32."""
+    with poisoned_allocations(), matmul_tf32(False):
         yield

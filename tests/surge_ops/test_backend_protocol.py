@@ -1,5 +1,5 @@
 """The typed backend interface (surge_ops/_backend.py): every registered backend has every member the
-dispatcher and the ops call (nothing probes for one)."""
+dispatcher and the ops call (nothing probes for one), and the tests' one allocation poisoning."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import torch
 
 import surge_ops
 from surge_ops import _backend, _dispatch
+
+from .kernel_checks import poisoned_allocations
 
 
 def test_every_registered_backend_has_the_whole_interface():
@@ -58,3 +60,12 @@ def test_the_base_backend_refuses_nothing_and_delegates_nothing():
     kernel = Kernel()
     assert kernel.unavailable() is None and kernel.unsupported(1) is None and kernel.auto_refusal(1) is None
     assert kernel.delegate is None and kernel.backward is None and kernel.forward(3) == 3
+
+
+def test_poisoned_allocations_nan_fill_python_and_aten_allocations_and_restore_torch():
+    before = (torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory)
+    with poisoned_allocations():
+        assert torch.empty(64).isnan().all()
+        assert torch.ops.aten.empty.memory_format([64]).isnan().all()  # what at::empty gives the extension
+        assert (torch.empty(8, dtype=torch.int32) == torch.iinfo(torch.int32).max).all()
+    assert (torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory) == before

@@ -18,11 +18,10 @@ import surge_ops
 from surge_ops import _dispatch, na1d, na2d, na3d
 from surge_ops._checks import Neighborhood, Window
 from surge_ops.na import op as na_op
-from surge_ops.na import reference as na_reference_module
 from surge_ops.na2d import op as na2d_op
 
 from ..slow import quick_first
-from .kernel_checks import poison_empty
+from .kernel_checks import poisoned_allocations
 from .na_oracle import dense_na
 
 OPS = {1: na1d, 2: na2d, 3: na3d}
@@ -270,25 +269,23 @@ def test_explicit_kernel_falls_back_visibly_for_a_general_call():
 
 
 @needs_triton
-def test_return_lse_from_the_triton_kernels(monkeypatch):
+def test_return_lse_from_the_triton_kernels():
     """The plain case on the Triton kernels returns their lse (from NaN-poisoned buffers), equal to the reference's."""
-    from surge_ops.na2d import triton as na2d_triton
-
-    poison_empty(monkeypatch, na2d_triton)
     q, k, v = (torch.randn(2, 11, 10, 2, 16) for _ in range(3))
-    out, lse = na2d(q, k, v, (3, 5), dilation=(2, 1), is_causal=(False, True), backend="triton", return_lse=True)
+    with poisoned_allocations():
+        out, lse = na2d(q, k, v, (3, 5), dilation=(2, 1), is_causal=(False, True), backend="triton", return_lse=True)
     want_out, want_lse = na2d(q, k, v, (3, 5), dilation=(2, 1), is_causal=(False, True), backend="torch", return_lse=True)
     torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(lse, want_lse, rtol=1e-5, atol=1e-5)
 
 
-def test_reference_gradients_come_from_poisoned_buffers(monkeypatch):
-    poison_empty(monkeypatch, na_reference_module)
+def test_reference_gradients_come_from_poisoned_buffers():
     case = random_case(random.Random(77), 3)
     case.update(extra=2)
     q, k, v, ak, av = make_inputs(case, requires_grad=True)
-    out = na3d(*positional(case, q, k, v, ak, av))
-    grads = torch.autograd.grad(out, (q, k, v, ak, av), torch.randn_like(out))
+    with poisoned_allocations():
+        out = na3d(*positional(case, q, k, v, ak, av))
+        grads = torch.autograd.grad(out, (q, k, v, ak, av), torch.randn_like(out))
     assert all(torch.isfinite(g).all() for g in grads)
 
 

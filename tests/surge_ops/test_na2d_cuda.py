@@ -1,6 +1,6 @@
 """The CUDA na2d kernels (csrc/na2d) against the torch reference run in float64 on the GPU.
 
-Every output buffer the extension allocates is NaN-filled first (SURGE_OPS_CUDA_POISON=1), so an
+Every buffer the extension allocates is NaN-filled first (kernel_checks.poisoned_allocations), so an
 element the kernels fail to write shows up as NaN. fp32 runs with TF32 off (exact FMA kernels) except
 in the TF32 tests, which allow it and so run the tensor-core kernels on fp32 inputs.
 """

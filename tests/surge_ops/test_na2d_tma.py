@@ -15,7 +15,7 @@ import torch
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
-from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, matmul_tf32, poison_empty, rel_err
+from .kernel_checks import NAD_STAGES, TF32_EXACT_BELOW, TF32_TOLERANCE, TOLERANCE, matmul_tf32, poisoned_allocations, rel_err
 from .test_na2d_triton import make_inputs
 from .triton_bounds import bounds_checked, interpreter_builder
 
@@ -29,8 +29,9 @@ interpreted = pytest.mark.skipif(interpreter_builder() is None, reason="runs the
 
 
 @pytest.fixture(autouse=True)
-def poisoned_buffers(monkeypatch):
-    poison_empty(monkeypatch, na2d_triton)
+def poisoned_buffers():
+    with poisoned_allocations():
+        yield
 
 
 def tma_forward(q, k, v, kernel_size, is_causal=False, scale=None, out=None):

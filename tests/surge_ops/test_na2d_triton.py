@@ -19,7 +19,7 @@ from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
 from tests.seeding import fresh_seed
 from ..slow import PARTS, part
-from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, poison_empty, rel_err  # noqa: F401
+from .kernel_checks import NAD_STAGES, TOLERANCE, matmul_tf32, poisoned_allocations, rel_err  # noqa: F401
 from .triton_bounds import bounds_checked, interpreter_builder
 
 pytestmark = pytest.mark.skipif(
@@ -29,8 +29,9 @@ requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs 
 
 
 @pytest.fixture(autouse=True)
-def poisoned_buffers(monkeypatch):
-    poison_empty(monkeypatch, na2d_triton)
+def poisoned_buffers():
+    with poisoned_allocations():
+        yield
 
 
 def make_inputs(B, X, Y, H, D, dtype, device="cpu", kv_heads=None, seed=0):

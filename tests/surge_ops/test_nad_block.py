@@ -15,7 +15,7 @@ from surge_ops.nad_block import triton as block_triton
 from surge_ops.nad_block.op import dispatcher, nad_block_forward
 from surge_ops.nad_block.reference import NADBlockWeights
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables, neighborhood_temperature
-from .kernel_checks import TOLERANCE, poison_empty, rel_err, relu_kink_clearance
+from .kernel_checks import TOLERANCE, poisoned_allocations, rel_err, relu_kink_clearance
 from .triton_bounds import bounds_checked, interpreter_builder
 from ..torch_flags import untraceable_autocast_probe
 
@@ -30,8 +30,9 @@ def backend_device(backend: str) -> str:
 
 
 @pytest.fixture(autouse=True)
-def poisoned_output(monkeypatch):
-    poison_empty(monkeypatch, block_triton)
+def poisoned_output():
+    with poisoned_allocations():
+        yield
 
 
 class ReleasedBlock(nn.Module):

@@ -3,7 +3,6 @@ against the reference; masking, NaN handling, reductions, autograd plumbing, err
 
 from __future__ import annotations
 
-import contextlib
 import math
 import random
 
@@ -13,6 +12,7 @@ import torch
 import surge_ops
 from surge_ops import occlusion_edges, pgm_loss
 from surge_ops.pgm.op import pgm_forward
+from .kernel_checks import poisoned_allocations
 from .triton_bounds import bounds_checked, interpreter_builder
 
 KERNELS = ["triton", "cuda"]
@@ -127,19 +127,6 @@ def test_single_row_counts_half_of_horizontal_mean():
 SHAPES = [
     (1, 1, 1), (2, 1, 13), (2, 11, 1), (1, 5, 7), (3, 17, 33), (2, 16, 32), (1, 40, 70), (2, 33, 64),
 ]
-
-
-@contextlib.contextmanager
-def poisoned_allocations():
-    """torch.empty & co. return NaN-filled memory: every output element a kernel forgets stays NaN."""
-    previous = torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    torch.utils.deterministic.fill_uninitialized_memory = True
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(previous[0])
-        torch.utils.deterministic.fill_uninitialized_memory = previous[1]
 
 
 def compare_with_reference(backend, device, pred, gt, valid, edges, reduction, *, rtol=1e-5, atol=1e-6,

@@ -16,7 +16,7 @@ from surge_ops.proj_residual_mlp.reference import (
     BlockTailWeights, proj_residual_mlp_reference, proj_residual_mlp_reference_backward,
 )
 from ..slow import PARTS, part
-from .kernel_checks import TOLERANCE, poison_empty, rel_err, relu_kink_clearance
+from .kernel_checks import TOLERANCE, poisoned_allocations, rel_err, relu_kink_clearance
 from .triton_bounds import bounds_checked, interpreter_builder
 
 ALL_BACKENDS = ["torch", "triton"]
@@ -30,8 +30,9 @@ def backend_device(backend: str) -> str:
 
 
 @pytest.fixture(autouse=True)
-def poisoned_output(monkeypatch):
-    poison_empty(monkeypatch, tail_triton)
+def poisoned_output():
+    with poisoned_allocations():
+        yield
 
 
 class BlockTail(nn.Module):

@@ -16,7 +16,7 @@ from surge_ops.qknorm_rope import triton as fused_triton
 from surge_ops.qknorm_rope.reference import na2d_qknorm_rope_reference, na2d_qknorm_rope_reference_backward
 from tests.seeding import fresh_seed
 from ..slow import PARTS, part
-from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, poison_empty, rel_err
+from .kernel_checks import NAD_STAGES, assert_fused_within, fused_grad_errors, matmul_tf32, poisoned_allocations, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
 pytestmark = pytest.mark.skipif(
@@ -26,8 +26,9 @@ requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs 
 
 
 @pytest.fixture(autouse=True)
-def poisoned_buffers(monkeypatch):
-    poison_empty(monkeypatch, na2d_triton)
+def poisoned_buffers():
+    with poisoned_allocations():
+        yield
 
 
 def make_inputs(B, X, Y, H, D, dtype, device="cpu", seed=0):
