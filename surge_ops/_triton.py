@@ -8,11 +8,11 @@ import os
 import torch
 
 from ._dispatch import cached
+from ._limits import NA2D_HEAD_DIMS
 
-
-# What the Triton attention kernels take: power-of-two head dims (tl.arange) of at least 16 (the
-# tensor-core dot's smallest side), and these dtypes.
-HEAD_DIMS = (16, 32, 64, 128)
+# What the Triton attention kernels (na2d's and the general ones) take: the table's na2d head dims
+# (powers of two for tl.arange, at least 16, the tensor-core dot's smallest side), and these dtypes.
+HEAD_DIMS = NA2D_HEAD_DIMS
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 

@@ -1,7 +1,4 @@
 // The na2d ops of torch.ops.surge_ops_C: argument checks, output allocation, kernel choice.
-#include <cmath>
-#include <cstdlib>
-
 #include <torch/library.h>
 
 #include "na2d/na2d_host.h"
@@ -15,17 +12,16 @@ void check_token_tensor(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.dim() == 5, name, " must be [batch, X, Y, heads, head_dim], got ", t.sizes());
   TORCH_CHECK(t.stride(4) == 1, name, " must have a contiguous head dim (stride 1), got strides ", t.strides());
   const int64_t element = t.element_size();
-  bool aligned = reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0;
-  for (int d = 0; d < 4; ++d) aligned = aligned && (t.stride(d) * element) % 16 == 0;
+  bool aligned = reinterpret_cast<uintptr_t>(t.data_ptr()) % limits::kAlignmentBytes == 0;
+  for (int d = 0; d < 4; ++d) aligned = aligned && (t.stride(d) * element) % limits::kAlignmentBytes == 0;
   TORCH_CHECK(aligned, name, " must be 16-byte aligned with 16-byte multiple strides, got strides ", t.strides());
 }
 
 }  // namespace
 
 at::Tensor new_output(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  // Tests set SURGE_OPS_CUDA_POISON=1 so that an element a kernel fails to write reads as NaN.
-  const char* env = std::getenv("SURGE_OPS_CUDA_POISON");
-  if (env != nullptr && env[0] == '1') return at::full(sizes, std::nan(""), options);
+  // Uninitialised. The tests NaN-fill every allocation (torch's fill_uninitialized_memory under its
+  // deterministic mode, which at::empty honours), so an element a kernel fails to write reads as NaN.
   return at::empty(sizes, options);
 }
 
@@ -63,7 +59,8 @@ Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef k
               "na2d (cuda): kernel_size * dilation must fit the map, got kernel_size ", kernel_size, ", dilation ",
               dilation, " for a ", g.X, " x ", g.Y, " map");
   TORCH_CHECK(g.heads % g.kv_heads == 0, "na2d (cuda): kv heads must divide query heads");
-  TORCH_CHECK(g.batch <= 65535 && g.heads <= 65535, "na2d (cuda): batch and heads must be < 65536");
+  TORCH_CHECK(g.batch <= limits::kMaxGrid && g.heads <= limits::kMaxGrid, "na2d (cuda): batch and heads must be <= ",
+              limits::kMaxGrid);
   g.tiles_x = ceil_div(group_length(g.X, g.dx, 0), kTile);
   g.tiles_y = ceil_div(group_length(g.Y, g.dy, 0), kTile);
   g.scale = static_cast<float>(scale);
@@ -88,11 +85,11 @@ void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v)
 }
 
 std::tuple<at::Tensor, at::Tensor> forward_into_new(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                                    const Problem& p, const NormArgs& norm) {
+                                                    const Problem& p) {
   at::Tensor out = new_output(q.sizes(), q.options());
   at::Tensor lse = new_output({q.size(0), q.size(1), q.size(2), q.size(3)}, q.options().dtype(at::kFloat));
   const ForwardViews views{token_view(q), token_view(k), token_view(v), mutable_token_view(out),
-                           lse.data_ptr<float>(), row_stats(lse), norm};
+                           lse.data_ptr<float>(), row_stats(lse)};
   launch_forward(p, views);
   return {out, lse};
 }

@@ -22,21 +22,23 @@ from torch import Tensor
 from .. import _checks
 from .. import _validation as check
 from .._checks import Window
+from .._backend import NaBackend
 from .._dispatch import KERNEL_PREFERENCE, Dispatcher, plain_eager
 from .._opdef import OpDef
 from .._validation import InvalidValue
-from . import natten_args
-from .backends import NattenBackend, TorchBackend, kernel_backend
+from . import natten_args, triton
+from .backends import NattenBackend, NotYet, TorchBackend
 from .reference import accumulation_dtype
 
 AXES = {1: ("L",), 2: ("X", "Y"), 3: ("X", "Y", "Z")}
 
-# Rank -> the op's dispatcher (na2d's is registered by na2d/op.py, which owns the 2-D kernels).
-DISPATCHERS: dict[int, Dispatcher] = {}
+# Rank -> the op's dispatcher (na2d's is registered by na2d/op.py, which owns the 2-D kernels). Order
+# is preference for backend=None (_dispatch.KERNEL_PREFERENCE: no CUDA kernels of rank 1 or 3 yet, then
+# the general Triton kernels), then natten and the reference.
+DISPATCHERS: dict[int, Dispatcher[NaBackend]] = {}
 for _rank in (1, 3):
     DISPATCHERS[_rank] = Dispatcher(f"na{_rank}d", aliases=natten_args.NATTEN_NAMES)
-    for _backend in (*(kernel_backend(name, f"na{_rank}d") for name in KERNEL_PREFERENCE), NattenBackend(),
-                     TorchBackend()):
+    for _backend in (NotYet("cuda", f"na{_rank}d"), triton.BACKEND, NattenBackend(), TorchBackend()):
         DISPATCHERS[_rank].register(_backend)
 dispatchers = [DISPATCHERS[1], DISPATCHERS[3]]
 
@@ -223,7 +225,7 @@ def define(rank: int, dispatcher: Dispatcher, run_plain: Callable | None = None)
         chosen, natten_options = choose(dispatcher, backend, args, empty)
         if options and chosen.name != "natten":
             natten_args.ignored(dispatcher.op, chosen.name, options)
-        if hasattr(chosen, "delegate"):
+        if chosen.delegate is not None:
             if natten_options is not None:
                 options = {**(options or {}), **natten_options}
             return chosen.delegate(*args, return_lse=return_lse, options=options)

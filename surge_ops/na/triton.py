@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from .._backend import Backend
 from .._checks import Window
 from .._triton import DTYPES, HEAD_DIMS, cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import axis_window, window_starts
@@ -22,7 +23,8 @@ EXTRA_QUERIES_PER_SPLIT = 4096
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
+    """Every buffer this backend allocates (uninitialised: the tests NaN-fill every allocation,
+    tests/surge_ops/kernel_checks.py poisoned_allocations, so an element a kernel skips shows)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 
@@ -190,7 +192,7 @@ def shape_refusal(q, window: Window) -> str | None:
     return None
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     """The general kernels; calls reach it through the rank's dispatcher (``na/op.py``)."""
 
     name = "triton"

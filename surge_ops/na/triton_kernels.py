@@ -22,9 +22,11 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._limits import LOG2E
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 
-LOG2E = 1.4426950408889634
+# LOG2E inside the kernels (a global they read must be a constexpr)
+LOG2E_C = tl.constexpr(LOG2E)
 # The three tables of an axis (``triton.py``, ``axis_tables``): window start of each query, first and
 # last query seeing each key. TABLES is [3 kinds, 3 axes, length] int32.
 START, FIRST_QUERY, LAST_QUERY = tl.constexpr(0), tl.constexpr(1), tl.constexpr(2)
@@ -206,7 +208,7 @@ def _na_fwd_kernel(
     d = tl.arange(0, D)
     o_rows = O + b * sob + h * soh + (qx * sox + qy * soy + qz * soz)[:, None] + d[None, :]
     tl.store(o_rows, _to(acc / l_i[:, None], dtype), mask=q_valid[:, None])
-    lse = (m_i + tl.log2(l_i)) / 1.4426950408889634
+    lse = (m_i + tl.log2(l_i)) / LOG2E_C
     tl.store(LSE + (((b * X + qx) * Y + qy) * Z + qz) * H + h, lse, mask=q_valid)
 
 
@@ -232,7 +234,7 @@ def _na_bwd_dq_kernel(
     delta = tl.sum(do.to(tl.float32) * _rows(O, o_offsets, q_valid, D).to(tl.float32), 1)
     row = (((b * X + qx) * Y + qy) * Z + qz) * H + h
     tl.store(DELTA + row, delta, mask=q_valid)
-    lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
+    lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * LOG2E_C
 
     dq = tl.zeros((TX * TY * TZ, D), tl.float32)
     k_base = K + b * skb + hk * skh
@@ -305,7 +307,7 @@ def _na_bwd_dkdv_kernel(
             q = _rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy + qz * sqz, q_valid, D)
             do = _rows(DO + b * sob + h * soh, qx * sox + qy * soy + qz * soz, q_valid, D)
             row = (((b * X + qx) * Y + qy) * Z + qz) * H + h
-            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
+            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * LOG2E_C
             delta = tl.load(DELTA + row, mask=q_valid, other=0.0)
             seen = _sees(qi[None, :], qj[None, :], qk[None, :], sx, sy, sz, ki[:, None], kj[:, None], kk[:, None],
                          KX, KY, KZ, CX, CY, CZ) & q_valid[None, :] & k_valid[:, None]
@@ -356,7 +358,7 @@ def _na_bwd_extra_kernel(
             q = _rows(Q + b * sqb + h * sqh, qx * sqx + qy * sqy + qz * sqz, q_valid, D)
             do = _rows(DO + b * sob + h * soh, qx * sox + qy * soy + qz * soz, q_valid, D)
             row = (b * n_map + m) * H + h
-            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * 1.4426950408889634
+            lse2 = tl.load(LSE + row, mask=q_valid, other=0.0) * LOG2E_C
             delta = tl.load(DELTA + row, mask=q_valid, other=0.0)
             seen = e_valid[:, None] & q_valid[None, :]
             p = tl.where(seen, tl.exp2(_dot(k, tl.trans(q), PRECISION) * qk_scale - lse2[None, :]), 0.0)

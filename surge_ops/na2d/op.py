@@ -6,20 +6,24 @@ from __future__ import annotations
 from torch import Tensor
 
 from .._checks import Neighborhood
-from .._dispatch import Dispatcher, kernel_backends, plain_eager
+from .._backend import NaBackend
+from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
 from ..na import natten_args
 from ..na import op as na_op
 from ..na.backends import NattenBackend, PlainKernel, TorchBackend
 from ..na.op import attention_fake
 from ..na.triton import BACKEND as GENERAL_TRITON
+from . import cuda, triton, triton_tma
 
 # The kernel backends with general kernels too (stride, additional keys/values): they take every 2-D call.
 GENERAL_KERNELS = {"triton": GENERAL_TRITON}
 
-# Order is preference for backend=None; the kernels register themselves in front of the reference.
-dispatcher = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
-for _backend in (*(PlainKernel(b, general=GENERAL_KERNELS.get(b.name)) for b in kernel_backends(__package__)),
+# Order is preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop); the
+# kernels in front of natten and the reference.
+dispatcher: Dispatcher[NaBackend] = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
+for _backend in (*(PlainKernel(b, general=GENERAL_KERNELS.get(b.name))
+                   for b in (cuda.BACKEND, triton.BACKEND, triton_tma.BACKEND)),
                  NattenBackend(), TorchBackend()):
     dispatcher.register(_backend)
 na_op.DISPATCHERS[2] = dispatcher
@@ -31,7 +35,7 @@ PLAIN = OpDef(
     outputs=("out", "lse"),
     differentiable=("out",),
     fake=attention_fake,
-    backend=lambda name, *tensors: dispatcher.get(name),
+    backend=dispatcher,
     config=lambda kernel_size, dilation, is_causal, scale: (
         Neighborhood(tuple(kernel_size), tuple(dilation), tuple(is_causal)), scale),
     params_of=lambda nb, scale: (*map(list, nb), scale),

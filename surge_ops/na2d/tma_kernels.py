@@ -27,7 +27,7 @@ import triton
 import triton.language as tl
 
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
-from .triton_kernels import LOG2E, _first_query_seeing, _last_query_seeing, _window_start
+from .triton_kernels import LOG2E, LOG2E_C, _first_query_seeing, _last_query_seeing, _window_start
 
 # (TX, TY, BAND, num_warps, num_stages, persistent): query tile TX x TY, halo bands of about BAND
 # keys (whole rows of the halo's width). M = TX * TY queries a program: 64 is one warpgroup's wgmma
@@ -173,7 +173,7 @@ def _attend_tile(q_desc, k_desc, v_desc, o_desc, LSE, tile, X, Y, H, KV_GROUP, q
 
     out = acc / l_i[:, None]
     o_desc.store([b, x0, y0, h, 0], _to(out, o_desc.dtype).reshape(1, TX, TY, 1, D))
-    lse = (m_i + tl.log2(l_i)) / 1.4426950408889634
+    lse = (m_i + tl.log2(l_i)) / LOG2E_C
     rows = ((b.to(tl.int64) * X + qi) * Y + qj) * H + h
     tl.store(LSE + rows, lse, mask=(qi < X) & (qj < Y))
 
@@ -222,7 +222,7 @@ def _na2d_bwd_dq_tma_kernel(
     q_valid = (qi < X) & (qj < Y)
     rows = ((b.to(tl.int64) * X + qi) * Y + qj) * H + h
     tl.store(DELTA + rows, delta, mask=q_valid)
-    lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * 1.4426950408889634
+    lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * LOG2E_C
 
     dq = tl.zeros((M, D), tl.float32)
     for r0 in range(first_x, end_x, HR):
@@ -277,7 +277,7 @@ def _na2d_bwd_dkdv_tma_kernel(
                 q = q_desc.load([b, r0, c0, h, 0]).reshape(N, D)
                 do = do_desc.load([b, r0, c0, h, 0]).reshape(N, D)
                 rows = ((b.to(tl.int64) * X + qi) * Y + qj) * H + h
-                lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * 1.4426950408889634
+                lse2 = tl.load(LSE + rows, mask=q_valid, other=0.0) * LOG2E_C
                 delta = tl.load(DELTA + rows, mask=q_valid, other=0.0)
                 # Transposed scores [keys, queries]: the key tile is the wgmma M side.
                 p = tl.where(visible, tl.exp2(_dot(k, tl.trans(q), PRECISION) * qk_scale - lse2[None, :]), 0.0)

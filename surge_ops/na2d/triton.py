@@ -9,9 +9,9 @@ import math
 import torch
 
 from .._checks import Neighborhood
+from .._limits import MAX_KERNEL
 from .._triton import (DTYPES, HEAD_DIMS, device_refusal, dot_precision, interpreter_refusal,  # noqa: F401
                        interpreting, triton_unavailable)
-MAX_KERNEL = 13
 
 
 def kernel_shape_refusal(head_dim: int, dtype: torch.dtype, kernel_size) -> str | None:

@@ -17,6 +17,7 @@ import math
 from torch import Tensor
 
 from .. import _checks
+from .._backend import Backend, UnfusedAvBackend, UnfusedQkBackend
 from .._checks import per_axis
 from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
@@ -33,18 +34,12 @@ class NotImplementedForNatten(InvalidValue, NotImplementedError):
     """A combination NATTEN 0.17 refuses with ``NotImplementedError`` (a ``ValueError`` here too)."""
 
 
-class TorchQK:
+class TorchQK(Backend):
     """The reference (``reference.py``): every case, float64 included."""
 
     name = "torch"
     forward = staticmethod(reference.qk_forward)
     backward = staticmethod(reference.qk_backward)
-
-    def unavailable(self) -> str | None:
-        return None
-
-    def unsupported(self, *args) -> str | None:
-        return None
 
 
 class TorchAV(TorchQK):
@@ -59,7 +54,7 @@ def _no_cuda(op: str) -> NotYet:
 
 
 # (kind, rank) -> the public op's dispatcher; order is preference for backend=None.
-DISPATCHERS: dict[tuple[str, int], Dispatcher] = {}
+DISPATCHERS: dict[tuple[str, int], Dispatcher[UnfusedQkBackend] | Dispatcher[UnfusedAvBackend]] = {}
 for _kind, _backends in (("qk", (QK_BACKEND, TorchQK())), ("av", (AV_BACKEND, TorchAV()))):
     for _rank in (1, 2, 3):
         _op = f"na{_rank}d_{_kind}"

@@ -8,6 +8,7 @@ import math
 
 import torch
 
+from .._backend import Backend
 from .._triton import cdiv, device_refusal, interpreter_refusal, triton_unavailable
 from .reference import UnfusedWindow
 
@@ -15,7 +16,8 @@ DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer these backends allocate comes from here (tests poison it with NaN)."""
+    """Every buffer these backends allocate (uninitialised: the tests NaN-fill every allocation,
+    tests/surge_ops/kernel_checks.py poisoned_allocations, so an element a kernel skips shows)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 
@@ -146,7 +148,7 @@ def refusal(t: torch.Tensor) -> str | None:
     return device_refusal(t)
 
 
-class TritonQK:
+class TritonQK(Backend):
     """``na{1,2,3}d_qk`` on the kernels: every rank, dilation, causal axis, bias and additional key."""
 
     name = "triton"
@@ -172,7 +174,7 @@ class TritonQK:
         return dq, dk, drpb, d_extra
 
 
-class TritonAV:
+class TritonAV(Backend):
     """``na{1,2,3}d_av`` on the kernels: every rank, dilation, causal axis and additional value."""
 
     name = "triton"

@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
+from .._limits import LOG2E, MAX_KERNEL, TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from ..na2d.triton import tile_grid
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.triton import rope_tables
 from .backends import Split
 
-WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
-MAX_KERNEL = 13
 # One head's k and v weight slices (2 C x D) sit in shared memory together beside a tile of x; past
 # 128 KiB of them no tile of either kernel fits in a Hopper SM's 227 KiB.
 MAX_HEAD_WEIGHT_BYTES = 128 * 1024
@@ -33,7 +33,8 @@ NOT_MEASURED_FASTER = ("the Triton block measured faster than the split ops only
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
+    """Every buffer this backend allocates (uninitialised: the tests NaN-fill every allocation,
+    tests/surge_ops/kernel_checks.py poisoned_allocations, so an element a kernel skips shows)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 
@@ -45,7 +46,7 @@ def kernel_weights(weights, compute_dtype: torch.dtype) -> list[torch.Tensor]:
     return [t.contiguous() for t in rounded]
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     name = "triton"
 
     kv_tma = False  # the triton-tma backend (triton_tma.py) fetches the key/value halo by TMA
@@ -110,7 +111,7 @@ class TritonBackend:
                                        [1, 1, 1, 1, C // cfg.heads])  # the config's pre-hook sets the box
         tk.nad_block_fwd[tile_grid(X, Y, dilation, B)](
             x, out, kv, kv_desc, *w, sin, cos,
-            *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * 1.4426950408889634, cfg.eps,
+            *x.stride()[:3], *out.stride()[:3], X, Y, *dilation, cfg.scale * LOG2E, cfg.eps,
             C=C, HEADS=cfg.heads, HIDDEN=weights.fc1_weight.shape[0], KX=kx, KY=ky, ROPE=cfg.rope, KV_TMA=self.kv_tma,
             PRECISION=precision, **tk.dtype_arguments(cfg.compute_dtype, out_dtype),
         )

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import torch
 
+from .._backend import Backend
+from .._limits import TRITON_BLOCK_WIDTHS as WIDTHS
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import proj_residual_mlp_reference_backward, residual_dtype
 
-WIDTHS = (16, 32, 64, 128, 256)
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 # From this width on, the row kernel writes h and d z and the fc1 / fc2 weight gradients are two
 # matmuls: the weight kernel, which recomputes both per hidden slice, re-reads y and the incoming
@@ -19,7 +20,8 @@ STORE_HIDDEN_FROM_WIDTH = 128
 
 
 def empty(shape, dtype: torch.dtype, device) -> torch.Tensor:
-    """Every buffer this backend allocates comes from here (tests poison it with NaN)."""
+    """Every buffer this backend allocates (uninitialised: the tests NaN-fill every allocation,
+    tests/surge_ops/kernel_checks.py poisoned_allocations, so an element a kernel skips shows)."""
     return torch.empty(shape, dtype=dtype, device=device)
 
 
@@ -45,7 +47,7 @@ def rows_of(t: torch.Tensor) -> torch.Tensor:
     return flat if flat.stride(-1) == 1 else flat.contiguous()
 
 
-class TritonBackend:
+class TritonBackend(Backend):
     name = "triton"
 
     def unavailable(self) -> str | None:

@@ -19,7 +19,7 @@ from surge_ops._checks import Window
 from surge_ops.na import triton as general
 from surge_ops.na.reference import na_reference, na_reference_backward
 from tests.seeding import fresh_seed
-from .kernel_checks import TOLERANCE, matmul_tf32, poison_empty, rel_err
+from .kernel_checks import TOLERANCE, matmul_tf32, poisoned_allocations, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
 pytestmark = pytest.mark.skipif(general.triton_unavailable() is not None, reason=str(general.triton_unavailable()))
@@ -29,8 +29,9 @@ GRADS = ("dq", "dk", "dv", "d_additional_keys", "d_additional_values")
 
 
 @pytest.fixture(autouse=True)
-def poisoned_buffers(monkeypatch):
-    poison_empty(monkeypatch, general)
+def poisoned_buffers():
+    with poisoned_allocations():
+        yield
 
 
 def random_case(rng: random.Random, rank: int, max_side: int = 11):

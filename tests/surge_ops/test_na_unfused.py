@@ -16,12 +16,10 @@ import torch
 import surge_ops
 from surge_ops import _dispatch
 from surge_ops.na_unfused import op as unfused_op
-from surge_ops.na_unfused import reference as unfused_reference
-from surge_ops.na_unfused import triton as unfused_triton
 
 from ..slow import PARTS, part, quick_first
 from . import na_unfused_oracle as oracle
-from .kernel_checks import poison_empty, rel_err
+from .kernel_checks import poisoned_allocations, rel_err
 from .triton_bounds import bounds_checked, interpreter_builder
 
 QK = {1: surge_ops.na1d_qk, 2: surge_ops.na2d_qk, 3: surge_ops.na3d_qk}
@@ -32,10 +30,10 @@ BACKENDS = ["torch", pytest.param("triton", marks=pytest.mark.skipif(not TRITON,
 
 
 @pytest.fixture(autouse=True)
-def poisoned_buffers(monkeypatch):
+def poisoned_buffers():
     """Every buffer either backend leaves to be written is NaN-filled first."""
-    poison_empty(monkeypatch, unfused_reference)
-    poison_empty(monkeypatch, unfused_triton)
+    with poisoned_allocations():
+        yield
 
 
 def random_case(rng: random.Random, rank: int | None = None) -> dict:
