@@ -1107,8 +1107,9 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
 
 
 def part_times(args, settings: Settings, models: ModelCache, ceilings_measured: dict, calls: int = 5) -> list[dict]:
-    """Device time of each decoder part (every stage's input projection, blocks, output projection,
-    upsampling: ``roofline.decoder_parts``) in one eager forward at 512 px, batch 1, beside its floor
+    """Kernel time of each decoder part (every stage's input projection, blocks, output projection,
+    upsampling: ``roofline.decoder_parts``; ``harness.range_kernel_ms``: the kernels inside the part's
+    range, not its span, ``span_ms``) in one eager forward at 512 px, batch 1, beside its floor
     from ``roofline.part_floors`` at this run's measured ceilings, for both decoders and each policy.
     On a CPU the times are the parts' host times (device time is NaN)."""
     from torch.profiler import ProfilerActivity, profile, record_function
@@ -1152,13 +1153,15 @@ def part_times(args, settings: Settings, models: ModelCache, ceilings_measured: 
                         workload.once()
                     harness.synchronize(device)
             measured = {e.key: e for e in prof.key_averages() if e.key in floors}
+            kernel_ms = harness.range_kernel_ms(prof, floors) if device.type == "cuda" else {}
             for part, floor in floors.items():
                 event = measured.get(part)
-                device_ms = harness.event_device_ms(event) / calls if event is not None and device.type == "cuda" \
-                    else float("nan")
+                device_ms = kernel_ms[part] / calls if event is not None and part in kernel_ms else float("nan")
+                span_ms = harness.event_device_ms(event) / calls if event is not None and kernel_ms else float("nan")
                 host_ms = event.cpu_time_total / 1e3 / calls if event is not None else float("nan")
                 rows.append({"decoder": decoder, "backend": backend, "policy": policy, "size": size, "part": part,
-                             "floor_ms": floor["floor_ms"], "device_ms": device_ms, "host_ms": host_ms,
+                             "floor_ms": floor["floor_ms"], "device_ms": device_ms, "span_ms": span_ms,
+                             "host_ms": host_ms,
                              "x_floor": device_ms / floor["floor_ms"] if floor["floor_ms"] else float("nan")})
     return rows
 
@@ -1256,7 +1259,7 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
         parts += [f"## Quality cost of each policy against fp32-strict\n\n{result.get('quality_source', '')}\n",
                   harness.markdown_table(result["quality"]), ""]
     if result.get("parts"):
-        parts += ["## Decoder parts against their floors (eager, device time per forward)\n",
+        parts += ["## Decoder parts against their floors (eager, kernel time per forward)\n",
                   "Floors: `benchmarks/roofline.py --by-part` at this run's measured ceilings (each op a kernel that "
                   "reads its inputs and writes its outputs once; NAD's fused blocks charged as one kernel).\n",
                   harness.markdown_table(parts_table(result["parts"])), ""]

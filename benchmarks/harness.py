@@ -57,6 +57,25 @@ def event_device_ms(event) -> float:
     return (getattr(event, "device_time_total", None) or getattr(event, "cuda_time_total", 0)) / 1e3
 
 
+def range_kernel_ms(prof, labels) -> dict[str, float]:
+    """Kernel time inside each ``record_function`` range named in ``labels``, in ms summed over its
+    calls: the kernels launched by the range's ops and their children, each counted once.
+
+    Not the range's own device time: the profiler gives a range the span of its kernels on the GPU's
+    timeline (its ``gpu_user_annotation``), idle gaps included, so an eager, host-bound range reads
+    as long as its host time. Kernels named like the range are those annotations and are skipped."""
+    totals = dict.fromkeys(labels, 0.0)
+
+    def busy_us(event, label) -> float:
+        own = sum(k.duration for k in getattr(event, "kernels", ()) if k.name != label)
+        return own + sum(busy_us(child, label) for child in event.cpu_children)
+
+    for event in prof.events():
+        if event.name in totals and str(getattr(event, "device_type", "")).endswith("CPU"):
+            totals[event.name] += busy_us(event, event.name) / 1e3
+    return totals
+
+
 def _self_device_us(event) -> float:
     """An event's own device time (the attribute's name changed across torch versions)."""
     return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)

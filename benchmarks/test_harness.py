@@ -38,3 +38,27 @@ def test_natten_compiles_flex_only_where_natten_allows_it_and_for_16_bits(monkey
     monkeypatch.setattr(natten, "is_flex_compile_allowed", lambda: True)
     assert harness.natten_flex_compiles()
     assert [harness.natten_torch_compile(d) for d in (torch.bfloat16, torch.float16, torch.float32)] == [True, True, False]
+
+
+def test_range_kernel_ms_sums_the_kernels_inside_a_range_and_not_its_span():
+    """A part's range holds ops whose kernels are its busy time; the profiler also files the range's own
+    span on the GPU timeline (idle gaps included) as a kernel named like the range: skipped."""
+    from types import SimpleNamespace as Event
+
+    def kernel(name, us):
+        return Event(name=name, duration=us)
+
+    def op(name, kernels=(), children=(), device="DeviceType.CPU"):
+        return Event(name=name, kernels=list(kernels), cpu_children=list(children), device_type=device)
+
+    gemm = op("aten::mm", [kernel("sm90_gemm", 30.0)])
+    nested = op("aten::linear", [], [gemm, op("aten::add", [kernel("add_kernel", 5.0)])])
+    part = op("stage 1 blocks", [kernel("stage 1 blocks", 900.0)], [nested, op("aten::view")])
+    again = op("stage 1 blocks", [], [op("aten::relu", [kernel("relu_kernel", 2.0)])])
+    gpu_side = op("stage 1 blocks", [], [], device="DeviceType.CUDA")  # the annotation's own event
+    other = op("stage 2 blocks", [], [op("aten::mm", [kernel("sm90_gemm", 7.0)])])
+    prof = Event(events=lambda: [part, gemm, nested, again, gpu_side, other])
+    times = harness.range_kernel_ms(prof, ["stage 1 blocks", "stage 2 blocks", "stage 3 blocks"])
+    expected = {"stage 1 blocks": (30.0 + 5.0 + 2.0) / 1e3, "stage 2 blocks": 7.0 / 1e3, "stage 3 blocks": 0.0}
+    assert times.keys() == expected.keys()
+    assert all(abs(times[k] - v) < 1e-12 for k, v in expected.items()), times

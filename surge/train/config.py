@@ -51,6 +51,11 @@ def _count(minimum: int):
     return check.at_least(minimum)
 
 
+# Training fuses the 128^2 stage too (blocks up to 256 channels): one bf16 step at 512 px, batch 1, took
+# 51.4 ms at 1.10x ConvStack-L's peak memory against 52.6 ms at 1.27x with the inference default of 128
+# (benchmarks/results/decoder_train_nvidia-h200_2026-12-24).
+TRAINING_BLOCK_MAX_WIDTH = 256
+
 @dataclass
 class DataSource:
     """One training (or evaluation) data set. ``kind``: ``synthetic`` (procedural scenes) or ``moge``
@@ -266,8 +271,9 @@ class TrainConfig:
     # the encoder's and decoder's blocks recompute their activations in the backward (less memory, ~1 more forward)
     grad_checkpointing: bool = False
     # NAD blocks up to this width run as one fused block (its backward recomputes it from the block
-    # input: less memory); 0 keeps the model's default (128); 256 also fuses the 128^2 stage
-    fused_block_max_width: int = 0
+    # input: less memory); None: TRAINING_BLOCK_MAX_WIDTH for a NAD decoder; 0 keeps the model's own
+    # default (128, the inference setting)
+    fused_block_max_width: int | None = None
     model: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -307,7 +313,8 @@ class TrainConfig:
         check.choice("device", self.device, ("auto", "cpu", "cuda"))
         check.choice("backbone_precision", self.backbone_precision, ("auto", "bf16", "fp32"))
         check.boolean("grad_checkpointing", self.grad_checkpointing)
-        check.integer_at_least("fused_block_max_width", self.fused_block_max_width, 0)
+        if self.fused_block_max_width is not None:
+            check.integer_at_least("fused_block_max_width", self.fused_block_max_width, 0)
 
     def _validate_label_types(self) -> None:
         weights = self.loss.effective_label_weights()

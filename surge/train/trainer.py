@@ -53,7 +53,7 @@ from surge import validation as check
 from surge.losses import LossSet
 from surge.models.surge import CheckpointError
 
-from .config import ConfigError, TrainConfig, config_to_dict
+from .config import TRAINING_BLOCK_MAX_WIDTH, ConfigError, TrainConfig, config_to_dict
 from .data import build_source, load_micro_batch, plan_step
 from .schedule import LRSchedule, is_backbone_parameter, parameter_groups
 
@@ -254,12 +254,16 @@ class Trainer:
             precision = "bf16" if self.device.type == "cuda" else "fp32"
         self.model.encoder.autocast_dtype = "bfloat16" if precision == "bf16" else None
         self.model.set_grad_checkpointing(config.grad_checkpointing)
-        if config.fused_block_max_width:
-            head = self.model.points_head
-            if not hasattr(head, "set_execution"):
+        head = self.model.points_head
+        is_nad = hasattr(head, "set_execution")
+        width = config.fused_block_max_width
+        if width is None:
+            width = TRAINING_BLOCK_MAX_WIDTH if is_nad else 0
+        if width:
+            if not is_nad:
                 raise ConfigError(f"fused_block_max_width applies to the NAD decoder; this model's is "
-                                  f"{type(head).__name__} (set it to 0)")
-            head.set_execution(dataclasses.replace(head.execution, block_max_width=config.fused_block_max_width))
+                                  f"{type(head).__name__} (leave it unset or set it to 0)")
+            head.set_execution(dataclasses.replace(head.execution, block_max_width=width))
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, config.optim), betas=tuple(config.optim.betas), eps=config.optim.eps,
             weight_decay=config.optim.weight_decay

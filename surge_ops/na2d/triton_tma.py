@@ -1,15 +1,18 @@
 """The ``triton-tma`` backend of ``na2d``: the Triton kernels on their Hopper main loop (TMA halo
 bands feeding wgmma, ``tma_kernels.py``), forward and backward. It runs where ``tma_refusal``
-allows (sm_90+, dilation 1, 16-bit or TF32, TMA-compatible views) and, until it has been timed
-against the other backends on a GPU, only when asked for by name."""
+allows (sm_90+, dilation 1, 16-bit or TF32, TMA-compatible views), only when asked for by name
+(``NAMED_ONLY`` says why)."""
 
 from __future__ import annotations
 
 from .._checks import Neighborhood
 from . import triton as na2d_triton
 
-NOT_MEASURED = ("the TMA main loop has not yet been timed against the CUDA and gather kernels on a GPU "
-                "(docs/kernels.md): it runs only when backend='triton-tma' is asked for")
+NAMED_ONLY = ("the TMA main loop takes about half the CUDA kernels' device time at the NAD stages (forward "
+              "0.081 against 0.154 ms at 512^2 x 1 bf16, H200) but about 0.12 ms more host time a call "
+              "(its tensor descriptors), so an eager call is slower below 512^2, and the decoder has not "
+              "been timed on it under CUDA graphs (docs/kernels.md): it runs only when "
+              "backend='triton-tma' is asked for")
 
 
 class TritonTmaBackend(na2d_triton.TritonBackend):
@@ -19,7 +22,7 @@ class TritonTmaBackend(na2d_triton.TritonBackend):
         return super().unsupported(q, k, v, nb, scale) or na2d_triton.tma_refusal(q, k, v, q, nb)
 
     def auto_refusal(self, q, *args) -> str | None:
-        return super().auto_refusal(q, *args) or NOT_MEASURED
+        return super().auto_refusal(q, *args) or NAMED_ONLY
 
     def forward(self, q, k, v, nb: Neighborhood, scale: float):
         return na2d_triton.forward(q, k, v, nb, scale, main_loop="tma")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from .._triton import dot_precision, interpreting
-from ..na2d.triton_tma import NOT_MEASURED
+from ..na2d.triton_tma import NAMED_ONLY
 from .triton import TritonBackend
 
 
@@ -30,7 +30,7 @@ class TritonTmaBackend(TritonBackend):
         return None
 
     def auto_refusal(self, x, weights, cfg) -> str | None:
-        return super().auto_refusal(x, weights, cfg) or NOT_MEASURED
+        return super().auto_refusal(x, weights, cfg) or NAMED_ONLY
 
 
 BACKEND = TritonTmaBackend()

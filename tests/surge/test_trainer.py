@@ -410,6 +410,26 @@ def test_fused_block_max_width_reaches_every_nad_block_and_is_refused_for_other_
         Trainer(config_from_dict(tiny_config(tmp_path / "conv", model=convstack, fused_block_max_width=256)))
 
 
+def test_fused_block_max_width_defaults_to_the_training_width_for_nad_only(tmp_path):
+    """Unset, a NAD trains with blocks up to TRAINING_BLOCK_MAX_WIDTH fused, 0 keeps the model's own
+    (inference) default, and another decoder is left alone instead of refused."""
+    from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
+    from surge.train.config import TRAINING_BLOCK_MAX_WIDTH
+
+    assert TRAINING_BLOCK_MAX_WIDTH != FUSED_BLOCK_MAX_WIDTH
+    for name, width, expected in (("unset", None, TRAINING_BLOCK_MAX_WIDTH), ("model", 0, FUSED_BLOCK_MAX_WIDTH)):
+        overrides = {} if width is None else {"fused_block_max_width": width}
+        trainer = Trainer(config_from_dict(tiny_config(tmp_path / name, **overrides)))
+        try:
+            assert {block.fused_block_max_width for block in trainer.model.points_head.blocks()} == {expected}, name
+        finally:
+            trainer.close()
+    nad = TINY_MODEL["points_head"]
+    convstack = {**TINY_MODEL, "points_head": {"type": "ConvStackL", "dim_in": nad["dim_in"], "dim_out": nad["dim_out"],
+                                               "embed_dim": nad["embed_dim"], "depth": 1}}
+    Trainer(config_from_dict(tiny_config(tmp_path / "conv", model=convstack))).close()
+
+
 def test_training_takes_its_protocols_and_logs_the_evaluation_one(tmp_path):
     values = tiny_config(tmp_path, steps=2, **{
         "loss.protocol": "surge",

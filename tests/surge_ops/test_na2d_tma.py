@@ -173,14 +173,14 @@ def test_public_op_by_name_with_autograd():
 
 def test_never_chosen_automatically_until_measured():
     from surge_ops.na2d.op import dispatcher
-    from surge_ops.na2d.triton_tma import NOT_MEASURED
+    from surge_ops.na2d.triton_tma import NAMED_ONLY
 
     q = torch.randn(1, 8, 8, 1, 16)
     nb = neighborhood(3, 1, False, (8, 8))
     assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
     assert dispatcher.get("triton-tma").auto_refusal(q.cuda() if torch.cuda.is_available() else q, q, q, nb, 1.0)
     if torch.cuda.is_available():
-        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == NOT_MEASURED
+        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == NAMED_ONLY
 
 
 def test_dilation_is_refused_by_name():
