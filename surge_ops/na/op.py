@@ -63,33 +63,35 @@ def check_inputs(query: Tensor, key: Tensor, value: Tensor, rank: int) -> None:
     if key.shape[: rank + 1] != query.shape[: rank + 1] or key.shape[-1] != D:
         raise InvalidValue("key", f"must match query {tuple(query.shape)} in batch, {layout(rank)} and head_dim", key,
                            shown=f"shape {tuple(key.shape)}")
-    if key.shape != value.shape:
-        raise InvalidValue("value", f"must have key's shape {tuple(key.shape)}", value,
+    if value.shape[:-1] != key.shape[:-1]:  # its head dim may differ (NATTEN's head_dim_v)
+        raise InvalidValue("value", f"must match key {tuple(key.shape)} in batch, {layout(rank)} and heads", value,
                            shown=f"shape {tuple(value.shape)}")
     _checks.at_least_one("query", H, "heads", query.shape)
     _checks.at_least_one("query", D, "head_dim", query.shape)
     _checks.at_least_one("key", key.shape[-2], "heads", key.shape)
+    _checks.at_least_one("value", value.shape[-1], "head_dim", value.shape)
     if H % key.shape[-2]:
         raise InvalidValue("key", f"must have a number of heads that divides query's {H}", key,
                            shown=f"{key.shape[-2]} heads")
 
 
-def check_additional(key: Tensor, additional_keys, additional_values) -> tuple[Tensor, Tensor] | None:
-    """NATTEN's rules: both or neither; ``[batch, n, heads_kv, head_dim]`` like key's batch, heads and
-    head dim, on its device and in its dtype. None for no additional token (n = 0 counts as none)."""
+def check_additional(key: Tensor, value: Tensor, additional_keys, additional_values) -> tuple[Tensor, Tensor] | None:
+    """NATTEN's rules: both or neither; keys ``[batch, n, heads_kv, head_dim]`` like key's batch, heads and
+    head dim, values the same with value's head dim, on key's device and in its dtype. None for no
+    additional token (n = 0 counts as none)."""
     if (additional_keys is None) != (additional_values is None):
         raise InvalidValue("additional_keys and additional_values", "must both be tensors or both be None",
                            shown=f"{type(additional_keys).__name__} and {type(additional_values).__name__}")
     tensors = {"additional_keys": additional_keys, "additional_values": additional_values}
-    B, H_kv, D = key.shape[0], key.shape[-2], key.shape[-1]
-    for name, t in tensors.items():
+    B, H_kv = key.shape[0], key.shape[-2]
+    for (name, t), (of, D) in zip(tensors.items(), (("key's", key.shape[-1]), ("value's", value.shape[-1]))):
         _checks.floating(t, name)
         if t.dim() != 4 or t.shape[0] != B or t.shape[2:] != (H_kv, D):
-            raise InvalidValue(name, f"must be [batch, n, heads_kv, head_dim] = [{B}, n, {H_kv}, {D}] (key's)", t,
+            raise InvalidValue(name, f"must be [batch, n, heads_kv, head_dim] = [{B}, n, {H_kv}, {D}] ({of})", t,
                                shown=f"shape {tuple(t.shape)}")
     _checks.same_device_dtype({"key": key, **tensors})
-    if additional_values.shape != additional_keys.shape:
-        raise InvalidValue("additional_values", f"must have additional_keys' shape {tuple(additional_keys.shape)}",
+    if additional_values.shape[1] != additional_keys.shape[1]:
+        raise InvalidValue("additional_values", f"must hold additional_keys' {additional_keys.shape[1]} tokens",
                            additional_values, shown=f"shape {tuple(additional_values.shape)}")
     return None if additional_keys.shape[1] == 0 else (additional_keys, additional_values)
 
@@ -97,9 +99,11 @@ def check_additional(key: Tensor, additional_keys, additional_values) -> tuple[T
 # ---- the general case's custom op ---------------------------------------------------------------
 
 
-def attention_fake(query, *rest):
-    """Outputs of an attention op: out like query, lse ``[B, *spatial, heads]`` in the accumulation dtype."""
-    return torch.empty_like(query), query.new_empty(query.shape[:-1], dtype=accumulation_dtype(query.dtype))
+def attention_fake(query, key, value, *rest):
+    """Outputs of an attention op: out like query with value's head dim, lse ``[B, *spatial, heads]`` in the
+    accumulation dtype."""
+    return (query.new_empty((*query.shape[:-1], value.shape[-1])),
+            query.new_empty(query.shape[:-1], dtype=accumulation_dtype(query.dtype)))
 
 
 def _forward(backend, tensors, config):
@@ -162,7 +166,7 @@ DOC = """{rank}-D neighborhood attention, a drop-in for ``natten.na{rank}d`` (NA
     order and defaults).
 
     ``query``/``key``/``value`` are ``[B, {layout}, heads, D]`` (key/value heads may divide query heads:
-    GQA/MQA). Each query attends to its ``kernel_size`` window (NATTEN's rule: shifted inward at the
+    GQA/MQA; value's head dim may differ, and the output takes it). Each query attends to its ``kernel_size`` window (NATTEN's rule: shifted inward at the
     borders; ``stride`` groups queries per axis, each group using its leader's window; ``dilation``;
     ``is_causal`` per axis; even kernels) and to every ``additional_keys``/``additional_values`` token
     (``[B, n, heads_kv, D]``), one softmax over both (NATTEN's log-sum-exp merge). ``kernel_size``,
@@ -194,7 +198,7 @@ def define(rank: int, dispatcher: Dispatcher, run_plain: Callable | None = None)
         check_inputs(query, key, value, rank)
         extra = None
         if additional_keys is not None or additional_values is not None:
-            extra = check_additional(key, additional_keys, additional_values)
+            extra = check_additional(key, value, additional_keys, additional_values)
         if (attention_kwargs is None and q_tile_shape is None and kv_tile_shape is None
                 and backward_q_tile_shape is None and backward_kv_tile_shape is None and backward_kv_splits is None
                 and backward_use_pt_reduction is False and run_persistent_kernel is True and kernel_schedule is None
@@ -208,19 +212,20 @@ def define(rank: int, dispatcher: Dispatcher, run_plain: Callable | None = None)
             check.boolean("return_lse", return_lse)
         empty = _checks.empty_batch(query)
         nb = None
-        if run_plain is not None and extra is None and type(stride) is int and stride == 1 \
-                and dilation is not None and is_causal is not None:
+        # the plain case (na2d's kernels) also needs value's head dim to be key's
+        plain = run_plain is not None and extra is None and value.shape[-1] == key.shape[-1]
+        if plain and type(stride) is int and stride == 1 and dilation is not None and is_causal is not None:
             nb = _checks.neighborhood(kernel_size, dilation, is_causal, query.shape[1:3])
         else:
             window = _checks.window(kernel_size, stride, dilation, is_causal, query.shape[1:-2])
-            if run_plain is not None and extra is None:
+            if plain:
                 nb = window.plain()
         scale = _checks.resolve_scale(scale, query.shape[-1])
         if nb is not None:  # the plain case
             args = (query, key, value, nb, scale)
         else:
             if extra is None:  # no additional token: n = 0 of them (the custom op's schema has no optional tensor)
-                extra = tuple(query.new_empty(query.shape[0], 0, *key.shape[-2:]) for _ in range(2))
+                extra = tuple(query.new_empty(query.shape[0], 0, *t.shape[-2:]) for t in (key, value))
             args = (query, key, value, window, scale, *extra)
         chosen, natten_options = choose(dispatcher, backend, args, empty)
         if options and chosen.name != "natten":

@@ -129,7 +129,7 @@ def _flat(t: torch.Tensor) -> torch.Tensor:
 def na_reference(q, k, v, window: Window, scale: float, extra_keys=None, extra_values=None):
     """Neighborhood attention, differentiable through autograd. Returns (out, lse).
 
-    ``out`` has q's shape and dtype; ``lse`` is the natural log-sum-exp of the scaled scores (window and
+    ``out`` has q's shape (with v's head dim) and dtype; ``lse`` is the natural log-sum-exp of the scaled scores (window and
     extra keys), ``[B, *spatial, heads]``, in fp32 (float64 for float64 inputs). Arguments are already
     checked (see :func:`surge_ops.na2d`); ``extra_keys``/``extra_values`` are None or ``[B, n, H_kv, D]``.
     """
@@ -137,7 +137,7 @@ def na_reference(q, k, v, window: Window, scale: float, extra_keys=None, extra_v
     qf, kf, vf = _flat(q), _flat(k), _flat(v)
     extra_v = None if extra_values is None else extra_values.to(accumulation_dtype(v.dtype))
     outs, lses = [], []
-    for queries, flat, valid in query_chunks(spatial, window, 4 * k.shape[-1] * k.shape[-2], q.device):
+    for queries, flat, valid in query_chunks(spatial, window, 4 * max(k.shape[-1], v.shape[-1]) * k.shape[-2], q.device):
         Q = queries.stop - queries.start
         k_windows, v_windows = gather_windows(kf, flat, Q), gather_windows(vf, flat, Q)
         _, probs, lse = softmax_weights(qf[:, queries], k_windows, valid, scale, extra_keys)
@@ -145,9 +145,10 @@ def na_reference(q, k, v, window: Window, scale: float, extra_keys=None, extra_v
         out = torch.einsum("bqhgk,bqkhd->bqhgd", probs[..., :K], v_windows)
         if extra_v is not None:
             out = out + torch.einsum("bqhgn,bnhd->bqhgd", probs[..., K:], extra_v)
-        outs.append(out.reshape(qf[:, queries].shape))
+        outs.append(out.reshape(*qf[:, queries].shape[:-1], v.shape[-1]))
         lses.append(lse.reshape(qf[:, queries].shape[:-1]))
-    return torch.cat(outs, 1).view(q.shape).to(q.dtype), torch.cat(lses, 1).view(q.shape[:-1])
+    out_shape = (*q.shape[:-1], v.shape[-1])
+    return torch.cat(outs, 1).view(out_shape).to(q.dtype), torch.cat(lses, 1).view(q.shape[:-1])
 
 
 def na_reference_backward(grad_out, q, k, v, window: Window, scale: float, extra_keys=None, extra_values=None):
@@ -160,17 +161,17 @@ def na_reference_backward(grad_out, q, k, v, window: Window, scale: float, extra
     qf, kf, vf, gf = _flat(q), _flat(k), _flat(v), _flat(grad_out)
     dq = empty(qf.shape, acc, q.device)
     dk = torch.zeros(kf.shape, dtype=acc, device=q.device)
-    dv = torch.zeros_like(dk)
+    dv = torch.zeros(vf.shape, dtype=acc, device=q.device)
     has_extra = extra_keys is not None
     if has_extra:
         extra_k, extra_v = extra_keys.to(acc), extra_values.to(acc)
         d_extra_k, d_extra_v = torch.zeros_like(extra_k), torch.zeros_like(extra_v)
     kv_shape = k.shape[-2:]
-    for queries, flat, valid in query_chunks(spatial, window, 4 * k.shape[-1] * k.shape[-2], q.device):
+    for queries, flat, valid in query_chunks(spatial, window, 4 * max(k.shape[-1], v.shape[-1]) * k.shape[-2], q.device):
         Q = queries.stop - queries.start
         k_windows, v_windows = gather_windows(kf, flat, Q), gather_windows(vf, flat, Q)
         grouped_q, probs, _ = softmax_weights(qf[:, queries], k_windows, valid, scale, extra_keys)
-        grouped_dout = gf[:, queries].to(acc).view(grouped_q.shape)
+        grouped_dout = gf[:, queries].to(acc).view(*grouped_q.shape[:-1], v.shape[-1])
         K = k_windows.shape[2]
         dprobs = torch.einsum("bqhgd,bqkhd->bqhgk", grouped_dout, v_windows)
         if has_extra:
@@ -185,7 +186,7 @@ def na_reference_backward(grad_out, q, k, v, window: Window, scale: float, extra
         dk_windows = torch.einsum("bqhgk,bqhgd->bqkhd", dscores[..., :K], grouped_q) * scale
         dv_windows = torch.einsum("bqhgk,bqhgd->bqkhd", probs[..., :K], grouped_dout)
         dk.index_add_(1, flat, dk_windows.reshape(q.shape[0], flat.numel(), *kv_shape))
-        dv.index_add_(1, flat, dv_windows.reshape(q.shape[0], flat.numel(), *kv_shape))
+        dv.index_add_(1, flat, dv_windows.reshape(q.shape[0], flat.numel(), *v.shape[-2:]))
     grads = (dq.view(q.shape).to(q.dtype), dk.view(k.shape).to(k.dtype), dv.view(v.shape).to(v.dtype))
     if has_extra:
         grads += (d_extra_k.to(extra_keys.dtype), d_extra_v.to(extra_values.dtype))

@@ -183,8 +183,11 @@ def backward(grad_out, q, k, v, out, lse, window: Window, scale: float, extra_ke
     return dq, dk, dv, (d_extra_keys * scale).to(extra_keys.dtype), d_extra_values.to(extra_values.dtype)
 
 
-def shape_refusal(q, window: Window) -> str | None:
+def shape_refusal(q, v) -> str | None:
     head_dim = q.shape[-1]
+    if v.shape[-1] != head_dim:
+        return (f"the Triton kernels need value's head_dim to be key's ({head_dim}), got {v.shape[-1]}; "
+                "the torch reference and natten take it")
     if head_dim not in HEAD_DIMS:
         return f"head_dim {head_dim} is not one of {HEAD_DIMS}"
     if q.dtype not in DTYPES:
@@ -201,7 +204,7 @@ class TritonBackend(Backend):
         return triton_unavailable()
 
     def unsupported(self, q, k, v, nb, scale, extra_keys=None, extra_values=None) -> str | None:
-        return device_refusal(q) or shape_refusal(q, Window.of(nb))
+        return device_refusal(q) or shape_refusal(q, v)
 
     def auto_refusal(self, q, *args) -> str | None:
         return interpreter_refusal(q)

@@ -44,7 +44,8 @@ def dense_mask(spatial, kernel_size, stride, dilation, is_causal) -> torch.Tenso
 
 def dense_na(q, k, v, kernel_size, stride=None, dilation=None, is_causal=None, scale=None,
              additional_keys=None, additional_values=None):
-    """(out, lse) in float64 for ``[B, *spatial, H, D]`` tensors; per-axis tuples; kv heads may divide q heads.
+    """(out, lse) in float64 for ``[B, *spatial, H, D]`` tensors (value's head dim may differ); per-axis
+    tuples; kv heads may divide q heads.
     lse is the natural log-sum-exp, ``[B, *spatial, H]``."""
     B, *spatial, H, D = q.shape
     rank = len(spatial)
@@ -65,4 +66,4 @@ def dense_na(q, k, v, kernel_size, stride=None, dilation=None, is_causal=None, s
     scores = scores.masked_fill(~mask.to(q.device), float("-inf"))
     out = torch.einsum("bhqk,bkhd->bqhd", torch.softmax(scores, -1), vf)
     lse = torch.logsumexp(scores, -1).transpose(1, 2)
-    return out.reshape(q.shape), lse.reshape(B, *spatial, H)
+    return out.reshape(B, *spatial, H, v.shape[-1]), lse.reshape(B, *spatial, H)

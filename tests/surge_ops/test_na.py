@@ -34,7 +34,7 @@ needs_natten = pytest.mark.skipif(not NATTEN, reason="needs natten")
 def random_case(rng: random.Random, rank: int | None = None, small: bool = True) -> dict:
     """One random problem over the argument space: rank, per-axis kernel (even ones too), stride
     1..kernel, dilation, causal axes, a map that fits (sizes of no particular divisibility), GQA/MQA
-    heads, head dims 16-128, 0-16 additional tokens."""
+    heads, head dims 16-128 (value's the same, or another: NATTEN's head_dim_v), 0-16 additional tokens."""
     rank = rank or rng.choice([1, 2, 3])
     kernels = {1: [2, 3, 4, 5, 7, 8, 9, 13], 2: [2, 3, 4, 5, 6, 7], 3: [2, 3, 4]}[rank]
     kernel = tuple(rng.choice(kernels) for _ in range(rank))
@@ -48,12 +48,13 @@ def random_case(rng: random.Random, rank: int | None = None, small: bool = True)
     return dict(rank=rank, batch=rng.randint(1, 2), heads=heads, kv_heads=kv_heads,
                 dim=rng.choice([16, 32, 64, 128] if small else [16, 32, 64, 128]), spatial=spatial,
                 kernel=kernel, stride=stride, dilation=dilation, causal=causal,
-                extra=rng.choice([0, 0, 1, 2, 5, 16]), scale=rng.choice([None, None, 0.3, 0.0]))
+                extra=rng.choice([0, 0, 1, 2, 5, 16]), scale=rng.choice([None, None, 0.3, 0.0]),
+                value_dim=rng.choice([None, None, None, 8, 48]))  # None: value's head dim is the key's
 
 
 def case_id(c: dict) -> str:
     return ("r{rank}s{spatial}k{kernel}t{stride}d{dilation}c{causal}h{heads}/{kv_heads}D{dim}n{extra}"
-            .format(**c).replace(" ", ""))
+            .format(**c).replace(" ", "") + (f"Dv{c['value_dim']}" if c.get("value_dim") else ""))
 
 
 def make_inputs(case: dict, dtype=torch.float64, seed: int = 0, requires_grad: bool = False):
@@ -64,10 +65,11 @@ def make_inputs(case: dict, dtype=torch.float64, seed: int = 0, requires_grad: b
     def rand(*shape):
         return torch.randn(*shape, generator=g, dtype=dtype).requires_grad_(requires_grad)
 
+    Dv = case.get("value_dim") or D
     q = rand(B, *spatial, case["heads"], D)
-    k, v = rand(B, *spatial, case["kv_heads"], D), rand(B, *spatial, case["kv_heads"], D)
+    k, v = rand(B, *spatial, case["kv_heads"], D), rand(B, *spatial, case["kv_heads"], Dv)
     n = case["extra"]
-    extra = (rand(B, n, case["kv_heads"], D), rand(B, n, case["kv_heads"], D)) if n else (None, None)
+    extra = (rand(B, n, case["kv_heads"], D), rand(B, n, case["kv_heads"], Dv)) if n else (None, None)
     return q, k, v, *extra
 
 
@@ -153,7 +155,8 @@ def natten_call(rank, *args, **kwargs):
         return getattr(natten, f"na{rank}d")(*args, **kwargs)
 
 
-NATTEN_SWEEP = [dict(random_case(random.Random(500 + i)), scale=random.Random(i).choice([None, 0.3]))
+# natten's CPU backend (flex attention) needs value's head dim to be key's
+NATTEN_SWEEP = [dict(random_case(random.Random(500 + i)), scale=random.Random(i).choice([None, 0.3]), value_dim=None)
                 for i in range(60)]
 
 
@@ -189,7 +192,7 @@ def test_matches_natten_bf16(case):
 def test_natten_backend_delegates_everything(rank):
     """backend='natten' runs natten itself with the call's stride, additional tokens and return_lse."""
     case = random_case(random.Random(900 + rank), rank)
-    case.update(extra=4, scale=0.25)
+    case.update(extra=4, scale=0.25, value_dim=None)
     tensors = make_inputs(case, torch.float32, seed=5)
     out, lse = OPS[rank](*positional(case, *tensors), backend="natten", return_lse=True)
     want_out, want_lse = oracle(case, *(t.double() for t in tensors))
@@ -265,6 +268,36 @@ def test_the_kernels_that_take_the_general_case_and_those_that_say_why_not():
     assert set(report) >= {"na1d", "na2d", "na3d"} and "no na3d yet" in report["na3d"]["cuda"]
 
 
+@pytest.mark.parametrize("rank", [1, 2, 3])
+def test_value_head_dim_may_differ_from_keys(rank):
+    """NATTEN's head_dim_v: out takes value's head dim; values, lse and gradients equal the float64 oracle
+    with stride, GQA and additional tokens; the kernels refuse it by name (they need one head dim) and
+    a plain-looking na2d call with it leaves the 2-D kernels for the general path."""
+    case = random_case(random.Random(70 + rank), rank)
+    case.update(extra=3, heads=4, kv_heads=2, dim=16, value_dim=40, scale=None)
+    q, k, v, ak, av = make_inputs(case, requires_grad=True)
+    out, lse = OPS[rank](*positional(case, q, k, v, ak, av), return_lse=True)
+    want_out, want_lse = oracle(case, q, k, v, ak, av)
+    assert out.shape == (*q.shape[:-1], 40)
+    torch.testing.assert_close(out, want_out, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(lse, want_lse, rtol=1e-10, atol=1e-10)
+    cotangent = torch.randn_like(out)
+    grads = torch.autograd.grad(out, (q, k, v, ak, av), cotangent)
+    want = torch.autograd.grad(want_out, (q, k, v, ak, av), cotangent)
+    for name, got, expected in zip(("q", "k", "v", "ak", "av"), grads, want):
+        assert got.shape == expected.shape, name
+        torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-9, msg=name)
+    window = Window(case["kernel"], case["stride"], case["dilation"], case["causal"])
+    qf, kf, vf = (t.detach().float() for t in (q, k, v))
+    args = (qf, kf, vf, window, 0.3, *(t.new_zeros(t.shape[0], 0, *t.shape[-2:]) for t in (kf, vf)))
+    reason = na_op.DISPATCHERS[rank].get("triton").unsupported(*args)
+    assert reason.startswith("the Triton kernels need value's head_dim to be key's (16), got 40"), reason
+    if rank == 2:
+        q2, k2, v2 = (t.detach() for t in (q, k, v))
+        plain = na2d(q2, k2, v2, 3)
+        torch.testing.assert_close(plain, dense_na(q2, k2, v2, (3, 3))[0], rtol=1e-10, atol=1e-10)
+
+
 @needs_triton
 def test_explicit_triton_runs_a_general_call():
     """backend="triton" on a strided call runs the general kernels (no fallback): the reference's result."""
@@ -315,8 +348,8 @@ def test_eager_path_and_general_custom_op_agree(monkeypatch):
     calls = []
     custom_op = na_op.na_forward
     monkeypatch.setattr(na_op, "na_forward", lambda *args: calls.append(args) or custom_op(*args))
-    cotangent = torch.randn(q.shape, dtype=q.dtype)
     eager = na2d(*positional(case, q, k, v, ak, av))
+    cotangent = torch.randn_like(eager)
     eager_grads = torch.autograd.grad(eager, (q, k, v, ak, av), cotangent)
     assert calls == []
     monkeypatch.setattr(_dispatch, "_MODE_PROBES", None)
@@ -334,7 +367,7 @@ def test_opcheck_general_forward_and_backward(rank, extra):
     case.update(extra=extra, dim=16)
     q, k, v, ak, av = make_inputs(case, torch.float32)
     if ak is None:
-        ak, av = (q.new_zeros(q.shape[0], 0, *k.shape[-2:]) for _ in range(2))
+        ak, av = (q.new_zeros(q.shape[0], 0, *t.shape[-2:]) for t in (k, v))
     params = (list(case["kernel"]), list(case["stride"]), list(case["dilation"]), list(case["causal"]), 0.3, "torch")
     tensors = (q, k, v, ak, av)
     torch.library.opcheck(na_op.na_forward, (*(t.clone().requires_grad_() for t in tensors), *params))
@@ -458,7 +491,11 @@ BAD = [
     (2, {"additional_keys": extra(heads=1), "additional_values": extra(heads=1)}, ValueError,
      r"additional_keys must be \[batch, n, heads_kv, head_dim\] = \[1, n, 2, 8\] \(key's\)"),
     (2, {"additional_keys": extra(), "additional_values": extra(n=4)}, ValueError,
-     r"additional_values must have additional_keys' shape \(1, 3, 2, 8\)"),
+     r"additional_values must hold additional_keys' 3 tokens, got shape \(1, 4, 2, 8\)"),
+    (2, {"additional_keys": extra(), "additional_values": extra(dim=4)}, ValueError,
+     r"additional_values must be \[batch, n, heads_kv, head_dim\] = \[1, n, 2, 8\] \(value's\)"),
+    (2, {"value": torch.randn(1, 8, 8, 1, 8)}, ValueError, r"value must match key \(1, 8, 8, 2, 8\) in batch, X, Y and heads"),
+    (1, {"value": torch.randn(1, 8, 2, 0)}, ValueError, r"value must have head_dim >= 1, got shape \(1, 8, 2, 0\)"),
     (2, {"additional_keys": extra(dtype=torch.float64), "additional_values": extra(dtype=torch.float64)}, TypeError,
      "additional_keys must have key's dtype torch.float32"),
     (2, {"additional_keys": [1.0], "additional_values": extra()}, TypeError, "additional_keys must be a torch.Tensor"),

@@ -271,9 +271,11 @@ def test_error_wrong_rank():
 
 
 def test_error_key_value_shape_mismatch():
+    """value must match key but in its head dim (NATTEN's head_dim_v, test_na.py), which may differ."""
     q, k, v = qkv()
-    with pytest.raises(ValueError, match="value must have key's shape"):
-        na2d(q, k, v[..., :4], 3)
+    with pytest.raises(ValueError, match="value must match key .* in batch, X, Y and heads"):
+        na2d(q, k, v[:, :, :9], 3)
+    assert na2d(q, k, v[..., :4], 3).shape == (*q.shape[:-1], 4)
 
 
 def test_error_query_key_shape_mismatch():

@@ -73,7 +73,7 @@ CASES = [
     ("na2d", "dtype", replace("query", lambda a: a["query"].long()), TypeError, "query must be a floating-point tensor, got dtype torch.int64"),
     ("na2d", "dtype", replace("value", lambda a: a["value"].double()), TypeError, "value must have query's dtype torch.float32, got torch.float64"),
     ("na2d", "shape", replace("query", lambda a: a["query"][0]), ValueError, r"query must be \[batch, X, Y, heads, head_dim\] \(5-D\), got shape \(7, 9, 2, 8\)"),
-    ("na2d", "shape", replace("value", lambda a: a["value"][..., :4]), ValueError, r"value must have key's shape \(1, 7, 9, 2, 8\), got shape \(1, 7, 9, 2, 4\)"),
+    ("na2d", "shape", replace("value", lambda a: a["value"][..., :1, :]), ValueError, r"value must match key \(1, 7, 9, 2, 8\) in batch, X, Y and heads, got shape \(1, 7, 9, 1, 8\)"),
     ("na2d", "shape", lambda a: {n: a[n][:, :6] for n in ("key", "value")}, ValueError, r"key must match query \(1, 7, 9, 2, 8\)"),
     ("na2d", "shape", replace("key", lambda a: a["key"][:, :6]), ValueError, r"key must match query \(1, 7, 9, 2, 8\) .*got shape \(1, 6, 9, 2, 8\)"),
     ("na2d", "shape", lambda a: {n: a[n][..., :0] for n in ("query", "key", "value")}, ValueError, r"query must have head_dim >= 1, got shape \(1, 7, 9, 2, 0\)"),
