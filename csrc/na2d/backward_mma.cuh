@@ -15,14 +15,14 @@ void backward_mma_typed(const Problem& p, const BackwardViews& v) {
   const BackwardArgs args{v.q, v.k, v.v, v.grad_out, v.lse, v.delta, v.stats, v.dq, v.dk, v.dv, p.g};
   const size_t tile = static_cast<size_t>(2 * kTile * kTile) * S::kStride;
 
-  const int key_slots = round_up(max_key_cols(p.g.ky), kChunk);
+  const int key_slots = round_up(max_key_count(p.g.ky, p.g.sy), kChunk);
   const size_t dq_smem = tile + static_cast<size_t>(kStages) * 2 * key_slots * S::kStride;
   auto dq = dq_kernel<T, GradT, D>;
   allow_dynamic_smem(dq, dq_smem);
   dq<<<tile_grid(p.g, p.g.heads), kThreads, dq_smem, p.stream>>>(args);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 
-  const int query_slots = round_up(max_query_cols(p.g.ky, p.max_group_y), kChunk);
+  const int query_slots = round_up(max_query_count(p.g.ky, p.g.sy, p.max_group_y), kChunk);
   const size_t dkdv_smem = tile + static_cast<size_t>(kStages) * (2 * query_slots * S::kStride + 2 * query_slots * sizeof(float));
   auto dkdv = dkdv_kernel<T, GradT, D>;
   allow_dynamic_smem(dkdv, dkdv_smem);

@@ -10,13 +10,13 @@ void backward_simt_typed(const Problem& p, const BackwardViews& v) {
   using S = simt::Shape<T, D>;
   const simt::BackwardArgs args{v.q, v.k, v.v, v.grad_out, v.lse, v.delta, v.stats, v.dq, v.dk, v.dv, p.g};
 
-  const size_t dq_smem = static_cast<size_t>(kStages) * 2 * max_key_cols(p.g.ky) * S::kStride;
+  const size_t dq_smem = static_cast<size_t>(kStages) * 2 * max_key_count(p.g.ky, p.g.sy) * S::kStride;
   auto dq = simt::dq_kernel<T, GradT, D>;
   allow_dynamic_smem(dq, dq_smem);
   dq<<<tile_grid(p.g, p.g.heads), S::kThreads, dq_smem, p.stream>>>(args);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 
-  const int query_cols = max_query_cols(p.g.ky, p.max_group_y);
+  const int query_cols = max_query_count(p.g.ky, p.g.sy, p.max_group_y);
   const int stat_slots = (query_cols + 3) & ~3;
   const size_t dkdv_smem = static_cast<size_t>(kStages) * (2 * query_cols * S::kStride + 2 * stat_slots * sizeof(float));
   auto dkdv = simt::dkdv_kernel<T, GradT, D>;

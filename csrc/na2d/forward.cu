@@ -11,7 +11,7 @@ inline int round_up(int x, int m) { return (x + m - 1) / m * m; }
 template <typename T, int D>
 void forward_simt(const Problem& p, const ForwardViews& v) {
   using S = simt::Shape<T, D>;
-  const size_t smem = static_cast<size_t>(kStages) * 2 * max_key_cols(p.g.ky) * S::kStride;
+  const size_t smem = static_cast<size_t>(kStages) * 2 * max_key_count(p.g.ky, p.g.sy) * S::kStride;
   auto kernel = simt::forward_kernel<T, D>;
   allow_dynamic_smem(kernel, smem);
   const simt::ForwardArgs args{v.q, v.k, v.v, v.out, v.lse, v.stats, p.g};
@@ -22,7 +22,7 @@ void forward_simt(const Problem& p, const ForwardViews& v) {
 template <typename T, int D>
 void forward_mma(const Problem& p, const ForwardViews& v) {
   using S = mma::Shape<T, D>;
-  const int slots = round_up(max_key_cols(p.g.ky), mma::kChunk);
+  const int slots = round_up(max_key_count(p.g.ky, p.g.sy), mma::kChunk);
   const size_t smem = static_cast<size_t>(kTile * kTile) * S::kStride + static_cast<size_t>(kStages) * 2 * slots * S::kStride;
   auto kernel = mma::forward_kernel<T, D>;
   allow_dynamic_smem(kernel, smem);

@@ -1,14 +1,13 @@
-// Neighbourhood geometry shared by every na2d kernel: NATTEN's window rule per axis (windows shifted
-// inward at the borders, dilation groups), its inverse (which queries see a key), tile decoding and the
-// strided token views the kernels read and write.
+// Neighbourhood geometry shared by every na2d kernel: the problem (dilation groups, NATTEN's window rule
+// per axis from window.h), tile decoding and the strided token views the kernels read and write.
 #pragma once
 
 #include "common/common.cuh"
+#include "na2d/window.h"
 
 namespace surge::na2d {
 
 // Tokens are 8 x 8 tiles in dilation-group coordinates: one CTA = one tile of one (batch, head, group).
-constexpr int kTile = 8;
 constexpr int kMaxKernel = limits::kMaxKernel;
 
 // [B, X, Y, H, D] with the head dim contiguous; strides in elements.
@@ -30,6 +29,7 @@ struct RowStats {
 struct Geometry {
   int batch, X, Y, heads, kv_heads;
   int kx, ky, dx, dy;
+  int sx, sy;            // query stride (NATTEN's): a group of sx x sy queries shares its leader's window
   int tiles_x, tiles_y;  // tiles per dilation group (the largest group) along each axis
   float scale;           // softmax scale
   float scale_log2;      // scale * log2(e): scores live in the log2 domain
@@ -37,20 +37,6 @@ struct Geometry {
 
 __host__ __device__ __forceinline__ int group_length(int length, int dilation, int group) {
   return (length - group + dilation - 1) / dilation;
-}
-
-// First key of the window of in-group query i (NATTEN, non-causal): every query sees exactly `kernel` keys.
-__device__ __forceinline__ int window_start(int i, int group_len, int kernel) {
-  return min(max(i - kernel / 2, 0), group_len - kernel);
-}
-
-// The queries whose windows hold in-group key c form the contiguous range [first_query, last_query].
-__device__ __forceinline__ int first_query(int c, int group_len, int kernel) {
-  return c - kernel + 1 <= 0 ? 0 : c - kernel + 1 + kernel / 2;
-}
-
-__device__ __forceinline__ int last_query(int c, int group_len, int kernel) {
-  return c >= group_len - kernel ? group_len - 1 : min(c + kernel / 2, group_len - 1);
 }
 
 // One axis of a CTA's tile: dilation group, its length, and the tile's first in-group index.

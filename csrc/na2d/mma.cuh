@@ -218,8 +218,8 @@ __global__ void __launch_bounds__(kThreads) forward_kernel(ForwardArgs a) {
   const WarpRows w = warp_rows(t, warp);
   int win_x[2];
 #pragma unroll
-  for (int r = 0; r < 2; ++r) win_x[r] = window_start(w.i[r], t.x.length, g.kx);
-  const int win_y = window_start(w.j, t.y.length, g.ky) - span.col0;
+  for (int r = 0; r < 2; ++r) win_x[r] = window_start(w.i[r], t.x.length, g.kx, g.sx);
+  const int win_y = window_start(w.j, t.y.length, g.ky, g.sy) - span.col0;
 
   Fragments<T, D> qf;
   float acc[S::kTiles][4];
@@ -328,12 +328,12 @@ __global__ void __launch_bounds__(kThreads) dq_kernel(BackwardArgs a) {
   float lse2[2], delta[2];
 #pragma unroll
   for (int r = 0; r < 2; ++r) {
-    win_x[r] = window_start(w.i[r], t.x.length, g.kx);
+    win_x[r] = window_start(w.i[r], t.x.length, g.kx, g.sx);
     const int64_t stat = stat_index(a.stats, t.batch, t.x.group + g.dx * w.i[r], t.y.group + g.dy * w.j, t.head);
     lse2[r] = a.lse[stat] * kLog2e;
     delta[r] = a.delta[stat];
   }
-  const int win_y = window_start(w.j, t.y.length, g.ky) - span.col0;
+  const int win_y = window_start(w.j, t.y.length, g.ky, g.sy) - span.col0;
 
   Fragments<T, D> qf, of;
   float acc[S::kTiles][4];
@@ -424,7 +424,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(BackwardArgs a) {
       load_a_fragments<T, D>(vf, tile + kTile * kTile * S::kStride, warp);
     }
     const int row = span.row0 + step % span.rows;
-    const int wx = window_start(row, t.x.length, g.kx);
+    const int wx = window_start(row, t.x.length, g.kx, g.sx);
     bool row_used[2];
 #pragma unroll
     for (int r = 0; r < 2; ++r) row_used[r] = w.i[r] >= wx && w.i[r] < wx + g.kx;
@@ -444,7 +444,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(BackwardArgs a) {
           // Both accumulator rows (keys) of the lane share its query column; row r is element 2r + h.
           const int col = ch * kChunk + chunk_col(n, h);
           const int staged = min(col, span.cols - 1);
-          const int start = window_start(span.col0 + staged, t.y.length, g.ky);
+          const int start = window_start(span.col0 + staged, t.y.length, g.ky, g.sy);
           const bool col_ok = col < span.cols && w.j >= start && w.j < start + g.ky;
           const float lse2 = lse[staged] * kLog2e, dl = delta[staged];
 #pragma unroll

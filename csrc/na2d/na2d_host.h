@@ -14,9 +14,12 @@ TokenView token_view(const at::Tensor& t);
 MutableTokenView mutable_token_view(at::Tensor& t);
 RowStats row_stats(const at::Tensor& stats);
 
-// Validates kernel_size / dilation against the map and fills the launch geometry.
-Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef kernel_size, at::IntArrayRef dilation,
-                     double scale, bool allow_tf32);
+// Validates kernel_size / stride / dilation against the map and fills the launch geometry.
+Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef kernel_size, at::IntArrayRef stride,
+                     at::IntArrayRef dilation, double scale, bool allow_tf32);
+
+// Every query its own window (the fused NAD attention core).
+inline constexpr int64_t kUnitStride[2] = {1, 1};
 void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v);
 
 // (out [B, X, Y, H, D] contiguous, lse [B, X, Y, H] fp32).

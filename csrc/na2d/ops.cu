@@ -39,9 +39,10 @@ RowStats row_stats(const at::Tensor& stats) {
   return RowStats{stats.stride(0), stats.stride(1), stats.stride(2)};
 }
 
-Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef kernel_size,
+Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef kernel_size, at::IntArrayRef stride,
                      at::IntArrayRef dilation, double scale, bool allow_tf32) {
-  TORCH_CHECK(kernel_size.size() == 2 && dilation.size() == 2, "kernel_size and dilation must be pairs");
+  TORCH_CHECK(kernel_size.size() == 2 && stride.size() == 2 && dilation.size() == 2,
+              "kernel_size, stride and dilation must be pairs");
   Problem p;
   Geometry& g = p.g;
   g.batch = static_cast<int>(q.size(0));
@@ -53,11 +54,15 @@ Problem make_problem(const at::Tensor& q, const at::Tensor& k, at::IntArrayRef k
   g.ky = static_cast<int>(kernel_size[1]);
   g.dx = static_cast<int>(dilation[0]);
   g.dy = static_cast<int>(dilation[1]);
+  g.sx = static_cast<int>(stride[0]);
+  g.sy = static_cast<int>(stride[1]);
   TORCH_CHECK(g.kx >= 2 && g.ky >= 2 && g.kx <= kMaxKernel && g.ky <= kMaxKernel,
               "na2d (cuda): kernel_size must be in [2, ", kMaxKernel, "], got ", kernel_size);
   TORCH_CHECK(g.dx >= 1 && g.dy >= 1 && g.kx * g.dx <= g.X && g.ky * g.dy <= g.Y,
               "na2d (cuda): kernel_size * dilation must fit the map, got kernel_size ", kernel_size, ", dilation ",
               dilation, " for a ", g.X, " x ", g.Y, " map");
+  TORCH_CHECK(g.sx >= 1 && g.sy >= 1 && g.sx <= g.kx && g.sy <= g.ky,
+              "na2d (cuda): stride must be in [1, kernel_size], got stride ", stride, ", kernel_size ", kernel_size);
   TORCH_CHECK(g.heads % g.kv_heads == 0, "na2d (cuda): kv heads must divide query heads");
   TORCH_CHECK(g.batch <= limits::kMaxGrid && g.heads <= limits::kMaxGrid, "na2d (cuda): batch and heads must be <= ",
               limits::kMaxGrid);
@@ -116,25 +121,25 @@ void backward_into(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
 namespace {
 
 std::tuple<at::Tensor, at::Tensor> na2d_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                            at::IntArrayRef kernel_size, at::IntArrayRef dilation, double scale,
-                                            bool allow_tf32) {
+                                            at::IntArrayRef kernel_size, at::IntArrayRef stride,
+                                            at::IntArrayRef dilation, double scale, bool allow_tf32) {
   check_inputs(q, k, v);
   const c10::DeviceGuard guard(q.device());
-  const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
+  const Problem p = make_problem(q, k, kernel_size, stride, dilation, scale, allow_tf32);
   return forward_into_new(q, k, v, p);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> na2d_bwd(const at::Tensor& grad_out, const at::Tensor& q,
                                                         const at::Tensor& k, const at::Tensor& v,
                                                         const at::Tensor& out, const at::Tensor& lse,
-                                                        at::IntArrayRef kernel_size, at::IntArrayRef dilation,
-                                                        double scale, bool allow_tf32) {
+                                                        at::IntArrayRef kernel_size, at::IntArrayRef stride,
+                                                        at::IntArrayRef dilation, double scale, bool allow_tf32) {
   check_inputs(q, k, v);
   check_token_tensor(out, "out");
   check_token_tensor(grad_out, "grad_out");
   TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(), "grad_out and out must match query");
   const c10::DeviceGuard guard(q.device());
-  const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
+  const Problem p = make_problem(q, k, kernel_size, stride, dilation, scale, allow_tf32);
   at::Tensor dq = new_output(q.sizes(), q.options());
   at::Tensor dk = new_output(k.sizes(), k.options());
   at::Tensor dv = new_output(v.sizes(), v.options());
@@ -148,11 +153,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> na2d_bwd(const at::Tensor& grad_o
 
 TORCH_LIBRARY_FRAGMENT(surge_ops_C, m) {
   m.def(
-      "na2d_fwd(Tensor query, Tensor key, Tensor value, int[] kernel_size, int[] dilation, float scale, "
-      "bool allow_tf32) -> (Tensor, Tensor)");
+      "na2d_fwd(Tensor query, Tensor key, Tensor value, int[] kernel_size, int[] stride, int[] dilation, "
+      "float scale, bool allow_tf32) -> (Tensor, Tensor)");
   m.def(
       "na2d_bwd(Tensor grad_out, Tensor query, Tensor key, Tensor value, Tensor out, Tensor lse, int[] kernel_size, "
-      "int[] dilation, float scale, bool allow_tf32) -> (Tensor, Tensor, Tensor)");
+      "int[] stride, int[] dilation, float scale, bool allow_tf32) -> (Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(surge_ops_C, CUDA, m) {

@@ -222,7 +222,7 @@ std::tuple<at::Tensor, at::Tensor> qknorm_rope_fwd(const at::Tensor& qkv, const 
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   const at::Tensor v = slot(f.qkv, f, 2);
   auto [q, k] = normalize_and_rotate(f);
-  const Problem p = make_problem(q, k, kernel_size, dilation, scale, allow_tf32);
+  const Problem p = make_problem(q, k, kernel_size, kUnitStride, dilation, scale, allow_tf32);
   auto [out, lse] = forward_into_new(q, k, v, p);
   return {out.view({f.B, f.X, f.Y, f.heads * f.D}), lse};
 }
@@ -236,7 +236,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> qknorm_ro
   const Fused f = make_fused(qkv, qw, qb, kw, kb, freqs, heads, eps);
   auto [qn, kn] = normalize_and_rotate(f);
   const at::Tensor v = slot(f.qkv, f, 2);
-  const Problem p = make_problem(qn, kn, kernel_size, dilation, scale, allow_tf32);
+  const Problem p = make_problem(qn, kn, kernel_size, kUnitStride, dilation, scale, allow_tf32);
 
   at::Tensor dqkv = new_output(f.qkv.sizes(), f.qkv.options());
   at::Tensor dq_normed = new_output({f.B, f.X, f.Y, f.heads, f.D}, f.qkv.options().dtype(at::kFloat));

@@ -105,7 +105,7 @@ __global__ void __launch_bounds__(Shape<T, D>::kThreads) forward_kernel(ForwardA
   const int kv_head = t.head / (g.heads / g.kv_heads);
   const Lane lane = lane_of<S::kGroup>(t);
   const int qx = t.x.group + g.dx * lane.i, qy = t.y.group + g.dy * lane.j;
-  const int wx = window_start(lane.i, t.x.length, g.kx), wy = window_start(lane.j, t.y.length, g.ky);
+  const int wx = window_start(lane.i, t.x.length, g.kx, g.sx), wy = window_start(lane.j, t.y.length, g.ky, g.sy);
   const RowSpan span = key_span(t, g);
   const int slots = span.cols;
 
@@ -176,7 +176,7 @@ __global__ void __launch_bounds__(Shape<T, D>::kThreads) dq_kernel(BackwardArgs 
   const int kv_head = t.head / (g.heads / g.kv_heads);
   const Lane lane = lane_of<S::kGroup>(t);
   const int qx = t.x.group + g.dx * lane.i, qy = t.y.group + g.dy * lane.j;
-  const int wx = window_start(lane.i, t.x.length, g.kx), wy = window_start(lane.j, t.y.length, g.ky);
+  const int wx = window_start(lane.i, t.x.length, g.kx, g.sx), wy = window_start(lane.j, t.y.length, g.ky, g.sy);
   const RowSpan span = key_span(t, g);
   const int slots = span.cols;
 
@@ -230,8 +230,8 @@ __global__ void __launch_bounds__(Shape<T, D>::kThreads) dkdv_kernel(BackwardArg
   const int stat_slots = (slots + 3) & ~3;  // keeps every stage 16-byte aligned
   const int stage_bytes = 2 * slots * S::kStride + 2 * stat_slots * static_cast<int>(sizeof(float));
   // The query columns that see this key, relative to the staged row.
-  const int col_first = first_query(lane.j, t.y.length, g.ky) - span.col0;
-  const int col_count = last_query(lane.j, t.y.length, g.ky) - span.col0 + 1 - col_first;
+  const int col_first = first_query(lane.j, t.y.length, g.ky, g.sy) - span.col0;
+  const int col_count = last_query(lane.j, t.y.length, g.ky, g.sy) - span.col0 + 1 - col_first;
   const int warp_cols = __reduce_max_sync(0xffffffffu, col_count);
 
   float key[16], value[16], dk[16], dv[16];
@@ -251,7 +251,7 @@ __global__ void __launch_bounds__(Shape<T, D>::kThreads) dkdv_kernel(BackwardArg
   };
   auto compute = [&](int step, int buf) {
     const int row = span.row0 + step % span.rows;
-    const int wx = window_start(row, t.x.length, g.kx);
+    const int wx = window_start(row, t.x.length, g.kx, g.sx);
     const bool row_used = lane.active && lane.i >= wx && lane.i < wx + g.kx;
     if (!__any_sync(0xffffffffu, row_used)) return;
     const char* base = smem + buf * stage_bytes;

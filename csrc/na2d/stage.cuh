@@ -75,27 +75,16 @@ __device__ __forceinline__ void pipeline(int steps, Load&& load, Compute&& compu
 
 // The key rows/columns the windows of a query tile touch.
 __device__ __forceinline__ RowSpan key_span(const Tile& t, const Geometry& g) {
-  RowSpan s;
-  s.row0 = window_start(t.x.first, t.x.length, g.kx);
-  s.rows = window_start(t.x.last, t.x.length, g.kx) + g.kx - s.row0;
-  s.col0 = window_start(t.y.first, t.y.length, g.ky);
-  s.cols = window_start(t.y.last, t.y.length, g.ky) + g.ky - s.col0;
-  return s;
+  const Span rows = key_range(t.x.first, t.x.last, t.x.length, g.kx, g.sx);
+  const Span cols = key_range(t.y.first, t.y.last, t.y.length, g.ky, g.sy);
+  return {rows.first, rows.count, cols.first, cols.count};
 }
 
 // The query rows/columns whose windows hold some key of a key tile (the inverse neighbourhood).
 __device__ __forceinline__ RowSpan query_span(const Tile& t, const Geometry& g) {
-  RowSpan s;
-  s.row0 = first_query(t.x.first, t.x.length, g.kx);
-  s.rows = last_query(t.x.last, t.x.length, g.kx) + 1 - s.row0;
-  s.col0 = first_query(t.y.first, t.y.length, g.ky);
-  s.cols = last_query(t.y.last, t.y.length, g.ky) + 1 - s.col0;
-  return s;
+  const Span rows = query_range(t.x.first, t.x.last, t.x.length, g.kx, g.sx);
+  const Span cols = query_range(t.y.first, t.y.last, t.y.length, g.ky, g.sy);
+  return {rows.first, rows.count, cols.first, cols.count};
 }
-
-// Host-side bounds on RowSpan::cols, used to size shared memory.
-inline int max_key_cols(int kernel) { return kTile + kernel - 1; }
-// A key's queries lie within kernel - 1 of it on each side (both border clamps can apply to one tile).
-inline int max_query_cols(int kernel, int group_len) { return std::min(kTile + 2 * (kernel - 1), group_len); }
 
 }  // namespace surge::na2d
