@@ -62,14 +62,15 @@ def plain_only(name: str, window: Window, extra_keys) -> str:
 class PlainKernel(Backend):
     """A 2-D kernel backend (``na2d/cuda.py``, ``na2d/triton.py``, ``Na2dBackend``) in na2d's dispatcher:
     the plain case goes to it unchanged (its methods bound as they are, so dispatch costs no extra call
-    but ``unsupported``'s). Any other call goes to ``general`` (the same backend's general kernels,
-    ``na/triton.py``, a ``NaBackend``) where there is one, else it is refused, saying why."""
+    but ``unsupported``'s). Any other call goes to ``general`` (the same backend's general kernels, a
+    ``NaBackend``: ``na/triton.py``, ``na2d/cuda.py``'s stride form) where there is one, which answers
+    ``unsupported`` and ``auto_refusal`` for it, else it is refused, saying why."""
 
     def __init__(self, kernel, general=None):
         self.kernel, self.general = kernel, general
         self.name = kernel.name
         self.unavailable = kernel.unavailable
-        self.auto_refusal = kernel.auto_refusal
+        self.auto_refusal = kernel.auto_refusal if general is None else self._auto_refusal
         self.forward = kernel.forward if general is None else self._forward
         self.backward = kernel.backward if general is None else self._backward
 
@@ -79,6 +80,11 @@ class PlainKernel(Backend):
                 return self.general.unsupported(q, k, v, nb, scale, extra_keys, extra_values)
             return plain_only(self.name, nb, extra_keys)
         return self.kernel.unsupported(q, k, v, nb, scale)
+
+    def _auto_refusal(self, q, k, v, nb, *rest) -> str | None:
+        if type(nb) is Neighborhood:
+            return self.kernel.auto_refusal(q, k, v, nb, *rest)
+        return self.general.auto_refusal(q, k, v, nb, *rest)
 
     def _forward(self, q, k, v, nb, scale, *extra):
         if type(nb) is Neighborhood:

@@ -4,6 +4,13 @@ bf16/fp16 run on tensor cores (mma.sync, fp32 accumulation). fp32 follows
 ``torch.backends.cuda.matmul.allow_tf32``, read at every call: allowed, it runs on the tensor cores as
 TF32 (operands rounded to nearest); not allowed, the exact FMA kernels run (IEEE fp32).
 Tensors are read through their strides; one that is not 16-byte aligned is copied first.
+
+Two backends run the same kernels: ``BACKEND`` takes na2d's plain case (stride 1; a
+:class:`~surge_ops._checks.Neighborhood`, inside ``surge_ops::na2d_*``), ``GENERAL`` the 2-D calls with
+NATTEN's query stride (a :class:`~surge_ops._checks.Window`, inside ``surge_ops::na_*``; non-causal, no
+additional keys/values). The stride's window rule is ``csrc/na2d/window.h``, checked on the host
+against the reference (``tests/surge_ops/test_cuda_window_rule.py``); the stride path has not run on a
+GPU yet, so ``backend=None`` passes it over (``NOT_VERIFIED``) and it runs when ``backend="cuda"`` is named.
 """
 
 from __future__ import annotations
@@ -11,11 +18,17 @@ from __future__ import annotations
 import torch
 
 from .._backend import Backend
-from .._checks import Neighborhood
+from .._checks import Neighborhood, Window
 from .._extension import cuda_ops, cuda_unavailable
 from .._limits import ALIGNMENT_BYTES, MAX_GRID, MAX_KERNEL, NA2D_HEAD_DIMS as HEAD_DIMS  # noqa: F401 (MAX_GRID: users)
 
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+UNIT_STRIDE = (1, 1)  # the plain case's stride
+
+NOT_VERIFIED = ("the CUDA kernels' stride path has not yet been verified on a GPU: it runs only when "
+                "backend='cuda' is asked for (plain calls, stride 1, are unaffected)")
+# What runs the general na2d calls the CUDA kernels refuse.
+RUNS_INSTEAD = "the Triton general kernels (backend='triton') or the torch reference run it"
 
 
 def aligned(t: torch.Tensor) -> torch.Tensor:
@@ -50,11 +63,36 @@ def grid_refusal(batch: int, heads: int) -> str | None:
     return None
 
 
+def general_refusal(window: Window, extra_keys) -> str | None:
+    """Why the CUDA kernels do not take a general na2d call (any stride; neither causal axes nor
+    additional keys/values yet), naming what runs it instead."""
+    if extra_keys is not None and extra_keys.shape[1] > 0:
+        return (f"{extra_keys.shape[1]} additional keys/values are not implemented in the CUDA kernels; "
+                f"{RUNS_INSTEAD}")
+    reason = neighborhood_refusal(window)
+    return None if reason is None else f"{reason}; {RUNS_INSTEAD}"
+
+
 def allow_tf32() -> bool:
     return bool(torch.backends.cuda.matmul.allow_tf32)
 
 
+def forward(q, k, v, kernel_size, stride, dilation, scale: float):
+    """(out, lse) of ``torch.ops.surge_ops_C.na2d_fwd`` (per-axis pairs; fp32 on TF32 by torch's flag)."""
+    q, k, v = aligned(q), aligned(k), aligned(v)
+    return cuda_ops().na2d_fwd(q, k, v, list(kernel_size), list(stride), list(dilation), scale, allow_tf32())
+
+
+def backward(grad_out, q, k, v, out, lse, kernel_size, stride, dilation, scale: float):
+    """(dq, dk, dv) of ``torch.ops.surge_ops_C.na2d_bwd``."""
+    grad_out, q, k, v, out = (aligned(t) for t in (grad_out, q, k, v, out))
+    return cuda_ops().na2d_bwd(grad_out, q, k, v, out, lse, list(kernel_size), list(stride), list(dilation), scale,
+                               allow_tf32())
+
+
 class CudaBackend(Backend):
+    """na2d's plain case (``Na2dBackend``)."""
+
     name = "cuda"
 
     def unavailable(self) -> str | None:
@@ -64,14 +102,36 @@ class CudaBackend(Backend):
         return tensor_refusal(q, q.shape[-1]) or neighborhood_refusal(nb) or grid_refusal(q.shape[0], q.shape[3])
 
     def forward(self, q, k, v, nb: Neighborhood, scale: float):
-        q, k, v = aligned(q), aligned(k), aligned(v)
-        return cuda_ops().na2d_fwd(q, k, v, list(nb.kernel_size), list(nb.dilation), scale, allow_tf32())
+        return forward(q, k, v, nb.kernel_size, UNIT_STRIDE, nb.dilation, scale)
 
     def backward(self, grad_out, q, k, v, out, lse, nb: Neighborhood, scale: float):
-        grad_out, q, k, v, out = (aligned(t) for t in (grad_out, q, k, v, out))
-        return cuda_ops().na2d_bwd(
-            grad_out, q, k, v, out, lse, list(nb.kernel_size), list(nb.dilation), scale, allow_tf32()
-        )
+        return backward(grad_out, q, k, v, out, lse, nb.kernel_size, UNIT_STRIDE, nb.dilation, scale)
+
+
+class CudaStrideBackend(CudaBackend):
+    """na2d's general calls the kernels take (``NaBackend``, shaped as the general Triton backend,
+    ``na/triton.py``): a 2-D window with any stride, non-causal, no additional keys/values. The
+    call-shape refusal comes first, so the reason names what runs the call on any device."""
+
+    def unsupported(self, q, k, v, nb, scale, extra_keys=None, extra_values=None) -> str | None:
+        return (general_refusal(Window.of(nb), extra_keys) or tensor_refusal(q, q.shape[-1])
+                or grid_refusal(q.shape[0], q.shape[3]))
+
+    def auto_refusal(self, *args) -> str | None:
+        return NOT_VERIFIED
+
+    def forward(self, q, k, v, nb, scale: float, extra_keys=None, extra_values=None):
+        window = Window.of(nb)
+        return forward(q, k, v, window.kernel_size, window.stride, window.dilation, scale)
+
+    def backward(self, grad_out, q, k, v, out, lse, nb, scale: float, extra_keys=None, extra_values=None):
+        """(dq, dk, dv), and the additional tokens' (zero-size: n = 0) gradients where they were given."""
+        window = Window.of(nb)
+        grads = backward(grad_out, q, k, v, out, lse, window.kernel_size, window.stride, window.dilation, scale)
+        if extra_keys is None:
+            return grads
+        return (*grads, torch.zeros_like(extra_keys), torch.zeros_like(extra_values))
 
 
 BACKEND = CudaBackend()
+GENERAL = CudaStrideBackend()

@@ -1,5 +1,6 @@
 """``surge_ops.na2d``: the 2-D kernels' dispatcher and custom op (the plain case: stride 1, no additional
-keys/values), on the public function every rank shares (``surge_ops/na/op.py``)."""
+keys/values), on the public function every rank shares (``surge_ops/na/op.py``); the general calls go
+through that module's custom op to the kernel backends' general forms (``GENERAL_KERNELS``)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,10 @@ from ..na.op import attention_fake
 from ..na.triton import BACKEND as GENERAL_TRITON
 from . import cuda, triton, triton_tma
 
-# The kernel backends with general kernels too (stride, additional keys/values): they take every 2-D call.
-GENERAL_KERNELS = {"triton": GENERAL_TRITON}
+# The kernel backends with general kernels too: Triton's take every 2-D call (stride, causal axes,
+# additional keys/values); CUDA's stride form takes the non-causal strided ones without additional
+# tokens, and only when asked for by name until it has been verified on a GPU (cuda.NOT_VERIFIED).
+GENERAL_KERNELS = {"cuda": cuda.GENERAL, "triton": GENERAL_TRITON}
 
 # Order is preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop); the
 # kernels in front of natten and the reference.

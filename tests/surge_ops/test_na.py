@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import inspect
 import random
+import re
 import subprocess
 import sys
 import textwrap
@@ -247,12 +248,16 @@ def general_args(q, window, extra=0):
 
 
 def test_the_kernels_that_take_the_general_case_and_those_that_say_why_not():
-    """The CUDA kernels take the plain case only and say why not the rest; the Triton backend takes
-    every call (na1d/na2d/na3d, stride, additional keys: na/triton.py); on the CPU backend=None runs
-    the reference."""
+    """The CUDA kernels take the plain case and, by name, non-causal strided 2-D calls without additional
+    keys/values, and say why not the rest (naming what runs it); the TMA main loop takes the plain case
+    only; the Triton backend takes every call (na1d/na2d/na3d, stride, additional keys: na/triton.py);
+    on the CPU backend=None runs the reference."""
     q = torch.randn(1, 9, 9, 1, 16)
     args = general_args(q, Window((3, 3), (2, 1), (1, 1), (False, False)), 5)
     reason = na2d_op.dispatcher.get("cuda").unsupported(*args)
+    assert "5 additional keys/values" in reason and "the Triton general kernels" in reason
+    assert "torch reference run it" in reason
+    reason = na2d_op.dispatcher.get("triton-tma").unsupported(*args)
     assert "stride (2, 1)" in reason and "5 additional keys/values" in reason and "torch reference runs it" in reason
     assert na2d_op.dispatcher.get("triton").unsupported(*args) is None
     assert na2d_op.dispatcher.explain(*args)["torch"] is None
@@ -263,6 +268,57 @@ def test_the_kernels_that_take_the_general_case_and_those_that_say_why_not():
         is None
     report = surge_ops.backends()
     assert set(report) >= {"na1d", "na2d", "na3d"} and "no na3d yet" in report["na3d"]["cuda"]
+
+
+def cuda_available_here(monkeypatch):
+    """na2d's cuda backend as though the extension were built and a GPU present: its refusals of the
+    call itself still apply (tensors on the CPU included)."""
+    monkeypatch.setattr(na2d_op.dispatcher.get("cuda"), "unavailable", lambda: None)
+
+
+def test_cuda_stride_call_on_cpu_tensors_is_refused_with_the_device_reason(monkeypatch):
+    cuda_available_here(monkeypatch)
+    q = torch.randn(1, 9, 9, 1, 16)
+    with pytest.warns(RuntimeWarning, match=r"backend='cuda' cannot run this call \(tensors are on cpu, the CUDA "
+                                            r"kernels need a CUDA device\); falling back to 'torch'"):
+        out = na2d(q, q, q, 3, stride=2, backend="cuda")
+    torch.testing.assert_close(out, na2d(q, q, q, 3, stride=2, backend="torch"), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("what", ["additional keys", "causal axis"])
+def test_cuda_stride_form_refuses_what_its_kernels_lack_naming_what_runs_it(what, monkeypatch):
+    """Additional keys/values and causal axes: refused before the device is looked at, so the reason is
+    the same on every machine."""
+    cuda_available_here(monkeypatch)
+    q, e = torch.randn(1, 9, 9, 1, 16), torch.randn(1, 5, 1, 16)
+    call, named = {"additional keys": (dict(additional_keys=e, additional_values=e), "5 additional keys/values"),
+                   "causal axis": (dict(is_causal=(True, False)), "causal neighbourhoods")}[what]
+    instead = re.escape("; the Triton general kernels (backend='triton') or the torch reference run it")
+    with pytest.warns(RuntimeWarning, match=f"backend='cuda' cannot run this call \\({named} .*{instead}\\)"):
+        out = na2d(q, q, q, 3, stride=2, backend="cuda", **call)
+    torch.testing.assert_close(out, na2d(q, q, q, 3, stride=2, backend="torch", **call), rtol=0, atol=0)
+
+
+def test_automatic_selection_passes_the_cuda_stride_form_over_until_it_is_verified(monkeypatch):
+    """The CUDA stride path runs when named; backend=None (and NATTEN's kernel names) skip it with
+    cuda.NOT_VERIFIED, as triton_tma.NOT_MEASURED keeps the TMA main loop; plain calls are unaffected."""
+    from surge_ops.na2d import cuda as na2d_cuda
+
+    cuda_available_here(monkeypatch)
+    monkeypatch.setattr(na2d_cuda, "tensor_refusal", lambda *args: None)  # these CPU tensors as if on a GPU
+    dispatcher = na2d_op.dispatcher
+    q = torch.randn(1, 9, 9, 1, 16)
+    strided = general_args(q, Window((3, 3), (2, 3), (1, 1), (False, False)))
+    plain = (q, q, q, Neighborhood((3, 3), (1, 1), (False, False)), 0.3)
+    assert dispatcher.get("cuda").unsupported(*strided) is None
+    assert dispatcher.explain(*strided)["cuda"] == na2d_cuda.NOT_VERIFIED
+    assert dispatcher.select(None, *strided).name == "torch"  # the Triton interpreter is not automatic either
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert dispatcher.select("cuda", *strided).name == "cuda"
+    with pytest.warns(RuntimeWarning, match=re.escape(f"cuda: {na2d_cuda.NOT_VERIFIED}")):
+        assert dispatcher.select_alias("cutlass-fna", _dispatch.KERNEL_PREFERENCE, *strided).name == "torch"
+    assert dispatcher.explain(*plain)["cuda"] is None and dispatcher.select(None, *plain).name == "cuda"
 
 
 @needs_triton

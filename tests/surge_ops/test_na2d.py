@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import pathlib
 import random
+import re
 import subprocess
 import sys
 import textwrap
@@ -237,6 +239,126 @@ def test_cuda_backend_passes_the_tf32_flag_to_the_kernels(allowed, monkeypatch):
     with matmul_tf32(allowed):
         na2d_cuda.BACKEND.forward(q, q, q, neighborhood(3, 1, False, (8, 8)), 1.0)
     assert seen["allow_tf32"] is allowed
+
+
+OPS_SOURCE = pathlib.Path(__file__).resolve().parents[2] / "csrc" / "na2d" / "ops.cu"
+SCHEMA_TYPES = {"Tensor": torch.Tensor, "List[int]": list, "float": float, "bool": bool}
+
+
+def extension_schemas() -> dict:
+    """The na2d ops of ``torch.ops.surge_ops_C`` as ``csrc/na2d/ops.cu`` declares them (its ``m.def``
+    string literals), parsed by torch's schema parser: name -> FunctionSchema."""
+    schemas = {}
+    for literals in re.findall(r'm\.def\(((?:\s*"[^"]*")+)\s*\)', OPS_SOURCE.read_text()):
+        schema = torch._C.parse_schema("".join(re.findall(r'"([^"]*)"', literals)))
+        schemas[schema.name] = schema
+    return schemas
+
+
+class SchemaOps:
+    """A stand-in for ``torch.ops.surge_ops_C``: each call is bound to ops.cu's schema of that op by
+    position (the count and each argument's type checked) and recorded as {argument name: value};
+    the outputs are zeros of the shapes the kernels return."""
+
+    def __init__(self):
+        self.schemas, self.calls = extension_schemas(), []
+
+    def __getattr__(self, name):
+        schema = self.schemas[name]
+
+        def op(*args):
+            assert len(args) == len(schema.arguments), (name, len(args), str(schema))
+            bound = {}
+            for argument, value in zip(schema.arguments, args):
+                kind = SCHEMA_TYPES[str(argument.type)]
+                assert isinstance(value, torch.Tensor) if kind is torch.Tensor else type(value) is kind, \
+                    (name, argument.name, value)
+                assert kind is not list or all(type(item) is int for item in value), (name, argument.name, value)
+                bound[argument.name] = value
+            self.calls.append((name, bound))
+            q = bound["query"]
+            if name == "na2d_fwd":
+                return torch.zeros_like(q), q.new_zeros(q.shape[:-1])
+            return tuple(torch.zeros_like(bound[tensor]) for tensor in ("query", "key", "value"))
+
+        return op
+
+
+def test_ops_cu_declares_the_na2d_ops_with_a_stride():
+    schemas = extension_schemas()
+    for name in ("na2d_fwd", "na2d_bwd"):
+        names = [a.name for a in schemas[name].arguments]
+        assert names[-5:] == ["kernel_size", "stride", "dilation", "scale", "allow_tf32"], (name, names)
+
+
+@pytest.mark.parametrize("form", ["plain", "stride"])
+def test_cuda_backend_calls_the_extension_as_ops_cu_declares(form, monkeypatch):
+    """Both forms of the cuda backend pass every argument where ops.cu's schemas put it: per-axis
+    values that differ in every slot, so a swap shows (the plain form's stride is [1, 1])."""
+    from surge_ops._checks import Neighborhood, Window
+    from surge_ops.na2d import cuda as na2d_cuda
+
+    ops = SchemaOps()
+    monkeypatch.setattr(na2d_cuda, "cuda_ops", lambda: ops)
+    q, k, v = torch.randn(2, 12, 10, 2, 16), torch.randn(2, 12, 10, 1, 16), torch.randn(2, 12, 10, 1, 16)
+    if form == "plain":
+        backend, nb, stride = na2d_cuda.BACKEND, Neighborhood((5, 3), (2, 1), (False, False)), [1, 1]
+    else:
+        backend, nb, stride = na2d_cuda.GENERAL, Window((5, 3), (2, 3), (2, 1), (False, False)), [2, 3]
+    grad_out = torch.randn_like(q)
+    with matmul_tf32(True):
+        out, lse = backend.forward(q, k, v, nb, 0.25)
+        grads = backend.backward(grad_out, q, k, v, out + 1, lse + 2, nb, 0.25)
+    assert [name for name, _ in ops.calls] == ["na2d_fwd", "na2d_bwd"] and len(grads) == 3
+    (_, fwd), (_, bwd) = ops.calls
+    for bound in (fwd, bwd):
+        assert (bound["kernel_size"], bound["stride"], bound["dilation"]) == ([5, 3], stride, [2, 1])
+        assert bound["scale"] == 0.25 and bound["allow_tf32"] is True
+        for name, tensor in (("query", q), ("key", k), ("value", v)):
+            assert torch.equal(bound[name], tensor), name
+    assert torch.equal(bwd["grad_out"], grad_out) and torch.equal(bwd["out"], out + 1)
+    assert torch.equal(bwd["lse"], lse + 2)
+
+
+def test_cuda_stride_form_gives_three_or_five_gradients(monkeypatch):
+    """As the general Triton backend: dq, dk, dv without additional tokens; with n = 0 of them (what the
+    general custom op passes) also their gradients, zero-size, of their shape and dtype."""
+    from surge_ops._checks import Window
+    from surge_ops.na2d import cuda as na2d_cuda
+
+    monkeypatch.setattr(na2d_cuda, "cuda_ops", SchemaOps)
+    q, k = torch.randn(1, 9, 8, 2, 16, dtype=torch.bfloat16), torch.randn(1, 9, 8, 1, 16, dtype=torch.bfloat16)
+    window = Window((3, 3), (2, 3), (1, 1), (False, False))
+    out, lse = na2d_cuda.GENERAL.forward(q, k, k, window, 0.3)
+    assert len(na2d_cuda.GENERAL.backward(out, q, k, k, out, lse, window, 0.3)) == 3
+    extra = q.new_zeros(1, 0, 1, 16)
+    grads = na2d_cuda.GENERAL.backward(out, q, k, k, out, lse, window, 0.3, extra, extra.clone())
+    assert len(grads) == 5
+    assert all(g.shape == extra.shape and g.dtype == extra.dtype for g in grads[3:])
+
+
+@pytest.mark.parametrize("through_custom_op", [False, True])
+def test_public_stride_call_with_cuda_reaches_the_stride_form(through_custom_op, monkeypatch):
+    """surge_ops.na2d(..., stride=..., backend="cuda") runs the CUDA stride form, forward and backward,
+    eagerly and through the general custom op (the extension and the device stood in for)."""
+    from surge_ops import _dispatch
+    from surge_ops.na2d import cuda as na2d_cuda
+    from surge_ops.na2d.op import dispatcher
+
+    ops = SchemaOps()
+    monkeypatch.setattr(na2d_cuda, "cuda_ops", lambda: ops)
+    monkeypatch.setattr(na2d_cuda, "tensor_refusal", lambda *args: None)
+    monkeypatch.setattr(dispatcher.get("cuda"), "unavailable", lambda: None)
+    if through_custom_op:
+        monkeypatch.setattr(_dispatch, "_MODE_PROBES", None)
+    q, k, v = (torch.randn(1, 11, 9, 2, 16, requires_grad=True) for _ in range(3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        out = na2d(q, k, v, (5, 3), stride=(2, 3), dilation=(2, 1), backend="cuda")
+    out.sum().backward()
+    assert [name for name, _ in ops.calls] == ["na2d_fwd", "na2d_bwd"]
+    assert all(bound["stride"] == [2, 3] and bound["dilation"] == [2, 1] for _, bound in ops.calls)
+    assert all(t.grad is not None and t.grad.shape == t.shape for t in (q, k, v))
 
 
 def test_unknown_backend_is_rejected():
