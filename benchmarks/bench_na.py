@@ -4,8 +4,11 @@ plain 2-D case: stride, additional keys/values, ranks 1 and 3) on each backend t
 Cases (``--cases``, default all): a 4096-token causal sequence with 8 additional tokens, a
 64 x 64 x 32 volume, the NAD's 128^2 and 512^2 stages with stride 2 (the latter with 16
 additional tokens). Variants: ``triton`` (the general Triton kernels, ``surge_ops/na/triton.py``),
-``natten`` (natten's fastest backend here; compiled flex attention where natten has no compiled
-library), ``torch`` (the reference; only where it finishes in reasonable time). Each row has the
+``cuda`` (na2d's CUDA kernels with a stride, ``surge_ops/na2d/cuda.py``: the 128^2 stage; the other
+cases are rows saying why not), ``natten`` (natten's fastest backend here; compiled flex attention where
+natten has no compiled library), ``torch`` (the reference; only where it finishes in reasonable time).
+A variant that cannot run a case itself is a skipped row with its reason (the op would fall back to
+another backend, whose time is not the variant's). Each row has the
 median wall time, the device time, the floor (bytes of q, k, v, the additional tokens, out and lse
 once over the measured copy bandwidth, or the useful FLOPs 4 N (k^rank + n) D heads over the
 matmul rate) and the error against the float64 reference (small cases) or the torch reference.
@@ -20,6 +23,7 @@ import argparse
 import math
 import pathlib
 import sys
+import warnings
 
 import torch
 
@@ -36,7 +40,7 @@ CASES = {
     "na2d-512-stride-2-additional-16": ((512, 512), 9, 2, 1, False, 1, 64, 16),
 }
 SMOKE_CASES = {"na1d-4096": ((64,), 5, 1, 1, True, 2, 16, 4), "na2d-128-stride-2": ((12, 10), 3, 2, 1, False, 2, 16, 0)}
-VARIANTS = ("triton", "natten", "torch")
+VARIANTS = ("triton", "cuda", "natten", "torch")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 FUNCTIONS = {1: surge_ops.na1d, 2: surge_ops.na2d, 3: surge_ops.na3d}
 
@@ -83,6 +87,15 @@ def unavailable(variant: str, rank: int) -> str | None:
     return table.get(variant, f"no {variant} backend")
 
 
+def refusal(step) -> str | None:
+    """Runs ``step`` once: the op's warning where the named backend cannot run the call and it falls
+    back to another one (the backend's own reason is in it), else None."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        step()
+    return next((str(w.message) for w in caught if "falling back" in str(w.message)), None)
+
+
 def bench_case(name: str, case, dtype_name: str, pass_name: str, args, device) -> list[dict]:
     spatial, kernel, stride, dilation, causal, heads, head_dim, extra = case
     rank, dtype, backward = len(spatial), DTYPES[dtype_name], pass_name == "fwd+bwd"
@@ -104,6 +117,10 @@ def bench_case(name: str, case, dtype_name: str, pass_name: str, args, device) -
             continue
         try:
             step = make_call(variant, rank, inputs, case, backward)
+            reason = refusal(step)
+            if reason is not None:
+                rows.append({**base, "variant": variant, "skipped": reason})
+                continue
             out = make_call(variant, rank, inputs, case, False)()
             ms = harness.time_ms(step, warmup=args.warmup, iters=args.iters, device=device)
             gpu_ms = harness.device_ms(step, device=device)

@@ -25,7 +25,8 @@
 #             autotuning tile), the fused core, the decoder on it, nad_block with TMA key/values, the
 #             TF32 rows (~10 min on an H100; the deadline drops what does not fit)
 #   general   na1d / na2d / na3d beyond the plain case (stride, additional keys, ranks 1 and 3) on the
-#             general Triton kernels: their cuda tests, bench_na against natten (~7 min)
+#             general Triton kernels and na2d's stride on the CUDA kernels (built first): their cuda
+#             tests, bench_na against natten (~7 min and the build; the deadline drops what does not fit)
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -48,10 +49,10 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_TF32:=--stages 64 256 512 --dtypes fp32 --tf32 --impls triton-tma-kernels triton-gather-kernels cuda-kernels --passes fwd fwd+bwd --no-fused --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
   general)
-    : "${SUITE_DEADLINE:=420}" "${SUITE_STEPS:=test bench}" "${LIMIT_TEST:=200}"
-    : "${TEST_PATHS:=tests/surge_ops/test_na_triton.py}"
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=200}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na_triton.py tests/surge_ops/test_na2d_cuda.py::TestStride}"
     : "${BENCHES:=na@general}"
-    : "${BENCH_ARGS_GENERAL:=--dtypes bf16 --passes fwd fwd+bwd --variants triton natten}"
+    : "${BENCH_ARGS_GENERAL:=--dtypes bf16 --passes fwd fwd+bwd --variants triton cuda natten}"
     : "${LIMIT_BENCH_GENERAL:=200}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
