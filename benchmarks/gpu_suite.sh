@@ -20,13 +20,15 @@
 # the steps after it are recorded as skipped.
 #
 # SUITE_PRESET names a whole run whose variables it fills where unset (`SUITE_PRESET=tma bash ...`):
-#   tma       the Hopper main loop (triton-tma) and the general Triton kernels: their cuda tests;
-#             na2d forward and forward + backward per stage against the gather and CUDA kernels (every
-#             autotuning tile), the fused core, the decoder on it, nad_block with TMA key/values, the
-#             TF32 rows (~10 min on an H100; the deadline drops what does not fit)
+#   tma       the Hopper main loop (triton-tma): the cuda tests of the fused core's and nad_block's TMA
+#             forms, then na2d's; the decoder on it under CUDA graphs and eager; nad_block with TMA
+#             key/values; na2d forward and forward + backward per stage against the gather and CUDA
+#             kernels (every autotuning tile), the fused core, the TF32 rows (~10 min on an H100; the
+#             deadline drops what does not fit)
 #   general   na1d / na2d / na3d beyond the plain case (stride, additional keys, ranks 1 and 3) on the
 #             general Triton kernels and na2d's stride on the CUDA kernels (built first): their cuda
-#             tests, bench_na against natten (~7 min and the build; the deadline drops what does not fit)
+#             tests, bench_na against natten, the plain CUDA kernels again (the stride rule must not slow
+#             them: bench_na2d_stages_tma_*_2026-12-24 has them before) (~8 min and the build)
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -36,8 +38,10 @@ cd "$(dirname "$0")/.."
 case "${SUITE_PRESET:-}" in
   tma)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
-    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_na_triton.py tests/surge_ops/test_nad_block.py::test_triton_tma_at_the_nad_stage_shapes}"
-    : "${BENCHES:=na2d@bf16 na2d@fused decoder@tma nad_block@blocktma na2d@tf32}"
+    : "${TEST_PATHS:=tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_nad_block.py::test_triton_tma_at_the_nad_stage_shapes tests/surge_ops/test_na2d_tma.py}"
+    : "${BENCHES:=decoder@graphstma decoder@tma nad_block@blocktma na2d@bf16 na2d@fused na2d@tf32}"
+    : "${BENCH_ARGS_GRAPHSTMA:=--policies bf16 tf32 --backends block cuda+tail triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_GRAPHSTMA:=90}"
     : "${BENCH_ARGS_BF16:=--stages 32 64 128 256 512 --dtypes bf16 --impls triton-tma-kernels triton-tma-packed-kernels triton-gather-kernels cuda-kernels cuda-packed-kernels --passes fwd fwd+bwd --no-fused --tma-tiles --iters 20}"
     : "${LIMIT_BENCH_BF16:=200}"
     : "${BENCH_ARGS_FUSED:=--stages 128 512 --dtypes bf16 --impls fused-triton-tma-kernels fused-triton-kernels fused-cuda-kernels --fused-passes fwd fwd+bwd --iters 20}"
@@ -50,8 +54,10 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_TF32:=60}" ;;
   general)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=200}"
-    : "${TEST_PATHS:=tests/surge_ops/test_na_triton.py tests/surge_ops/test_na2d_cuda.py::TestStride}"
-    : "${BENCHES:=na@general}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na2d_cuda.py::TestStride tests/surge_ops/test_na_triton.py}"
+    : "${BENCHES:=na@general na2d@plain}"
+    : "${BENCH_ARGS_PLAIN:=--stages 32 128 512 --dtypes bf16 --impls cuda-kernels triton-gather-kernels --passes fwd fwd+bwd --no-fused --iters 20}"
+    : "${LIMIT_BENCH_PLAIN:=60}"
     : "${BENCH_ARGS_GENERAL:=--dtypes bf16 --passes fwd fwd+bwd --variants triton cuda natten}"
     : "${LIMIT_BENCH_GENERAL:=200}" ;;
   baseline)
