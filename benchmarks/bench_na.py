@@ -141,12 +141,7 @@ def parse_args(argv=None):
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=["triton", "natten"])
     parser.add_argument("--dtypes", nargs="+", choices=list(DTYPES), default=["bf16"])
     parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"])
-    parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32")
-    parser.add_argument("--warmup", type=int, default=5)
-    parser.add_argument("--iters", type=int, default=20, help="timed calls; the median is reported")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else None,
-                        help="cuda (default when present) or cpu (a smoke run on small versions of the cases)")
-    parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
+    harness.add_timing_arguments(parser, warmup=5, iters=20)  # on the CPU: small versions of the cases
     args = parser.parse_args(argv)
     if args.device is None:
         parser.error("no CUDA GPU here: pass --device cpu for a smoke run")

@@ -352,9 +352,15 @@ def add_stage_arguments(parser, stages: dict[str, tuple[int, int]], variants: Se
     parser.add_argument("--passes", nargs="+", choices=["fwd", "fwd+bwd"], default=["fwd", "fwd+bwd"],
                         help="forward only, and forward + backward to every input and weight")
     parser.add_argument("--batch", type=int, default=1)
+    add_timing_arguments(parser, warmup=10, iters=50)
+
+
+def add_timing_arguments(parser, warmup: int, iters: int) -> None:
+    """The arguments every per-op timing script takes after its own: TF32, warmup and timed calls, the
+    device (None without a GPU: the script asks for --device cpu) and the results folder."""
     parser.add_argument("--tf32", action="store_true", help="fp32 matmuls on TF32 (torch.backends.cuda.matmul)")
-    parser.add_argument("--warmup", type=int, default=10)
-    parser.add_argument("--iters", type=int, default=50, help="timed calls; the median is reported")
+    parser.add_argument("--warmup", type=int, default=warmup)
+    parser.add_argument("--iters", type=int, default=iters, help="timed calls; the median is reported")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else None,
                         help="cuda (default when present) or cpu (a smoke run: timings of the interpreter)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="results folder (default: benchmarks/results)")
