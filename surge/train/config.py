@@ -56,6 +56,7 @@ def _count(minimum: int):
 # (benchmarks/results/decoder_train_nvidia-h200_2026-12-24).
 TRAINING_BLOCK_MAX_WIDTH = 256
 
+
 @dataclass
 class DataSource:
     """One training (or evaluation) data set. ``kind``: ``synthetic`` (procedural scenes) or ``moge``
