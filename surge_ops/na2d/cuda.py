@@ -9,8 +9,11 @@ Two backends run the same kernels: ``BACKEND`` takes na2d's plain case (stride 1
 :class:`~surge_ops._checks.Neighborhood`, inside ``surge_ops::na2d_*``), ``GENERAL`` the 2-D calls with
 NATTEN's query stride (a :class:`~surge_ops._checks.Window`, inside ``surge_ops::na_*``; non-causal, no
 additional keys/values). The stride's window rule is ``csrc/na2d/window.h``, checked on the host
-against the reference (``tests/surge_ops/test_cuda_window_rule.py``); the stride path has not run on a
-GPU yet, so ``backend=None`` passes it over (``NOT_VERIFIED``) and it runs when ``backend="cuda"`` is named.
+against the reference (``tests/surge_ops/test_cuda_window_rule.py``) and on a GPU by
+``tests/surge_ops/test_na2d_cuda.py::TestStride``. ``backend=None`` takes it before the Triton general
+kernels: on an H100 at 128^2, stride 2, bf16, its forward took 0.043 ms of device time against their 0.061
+and an eager call 0.11 ms against 0.24 (fwd+bwd 0.22 against 0.20 device, 0.74 against 1.33 wall;
+``benchmarks/results/bench_na_nvidia-h100-80gb-hbm3_2026-12-24``).
 """
 
 from __future__ import annotations
@@ -25,8 +28,6 @@ from .._limits import ALIGNMENT_BYTES, MAX_GRID, MAX_KERNEL, NA2D_HEAD_DIMS as H
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 UNIT_STRIDE = (1, 1)  # the plain case's stride
 
-NOT_VERIFIED = ("the CUDA kernels' stride path has not yet been verified on a GPU: it runs only when "
-                "backend='cuda' is asked for (plain calls, stride 1, are unaffected)")
 # What runs the general na2d calls the CUDA kernels refuse.
 RUNS_INSTEAD = "the Triton general kernels (backend='triton') or the torch reference run it"
 
@@ -119,9 +120,6 @@ class CudaStrideBackend(CudaBackend):
     def unsupported(self, q, k, v, nb, scale, extra_keys=None, extra_values=None) -> str | None:
         return (general_refusal(q, v, Window.of(nb), extra_keys) or tensor_refusal(q, q.shape[-1])
                 or grid_refusal(q.shape[0], q.shape[3]))
-
-    def auto_refusal(self, *args) -> str | None:
-        return NOT_VERIFIED
 
     def forward(self, q, k, v, nb, scale: float, extra_keys=None, extra_values=None):
         window = Window.of(nb)

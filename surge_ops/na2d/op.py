@@ -19,7 +19,7 @@ from . import cuda, triton, triton_tma
 
 # The kernel backends with general kernels too: Triton's take every 2-D call (stride, causal axes,
 # additional keys/values); CUDA's stride form takes the non-causal strided ones without additional
-# tokens, and only when asked for by name until it has been verified on a GPU (cuda.NOT_VERIFIED).
+# tokens (first: it measured faster, cuda.py).
 GENERAL_KERNELS = {"cuda": cuda.GENERAL, "triton": GENERAL_TRITON}
 
 # Order is preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop); the

@@ -334,9 +334,9 @@ def test_cuda_stride_form_refuses_what_its_kernels_lack_naming_what_runs_it(what
     torch.testing.assert_close(out, na2d(q, q, q, 3, stride=2, backend="torch", **call), rtol=0, atol=0)
 
 
-def test_automatic_selection_passes_the_cuda_stride_form_over_until_it_is_verified(monkeypatch):
-    """The CUDA stride path runs when named; backend=None (and NATTEN's kernel names) skip it with
-    cuda.NOT_VERIFIED, as triton_tma.NAMED_ONLY keeps the TMA main loop; plain calls are unaffected."""
+def test_automatic_selection_takes_the_cuda_stride_form_first(monkeypatch):
+    """backend=None and NATTEN's kernel names take the CUDA stride form for the strided calls it runs
+    (it measured faster than the Triton general kernels), and the plain backend for plain calls."""
     from surge_ops.na2d import cuda as na2d_cuda
 
     cuda_available_here(monkeypatch)
@@ -344,15 +344,15 @@ def test_automatic_selection_passes_the_cuda_stride_form_over_until_it_is_verifi
     dispatcher = na2d_op.dispatcher
     q = torch.randn(1, 9, 9, 1, 16)
     strided = general_args(q, Window((3, 3), (2, 3), (1, 1), (False, False)))
+    causal = general_args(q, Window((3, 3), (2, 3), (1, 1), (True, False)))
     plain = (q, q, q, Neighborhood((3, 3), (1, 1), (False, False)), 0.3)
-    assert dispatcher.get("cuda").unsupported(*strided) is None
-    assert dispatcher.explain(*strided)["cuda"] == na2d_cuda.NOT_VERIFIED
-    assert dispatcher.select(None, *strided).name == "torch"  # the Triton interpreter is not automatic either
+    assert dispatcher.explain(*strided)["cuda"] is None
+    assert dispatcher.select(None, *strided).name == "cuda"
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        assert dispatcher.select("cuda", *strided).name == "cuda"
-    with pytest.warns(RuntimeWarning, match=re.escape(f"cuda: {na2d_cuda.NOT_VERIFIED}")):
-        assert dispatcher.select_alias("cutlass-fna", _dispatch.KERNEL_PREFERENCE, *strided).name == "torch"
+        assert dispatcher.select_alias("cutlass-fna", _dispatch.KERNEL_PREFERENCE, *strided).name == "cuda"
+    assert "causal" in dispatcher.explain(*causal)["cuda"]
+    assert dispatcher.select(None, *causal).name != "cuda"
     assert dispatcher.explain(*plain)["cuda"] is None and dispatcher.select(None, *plain).name == "cuda"
 
 

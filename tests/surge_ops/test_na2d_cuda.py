@@ -299,15 +299,14 @@ class TestStride:
         for t, ref in zip((q, k, v), ref_grads):
             assert rel_err(t.grad, ref) < TOLERANCE[torch.float32]
 
-    def test_automatic_selection_passes_it_over_until_verified(self):
+    def test_automatic_selection_takes_it(self):
         from surge_ops.na2d.op import dispatcher
 
         q, k, v = make_inputs(1, 16, 16, 2, 32, torch.bfloat16)
         extra = q.new_zeros(1, 0, 2, 32)
         args = (q, k, v, stride_window(5, 2, 1), 0.3, extra, extra.clone())
-        assert dispatcher.get("cuda").unsupported(*args) is None
-        assert dispatcher.explain(*args)["cuda"] == na2d_cuda.NOT_VERIFIED
-        assert dispatcher.select(None, *args).name != "cuda"
+        assert dispatcher.explain(*args)["cuda"] is None
+        assert dispatcher.select(None, *args).name == "cuda"
 
     def test_refusals(self):
         q, k, v = make_inputs(1, 12, 12, 1, 64, torch.float32)
