@@ -59,7 +59,8 @@ def event_device_ms(event) -> float:
 
 def range_kernel_ms(prof, labels) -> dict[str, float]:
     """Kernel time inside each ``record_function`` range named in ``labels``, in ms summed over its
-    calls: the kernels launched by the range's ops and their children, each counted once.
+    calls: the kernels launched by the range's ops and their children, each counted once. A range
+    nested in another (a stage's blocks inside the stage) is its own: the outer one's time leaves it out.
 
     Not the range's own device time: the profiler gives a range the span of its kernels on the GPU's
     timeline (its ``gpu_user_annotation``), idle gaps included, so an eager, host-bound range reads
@@ -68,7 +69,7 @@ def range_kernel_ms(prof, labels) -> dict[str, float]:
 
     def busy_us(event, label) -> float:
         own = sum(k.duration for k in getattr(event, "kernels", ()) if k.name != label)
-        return own + sum(busy_us(child, label) for child in event.cpu_children)
+        return own + sum(busy_us(child, label) for child in event.cpu_children if child.name not in totals)
 
     for event in prof.events():
         if event.name in totals and str(getattr(event, "device_type", "")).endswith("CPU"):

@@ -57,8 +57,12 @@ def test_range_kernel_ms_sums_the_kernels_inside_a_range_and_not_its_span():
     again = op("stage 1 blocks", [], [op("aten::relu", [kernel("relu_kernel", 2.0)])])
     gpu_side = op("stage 1 blocks", [], [], device="DeviceType.CUDA")  # the annotation's own event
     other = op("stage 2 blocks", [], [op("aten::mm", [kernel("sm90_gemm", 7.0)])])
-    prof = Event(events=lambda: [part, gemm, nested, again, gpu_side, other])
-    times = harness.range_kernel_ms(prof, ["stage 1 blocks", "stage 2 blocks", "stage 3 blocks"])
-    expected = {"stage 1 blocks": (30.0 + 5.0 + 2.0) / 1e3, "stage 2 blocks": 7.0 / 1e3, "stage 3 blocks": 0.0}
+    # a stage's own range holds its parts' ranges: their kernels are theirs, not the stage's
+    stage = op("stage 2 rest", [], [other, op("aten::cat", [kernel("cat_kernel", 3.0)])])
+    prof = Event(events=lambda: [part, gemm, nested, again, gpu_side, stage, other])
+    labels = ["stage 1 blocks", "stage 2 blocks", "stage 3 blocks", "stage 2 rest"]
+    times = harness.range_kernel_ms(prof, labels)
+    expected = {"stage 1 blocks": (30.0 + 5.0 + 2.0) / 1e3, "stage 2 blocks": 7.0 / 1e3, "stage 3 blocks": 0.0,
+                "stage 2 rest": 3.0 / 1e3}
     assert times.keys() == expected.keys()
     assert all(abs(times[k] - v) < 1e-12 for k, v in expected.items()), times
