@@ -71,6 +71,7 @@ from torch import Tensor, nn
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+import surge_ops  # noqa: E402
 from benchmarks import harness, plots  # noqa: E402
 from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
@@ -193,8 +194,6 @@ class Attention:
                             natten_torch_compile=self.backend == "natten" and harness.natten_flex_compiles())
 
     def unavailable(self) -> str | None:
-        import surge_ops
-
         if self.block:
             return surge_ops.backends()["nad_block"]["split"]
         op = "na2d_qknorm_rope" if self.fused else "na2d"
@@ -576,6 +575,8 @@ class ModelCache:
 
 
 CUDA_GRAPHS = "cuda-graphs"  # a --compile-mode that is not torch.compile's: capture the eager model, no Inductor
+GRAPHS_DISPATCH_NOTE = {"device-time": "backends chosen by device time (surge_ops.device_time_only, as SurGe.infer)",
+                        "eager": "backends chosen as for an eager call"}
 
 
 def numerics_state(device: torch.device) -> tuple:
@@ -591,10 +592,15 @@ class GraphedModule:
     without Inductor's compilation. Non-tensor arguments are part of the signature. On a CPU the same
     contract runs eagerly (``capture_eagerly``), which is what the CPU tests check."""
 
-    def __init__(self, module: nn.Module, device: torch.device):
+    def __init__(self, module: nn.Module, device: torch.device, device_time_only: bool = True):
         self.module, self.device = module, device
         capture = capture_cuda_graph if device.type == "cuda" else capture_eagerly
-        self.cache = GraphCache(capture=capture, capacity=4, devices=(device.type,))
+        self.cache = GraphCache(capture=capture, capacity=4, devices=(device.type,), device_time_only=device_time_only)
+
+    def same_dispatch(self):
+        """The backend choice the captures make (``surge_ops.device_time_only`` as their cache sets it), for
+        an eager call that must run the same kernels (``replay_error``'s reference)."""
+        return surge_ops.device_time_only(self.cache.device_time_only)
 
     def __call__(self, *args):
         leaves, spec = torch.utils._pytree.tree_flatten(args)
@@ -636,9 +642,10 @@ class Compiler:
     """torch.compile(dynamic=True) per model (or, in the ``cuda-graphs`` mode, a CUDA graph capture of the
     eager model), within a budget of compile seconds; failures fall back."""
 
-    def __init__(self, mode: str, budget_s: float, compile_mode: str = "default"):
+    def __init__(self, mode: str, budget_s: float, compile_mode: str = "default", graphs_dispatch: str = "device-time"):
         self.mode, self.budget_s, self.spent_s = mode, budget_s, 0.0
         self.compile_mode = compile_mode  # "reduce-overhead" adds CUDA graphs to Inductor; CUDA_GRAPHS has none
+        self.graphs_dispatch = graphs_dispatch  # CUDA_GRAPHS: backends by device time (as SurGe.infer) or as eager
         self.compiled: dict[int, Callable] = {}
         self.failed: dict[int, str] = {}
 
@@ -662,7 +669,8 @@ class Compiler:
     def wrap(self, module: nn.Module) -> Callable:
         if id(module) not in self.compiled:
             device = next(module.parameters()).device
-            self.compiled[id(module)] = (GraphedModule(module, device) if self.compile_mode == CUDA_GRAPHS
+            self.compiled[id(module)] = (GraphedModule(module, device, self.graphs_dispatch == "device-time")
+                                         if self.compile_mode == CUDA_GRAPHS
                                          else torch.compile(module, dynamic=True, mode=self.compile_mode))
         return self.compiled[id(module)]
 
@@ -736,7 +744,9 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
                     # a capture's peak: its warm-ups and the graph's pool, which it holds from then on
                     capture_mib = harness.peak_memory_mib(compiled_call, device)
                     if compiler.captures_graphs:
-                        row["replay_rel_l2"] = replay_error(workload.once, compiled_call)
+                        with compiler.wrap(workload.module).same_dispatch():  # the kernels the capture chose
+                            reference = workload.once()
+                        row["replay_rel_l2"] = replay_error(lambda: reference, compiled_call)
                     call = compiled_call
                     row["compile_s"] = time.perf_counter() - t0
                 except Exception as error:  # noqa: BLE001 -- any compiler failure means: run eager
@@ -862,7 +872,7 @@ def run_matrix(args, settings: Settings, ceilings_measured: dict | None = None) 
     """(rows, kernel profiles, part times); the part times (``--by-part``) need ``ceilings_measured``."""
     from tqdm import tqdm
 
-    compiler = Compiler(args.compile, args.compile_budget_s, args.compile_mode)
+    compiler = Compiler(args.compile, args.compile_budget_s, args.compile_mode, args.graphs_dispatch)
     models = ModelCache(compiler)
     todo = cases(args)
     rows = []
@@ -1383,6 +1393,10 @@ def parse_args(argv=None):
                              "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's); "
                              f"{CUDA_GRAPHS} is no torch.compile: the eager model captured into a CUDA graph per input "
                              "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes)")
+    parser.add_argument("--graphs-dispatch", choices=("device-time", "eager"), default="device-time",
+                        help=f"--compile-mode {CUDA_GRAPHS}: which surge_ops backends a capture records; device-time "
+                             "(as SurGe.infer): inside surge_ops.device_time_only(), the least device time whatever the "
+                             "host time per launch (the TMA main loop on Hopper); eager: what an eager call picks")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
     parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
@@ -1455,8 +1469,11 @@ def main(argv=None) -> pathlib.Path:
     measured_ceilings = ceilings(device, args.policies)
     rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
-             "compile_mode": args.compile_mode, "cudnn_benchmark": args.cudnn_benchmark,
-             "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder."}
+             "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
+             "cudnn_benchmark": args.cudnn_benchmark,
+             "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"
+                      + (f"; CUDA graphs: {GRAPHS_DISPATCH_NOTE[args.graphs_dispatch]}." if args.compile_mode == CUDA_GRAPHS
+                         else ".")}
     if args.scenes:
         try:
             extra["quality"], extra["quality_source"] = quality_rows(args, settings)

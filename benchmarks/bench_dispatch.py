@@ -13,17 +13,23 @@ on a small map (so the kernel itself is short), per call and without synchronisi
 
 The overhead of a path is its time minus ``backend``. ``--stub`` registers a backend that only
 allocates its outputs, so that on a CPU (where the reference's compute would drown it) the rows show
-the Python layers alone.
+the Python layers alone. ``--profile N`` adds, per backend, the N functions with the most own time
+under cProfile in its ``backend`` and ``public (inference)`` paths: where a launch's host time goes
+(Triton's launcher and autotuner, tensor descriptors, our checks).
 
 Examples:
   python benchmarks/bench_dispatch.py                 # CUDA backend when built, else the best here
   python benchmarks/bench_dispatch.py --device cpu --stub
+  python benchmarks/bench_dispatch.py --backends cuda triton triton-tma --dtype bf16 --head-dim 64 --profile 15
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
 import pathlib
+import pstats
 import statistics
 import sys
 import time
@@ -82,8 +88,26 @@ def backward_through(forward, leaves):
     return step
 
 
-def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int):
-    q = torch.randn(1, side, side, heads, head_dim, device=device)
+def profile_top(fn, calls: int, top: int) -> str:
+    """The ``top`` functions by own time over ``calls`` calls of ``fn`` (cProfile), as a code block."""
+    fn()
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for _ in range(calls):
+        fn()
+    profiler.disable()
+    text = io.StringIO()
+    pstats.Stats(profiler, stream=text).strip_dirs().sort_stats("tottime").print_stats(top)
+    body = text.getvalue()
+    return "```\n" + body[body.find("ncalls") if "ncalls" in body else 0:].rstrip() + "\n```"
+
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int,
+               dtype=torch.float32):
+    q = torch.randn(1, side, side, heads, head_dim, device=device, dtype=dtype)
     nb = _checks.neighborhood(kernel_size, 1, False, (side, side))
     scale = head_dim**-0.5
     chosen = na2d_op.dispatcher.select(backend, q, q, q, nb, scale)
@@ -102,8 +126,9 @@ def na2d_paths(backend: str | None, device: str, side: int, heads: int, head_dim
     }
 
 
-def fused_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int):
-    qkv = torch.randn(1, side, side, 3 * heads * head_dim, device=device)
+def fused_paths(backend: str | None, device: str, side: int, heads: int, head_dim: int, kernel_size: int,
+                dtype=torch.float32):
+    qkv = torch.randn(1, side, side, 3 * heads * head_dim, device=device, dtype=dtype)
     params = [torch.ones(head_dim, device=device), torch.zeros(head_dim, device=device)] * 2
     nb = _checks.neighborhood(kernel_size, 1, False, (side, side))
     scale = head_dim**-0.5
@@ -122,34 +147,50 @@ def fused_paths(backend: str | None, device: str, side: int, heads: int, head_di
     }
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--backend", default=None, help="backend to time (default: what backend=None picks)")
+    parser.add_argument("--backend", "--backends", dest="backends", nargs="+", default=[None],
+                        help="backends to time, one after the other ('auto', the default: what backend=None picks)")
+    parser.add_argument("--dtype", choices=list(DTYPES), default="fp32")
+    parser.add_argument("--head-dim", type=int, default=32)
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="also list the N functions with the most own time (cProfile) of each backend's "
+                             "'backend' and 'public (inference)' paths")
     parser.add_argument("--stub", action="store_true",
                         help="time the Python layers over a backend that computes nothing")
     parser.add_argument("--side", type=int, default=16, help="token map side (small: the kernel is not the point)")
     parser.add_argument("--iters", type=int, default=2000)
     parser.add_argument("--out", default="benchmarks/results", help="results folder")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
 
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     if args.stub:
         for dispatcher in (na2d_op.dispatcher, fused_op.dispatcher):
             if "stub" not in dispatcher.names:
                 dispatcher.register(StubBackend())
-        args.backend = "stub"
-    rows = []
-    for op, paths in (("na2d", na2d_paths), ("na2d_qknorm_rope", fused_paths)):
-        backend, fns = paths(args.backend, args.device, args.side, 2, 32, 5)
-        base = None
-        for path, fn in fns.items():
-            us = host_us(fn, args.iters, args.device)
-            base = us if base is None else base
-            rows.append({"op": op, "backend": backend, "path": path, "host_us": us, "overhead_us": us - base})
-            print(f"{op:18s} {backend:7s} {path:20s} {us:8.1f} us  (+{us - base:.1f})")
-    extra = {"side": args.side, "iters": args.iters, "stub": args.stub}
+        args.backends = ["stub"]
+    rows, sections = [], {}
+    for requested in args.backends:
+        requested = None if requested == "auto" else requested
+        for op, paths in (("na2d", na2d_paths), ("na2d_qknorm_rope", fused_paths)):
+            backend, fns = paths(requested, args.device, args.side, 2, args.head_dim, 5, DTYPES[args.dtype])
+            base = None
+            for path, fn in fns.items():
+                us = host_us(fn, args.iters, args.device)
+                base = us if base is None else base
+                rows.append({"op": op, "backend": backend, "path": path, "host_us": us, "overhead_us": us - base})
+                print(f"{op:18s} {backend:10s} {path:20s} {us:8.1f} us  (+{us - base:.1f})")
+                if args.profile and path in ("backend", "public (inference)"):
+                    asked = "" if requested == backend else f" (asked: {requested or 'auto'})"
+                    sections[f"{op}, {backend}{asked}, {path}: top {args.profile} by own time over 200 calls"] = \
+                        profile_top(fn, 200, args.profile)
+            harness.synchronize(torch.device(args.device))
+    extra = {"side": args.side, "iters": args.iters, "stub": args.stub, "dtype": args.dtype, "head_dim": args.head_dim}
     path = harness.write_results("dispatch", rows, device=args.device, extra=extra,
-                                 out_dir=args.out)
+                                 out_dir=args.out, sections=sections)
     print("written:", path)
 
 

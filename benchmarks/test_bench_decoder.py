@@ -300,6 +300,30 @@ def test_graphed_module_replays_each_signature_on_fresh_inputs():
         failing(torch.randn(2, 5))
 
 
+@pytest.mark.parametrize("dispatch", ["device-time", "eager"])
+def test_graphed_module_captures_and_checks_under_its_dispatch(dispatch):
+    """--graphs-dispatch: the captures choose backends inside surge_ops.device_time_only() (as SurGe.infer)
+    or as an eager call would; the eager reference a replay is checked against runs under the same choice."""
+    from surge_ops import _dispatch
+
+    seen = []
+
+    class Recording(torch.nn.Linear):
+        def forward(self, x):
+            seen.append(_dispatch._device_time_only)
+            return x * 2
+
+    module = Recording(1, 1)
+    compiler = bench.Compiler("all", 1e9, bench.CUDA_GRAPHS, dispatch)
+    graphed = compiler.wrap(module)
+    graphed.cache.capture = lambda fn, inputs, pool: (fn(*inputs), bench.capture_eagerly(fn, inputs, pool))[1]
+    graphed(torch.ones(3))
+    with graphed.same_dispatch():
+        module(torch.ones(3))
+    assert seen == [dispatch == "device-time", False, dispatch == "device-time"]
+    assert _dispatch._device_time_only is False
+
+
 @pytest.mark.slow
 def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
     """--compile all --compile-mode cuda-graphs: every inference row runs through GraphedModule (no

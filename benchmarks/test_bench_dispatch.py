@@ -36,3 +36,17 @@ def test_every_path_is_timed(tmp_path, stub, restore_dispatchers):
     assert [(r["op"], r["path"]) for r in rows] == [(op, p) for op in ("na2d", "na2d_qknorm_rope") for p in PATHS]
     assert all(r["host_us"] > 0 for r in rows)
     assert {r["backend"] for r in rows} == {"stub" if stub else "torch"}
+
+
+def test_several_backends_and_their_profiles(tmp_path, restore_dispatchers):
+    """--backends times each in turn; --profile adds each one's cProfile top list to the markdown."""
+    args = ["--device", "cpu", "--iters", "20", "--side", "12", "--out", str(tmp_path), "--backends", "torch", "auto",
+            "--dtype", "bf16", "--head-dim", "16", "--profile", "5"]
+    bench.main(args)
+    (result,) = tmp_path.glob("dispatch_*.json")
+    data = json.loads(result.read_text())
+    names = [r["backend"] for r in data["rows"]]
+    assert names[:len(PATHS)] == ["torch"] * len(PATHS) and len(names) == 4 * len(PATHS)
+    assert data["dtype"] == "bf16" and data["head_dim"] == 16
+    text = result.with_suffix(".md").read_text()
+    assert text.count("top 5 by own time") == 2 * 2 * 2 and "tottime" in text

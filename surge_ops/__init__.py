@@ -5,7 +5,7 @@ Each op has one signature and several backends (``cuda``, ``triton``, ``torch`` 
 neighborhood attention, ``natten``); ``backends()`` tells which can run on this machine and why not.
 """
 
-from ._dispatch import BackendUnavailableError
+from ._dispatch import BackendUnavailableError, device_time_only
 from ._extension import build_info
 from .na import na1d, na3d
 from .na2d import na2d
@@ -40,4 +40,4 @@ def backends() -> dict[str, dict[str, str | None]]:
     return {d.op: d.availability() for d in _dispatchers()}
 
 
-__all__ = ["na1d", "na2d", "na3d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "__version__", *_UNFUSED]
+__all__ = ["na1d", "na2d", "na3d", "na2d_qknorm_rope", "proj_residual_mlp", "nad_block", "NADBlockWeights", "pgm_loss", "occlusion_edges", "backends", "build_info", "BackendUnavailableError", "device_time_only", "__version__", *_UNFUSED]

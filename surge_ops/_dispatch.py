@@ -10,7 +10,9 @@ A backend answers two questions with ``None`` (yes) or a reason (no):
 * ``unsupported(*args)``: can it run *this* call (dtype, head dim, device, causal, ...)?
 
 ``backend=None`` takes the first backend that says yes to both and to ``auto_refusal(*args)`` (a
-reason it should run only when asked for by name, such as a CPU interpreter). An explicit backend that is
+reason it should run only when asked for by name, such as a CPU interpreter). A reason that is only the
+backend's host time per call is a :class:`HostTimeRefusal`: inside :func:`device_time_only` (calls that
+are captured into a CUDA graph and replayed, where host time is paid once) it does not count. An explicit backend that is
 unavailable raises :class:`BackendUnavailableError` with its reason; an explicit backend that is
 available but does not support the call falls back to the most preferred one that does, with a
 warning naming the reason, so a fallback is never silent. Set ``SURGE_OPS_LOG_DISPATCH=1`` to log every choice.
@@ -18,6 +20,7 @@ warning naming the reason, so a fallback is never silent. Set ``SURGE_OPS_LOG_DI
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import warnings
@@ -33,6 +36,34 @@ B = TypeVar("B", bound=BackendProtocol)
 
 class BackendUnavailableError(RuntimeError):
     """The requested backend cannot run on this machine (or for this call)."""
+
+
+class HostTimeRefusal(str):
+    """An ``auto_refusal`` reason that is the backend's host time alone (its device time is the
+    shorter): automatic selection honours it except inside :func:`device_time_only`."""
+
+
+# A module global, not a context variable: torch.compile guards on a global it reads while tracing a
+# dispatch, where a ContextVar lookup would break its graph. Captures run on one thread at a time.
+_device_time_only = False
+
+
+@contextlib.contextmanager
+def device_time_only(enabled: bool = True):
+    """Within the block, ``backend=None`` ranks backends by device time alone: reasons that are only host
+    time (:class:`HostTimeRefusal`, such as the TMA main loop's tensor descriptors) do not count. For
+    work that is captured and replayed (``torch.cuda.graph``; ``SurGe.infer`` with ``cuda_graphs``): run the
+    warm-up calls inside it too, so that the backends the capture records are the ones already
+    initialised and autotuned. Not thread-safe: one capturing thread at a time. ``enabled=False``
+    restores the normal ranking inside an enclosing block."""
+    global _device_time_only
+    if not isinstance(enabled, bool):
+        raise TypeError(f"device_time_only: enabled must be a bool, got {enabled!r}")
+    previous, _device_time_only = _device_time_only, enabled
+    try:
+        yield
+    finally:
+        _device_time_only = previous
 
 
 class Dispatcher(Generic[B]):
@@ -146,7 +177,11 @@ class Dispatcher(Generic[B]):
 def _refusal(backend: BackendProtocol, args, kwargs) -> str | None:
     """Why automatic selection skips ``backend`` for this call (an explicit request checks only
     ``unavailable`` and ``unsupported``)."""
-    return backend.unavailable() or backend.unsupported(*args, **kwargs) or backend.auto_refusal(*args, **kwargs)
+    reason = backend.unavailable() or backend.unsupported(*args, **kwargs)
+    if reason is not None:
+        return reason
+    reason = backend.auto_refusal(*args, **kwargs)
+    return None if _device_time_only and isinstance(reason, HostTimeRefusal) else reason
 
 
 def _log(op: str, name: str, how: str) -> None:
@@ -206,6 +241,7 @@ def records_grad(*tensors: torch.Tensor) -> bool:
 # Order of the kernel backends for backend=None: the CUDA kernels pass their GPU test suite
 # (tests/surge_ops/test_*_cuda.py) and are faster than the Triton ones at every NAD stage shape on an
 # H100 (benchmarks/results/bench_na2d_*, pgm_*); Triton covers what they refuse. ``triton_tma`` (the
-# Triton kernels on their Hopper TMA main loop, na2d and the fused core) refuses automatic selection
-# until it has been measured. Each op registers its kernel modules' ``BACKEND``s in this order.
+# Triton kernels on their Hopper TMA main loop: na2d, the fused core, nad_block) takes about half the
+# CUDA kernels' device time and more host time: automatic selection takes it inside device_time_only.
+# Each op registers its kernel modules' ``BACKEND``s in this order.
 KERNEL_PREFERENCE = ("cuda", "triton")

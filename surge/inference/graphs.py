@@ -37,6 +37,8 @@ import torch
 from torch import Tensor
 from torch.utils._pytree import tree_map
 
+import surge_ops
+
 
 @dataclasses.dataclass(frozen=True)
 class GraphKey:
@@ -113,16 +115,23 @@ class GraphCache:
     """Captured calls by :func:`graph_key`, at most ``capacity`` (the least recently used goes first).
 
     ``capture(fn, inputs, pool)`` makes a replayable call: :func:`capture_cuda_graph` (the default, for
-    ``devices=("cuda",)``) or :func:`capture_eagerly` (any device). Not thread-safe: one cache per model,
-    used by one thread at a time. ``captures``, ``replays`` and ``failures`` count what happened.
+    ``devices=("cuda",)``) or :func:`capture_eagerly` (any device). ``device_time_only``: the capture
+    (its warm-ups included) runs inside ``surge_ops.device_time_only()``, so the surge_ops backends a graph
+    records are those with the least device time, whatever their host time per launch (paid once, at
+    capture: the TMA main loop on Hopper); False keeps the eager choice. Not thread-safe: one cache per
+    model, used by one thread at a time. ``captures``, ``replays`` and ``failures`` count what happened.
     """
 
-    def __init__(self, capture: Callable = capture_cuda_graph, capacity: int = 16, devices: Sequence[str] = ("cuda",)):
+    def __init__(self, capture: Callable = capture_cuda_graph, capacity: int = 16, devices: Sequence[str] = ("cuda",),
+                 device_time_only: bool = True):
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+        if not isinstance(device_time_only, bool):
+            raise TypeError(f"device_time_only must be a bool, got {device_time_only!r}")
         self.capture = capture
         self.capacity = capacity
         self.devices = tuple(devices)
+        self.device_time_only = device_time_only
         self._entries: collections.OrderedDict[GraphKey, Any] = collections.OrderedDict()
         self._pool = None
         self.captures = 0
@@ -161,7 +170,8 @@ class GraphCache:
             self._pool = torch.cuda.graph_pool_handle()
         start = time.perf_counter()
         try:
-            entry = self.capture(fn, inputs, self._pool)
+            with surge_ops.device_time_only(self.device_time_only):
+                entry = self.capture(fn, inputs, self._pool)
         except Exception as error:  # noqa: BLE001 -- whatever refuses capture still runs, eagerly
             reason = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
             self.failures[key] = reason
@@ -177,7 +187,8 @@ class GraphCache:
         return entry
 
     def __deepcopy__(self, memo) -> "GraphCache":
-        return GraphCache(self.capture, self.capacity, self.devices)  # captures belong to the original's tensors
+        # captures belong to the original's tensors
+        return GraphCache(self.capture, self.capacity, self.devices, self.device_time_only)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

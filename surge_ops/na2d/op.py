@@ -22,11 +22,11 @@ from . import cuda, triton, triton_tma
 # tokens (first: it measured faster, cuda.py).
 GENERAL_KERNELS = {"cuda": cuda.GENERAL, "triton": GENERAL_TRITON}
 
-# Order is preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop); the
-# kernels in front of natten and the reference.
+# Order is preference for backend=None: the TMA main loop (outside surge_ops.device_time_only() its
+# host time refuses it), then _dispatch.KERNEL_PREFERENCE; the kernels in front of natten and the reference.
 dispatcher: Dispatcher[NaBackend] = Dispatcher("na2d", aliases=natten_args.NATTEN_NAMES)
 for _backend in (*(PlainKernel(b, general=GENERAL_KERNELS.get(b.name))
-                   for b in (cuda.BACKEND, triton.BACKEND, triton_tma.BACKEND)),
+                   for b in (triton_tma.BACKEND, cuda.BACKEND, triton.BACKEND)),
                  NattenBackend(), TorchBackend()):
     dispatcher.register(_backend)
 na_op.DISPATCHERS[2] = dispatcher

@@ -1,18 +1,19 @@
 """The ``triton-tma`` backend of ``na2d``: the Triton kernels on their Hopper main loop (TMA halo
 bands feeding wgmma, ``tma_kernels.py``), forward and backward. It runs where ``tma_refusal``
-allows (sm_90+, dilation 1, 16-bit or TF32, TMA-compatible views), only when asked for by name
-(``NAMED_ONLY`` says why)."""
+allows (sm_90+, dilation 1, 16-bit or TF32, TMA-compatible views): when asked for by name, and by
+``backend=None`` inside ``surge_ops.device_time_only()`` (``NAMED_ONLY`` says why)."""
 
 from __future__ import annotations
 
 from .._checks import Neighborhood
+from .._dispatch import HostTimeRefusal
 from . import triton as na2d_triton
 
-NAMED_ONLY = ("the TMA main loop takes about half the CUDA kernels' device time at the NAD stages (forward "
-              "0.081 against 0.154 ms at 512^2 x 1 bf16, H200) but about 0.12 ms more host time a call "
-              "(its tensor descriptors), so an eager call is slower below 512^2, and the decoder has not "
-              "been timed on it under CUDA graphs (docs/kernels.md): it runs only when "
-              "backend='triton-tma' is asked for")
+NAMED_ONLY = HostTimeRefusal(
+    "the TMA main loop takes about half the CUDA kernels' device time at the NAD stages (forward 0.081 against "
+    "0.154 ms at 512^2 x 1 bf16, H200) but more host time a call (its tensor descriptors; 0.15 against 0.04 ms "
+    "for an eager call at 32^2, H100), so backend=None takes it only inside surge_ops.device_time_only(), "
+    "where calls are captured and replayed (a CUDA graph: SurGe.infer's); name it to use it elsewhere")
 
 
 class TritonTmaBackend(na2d_triton.TritonBackend):

@@ -25,9 +25,10 @@ from . import triton, triton_tma
 from .backends import SplitBackend, TorchBackend
 from .reference import BlockConfig, NADBlockWeights
 
-# In order of preference for backend=None (triton-tma only when asked for by name until measured).
+# In order of preference for backend=None: triton-tma where triton would run, inside
+# surge_ops.device_time_only() (outside it its host time refuses it: na2d.triton_tma.NAMED_ONLY).
 dispatcher: Dispatcher[NADBlockBackend] = Dispatcher("nad_block")
-for _backend in (triton.BACKEND, triton_tma.BACKEND, SplitBackend(), TorchBackend()):
+for _backend in (triton_tma.BACKEND, triton.BACKEND, SplitBackend(), TorchBackend()):
     dispatcher.register(_backend)
 
 

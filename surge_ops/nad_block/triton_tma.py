@@ -1,8 +1,9 @@
 """The ``triton-tma`` backend of ``nad_block``: the Triton block kernel with its key/value halo fetched
 in bands by the tensor memory accelerator into a pipelined shared-memory ring for the tensor cores
 (``triton_kernels.py``, ``KV_TMA``; the main loop of ``na2d/tma_kernels.py``), the rest of the block
-as the ``triton`` backend runs it. sm_90+, dilation 1, 16-bit or TF32; until it has been timed on a
-GPU, only when asked for by name."""
+as the ``triton`` backend runs it. sm_90+, dilation 1, 16-bit or TF32. ``backend=None`` takes it where
+it would take ``triton``, inside ``surge_ops.device_time_only()``: 0.246 against 0.267 ms of device time at
+512^2 x 64, bf16, H100 (``benchmarks/results/nad_block_tma_*``), and more host time a call."""
 
 from __future__ import annotations
 

@@ -18,9 +18,10 @@ from . import cuda, triton, triton_tma
 from .backends import TorchBackend
 from .reference import NormParams
 
-# In order of preference for backend=None (_dispatch.KERNEL_PREFERENCE, then the TMA main loop).
+# In order of preference for backend=None: the TMA main loop first, which refuses it outside
+# surge_ops.device_time_only() (its host time), then _dispatch.KERNEL_PREFERENCE.
 dispatcher: Dispatcher[QkNormRopeBackend] = Dispatcher("na2d_qknorm_rope")
-for _backend in (cuda.BACKEND, triton.BACKEND, triton_tma.BACKEND, TorchBackend()):
+for _backend in (triton_tma.BACKEND, cuda.BACKEND, triton.BACKEND, TorchBackend()):
     dispatcher.register(_backend)
 
 

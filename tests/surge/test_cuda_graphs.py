@@ -11,6 +11,7 @@ import warnings
 import pytest
 import torch
 
+import surge_ops
 from surge import SurGe
 from surge.inference import GraphCache, bucket_aspect_ratio, capture_eagerly, graph_key
 from surge.inference.buckets import BUCKETS_PER_OCTAVE
@@ -90,6 +91,33 @@ def test_a_capture_that_fails_runs_eagerly_with_one_warning():
         warnings.simplefilter("error")
         torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())  # no second attempt, no second warning
     assert len(attempts) == 1 and cache.captures == 0 and len(cache.failures) == 1
+
+
+def test_a_capture_chooses_backends_by_device_time_and_replays_do_not_change_it():
+    """The capture (warm-ups included: a CUDA capture runs ``fn`` there) runs inside
+    surge_ops.device_time_only(); the calls around it, and an eager replay, keep the eager choice."""
+    from surge_ops import _dispatch
+
+    seen = []
+
+    def fn(x):
+        seen.append(_dispatch._device_time_only)
+        return x + 1
+
+    def capture_running_fn(fn, inputs, pool):  # as a CUDA capture does: fn runs while capturing
+        fn(*inputs)
+        return capture_eagerly(fn, inputs, pool)
+
+    for device_time_only in (True, False):
+        seen.clear()
+        cache = GraphCache(capture=capture_running_fn, devices=("cpu",), device_time_only=device_time_only)
+        cache.run(fn, [torch.zeros(3)])
+        cache.run(fn, [torch.zeros(3)])
+        assert seen == [device_time_only, False, False], seen
+        assert copy.deepcopy(cache).device_time_only is device_time_only
+    assert _dispatch._device_time_only is False
+    with pytest.raises(TypeError, match="device_time_only must be a bool"):
+        GraphCache(device_time_only=1)
 
 
 @pytest.mark.parametrize("capacity", [0, -1, 1.5, None])
@@ -232,7 +260,8 @@ def test_graph_replay_gives_the_eager_output(precision):
     height, width = 36, 48  # 4:3 sits on a bucket: the graph and eager run the same grid
     assert model.token_grid_for(height, width, 36, cuda_graphs=True) == token_grid(36, width / height)
     images = [torch.rand(1, 3, height, width, device="cuda") for _ in range(3)]
-    eager = [model.infer(x, num_tokens=36, decoder_precision=precision, cuda_graphs=False) for x in images]
+    with surge_ops.device_time_only():  # the backends a capture chooses (the TMA main loop on Hopper)
+        eager = [model.infer(x, num_tokens=36, decoder_precision=precision, cuda_graphs=False) for x in images]
     replayed = [model.infer(x, num_tokens=36, decoder_precision=precision) for x in images]
     for a, b in zip(replayed, eager):
         _same(a, b, atol=1e-5)

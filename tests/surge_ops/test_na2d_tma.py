@@ -12,6 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import surge_ops
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import triton as na2d_triton
 from surge_ops.na2d.reference import na2d_reference, na2d_reference_backward
@@ -171,16 +172,40 @@ def test_public_op_by_name_with_autograd():
         assert rel_err(t.grad, r) < TOLERANCE[torch.float32]
 
 
-def test_never_chosen_automatically_until_measured():
+def test_chosen_automatically_only_inside_device_time_only():
     from surge_ops.na2d.op import dispatcher
     from surge_ops.na2d.triton_tma import NAMED_ONLY
 
     q = torch.randn(1, 8, 8, 1, 16)
     nb = neighborhood(3, 1, False, (8, 8))
     assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
+    with surge_ops.device_time_only():  # the interpreter's refusal still counts on the CPU
+        assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
     assert dispatcher.get("triton-tma").auto_refusal(q.cuda() if torch.cuda.is_available() else q, q, q, nb, 1.0)
     if torch.cuda.is_available():
         assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == NAMED_ONLY
+
+
+@pytest.mark.cuda
+def test_device_time_only_takes_it_on_hopper_cuda():
+    from surge_ops.na2d.op import dispatcher
+    from surge_ops.qknorm_rope.op import dispatcher as fused
+
+    if torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("the TMA main loop needs a Hopper GPU")
+    q = torch.randn(1, 64, 64, 2, 64, device="cuda", dtype=torch.bfloat16)
+    nb = neighborhood(9, 1, False, (64, 64))
+    qkv = torch.randn(1, 64, 64, 3 * 128, device="cuda", dtype=torch.bfloat16)
+    params = [torch.ones(64, device="cuda"), torch.zeros(64, device="cuda")] * 2
+    fused_args = (qkv, params, 2, nb, 1e-6, True, 0.125)
+    assert dispatcher.select(None, q, q, q, nb, 0.125).name == "cuda"
+    assert fused.select(None, *fused_args).name == "cuda"
+    with surge_ops.device_time_only():
+        assert dispatcher.select(None, q, q, q, nb, 0.125).name == "triton-tma"
+        assert fused.select(None, *fused_args).name == "triton-tma"
+        out = surge_ops.na2d(q, q, q, 9)
+    ref = na2d_reference(*(t.double() for t in (q, q, q)), nb, 64**-0.5)[0]
+    assert rel_err(out, ref) < TOLERANCE[torch.bfloat16]
 
 
 def test_dilation_is_refused_by_name():

@@ -443,7 +443,7 @@ def test_triton_tma_with_every_gpu_tile_stays_in_bounds_and_matches_float64(monk
         assert rel_err(got, want) < TOLERANCE[torch.float32], tile
 
 
-def test_triton_tma_refuses_dilation_and_is_never_chosen_automatically():
+def test_triton_tma_refuses_dilation_and_is_chosen_automatically_only_for_captured_work():
     from surge_ops.na2d.triton_tma import NAMED_ONLY
 
     block, x = make_case(CASES["small"])
