@@ -1307,6 +1307,39 @@ def parts_table(parts: list[dict]) -> list[dict]:
     return rows
 
 
+def graph_breaks(args, settings: Settings) -> list[dict]:
+    """What torch.compile's tracing makes of the NAD at 512 px, batch 1, per backend and policy (dynamo's
+    ``explain``: graphs, breaks and their first reasons; no Inductor compile): a compiled row slower than
+    eager is first a question of how many graphs it runs."""
+    rows = []
+    for backend in [b for b in args.backends if b != NO_BACKEND]:
+        for policy_name in args.policies:
+            case = Case("decoder", "none", "nad", backend, policy_name, 512 if 512 in args.sizes else args.sizes[0], 1)
+            reason = skip_reason(case, settings.scale)
+            if reason is not None:
+                continue
+            policy = POLICIES[policy_name]
+            with policy.flags():
+                workload = make_workload(case, settings.scale, settings.device)
+            torch._dynamo.reset()
+            with policy.flags(), policy.autocast_scope(settings.device), torch.inference_mode():
+                explained = workload.make_call(lambda x: torch._dynamo.explain(workload.module)(x))()
+            reasons = list(dict.fromkeys(one_line_reason(b) for b in explained.break_reasons))
+            rows.append({"backend": backend, "policy": policy_name, "size": case.size, "graphs": explained.graph_count,
+                         "breaks": explained.graph_break_count, "ops": explained.op_count,
+                         "reasons": " / ".join(reasons[:4]) or "-"})
+            print(f"graph breaks: {backend} {policy_name}: {explained.graph_count} graphs, "
+                  f"{explained.graph_break_count} breaks", file=sys.stderr)
+    torch._dynamo.reset()
+    return rows
+
+
+def one_line_reason(record) -> str:
+    frame = record.user_stack[-1] if getattr(record, "user_stack", None) else None
+    where = f" at {pathlib.Path(frame.filename).name}:{frame.lineno}" if frame is not None else ""
+    return f"{str(record.reason).splitlines()[0][:160]}{where}"
+
+
 def ran(row: dict) -> str:
     """How a row ran: eager, compiled (with its torch.compile mode unless the default), or CUDA graphs."""
     if not row.get("compiled"):
@@ -1393,6 +1426,9 @@ def parse_args(argv=None):
                              "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's); "
                              f"{CUDA_GRAPHS} is no torch.compile: the eager model captured into a CUDA graph per input "
                              "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes)")
+    parser.add_argument("--graph-breaks", action="store_true",
+                        help="only trace the NAD of each --backends and --policies with torch._dynamo.explain "
+                             "(512 px, batch 1) and write its graphs, graph breaks and their reasons; no timing")
     parser.add_argument("--graphs-dispatch", choices=("device-time", "eager"), default="device-time",
                         help=f"--compile-mode {CUDA_GRAPHS}: which surge_ops backends a capture records; device-time "
                              "(as SurGe.infer): inside surge_ops.device_time_only(), the least device time whatever the "
@@ -1466,6 +1502,11 @@ def main(argv=None) -> pathlib.Path:
     if device.type == "cuda" and "natten" in args.backends and Attention.parse("natten").unavailable() is None:
         harness.allow_natten_flex_compile()  # eager flex attention runs out of memory at 512^2 tokens
     started = time.perf_counter()
+    if args.graph_breaks:
+        path = harness.write_results(NAME + "_graph_breaks", graph_breaks(args, settings), device=device,
+                                     out_dir=args.out)
+        print(f"wrote {path}")
+        return path
     measured_ceilings = ceilings(device, args.policies)
     rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,

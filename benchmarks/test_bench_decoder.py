@@ -166,6 +166,30 @@ def test_whole_nad_compiles_without_graph_breaks(attention, monkeypatch):
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
 
 
+def test_graph_breaks_lists_what_tracing_makes_of_each_backend(tmp_path, monkeypatch):
+    """--graph-breaks traces each NAD backend and policy and writes graphs, breaks and reasons (none
+    here: the whole NAD is one graph on these backends); a forced break is reported with its reason."""
+    untraceable_autocast_probe(monkeypatch)
+    argv = ["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--policies", "fp32", "--backends", "torch",
+            "torch+tail", "--graph-breaks", "--out", str(tmp_path)]
+    rows = json.loads(bench.main(argv).read_text())["rows"]
+    assert [(r["backend"], r["graphs"], r["breaks"]) for r in rows] == [("torch", 1, 0), ("torch+tail", 1, 0)]
+    import surge_ops
+
+    real = surge_ops.na2d_qknorm_rope
+
+    def breaking(*args, **kwargs):
+        torch._dynamo.graph_break()
+        return real(*args, **kwargs)
+
+    from surge.models import nad
+
+    monkeypatch.setattr(nad.surge_ops, "na2d_qknorm_rope", breaking)
+    rows = json.loads(bench.main(argv[:-4] + ["--backends", "torch", "--graph-breaks", "--out", str(tmp_path)])
+                      .read_text())["rows"]
+    assert rows[0]["breaks"] > 0 and "graph_break" in rows[0]["reasons"], rows
+
+
 def test_backend_names_are_the_registered_ones():
     """Every backend a row names is one the op registers (no process-wide variant switches: a variant
     is a backend of its own, such as 'triton-tma')."""
