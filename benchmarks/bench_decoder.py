@@ -1271,7 +1271,10 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
     if result.get("parts"):
         parts += ["## Decoder parts against their floors (eager, kernel time per forward)\n",
                   "Floors: `benchmarks/roofline.py --by-part` at this run's measured ceilings (each op a kernel that "
-                  "reads its inputs and writes its outputs once; NAD's fused blocks charged as one kernel).\n",
+                  "reads its inputs and writes its outputs once; NAD's fused blocks charged as one kernel). "
+                  "A part's time is the kernels the profiler ties to the ops inside its range: kernels launched by "
+                  "Triton (NAD's `nad_block` and block-tail kernels) were missing from them in the 2026-12-24 "
+                  "runs (NAD's 512^2 blocks read 0.02 ms), so NAD's block rows are low.\n",
                   harness.markdown_table(parts_table(result["parts"])), ""]
     for prof in result.get("profiles", []):
         if "kernels" not in prof:
