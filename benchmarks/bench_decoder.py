@@ -1118,8 +1118,8 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
 
 def part_times(args, settings: Settings, models: ModelCache, ceilings_measured: dict, calls: int = 5) -> list[dict]:
     """Kernel time of each decoder part (every stage's input projection, blocks, output projection,
-    upsampling: ``roofline.decoder_parts``; ``harness.range_kernel_ms``: the kernels inside the part's
-    range, not its span, ``span_ms``) in one eager forward at 512 px, batch 1, beside its floor
+    upsampling: ``roofline.decoder_parts``; ``harness.range_kernel_ms``: the kernels that run inside the
+    part's GPU-side span, not the span itself, ``span_ms``) in one eager forward at 512 px, batch 1, beside its floor
     from ``roofline.part_floors`` at this run's measured ceilings, for both decoders and each policy.
     On a CPU the times are the parts' host times (device time is NaN)."""
     from torch.profiler import ProfilerActivity, profile, record_function
@@ -1272,9 +1272,9 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
         parts += ["## Decoder parts against their floors (eager, kernel time per forward)\n",
                   "Floors: `benchmarks/roofline.py --by-part` at this run's measured ceilings (each op a kernel that "
                   "reads its inputs and writes its outputs once; NAD's fused blocks charged as one kernel). "
-                  "A part's time is the kernels the profiler ties to the ops inside its range: kernels launched by "
-                  "Triton (NAD's `nad_block` and block-tail kernels) were missing from them in the 2026-12-24 "
-                  "runs (NAD's 512^2 blocks read 0.02 ms), so NAD's block rows are low.\n",
+                  "A part's time is the kernels that start inside its range's span on the GPU timeline (the "
+                  "innermost one), Triton's included; before 2026-12-24 (third run) it was the kernels tied to the "
+                  "range's ops, which missed Triton's (NAD's blocks read low).\n",
                   harness.markdown_table(parts_table(result["parts"])), ""]
     for prof in result.get("profiles", []):
         if "kernels" not in prof:

@@ -59,12 +59,37 @@ def event_device_ms(event) -> float:
 
 def range_kernel_ms(prof, labels) -> dict[str, float]:
     """Kernel time inside each ``record_function`` range named in ``labels``, in ms summed over its
-    calls: the kernels launched by the range's ops and their children, each counted once. A range
-    nested in another (a stage's blocks inside the stage) is its own: the outer one's time leaves it out.
+    calls; a range nested in another (a stage's blocks inside the stage) is its own: the outer one's
+    time leaves it out.
 
-    Not the range's own device time: the profiler gives a range the span of its kernels on the GPU's
-    timeline (its ``gpu_user_annotation``), idle gaps included, so an eager, host-bound range reads
-    as long as its host time. Kernels named like the range are those annotations and are skipped."""
+    Where the profile has the ranges' GPU-side spans (device events named like the range), each kernel
+    on the GPU's timeline counts for the innermost span it starts in: on one stream a range's kernels
+    run between its first and its last, so this also counts kernels the profiler ties to no op (those
+    Triton launches). Elsewhere (:func:`correlated_kernel_ms`): the kernels of the range's ops.
+    Not the span itself: in an eager, host-bound forward it holds idle gaps as long as the host time."""
+    spans = [(e.time_range.start, e.time_range.end, e.name) for e in prof.events()
+             if e.name in labels and _on_device(e) and getattr(e, "time_range", None) is not None]
+    if not spans:
+        return correlated_kernel_ms(prof, labels)
+    totals = dict.fromkeys(labels, 0.0)
+    spans.sort()
+    for event in prof.events():
+        if not _on_device(event) or event.name in totals or getattr(event, "time_range", None) is None:
+            continue
+        start, end = event.time_range.start, event.time_range.end
+        holding = [(s_end - s_start, name) for s_start, s_end, name in spans if s_start <= start < s_end]
+        if holding:
+            totals[min(holding)[1]] += (end - start) / 1e3
+    return totals
+
+
+def _on_device(event) -> bool:
+    return str(getattr(event, "device_type", "")).endswith("CUDA")
+
+
+def correlated_kernel_ms(prof, labels) -> dict[str, float]:
+    """Kernel time of each range's ops (and their children), each counted once, nested ranges left to
+    themselves; kernels named like the range are its GPU-side span and are skipped."""
     totals = dict.fromkeys(labels, 0.0)
 
     def busy_us(event, label) -> float:

@@ -61,8 +61,32 @@ def test_range_kernel_ms_sums_the_kernels_inside_a_range_and_not_its_span():
     stage = op("stage 2 rest", [], [other, op("aten::cat", [kernel("cat_kernel", 3.0)])])
     prof = Event(events=lambda: [part, gemm, nested, again, gpu_side, stage, other])
     labels = ["stage 1 blocks", "stage 2 blocks", "stage 3 blocks", "stage 2 rest"]
-    times = harness.range_kernel_ms(prof, labels)
+    times = harness.range_kernel_ms(prof, labels)  # no GPU-side span with a time range: the ops' kernels
     expected = {"stage 1 blocks": (30.0 + 5.0 + 2.0) / 1e3, "stage 2 blocks": 7.0 / 1e3, "stage 3 blocks": 0.0,
                 "stage 2 rest": 3.0 / 1e3}
     assert times.keys() == expected.keys()
+    assert all(abs(times[k] - v) < 1e-12 for k, v in expected.items()), times
+
+
+def test_range_kernel_ms_counts_every_kernel_in_the_innermost_gpu_span_it_starts_in():
+    """With the ranges' GPU-side spans on the timeline, a kernel the profiler ties to no op (a Triton
+    launch) counts for the range it ran in; nested spans keep their own kernels; idle gaps count for none."""
+    from types import SimpleNamespace as Event
+
+    def on_gpu(name, start, end):
+        return Event(name=name, device_type="DeviceType.CUDA", time_range=Event(start=start, end=end),
+                     kernels=[], cpu_children=[])
+
+    events = [
+        on_gpu("stage 2 rest", 100.0, 400.0), on_gpu("stage 2 blocks", 150.0, 300.0),
+        on_gpu("stage 2 blocks", 310.0, 380.0),
+        on_gpu("cat_kernel", 100.0, 110.0),  # the stage's own
+        on_gpu("sm90_gemm", 150.0, 170.0), on_gpu("nad_block_fwd", 200.0, 290.0),  # the first block's (Triton)
+        on_gpu("add_kernel", 300.0, 305.0),  # between the blocks: the stage's
+        on_gpu("nad_block_fwd", 310.0, 380.0),  # the second block's
+        on_gpu("before_any_part", 10.0, 50.0),  # outside every span: counts for none
+        Event(name="stage 2 blocks", device_type="DeviceType.CPU", kernels=[], cpu_children=[]),
+    ]
+    times = harness.range_kernel_ms(Event(events=lambda: events), ["stage 2 rest", "stage 2 blocks", "stage 3 blocks"])
+    expected = {"stage 2 rest": 15.0 / 1e3, "stage 2 blocks": (20.0 + 90.0 + 70.0) / 1e3, "stage 3 blocks": 0.0}
     assert all(abs(times[k] - v) < 1e-12 for k, v in expected.items()), times
