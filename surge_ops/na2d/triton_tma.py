@@ -1,7 +1,7 @@
 """The ``triton-tma`` backend of ``na2d``: the Triton kernels on their Hopper main loop (TMA halo
 bands feeding wgmma, ``tma_kernels.py``), forward and backward. It runs where ``tma_refusal``
 allows (sm_90+, dilation 1, 16-bit or TF32, TMA-compatible views): when asked for by name, and by
-``backend=None`` inside ``surge_ops.device_time_only()`` (``NAMED_ONLY`` says why)."""
+``backend=None`` inside ``surge_ops.device_time_only()`` (``HOST_TIME`` says why)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from .._checks import Neighborhood
 from .._dispatch import HostTimeRefusal
 from . import triton as na2d_triton
 
-NAMED_ONLY = HostTimeRefusal(
+HOST_TIME = HostTimeRefusal(
     "the TMA main loop takes about half the CUDA kernels' device time at the NAD stages (forward 0.081 against "
     "0.154 ms at 512^2 x 1 bf16, H200) but more host time a call (its tensor descriptors; 0.15 against 0.04 ms "
     "for an eager call at 32^2, H100), so backend=None takes it only inside surge_ops.device_time_only(), "
@@ -23,7 +23,7 @@ class TritonTmaBackend(na2d_triton.TritonBackend):
         return super().unsupported(q, k, v, nb, scale) or na2d_triton.tma_refusal(q, k, v, q, nb)
 
     def auto_refusal(self, q, *args) -> str | None:
-        return super().auto_refusal(q, *args) or NAMED_ONLY
+        return super().auto_refusal(q, *args) or HOST_TIME
 
     def forward(self, q, k, v, nb: Neighborhood, scale: float):
         return na2d_triton.forward(q, k, v, nb, scale, main_loop="tma")

@@ -26,7 +26,7 @@ from .backends import SplitBackend, TorchBackend
 from .reference import BlockConfig, NADBlockWeights
 
 # In order of preference for backend=None: triton-tma where triton would run, inside
-# surge_ops.device_time_only() (outside it its host time refuses it: na2d.triton_tma.NAMED_ONLY).
+# surge_ops.device_time_only() (outside it its host time refuses it: na2d.triton_tma.HOST_TIME).
 dispatcher: Dispatcher[NADBlockBackend] = Dispatcher("nad_block")
 for _backend in (triton_tma.BACKEND, triton.BACKEND, SplitBackend(), TorchBackend()):
     dispatcher.register(_backend)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from .._triton import dot_precision, interpreting
-from ..na2d.triton_tma import NAMED_ONLY
+from ..na2d.triton_tma import HOST_TIME
 from .triton import TritonBackend
 
 
@@ -31,7 +31,7 @@ class TritonTmaBackend(TritonBackend):
         return None
 
     def auto_refusal(self, x, weights, cfg) -> str | None:
-        return super().auto_refusal(x, weights, cfg) or NAMED_ONLY
+        return super().auto_refusal(x, weights, cfg) or HOST_TIME
 
 
 BACKEND = TritonTmaBackend()

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from .._checks import Neighborhood
 from ..na2d import triton as na2d_triton
-from ..na2d.triton_tma import NAMED_ONLY
+from ..na2d.triton_tma import HOST_TIME
 from .triton import TritonBackend, split_heads
 
 
@@ -22,7 +22,7 @@ class TritonTmaBackend(TritonBackend):
         return na2d_triton.tma_refusal(q, k, v, q, nb)
 
     def auto_refusal(self, qkv, *args) -> str | None:
-        return super().auto_refusal(qkv, *args) or NAMED_ONLY
+        return super().auto_refusal(qkv, *args) or HOST_TIME
 
 
 BACKEND = TritonTmaBackend()

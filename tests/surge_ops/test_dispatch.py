@@ -99,8 +99,8 @@ def block_shapes(C: int, hidden: int, head_dim: int):
 def test_the_tma_main_loop_comes_first_inside_device_time_only_and_is_passed_over_outside(op, monkeypatch):
     """As if on a Hopper GPU (the TMA backends' machine and call checks answer yes, the interpreter
     refusal is off): backend=None takes triton-tma inside device_time_only only; outside, its reason is
-    its host time (NAMED_ONLY)."""
-    from surge_ops.na2d.triton_tma import NAMED_ONLY
+    its host time (HOST_TIME)."""
+    from surge_ops.na2d.triton_tma import HOST_TIME
 
     dispatcher, args, interpreter_module = dict(zip(["na2d", "na2d_qknorm_rope", "nad_block"], tma_calls()))[op]
     tma = dispatcher.get("triton-tma")
@@ -108,7 +108,7 @@ def test_the_tma_main_loop_comes_first_inside_device_time_only_and_is_passed_ove
     monkeypatch.setattr(tma, "unsupported", lambda *a, **k: None)
     monkeypatch.setattr(interpreter_module, "interpreter_refusal", lambda t: None)
     assert dispatcher.names[0] == "triton-tma"
-    assert dispatcher.explain(*args)["triton-tma"] == NAMED_ONLY
+    assert dispatcher.explain(*args)["triton-tma"] == HOST_TIME
     assert dispatcher.select(None, *args).name != "triton-tma"
     with surge_ops.device_time_only():
         assert dispatcher.explain(*args)["triton-tma"] is None

@@ -174,7 +174,7 @@ def test_public_op_by_name_with_autograd():
 
 def test_chosen_automatically_only_inside_device_time_only():
     from surge_ops.na2d.op import dispatcher
-    from surge_ops.na2d.triton_tma import NAMED_ONLY
+    from surge_ops.na2d.triton_tma import HOST_TIME
 
     q = torch.randn(1, 8, 8, 1, 16)
     nb = neighborhood(3, 1, False, (8, 8))
@@ -183,7 +183,7 @@ def test_chosen_automatically_only_inside_device_time_only():
         assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
     assert dispatcher.get("triton-tma").auto_refusal(q.cuda() if torch.cuda.is_available() else q, q, q, nb, 1.0)
     if torch.cuda.is_available():
-        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == NAMED_ONLY
+        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == HOST_TIME
 
 
 @pytest.mark.cuda

@@ -444,7 +444,7 @@ def test_triton_tma_with_every_gpu_tile_stays_in_bounds_and_matches_float64(monk
 
 
 def test_triton_tma_refuses_dilation_and_is_chosen_automatically_only_for_captured_work():
-    from surge_ops.na2d.triton_tma import NAMED_ONLY
+    from surge_ops.na2d.triton_tma import HOST_TIME
 
     block, x = make_case(CASES["small"])
     backend = dispatcher.get("triton-tma")
@@ -455,7 +455,7 @@ def test_triton_tma_refuses_dilation_and_is_chosen_automatically_only_for_captur
     if torch.cuda.is_available():
         cfg = config_of(block, x.cuda())
         assert backend.auto_refusal(x.cuda(), block.weights(), cfg) is not None
-        assert NAMED_ONLY in (backend.auto_refusal(x.cuda().bfloat16(), block.weights(), cfg._replace(
+        assert HOST_TIME in (backend.auto_refusal(x.cuda().bfloat16(), block.weights(), cfg._replace(
             compute_dtype=torch.bfloat16)) or "")
 
 
