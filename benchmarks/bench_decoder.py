@@ -618,6 +618,9 @@ class GraphedModule:
             out = self.cache.run(forward, [leaves[i] for i in tensor_at], (constants, numerics_state(self.device)))
         if self.cache.failures:  # the cache would go on eagerly; a row labelled "graphs" must not
             raise RuntimeError(f"CUDA graph capture failed: {next(iter(self.cache.failures.values()))}")
+        if self.cache.eager_choice:  # nor may a row labelled device-time dispatch run the eager choice
+            raise RuntimeError("CUDA graph capture with backends chosen by device time failed: "
+                               f"{next(iter(self.cache.eager_choice.values()))}")
         return out
 
 

@@ -323,6 +323,18 @@ def test_graphed_module_replays_each_signature_on_fresh_inputs():
     with pytest.raises(RuntimeError, match="CUDA graph capture failed: RuntimeError: operation not permitted"):
         failing(torch.randn(2, 5))
 
+    from surge_ops import _dispatch
+
+    def refuses_the_device_time_choice(fn, inputs, pool):
+        if _dispatch._device_time_only:
+            raise RuntimeError("no TMA here")
+        return bench.capture_eagerly(fn, inputs, pool)
+
+    relabelled = bench.GraphedModule(module, torch.device("cpu"))
+    relabelled.cache.capture = refuses_the_device_time_choice
+    with pytest.raises(RuntimeError, match="chosen by device time failed: RuntimeError: no TMA here"):
+        relabelled(torch.randn(2, 5))
+
 
 @pytest.mark.parametrize("dispatch", ["device-time", "eager"])
 def test_graphed_module_captures_and_checks_under_its_dispatch(dispatch):

@@ -40,6 +40,21 @@ def triton_unavailable() -> str | None:
     return None
 
 
+def tma_refusal_here() -> str | None:
+    """Why the Hopper main loop's kernels (host tensor descriptors fed to TMA loads) cannot run in this
+    process (``tma_unavailable``, computed once)."""
+    reason = triton_unavailable()
+    if reason is None and importlib.util.find_spec("triton.tools.tensor_descriptor") is None:
+        import triton
+
+        reason = (f"triton {triton.__version__} has no host tensor descriptors (triton.tools.tensor_descriptor), "
+                  "which the TMA main loop is written against")
+    return reason
+
+
+tma_unavailable = cached(tma_refusal_here)
+
+
 def device_refusal(t: torch.Tensor) -> str | None:
     """Why a Triton kernel cannot run on ``t``'s device in this process, or None."""
     if t.device.type == "cuda":

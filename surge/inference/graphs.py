@@ -51,6 +51,10 @@ def graph_key(inputs: Sequence[Tensor], settings: tuple = ()) -> GraphKey:
     return GraphKey(tuple((tuple(t.shape), tuple(t.stride()), t.dtype, str(t.device)) for t in inputs), tuple(settings))
 
 
+def _one_line(error: BaseException) -> str:
+    return f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+
+
 def _clone_outputs(outputs: Any) -> Any:
     return tree_map(lambda t: t.clone() if isinstance(t, Tensor) else t, outputs)
 
@@ -119,7 +123,8 @@ class GraphCache:
     (its warm-ups included) runs inside ``surge_ops.device_time_only()``, so the surge_ops backends a graph
     records are those with the least device time, whatever their host time per launch (paid once, at
     capture: the TMA main loop on Hopper); False keeps the eager choice. Not thread-safe: one cache per
-    model, used by one thread at a time. ``captures``, ``replays`` and ``failures`` count what happened.
+    model, used by one thread at a time. ``captures``, ``replays``, ``failures`` and ``eager_choice`` (captures that fell back to the eager
+    choice of backends) say what happened.
     """
 
     def __init__(self, capture: Callable = capture_cuda_graph, capacity: int = 16, devices: Sequence[str] = ("cuda",),
@@ -137,6 +142,7 @@ class GraphCache:
         self.captures = 0
         self.replays = 0
         self.failures: dict[GraphKey, str] = {}
+        self.eager_choice: dict[GraphKey, str] = {}  # captured with the eager choice: why the device-time one failed
         self.capture_seconds: dict[GraphKey, float] = {}
 
     def supports(self, device: torch.device) -> bool:
@@ -169,16 +175,26 @@ class GraphCache:
         if self._pool is None and "cuda" in self.devices and torch.cuda.is_available():
             self._pool = torch.cuda.graph_pool_handle()
         start = time.perf_counter()
+        shapes = [s[0] for s in key.inputs]
         try:
             with surge_ops.device_time_only(self.device_time_only):
                 entry = self.capture(fn, inputs, self._pool)
         except Exception as error:  # noqa: BLE001 -- whatever refuses capture still runs, eagerly
-            reason = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
-            self.failures[key] = reason
-            warnings.warn(f"CUDA graph capture failed for inputs {[s[0] for s in key.inputs]}: {reason}; "
-                          "this input signature runs eagerly", RuntimeWarning, stacklevel=3)
             entry = _EAGER
-        else:
+            if self.device_time_only:  # the device-time backends may be what failed: the eager choice next
+                warnings.warn(f"CUDA graph capture with backends chosen by device time failed for inputs {shapes}: "
+                              f"{_one_line(error)}; capturing with the eager choice", RuntimeWarning, stacklevel=3)
+                try:
+                    with surge_ops.device_time_only(False):
+                        entry = self.capture(fn, inputs, self._pool)
+                    self.eager_choice[key] = _one_line(error)
+                except Exception as again:  # noqa: BLE001
+                    error = again
+            if entry is _EAGER:
+                self.failures[key] = _one_line(error)
+                warnings.warn(f"CUDA graph capture failed for inputs {shapes}: {self.failures[key]}; "
+                              "this input signature runs eagerly", RuntimeWarning, stacklevel=3)
+        if entry is not _EAGER:
             self.captures += 1
             self.capture_seconds[key] = time.perf_counter() - start
         self._entries[key] = entry
@@ -192,5 +208,5 @@ class GraphCache:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state.update(_entries=collections.OrderedDict(), _pool=None, failures={}, capture_seconds={})
+        state.update(_entries=collections.OrderedDict(), _pool=None, failures={}, eager_choice={}, capture_seconds={})
         return state

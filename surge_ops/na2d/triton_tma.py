@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from .._checks import Neighborhood
 from .._dispatch import HostTimeRefusal
+from .._triton import tma_unavailable
 from . import triton as na2d_triton
 
 HOST_TIME = HostTimeRefusal(
@@ -18,6 +19,9 @@ HOST_TIME = HostTimeRefusal(
 
 class TritonTmaBackend(na2d_triton.TritonBackend):
     name = "triton-tma"
+
+    def unavailable(self) -> str | None:
+        return tma_unavailable()
 
     def unsupported(self, q, k, v, nb: Neighborhood, scale) -> str | None:
         return super().unsupported(q, k, v, nb, scale) or na2d_triton.tma_refusal(q, k, v, q, nb)

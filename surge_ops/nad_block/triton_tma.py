@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .._triton import dot_precision, interpreting
+from .._triton import dot_precision, interpreting, tma_unavailable
 from ..na2d.triton_tma import HOST_TIME
 from .triton import TritonBackend
 
@@ -17,6 +17,9 @@ from .triton import TritonBackend
 class TritonTmaBackend(TritonBackend):
     name = "triton-tma"
     kv_tma = True
+
+    def unavailable(self) -> str | None:
+        return tma_unavailable()
 
     def unsupported(self, x, weights, cfg) -> str | None:
         reason = super().unsupported(x, weights, cfg)

@@ -83,7 +83,7 @@ def test_a_capture_that_fails_runs_eagerly_with_one_warning():
         attempts.append(1)
         raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
 
-    cache = GraphCache(capture=refuse, devices=("cpu",))
+    cache = GraphCache(capture=refuse, devices=("cpu",), device_time_only=False)
     x = torch.randn(4)
     with pytest.warns(RuntimeWarning, match="capture failed.*operation not permitted when stream is capturing; "):
         torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())
@@ -91,6 +91,34 @@ def test_a_capture_that_fails_runs_eagerly_with_one_warning():
         warnings.simplefilter("error")
         torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())  # no second attempt, no second warning
     assert len(attempts) == 1 and cache.captures == 0 and len(cache.failures) == 1
+    attempts.clear()
+    cache = GraphCache(capture=refuse, devices=("cpu",))  # device time first, then the eager choice, then eager
+    with pytest.warns(RuntimeWarning) as caught:
+        torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())
+    assert len(attempts) == 2 and cache.captures == 0 and len(cache.failures) == 1
+    assert ["by device time failed" in str(w.message) for w in caught] == [True, False]
+
+
+def test_a_capture_that_fails_only_on_the_device_time_backends_is_captured_with_the_eager_choice():
+    """A device-time backend that cannot be captured here (a Triton without what its kernel needs) must
+    not cost the graph: the capture is made again with the eager choice, with one warning saying so."""
+    from surge_ops import _dispatch
+
+    def capture(fn, inputs, pool):
+        if _dispatch._device_time_only:
+            raise RuntimeError("the TMA kernel did not compile")
+        return capture_eagerly(fn, inputs, pool)
+
+    cache = GraphCache(capture=capture, devices=("cpu",))
+    x = torch.randn(4)
+    with pytest.warns(RuntimeWarning, match="by device time failed.*did not compile; capturing with the eager choice"):
+        torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())
+    assert cache.captures == 1 and not cache.failures and list(cache.eager_choice.values()) == [
+        "RuntimeError: the TMA kernel did not compile"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        torch.testing.assert_close(cache.run(torch.exp, [x]), x.exp())
+    assert cache.replays == 2
 
 
 def test_a_capture_chooses_backends_by_device_time_and_replays_do_not_change_it():

@@ -113,3 +113,35 @@ def test_the_tma_main_loop_comes_first_inside_device_time_only_and_is_passed_ove
     with surge_ops.device_time_only():
         assert dispatcher.explain(*args)["triton-tma"] is None
         assert dispatcher.select(None, *args).name == "triton-tma"
+
+
+def test_the_tma_backends_are_unavailable_where_triton_has_no_host_tensor_descriptors(monkeypatch):
+    """An older Triton (no triton.tools.tensor_descriptor) must not be offered to a capture: every TMA
+    backend says why, and backend=None never reaches it."""
+    import importlib.util
+
+    from surge_ops import _triton
+
+    real = importlib.util.find_spec
+    if real("triton") is None:
+        pytest.skip("triton is not installed")
+    monkeypatch.setattr(_triton, "triton_unavailable", lambda: None)
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "triton.tools.tensor_descriptor" else real(name, *a))
+    assert "no host tensor descriptors" in _triton.tma_refusal_here()
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+    if real("triton.tools.tensor_descriptor") is not None:
+        assert _triton.tma_refusal_here() is None  # this triton has them
+    monkeypatch.setattr(_triton, "tma_unavailable", lambda: "no descriptors here")
+    from surge_ops.na2d import triton_tma as na2d_tma
+    from surge_ops.nad_block import triton_tma as block_tma
+
+    monkeypatch.setattr(na2d_tma, "tma_unavailable", _triton.tma_unavailable)
+    monkeypatch.setattr(block_tma, "tma_unavailable", _triton.tma_unavailable)
+    from surge_ops.qknorm_rope import triton as fused_triton
+
+    monkeypatch.setattr(fused_triton, "tma_unavailable", _triton.tma_unavailable)
+    for dispatcher, args, _ in tma_calls():
+        assert dispatcher.get("triton-tma").unavailable() == "no descriptors here"
+        with surge_ops.device_time_only():
+            assert dispatcher.explain(*args)["triton-tma"] == "no descriptors here"
