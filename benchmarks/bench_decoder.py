@@ -840,6 +840,7 @@ def cases(args) -> list[Case]:
                     for checkpointed in dict.fromkeys([False, args.grad_checkpointing]):
                         rows += rows_for("train", "none", policy, size, batch, args.backends, checkpointed)
     best = best_backend(args.backends)
+    rows = [case for case in rows if case.decoder in args.decoders]
     return sorted(rows, key=lambda case: priority(case, best))
 
 
@@ -1406,6 +1407,9 @@ def parse_args(argv=None):
     parser.add_argument("--sizes", type=int, nargs="+", default=None,
                         help="output sides in px, multiples of 16 (default 256 512 768 1024; --quick: 512)")
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 8; --quick: 1)")
+    parser.add_argument("--decoders", nargs="+", choices=DECODERS, default=list(DECODERS),
+                        help="the decoders whose rows run (default both; convstack-l alone: its best mode, e.g. "
+                             "--compile-mode reduce-overhead, beside NAD's rows of another call)")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS),
                         help="NAD attention: block (each block one surge_ops.nad_block call, the model's default "
                              "on a GPU; block-256 fuses blocks up to 256 channels instead of 128), cuda, triton, triton-tma, torch "

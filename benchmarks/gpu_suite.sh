@@ -32,7 +32,8 @@
 #   (SUITE_DRY_RUN=1 prints the variables a preset resolves to and runs nothing)
 #   captured  the decoder under CUDA graphs with backends chosen by device time (surge_ops.device_time_only,
 #             as SurGe.infer captures: the TMA main loop on Hopper) against the eager choice captured, with
-#             DINOv2-L; the GPU tests of graph replay; host time per call of each na2d backend with cProfile;
+#             DINOv2-L; ConvStack-L at its best (torch.compile reduce-overhead) in the same run; the GPU
+#             tests of graph replay; host time per call of each na2d backend with cProfile;
 #             torch.compile's graph breaks in the NAD on the GPU paths (~8 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
@@ -67,7 +68,9 @@ case "${SUITE_PRESET:-}" in
   captured)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
     : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py::test_device_time_only_takes_it_on_hopper_cuda tests/surge/test_cuda_graphs.py}"
-    : "${BENCHES:=decoder@graphs decoder@graphseager dispatch@host decoder@breaks}"
+    : "${BENCHES:=decoder@graphs decoder@graphseager decoder@convbest dispatch@host decoder@breaks}"
+    : "${BENCH_ARGS_CONVBEST:=--decoders convstack-l --policies bf16 tf32 --compile all --compile-mode reduce-overhead --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_CONVBEST:=120}"
     : "${BENCH_ARGS_GRAPHS:=--policies bf16 tf32 --backends block cuda+tail triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none dinov2-l --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_GRAPHS:=200}"
     : "${BENCH_ARGS_GRAPHSEAGER:=--graphs-dispatch eager --policies bf16 tf32 --backends block --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"

@@ -190,6 +190,17 @@ def test_graph_breaks_lists_what_tracing_makes_of_each_backend(tmp_path, monkeyp
     assert rows[0]["breaks"] > 0 and "graph_break" in rows[0]["reasons"], rows
 
 
+def test_decoders_picks_the_rows_that_run():
+    args = bench.parse_args(["--device", "cpu", "--decoders", "convstack-l", "--backends", "torch", "--no-train",
+                             "--sizes", "64", "--batches", "1", "--policies", "fp32", "bf16", "--encoders", "none"])
+    assert {case.decoder for case in bench.cases(args)} == {"convstack-l"} and len(bench.cases(args)) == 2
+    both = bench.parse_args(["--device", "cpu", "--backends", "torch", "--no-train", "--sizes", "64", "--batches", "1",
+                             "--policies", "fp32", "--encoders", "none"])
+    assert {case.decoder for case in bench.cases(both)} == {"nad", "convstack-l"}
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--device", "cpu", "--decoders", "unet"])
+
+
 def test_backend_names_are_the_registered_ones():
     """Every backend a row names is one the op registers (no process-wide variant switches: a variant
     is a backend of its own, such as 'triton-tma')."""
