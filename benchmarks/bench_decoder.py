@@ -1322,8 +1322,7 @@ def graph_breaks(args, settings: Settings) -> list[dict]:
     for backend in [b for b in args.backends if b != NO_BACKEND]:
         for policy_name in args.policies:
             case = Case("decoder", "none", "nad", backend, policy_name, 512 if 512 in args.sizes else args.sizes[0], 1)
-            reason = skip_reason(case, settings.scale)
-            if reason is not None:
+            if skip_reason(case, settings.scale) is not None:
                 continue
             policy = POLICIES[policy_name]
             with policy.flags():

@@ -72,7 +72,6 @@ def range_kernel_ms(prof, labels) -> dict[str, float]:
     if not spans:
         return correlated_kernel_ms(prof, labels)
     totals = dict.fromkeys(labels, 0.0)
-    spans.sort()
     for event in prof.events():
         if not _on_device(event) or event.name in totals or getattr(event, "time_range", None) is None:
             continue

@@ -123,8 +123,8 @@ class GraphCache:
     (its warm-ups included) runs inside ``surge_ops.device_time_only()``, so the surge_ops backends a graph
     records are those with the least device time, whatever their host time per launch (paid once, at
     capture: the TMA main loop on Hopper); False keeps the eager choice. Not thread-safe: one cache per
-    model, used by one thread at a time. ``captures``, ``replays``, ``failures`` and ``eager_choice`` (captures that fell back to the eager
-    choice of backends) say what happened.
+    model, used by one thread at a time. ``captures``, ``replays``, ``failures`` and ``eager_choice``
+    (captures that fell back to the eager choice of backends) say what happened.
     """
 
     def __init__(self, capture: Callable = capture_cuda_graph, capacity: int = 16, devices: Sequence[str] = ("cuda",),
@@ -176,25 +176,26 @@ class GraphCache:
             self._pool = torch.cuda.graph_pool_handle()
         start = time.perf_counter()
         shapes = [s[0] for s in key.inputs]
-        try:
-            with surge_ops.device_time_only(self.device_time_only):
-                entry = self.capture(fn, inputs, self._pool)
-        except Exception as error:  # noqa: BLE001 -- whatever refuses capture still runs, eagerly
-            entry = _EAGER
-            if self.device_time_only:  # the device-time backends may be what failed: the eager choice next
-                warnings.warn(f"CUDA graph capture with backends chosen by device time failed for inputs {shapes}: "
-                              f"{_one_line(error)}; capturing with the eager choice", RuntimeWarning, stacklevel=3)
-                try:
-                    with surge_ops.device_time_only(False):
-                        entry = self.capture(fn, inputs, self._pool)
-                    self.eager_choice[key] = _one_line(error)
-                except Exception as again:  # noqa: BLE001
-                    error = again
-            if entry is _EAGER:
-                self.failures[key] = _one_line(error)
-                warnings.warn(f"CUDA graph capture failed for inputs {shapes}: {self.failures[key]}; "
-                              "this input signature runs eagerly", RuntimeWarning, stacklevel=3)
-        if entry is not _EAGER:
+        entry, errors = _EAGER, []
+        # the device-time backends may be what cannot be captured: the eager choice is the second try
+        for device_time in (True, False) if self.device_time_only else (False,):
+            try:
+                with surge_ops.device_time_only(device_time):
+                    entry = self.capture(fn, inputs, self._pool)
+                break
+            except Exception as error:  # noqa: BLE001 -- whatever refuses capture still runs, eagerly
+                errors.append(_one_line(error))
+                if device_time:
+                    warnings.warn(f"CUDA graph capture with backends chosen by device time failed for inputs "
+                                  f"{shapes}: {errors[-1]}; capturing with the eager choice", RuntimeWarning,
+                                  stacklevel=3)
+        if entry is _EAGER:
+            self.failures[key] = errors[-1]
+            warnings.warn(f"CUDA graph capture failed for inputs {shapes}: {errors[-1]}; "
+                          "this input signature runs eagerly", RuntimeWarning, stacklevel=3)
+        else:
+            if errors:
+                self.eager_choice[key] = errors[0]
             self.captures += 1
             self.capture_seconds[key] = time.perf_counter() - start
         self._entries[key] = entry

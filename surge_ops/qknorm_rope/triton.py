@@ -21,7 +21,6 @@ import torch
 
 from .._backend import Backend
 from .._checks import Neighborhood
-from .._triton import tma_unavailable
 from ..na2d import triton as na2d_triton
 from .rope import band_frequencies, neighborhood_temperature
 
@@ -136,7 +135,7 @@ class TritonBackend(Backend):
         self.name = "triton" if main_loop == "gather" else f"triton-{main_loop}"
 
     def unavailable(self) -> str | None:
-        return na2d_triton.triton_unavailable() if self.main_loop == "gather" else tma_unavailable()
+        return na2d_triton.triton_unavailable()
 
     def unsupported(self, qkv, norm_params, heads, nb: Neighborhood, eps, rope, scale) -> str | None:
         head_dim = qkv.shape[-1] // (3 * heads)

@@ -5,6 +5,7 @@ why it is not yet chosen automatically: ``na2d/triton_tma.py``."""
 from __future__ import annotations
 
 from .._checks import Neighborhood
+from .._triton import tma_unavailable
 from ..na2d import triton as na2d_triton
 from ..na2d.triton_tma import HOST_TIME
 from .triton import TritonBackend, split_heads
@@ -13,6 +14,9 @@ from .triton import TritonBackend, split_heads
 class TritonTmaBackend(TritonBackend):
     def __init__(self):
         super().__init__(main_loop="tma")
+
+    def unavailable(self) -> str | None:
+        return tma_unavailable()
 
     def unsupported(self, qkv, norm_params, heads, nb: Neighborhood, eps, rope, scale) -> str | None:
         reason = super().unsupported(qkv, norm_params, heads, nb, eps, rope, scale)

@@ -138,9 +138,9 @@ def test_the_tma_backends_are_unavailable_where_triton_has_no_host_tensor_descri
 
     monkeypatch.setattr(na2d_tma, "tma_unavailable", _triton.tma_unavailable)
     monkeypatch.setattr(block_tma, "tma_unavailable", _triton.tma_unavailable)
-    from surge_ops.qknorm_rope import triton as fused_triton
+    from surge_ops.qknorm_rope import triton_tma as fused_tma
 
-    monkeypatch.setattr(fused_triton, "tma_unavailable", _triton.tma_unavailable)
+    monkeypatch.setattr(fused_tma, "tma_unavailable", _triton.tma_unavailable)
     for dispatcher, args, _ in tma_calls():
         assert dispatcher.get("triton-tma").unavailable() == "no descriptors here"
         with surge_ops.device_time_only():
