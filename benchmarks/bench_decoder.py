@@ -72,6 +72,7 @@ from torch import Tensor, nn
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 import surge_ops  # noqa: E402
+from surge_ops import _launch  # noqa: E402
 from benchmarks import harness, plots  # noqa: E402
 from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
@@ -1442,6 +1443,10 @@ def parse_args(argv=None):
                         help=f"--compile-mode {CUDA_GRAPHS}: which surge_ops backends a capture records; device-time "
                              "(as SurGe.infer): inside surge_ops.device_time_only(), the least device time whatever the "
                              "host time per launch (the TMA main loop on Hopper); eager: what an eager call picks")
+    parser.add_argument("--triton-launch", choices=_launch.PATHS, default=_launch.current_path(),
+                        help="how surge_ops launches its Triton kernels: cached (the default: a repeated call's "
+                             "compiled kernel straight to Triton's launcher) or triton (Triton's own per-call path; "
+                             "as SURGE_TRITON_LAUNCH=triton)")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
     parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
@@ -1517,9 +1522,11 @@ def main(argv=None) -> pathlib.Path:
         print(f"wrote {path}")
         return path
     measured_ceilings = ceilings(device, args.policies)
-    rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
+    with _launch.launch_path(args.triton_launch):
+        rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
+             "triton_launch": args.triton_launch,
              "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"
                       + (f"; CUDA graphs: {GRAPHS_DISPATCH_NOTE[args.graphs_dispatch]}." if args.compile_mode == CUDA_GRAPHS

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import itertools
 import pathlib
 import pstats
 import statistics
@@ -39,7 +40,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from benchmarks import harness  # noqa: E402
 import surge_ops  # noqa: E402
-from surge_ops import _checks  # noqa: E402
+from surge_ops import _checks, _launch  # noqa: E402
 from surge_ops._backend import Backend  # noqa: E402
 from surge_ops.na2d import op as na2d_op  # noqa: E402
 from surge_ops.qknorm_rope import op as fused_op  # noqa: E402
@@ -157,6 +158,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also list the N functions with the most own time (cProfile) of each backend's "
                              "'backend' and 'public (inference)' paths")
+    parser.add_argument("--triton-launch", nargs="+", choices=_launch.PATHS, default=[_launch.current_path()],
+                        help="how the Triton backends launch, each timed in turn: cached (a repeated call's compiled "
+                             "kernel straight to Triton's launcher, the default) or triton (Triton's own per-call path)")
     parser.add_argument("--stub", action="store_true",
                         help="time the Python layers over a backend that computes nothing")
     parser.add_argument("--side", type=int, default=16, help="token map side (small: the kernel is not the point)")
@@ -173,22 +177,25 @@ def main(argv=None) -> None:
                 dispatcher.register(StubBackend())
         args.backends = ["stub"]
     rows, sections = [], {}
-    for requested in args.backends:
+    for launch, requested in itertools.product(args.triton_launch, args.backends):
         requested = None if requested == "auto" else requested
         for op, paths in (("na2d", na2d_paths), ("na2d_qknorm_rope", fused_paths)):
             backend, fns = paths(requested, args.device, args.side, 2, args.head_dim, 5, DTYPES[args.dtype])
             base = None
-            for path, fn in fns.items():
-                us = host_us(fn, args.iters, args.device)
-                base = us if base is None else base
-                rows.append({"op": op, "backend": backend, "path": path, "host_us": us, "overhead_us": us - base})
-                print(f"{op:18s} {backend:10s} {path:20s} {us:8.1f} us  (+{us - base:.1f})")
-                if args.profile and path in ("backend", "public (inference)"):
-                    asked = "" if requested == backend else f" (asked: {requested or 'auto'})"
-                    sections[f"{op}, {backend}{asked}, {path}: top {args.profile} by own time over 200 calls"] = \
-                        profile_top(fn, 200, args.profile)
+            with _launch.launch_path(launch):
+                for path, fn in fns.items():
+                    us = host_us(fn, args.iters, args.device)
+                    base = us if base is None else base
+                    rows.append({"op": op, "backend": backend, "triton_launch": launch, "path": path, "host_us": us,
+                                 "overhead_us": us - base})
+                    print(f"{op:18s} {backend:10s} {launch:6s} {path:20s} {us:8.1f} us  (+{us - base:.1f})")
+                    if args.profile and path in ("backend", "public (inference)"):
+                        asked = "" if requested == backend else f" (asked: {requested or 'auto'})"
+                        title = f"{op}, {backend}{asked}, {launch} launch, {path}: top {args.profile} by own time"
+                        sections[f"{title} over 200 calls"] = profile_top(fn, 200, args.profile)
             harness.synchronize(torch.device(args.device))
-    extra = {"side": args.side, "iters": args.iters, "stub": args.stub, "dtype": args.dtype, "head_dim": args.head_dim}
+    extra = {"side": args.side, "iters": args.iters, "stub": args.stub, "dtype": args.dtype, "head_dim": args.head_dim,
+             "triton_launch": args.triton_launch}
     path = harness.write_results("dispatch", rows, device=args.device, extra=extra,
                                  out_dir=args.out, sections=sections)
     print("written:", path)

@@ -67,15 +67,19 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_GENERAL:=200}" ;;
   captured)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
-    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py::test_device_time_only_takes_it_on_hopper_cuda tests/surge/test_cuda_graphs.py}"
-    : "${BENCHES:=decoder@graphs decoder@graphseager decoder@convbest dispatch@host decoder@breaks}"
+    : "${TEST_PATHS:=tests/surge_ops/test_na2d_tma.py::test_device_time_only_takes_it_on_hopper_cuda tests/surge/test_cuda_graphs.py tests/surge_ops/test_launch.py}"
+    : "${BENCHES:=decoder@graphs decoder@convbest dispatch@host decoder@eagercached decoder@eagertriton decoder@graphseager decoder@breaks}"
+    : "${BENCH_ARGS_EAGERCACHED:=--triton-launch cached --policies bf16 --backends block triton+tail triton-tma+tail --compile none --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_EAGERCACHED:=60}"
+    : "${BENCH_ARGS_EAGERTRITON:=--triton-launch triton --policies bf16 --backends block triton+tail triton-tma+tail --compile none --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_EAGERTRITON:=60}"
     : "${BENCH_ARGS_CONVBEST:=--decoders convstack-l --policies bf16 tf32 --compile all --compile-mode reduce-overhead --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_CONVBEST:=120}"
     : "${BENCH_ARGS_GRAPHS:=--policies bf16 tf32 --backends block cuda+tail triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none dinov2-l --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_GRAPHS:=200}"
     : "${BENCH_ARGS_GRAPHSEAGER:=--graphs-dispatch eager --policies bf16 tf32 --backends block --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_GRAPHSEAGER:=80}"
-    : "${BENCH_ARGS_HOST:=--backends cuda triton triton-tma --dtype bf16 --head-dim 64 --side 32 --iters 1000 --profile 20}"
+    : "${BENCH_ARGS_HOST:=--backends cuda triton triton-tma --triton-launch cached triton --dtype bf16 --head-dim 64 --side 32 --iters 1000 --profile 20}"
     : "${LIMIT_BENCH_HOST:=90}"
     : "${BENCH_ARGS_BREAKS:=--graph-breaks --policies bf16 --backends block triton-tma+tail --sizes 512}"
     : "${LIMIT_BENCH_BREAKS:=100}" ;;

@@ -22,6 +22,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._limits import LOG2E
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 
@@ -382,11 +383,11 @@ def configs(rank: int) -> list[triton.Config]:
 
 
 def _autotuned(kernel, rank: int):
-    return triton.autotune(configs=configs(rank), key=["D", "KX", "KY", "KZ", "CX", "CY", "CZ", "PRECISION"])(kernel)
+    return cached_launch(triton.autotune(configs=configs(rank), key=["D", "KX", "KY", "KZ", "CX", "CY", "CZ", "PRECISION"])(kernel))
 
 
 # One autotuned kernel per rank (each rank's tiles), built from the same source.
 FORWARD = {rank: _autotuned(_na_fwd_kernel, rank) for rank in TILES}
 BACKWARD_DQ = {rank: _autotuned(_na_bwd_dq_kernel, rank) for rank in TILES}
 BACKWARD_DKDV = {rank: _autotuned(_na_bwd_dkdv_kernel, rank) for rank in TILES}
-backward_extra = _na_bwd_extra_kernel
+backward_extra = cached_launch(_na_bwd_extra_kernel)

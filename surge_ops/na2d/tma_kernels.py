@@ -26,6 +26,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 from .triton_kernels import LOG2E, LOG2E_C, _first_query_seeing, _last_query_seeing, _window_start
 
@@ -294,8 +295,8 @@ def _configs(tiles, interpreter_tile, **boxes) -> list[triton.Config]:
 
 
 _KEY = ["D", "KX", "KY", "CX", "CY", "PRECISION", "X", "Y"]
-na2d_fwd_tma = triton.autotune(configs=_configs(TILES, INTERPRETER_TILE), key=_KEY)(_na2d_fwd_tma_kernel)
-na2d_bwd_dq_tma = triton.autotune(configs=_configs(DQ_TILES, BACKWARD_INTERPRETER_TILE, **DQ_BOXES),
-                                  key=_KEY)(_na2d_bwd_dq_tma_kernel)
-na2d_bwd_dkdv_tma = triton.autotune(configs=_configs(DKDV_TILES, BACKWARD_INTERPRETER_TILE, **DKDV_BOXES),
-                                    key=_KEY)(_na2d_bwd_dkdv_tma_kernel)
+na2d_fwd_tma = cached_launch(triton.autotune(configs=_configs(TILES, INTERPRETER_TILE), key=_KEY)(_na2d_fwd_tma_kernel))
+na2d_bwd_dq_tma = cached_launch(triton.autotune(configs=_configs(DQ_TILES, BACKWARD_INTERPRETER_TILE, **DQ_BOXES),
+                                                key=_KEY)(_na2d_bwd_dq_tma_kernel))
+na2d_bwd_dkdv_tma = cached_launch(triton.autotune(configs=_configs(DKDV_TILES, BACKWARD_INTERPRETER_TILE, **DKDV_BOXES),
+                                                  key=_KEY)(_na2d_bwd_dkdv_tma_kernel))

@@ -25,6 +25,7 @@ import torch
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._limits import LOG2E
 from .._triton_math import INTERPRET, dot as _dot, to_dtype as _to
 
@@ -467,11 +468,11 @@ def autotuned(kernel, block_name: str, keys=("D", "KX", "KY", "PRECISION")):
     """The kernel autotuned over tile shapes, keyed on head dim, kernel size (and, as Triton adds
     for every tensor argument, dtype)."""
     prune = None if INTERPRET else {"early_config_prune": _pruner(block_name)}
-    return triton.autotune(configs=_configs(block_name), key=list(keys), prune_configs_by=prune)(kernel)
+    return cached_launch(triton.autotune(configs=_configs(block_name), key=list(keys), prune_configs_by=prune)(kernel))
 
 
 na2d_fwd = autotuned(_na2d_fwd_kernel, "BLOCK_N", keys=("D", "KX", "KY", "PRECISION", "NORM"))
 na2d_bwd_dq = autotuned(_na2d_bwd_dq_kernel, "BLOCK_N")
 na2d_bwd_dkdv = autotuned(_na2d_bwd_dkdv_kernel, "BLOCK_M")
-norm_rope_rows = _norm_rope_rows_kernel
-norm_rope_rows_bwd = _norm_rope_rows_bwd_kernel
+norm_rope_rows = cached_launch(_norm_rope_rows_kernel)
+norm_rope_rows_bwd = cached_launch(_norm_rope_rows_bwd_kernel)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._triton_math import INTERPRET, to_dtype as _to
 
 # (rows, columns, channels, num_warps) of the three autotuned kernels: rows of queries (keys for
@@ -318,8 +319,8 @@ def _bias_grad_kernel(
 
 
 KEYS = ["D", "KX", "KY", "KZ"]
-window_dot = triton.autotune(configs=_configs(DOT_TILES), key=KEYS)(_window_dot_kernel)
-window_sum = triton.autotune(configs=_configs(SUM_TILES), key=KEYS)(_window_sum_kernel)
-inverse_sum = triton.autotune(configs=_configs(SUM_TILES), key=KEYS)(_inverse_sum_kernel)
-extra_sum = _extra_sum_kernel
-bias_grad = _bias_grad_kernel
+window_dot = cached_launch(triton.autotune(configs=_configs(DOT_TILES), key=KEYS)(_window_dot_kernel))
+window_sum = cached_launch(triton.autotune(configs=_configs(SUM_TILES), key=KEYS)(_window_sum_kernel))
+inverse_sum = cached_launch(triton.autotune(configs=_configs(SUM_TILES), key=KEYS)(_inverse_sum_kernel))
+extra_sum = cached_launch(_extra_sum_kernel)
+bias_grad = cached_launch(_bias_grad_kernel)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._triton_math import INTERPRET, dot, to_dtype
 from ..na2d.tma_kernels import _band_visible, halo_width, band_rows
 from ..na2d.triton_kernels import _attend_chunk, _halo_chunk, _in_window, _norm_rope, _query_tile, _window_start
@@ -99,6 +100,7 @@ def _linear_head(x_c, w, Bias, row0, D: tl.constexpr, COMPUTE: tl.constexpr, PRE
     return to_dtype(dot(x_c, w, PRECISION) + tl.load(Bias + row0 + d).to(tl.float32)[None, :], COMPUTE)
 
 
+@cached_launch
 @triton.autotune(configs=_configs(), key=["C", "HEADS", "HIDDEN", "KX", "KY", "ROPE", "DTYPES", "PRECISION", "KV_TMA"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
@@ -183,6 +185,7 @@ def kv_gpu_configs() -> list[triton.Config]:
     return [triton.Config({"BLOCK_M": m}, num_warps=warps, num_stages=stages) for m, warps, stages in KV_TILES]
 
 
+@cached_launch
 @triton.autotune(configs=[triton.Config({"BLOCK_M": 16}, num_warps=1, num_stages=1)] if INTERPRET else kv_gpu_configs(),
                  key=["C", "HEADS", "ROPE", "DTYPES", "PRECISION"])
 @triton.jit

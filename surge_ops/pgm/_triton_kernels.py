@@ -14,6 +14,8 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
+
 
 @triton.jit
 def _usable(valid_ptr, edge_ptr, pix, inside, HAS_EDGE: tl.constexpr):
@@ -72,6 +74,7 @@ def _tile(H, W, n_tiles_w, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr):
     return rows, cols, (rows < H) & (cols < W)
 
 
+@cached_launch
 @triton.jit
 def _count_kernel(
     valid_ptr, edge_ptr, counts_ptr, H, W, n_tiles_w,
@@ -106,6 +109,7 @@ def _direction_weights(counts_ptr, sample, B, PER_SAMPLE: tl.constexpr, BLOCK_B:
     return weight_x, weight_y
 
 
+@cached_launch
 @triton.jit
 def _loss_grad_kernel(
     pred_ptr, gt_ptr, valid_ptr, edge_ptr, counts_ptr, partial_ptr, grad_ptr,

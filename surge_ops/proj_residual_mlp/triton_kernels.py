@@ -16,6 +16,7 @@ import torch
 import triton
 import triton.language as tl
 
+from .._launch import cached_launch
 from .._triton_math import INTERPRET, dot, to_dtype
 
 TL_DTYPES = {torch.float32: tl.float32, torch.bfloat16: tl.bfloat16, torch.float16: tl.float16}
@@ -94,6 +95,7 @@ def _hidden_slice(y_c, FC1_W, FC1_B, hs, C: tl.constexpr, COMPUTE: tl.constexpr,
     return to_dtype(tl.maximum(z, 0.0), COMPUTE)
 
 
+@cached_launch
 @triton.autotune(configs=_configs(), key=["C", "HIDDEN", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
@@ -149,6 +151,7 @@ def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDE
     return h, tl.where(h > 0, d_h, 0.0).to(COMPUTE)
 
 
+@cached_launch
 @triton.autotune(configs=_configs(), key=["C", "HIDDEN", "DTYPES", "PRECISION"],
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
@@ -192,6 +195,7 @@ def proj_residual_mlp_bwd_rows(
         tl.store(D_A + rows[:, None] * stride_da + ks[None, :], d_a.to(D_A.dtype.element_ty), mask=row_ok)
 
 
+@cached_launch
 @triton.jit
 def proj_residual_mlp_bwd_weights(
     Y_C, G, FC1_W, FC1_B, FC2_W, D_FC1_W, D_FC1_B, D_FC2_W, M, rows_per_chunk,
