@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import re
 
 import torch
@@ -90,3 +91,19 @@ def test_range_kernel_ms_counts_every_kernel_in_the_innermost_gpu_span_it_starts
     times = harness.range_kernel_ms(Event(events=lambda: events), ["stage 2 rest", "stage 2 blocks", "stage 3 blocks"])
     expected = {"stage 2 rest": 15.0 / 1e3, "stage 2 blocks": (20.0 + 90.0 + 70.0) / 1e3, "stage 3 blocks": 0.0}
     assert all(abs(times[k] - v) < 1e-12 for k, v in expected.items()), times
+
+
+def test_committed_results_name_no_path_of_the_machine_that_ran_them():
+    """A result names its output folder as given on the command line, relative to the repository
+    (``--out gpu_out``), never the absolute path of the machine it ran on."""
+    import re
+
+    results = pathlib.Path(__file__).with_name("results")
+    absolute = re.compile(r"(?<![\w.])/(?:work|root|home|tmp|Users|opt|mnt|scratch)/[\w.-]+")
+    found = {}
+    for path in results.rglob("*"):
+        if path.suffix in (".md", ".json", ".txt", ".csv") and path.is_file():
+            hits = absolute.findall(path.read_text(errors="replace"))
+            if hits:
+                found[str(path.relative_to(results))] = sorted(set(hits))[:3]
+    assert not found, found

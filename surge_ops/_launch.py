@@ -93,7 +93,9 @@ def signature(args: tuple, kwargs: dict, descriptor_type) -> tuple:
     """What a call's compiled kernel and config can depend on (raises _Uncacheable for other types).
     Keyword arguments (constexprs, launch options) become part of the cached argument list, so they
     are keyed by value and may only be constants: a tensor or another object there is not cached."""
-    values = tuple([a if type(a) in _PLAIN else _argument_key(a, descriptor_type) for a in args])
+    tensor = torch.Tensor  # the common case inline: a call passes ~10 tensors and ~30 ints
+    values = tuple([a if (kind := type(a)) in _PLAIN else (a.dtype, a.data_ptr() % 16 == 0) if kind is tensor
+                    else _argument_key(a, descriptor_type) for a in args])
     kinds = tuple(map(type, kwargs.values()))
     if not _constant_types().issuperset(kinds):
         raise _Uncacheable(kinds)

@@ -77,8 +77,12 @@ def tma_refusal(q, k, v, out, nb: Neighborhood, **more) -> str | None:
     D = q.shape[-1]
     if 2 * 2 * TMA_BAND_KEYS * D * q.element_size() > TMA_SHARED_BYTES:
         return f"two stages of {TMA_BAND_KEYS}-key bands of head_dim {D} in {q.dtype} exceed {TMA_SHARED_BYTES} bytes"
+    # torch.compile chooses the backend while tracing, where a tensor has no address: the data pointers
+    # are checked when the compiled graph runs the op (a misaligned view is refused then, by name).
+    traced = torch.compiler.is_compiling()
     for name, t in (("query", q), ("key", k), ("value", v), ("out", out), *more.items()):
-        if t.stride(-1) != 1 or t.data_ptr() % 16 or any(s * t.element_size() % 16 for s in t.stride()[:-1]):
+        misaligned = not traced and t.data_ptr() % 16
+        if t.stride(-1) != 1 or misaligned or any(s * t.element_size() % 16 for s in t.stride()[:-1]):
             return f"{name} is not a TMA-compatible view (16-byte aligned base and strides, unit channel stride)"
     return None
 

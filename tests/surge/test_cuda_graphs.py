@@ -323,9 +323,10 @@ def test_activation_bound_is_below_the_measured_peak():
     torch.cuda.synchronize()
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()
-    model.infer(image, num_tokens=144, decoder_precision="fp32", cuda_graphs=False)
+    budget = model.num_tokens_range[1]  # the most infer takes: the largest activations
+    model.infer(image, num_tokens=budget, decoder_precision="fp32", cuda_graphs=False)
     peak = torch.cuda.max_memory_allocated() - base
-    rows, cols = model.token_grid_for(90, 120, 144)
+    rows, cols = model.token_grid_for(90, 120, budget)
     assert checks.needed_bytes(model._decoder_limits()[1], rows, cols, 1, 4, 90 * 120) <= peak
 
 

@@ -172,6 +172,20 @@ def test_public_op_by_name_with_autograd():
         assert rel_err(t.grad, r) < TOLERANCE[torch.float32]
 
 
+@interpreted
+def test_compiled_call_by_name_traces_into_one_graph():
+    """Choosing the backend while torch.compile traces reads no data pointer (a fake tensor has none:
+    every NAD block was a graph break on the TMA main loop, 21 in the 512 px decoder on the H200)."""
+    q, k, v = make_inputs(1, 10, 9, 2, 16, torch.float32, kv_heads=1)
+
+    def run(q, k, v):
+        return surge_ops.na2d(q, k, v, 5, backend="triton-tma")
+
+    torch._dynamo.reset()
+    got = torch.compile(run, fullgraph=True, backend="aot_eager")(q, k, v)
+    torch.testing.assert_close(got, run(q, k, v), rtol=0, atol=0)
+
+
 def test_chosen_automatically_only_inside_device_time_only():
     from surge_ops.na2d.op import dispatcher
     from surge_ops.na2d.triton_tma import HOST_TIME
