@@ -21,6 +21,7 @@ Examples:
   python benchmarks/bench_dispatch.py                 # CUDA backend when built, else the best here
   python benchmarks/bench_dispatch.py --device cpu --stub
   python benchmarks/bench_dispatch.py --backends cuda triton triton-tma --dtype bf16 --head-dim 64 --profile 15
+  python benchmarks/bench_dispatch.py --decoder --triton-launch cached triton   # a whole eager decoder forward
 """
 
 from __future__ import annotations
@@ -148,6 +149,58 @@ def fused_paths(backend: str | None, device: str, side: int, heads: int, head_di
     }
 
 
+def decoder_forwards(device: str, size: int, scale_name: str = "paper") -> dict:
+    """Eager bf16 forwards of NAD (its default execution) and ConvStack-L, decoder alone, batch 1: what
+    ``--decoder`` times. ConvStack-L launches no Triton kernel, so it shows how far the host drifts."""
+    from benchmarks import bench_decoder as bd
+
+    scale, policy = bd.SCALES[scale_name], bd.POLICIES["bf16"]
+    features = bd.decoder_inputs(1, size // bd.UPSAMPLING, scale, device)
+    forwards = {}
+    for name in bd.DECODERS:
+        decoder = bd.build_decoder(name, scale).to(device).eval()
+
+        def forward(decoder=decoder):
+            with torch.no_grad(), policy.autocast_scope(torch.device(device)):
+                bd.run_decoder(decoder, features)
+
+        forwards[bd.DECODER_LABEL[name]] = forward
+    return forwards
+
+
+def interleaved_decoder_rows(args) -> list[dict]:
+    """Host and wall time of one eager decoder forward per launch path, the paths alternating block by
+    block (a host that drifts moves every path alike), the median over blocks."""
+    forwards = decoder_forwards(args.device, args.decoder_size, args.decoder_scale)
+    device = torch.device(args.device)
+    samples = {(label, launch): ([], []) for label in forwards for launch in args.triton_launch}
+    for launch in args.triton_launch:  # compiles, autotunes and fills each path's caches
+        with _launch.launch_path(launch):
+            for forward in forwards.values():
+                forward()
+    harness.synchronize(device)
+    for _ in range(args.decoder_blocks):
+        for (label, launch), (host, wall) in samples.items():
+            forward = forwards[label]
+            with _launch.launch_path(launch):
+                harness.synchronize(device)
+                start = time.perf_counter()
+                for _ in range(args.decoder_calls):
+                    forward()
+                issued = time.perf_counter()
+                harness.synchronize(device)
+                done = time.perf_counter()
+            host.append((issued - start) / args.decoder_calls * 1e3)
+            wall.append((done - start) / args.decoder_calls * 1e3)
+    rows = []
+    for (label, launch), (host, wall) in samples.items():
+        rows.append({"op": f"{label} decoder {args.decoder_size}px bf16", "backend": "default", "triton_launch": launch,
+                     "path": "eager forward", "host_ms": statistics.median(host), "wall_ms": statistics.median(wall),
+                     "wall_ms_spread": max(wall) - min(wall)})
+        print(f"{label:12s} {launch:6s} eager forward host {rows[-1]['host_ms']:7.2f} ms  wall {rows[-1]['wall_ms']:7.2f} ms")
+    return rows
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -163,6 +216,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "kernel straight to Triton's launcher, the default) or triton (Triton's own per-call path)")
     parser.add_argument("--stub", action="store_true",
                         help="time the Python layers over a backend that computes nothing")
+    parser.add_argument("--decoder", action="store_true",
+                        help="instead: host and wall time of an eager bf16 decoder forward (NAD and ConvStack-L) "
+                             "per --triton-launch path, the paths alternating block by block")
+    parser.add_argument("--decoder-size", type=int, default=512, help="--decoder: image side (a multiple of 16)")
+    parser.add_argument("--decoder-scale", choices=("paper", "tiny"), default="paper",
+                        help="--decoder: the decoders' widths (bench_decoder.py's scales; tiny for a CPU)")
+    parser.add_argument("--decoder-blocks", type=int, default=10, help="--decoder: alternations")
+    parser.add_argument("--decoder-calls", type=int, default=5, help="--decoder: forwards a block")
     parser.add_argument("--side", type=int, default=16, help="token map side (small: the kernel is not the point)")
     parser.add_argument("--iters", type=int, default=2000)
     parser.add_argument("--out", default="benchmarks/results", help="results folder")
@@ -176,6 +237,13 @@ def main(argv=None) -> None:
             if "stub" not in dispatcher.names:
                 dispatcher.register(StubBackend())
         args.backends = ["stub"]
+    if args.decoder:
+        extra = {"decoder_size": args.decoder_size, "decoder_scale": args.decoder_scale, "blocks": args.decoder_blocks, "calls": args.decoder_calls,
+                 "triton_launch": args.triton_launch}
+        path = harness.write_results("dispatch_decoder", interleaved_decoder_rows(args), device=args.device,
+                                     extra=extra, out_dir=args.out)
+        print("written:", path)
+        return
     rows, sections = [], {}
     for launch, requested in itertools.product(args.triton_launch, args.backends):
         requested = None if requested == "auto" else requested

@@ -50,3 +50,21 @@ def test_several_backends_and_their_profiles(tmp_path, restore_dispatchers):
     assert data["dtype"] == "bf16" and data["head_dim"] == 16
     text = result.with_suffix(".md").read_text()
     assert text.count("top 5 by own time") == 2 * 2 * 2 and "tottime" in text
+
+
+def test_launch_paths_each_get_their_rows(tmp_path, restore_dispatchers):
+    bench.main(["--device", "cpu", "--iters", "20", "--side", "12", "--stub", "--triton-launch", "cached", "triton",
+                "--out", str(tmp_path)])
+    (result,) = tmp_path.glob("dispatch_*.json")
+    rows = json.loads(result.read_text())["rows"]
+    assert [r["triton_launch"] for r in rows] == ["cached"] * 12 + ["triton"] * 12
+
+
+def test_decoder_forwards_alternate_the_launch_paths(tmp_path):
+    bench.main(["--device", "cpu", "--decoder", "--decoder-scale", "tiny", "--decoder-size", "64", "--decoder-blocks", "2",
+                "--decoder-calls", "1", "--triton-launch", "cached", "triton", "--out", str(tmp_path)])
+    (result,) = tmp_path.glob("dispatch_decoder_*.json")
+    rows = json.loads(result.read_text())["rows"]
+    assert {(r["op"].split()[0], r["triton_launch"]) for r in rows} == {
+        (name, launch) for name in ("NAD", "ConvStack-L") for launch in ("cached", "triton")}
+    assert all(0 < r["host_ms"] <= r["wall_ms"] for r in rows)
