@@ -33,6 +33,10 @@ class Backend:
     forward: Optional[Callable[..., Any]] = None
     backward: Optional[Callable[..., Any]] = None
     delegate: Optional[Callable[..., Any]] = None
+    # A HostTimeRefusal of every automatic call outside surge_ops.device_time_only(), whatever the call:
+    # checked before ``unsupported`` (the Hopper main loop's checks would cost an eager call host time
+    # only to be refused for it).
+    host_time: ClassVar[Optional[str]] = None
 
     def unavailable(self) -> str | None:
         return None
@@ -46,7 +50,7 @@ class Backend:
 
 # Members a dispatcher requires, and those it gives the defaults of Backend where a backend leaves them out.
 REQUIRED = ("name", "unavailable", "unsupported")
-OPTIONAL = ("auto_refusal", "forward", "backward", "delegate")
+OPTIONAL = ("auto_refusal", "host_time", "forward", "backward", "delegate")
 
 
 class BackendProtocol(Protocol):

@@ -177,7 +177,10 @@ class Dispatcher(Generic[B]):
 def _refusal(backend: BackendProtocol, args, kwargs) -> str | None:
     """Why automatic selection skips ``backend`` for this call (an explicit request checks only
     ``unavailable`` and ``unsupported``)."""
-    reason = backend.unavailable() or backend.unsupported(*args, **kwargs)
+    reason = backend.unavailable()
+    if reason is None and not _device_time_only:
+        reason = backend.host_time  # known before the call's own checks, which cost host time themselves
+    reason = reason or backend.unsupported(*args, **kwargs)
     if reason is not None:
         return reason
     reason = backend.auto_refusal(*args, **kwargs)

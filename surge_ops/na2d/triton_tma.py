@@ -19,6 +19,7 @@ HOST_TIME = HostTimeRefusal(
 
 class TritonTmaBackend(na2d_triton.TritonBackend):
     name = "triton-tma"
+    host_time = HOST_TIME
 
     def unavailable(self) -> str | None:
         return tma_unavailable()

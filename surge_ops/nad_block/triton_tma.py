@@ -16,6 +16,7 @@ from .triton import TritonBackend
 
 class TritonTmaBackend(TritonBackend):
     name = "triton-tma"
+    host_time = HOST_TIME
     kv_tma = True
 
     def unavailable(self) -> str | None:

@@ -12,6 +12,8 @@ from .triton import TritonBackend, split_heads
 
 
 class TritonTmaBackend(TritonBackend):
+    host_time = HOST_TIME
+
     def __init__(self):
         super().__init__(main_loop="tma")
 

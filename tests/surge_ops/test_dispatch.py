@@ -145,3 +145,28 @@ def test_the_tma_backends_are_unavailable_where_triton_has_no_host_tensor_descri
         assert dispatcher.get("triton-tma").unavailable() == "no descriptors here"
         with surge_ops.device_time_only():
             assert dispatcher.explain(*args)["triton-tma"] == "no descriptors here"
+
+
+def test_a_host_time_refusal_skips_the_calls_own_checks_outside_device_time_only():
+    """A backend refused for its host time whatever the call is passed over before its per-call checks
+    run (they would cost the eager call host time for nothing); inside device_time_only they run."""
+    checked = []
+
+    class Fast(Backend):
+        name = "fast-device"
+        host_time = SLOW_HOST
+
+        def unsupported(self, *args):
+            checked.append(args)
+            return None
+
+    class Plain(Backend):
+        name = "plain"
+
+    d = Dispatcher("host-time-probe")
+    d.register(Fast())
+    d.register(Plain())
+    assert d.select(None, 1).name == "plain" and checked == []
+    assert d.explain(1)["fast-device"] == SLOW_HOST
+    with surge_ops.device_time_only():
+        assert d.select(None, 1).name == "fast-device" and checked == [(1,)]
