@@ -168,6 +168,35 @@ def decoder_forwards(device: str, size: int, scale_name: str = "paper") -> dict:
     return forwards
 
 
+def forward_census(forward, device: torch.device) -> dict:
+    """What one forward asks of the host: the torch ops it dispatches (a dispatch mode sees the
+    surge_ops calls as their custom ops), the casts among them (``_to_copy``: autocast recasting
+    weights each forward), and on a GPU the kernels it launches (the profiler's count)."""
+    import collections
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    counts = collections.Counter()
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            counts["surge_ops calls" if func.namespace == "surge_ops" else "torch ops"] += 1
+            counts["casts"] += func.__name__.startswith("_to_copy")
+            return func(*args, **(kwargs or {}))
+
+    with Count():
+        forward()
+    census = {"torch_ops": counts["torch ops"], "surge_ops_calls": counts["surge_ops calls"], "casts": counts["casts"]}
+    if device.type == "cuda":
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            forward()
+            harness.synchronize(device)
+        census["kernels"] = sum(1 for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
+    return census
+
+
 def interleaved_decoder_rows(args) -> list[dict]:
     """Host and wall time of one eager decoder forward per launch path, the paths alternating block by
     block (a host that drifts moves every path alike), the median over blocks."""
@@ -192,12 +221,14 @@ def interleaved_decoder_rows(args) -> list[dict]:
                 done = time.perf_counter()
             host.append((issued - start) / args.decoder_calls * 1e3)
             wall.append((done - start) / args.decoder_calls * 1e3)
+    census = {label: forward_census(forward, device) for label, forward in forwards.items()}
     rows = []
     for (label, launch), (host, wall) in samples.items():
         rows.append({"op": f"{label} decoder {args.decoder_size}px bf16", "backend": "default", "triton_launch": launch,
                      "path": "eager forward", "host_ms": statistics.median(host), "wall_ms": statistics.median(wall),
-                     "wall_ms_spread": max(wall) - min(wall)})
-        print(f"{label:12s} {launch:6s} eager forward host {rows[-1]['host_ms']:7.2f} ms  wall {rows[-1]['wall_ms']:7.2f} ms")
+                     "wall_ms_spread": max(wall) - min(wall), **census[label]})
+        print(f"{label:12s} {launch:6s} eager forward host {rows[-1]['host_ms']:7.2f} ms  wall {rows[-1]['wall_ms']:7.2f} ms"
+              f"  ({census[label]})")
     return rows
 
 
@@ -218,7 +249,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="time the Python layers over a backend that computes nothing")
     parser.add_argument("--decoder", action="store_true",
                         help="instead: host and wall time of an eager bf16 decoder forward (NAD and ConvStack-L) "
-                             "per --triton-launch path, the paths alternating block by block")
+                             "per --triton-launch path, the paths alternating block by block, and what one forward "
+                             "dispatches (torch ops, surge_ops calls, casts, on a GPU kernels)")
     parser.add_argument("--decoder-size", type=int, default=512, help="--decoder: image side (a multiple of 16)")
     parser.add_argument("--decoder-scale", choices=("paper", "tiny"), default="paper",
                         help="--decoder: the decoders' widths (bench_decoder.py's scales; tiny for a CPU)")

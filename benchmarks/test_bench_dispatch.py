@@ -68,3 +68,7 @@ def test_decoder_forwards_alternate_the_launch_paths(tmp_path):
     assert {(r["op"].split()[0], r["triton_launch"]) for r in rows} == {
         (name, launch) for name in ("NAD", "ConvStack-L") for launch in ("cached", "triton")}
     assert all(0 < r["host_ms"] <= r["wall_ms"] for r in rows)
+    nad, conv = (next(r for r in rows if r["op"].startswith(name)) for name in ("NAD", "ConvStack-L"))
+    assert nad["surge_ops_calls"] > 0 == conv["surge_ops_calls"]  # NAD's attention; ConvStack-L has none
+    assert nad["casts"] > 0 and conv["casts"] > 0  # bf16 autocast recasts the fp32 weights every forward
+    assert nad["torch_ops"] > nad["casts"] and conv["torch_ops"] > conv["casts"]

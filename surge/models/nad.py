@@ -27,6 +27,7 @@ block is its modules: attention through the fused ``surge_ops.na2d_qknorm_rope``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, Sequence
 
@@ -108,6 +109,12 @@ def effective_rope_temperature(kernel_size, dilation, temperature_scale: float) 
     return max(1.0, temperature_scale * float(extent))
 
 
+@functools.lru_cache(maxsize=None)
+def _fused_rope_temperature(kernel_size: tuple[int, int], dilation: tuple[int, int]) -> float:
+    """The temperature the fused op implements; asked by every block on every forward (``can_fuse``)."""
+    return effective_rope_temperature(kernel_size, dilation, DEFAULT_ROPE_TEMPERATURE_SCALE)
+
+
 class NeighborhoodAttention2d(nn.Module):
     """qkv Linear -> (QK LayerNorm, RoPE, neighborhood attention) -> proj Linear, on [B, X, Y, C]."""
 
@@ -156,7 +163,7 @@ class NeighborhoodAttention2d(nn.Module):
             return False
         if self.rope_temperature is None:
             return True
-        fused_temperature = effective_rope_temperature(self.kernel_size, self.dilation, DEFAULT_ROPE_TEMPERATURE_SCALE)
+        fused_temperature = _fused_rope_temperature(tuple(self.kernel_size), tuple(self.dilation))
         return self.rope_temperature == fused_temperature
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
