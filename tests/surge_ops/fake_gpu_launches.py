@@ -268,6 +268,26 @@ def alignment_probe() -> dict:
     return {"matches": got == want, "handles_differ": want[0][2] == want[2][2] != want[1][2]}
 
 
+def config_swap_probe() -> dict:
+    """What ``bench_na2d.py --tma-tiles`` does: assign an autotuned kernel's ``configs`` (and ``cache``)
+    to force one tile. The cached launcher must forget the config it cached and launch the forced one."""
+    import surge_ops
+    from surge_ops.na2d import triton_kernels as tk
+
+    q = torch.randn(1, 12, 12, 2, 32, dtype=torch.bfloat16)
+    call = lambda: surge_ops.na2d(q, q, q, 5, backend="triton")  # noqa: E731
+    call()
+    before, _ = record(call, "cached")
+    saved = tk.na2d_fwd.configs, dict(tk.na2d_fwd.cache)
+    tk.na2d_fwd.configs, tk.na2d_fwd.cache = [saved[0][0]], {}
+    try:
+        forced, _ = record(call, "cached")
+        want, _ = record(call, "triton")
+    finally:
+        tk.na2d_fwd.configs, tk.na2d_fwd.cache = saved
+    return {"forced_matches": forced == want, "changed": forced != before}
+
+
 def main(groups) -> None:
     install()
     found = launchers()
@@ -289,9 +309,10 @@ def main(groups) -> None:
             "mismatch": next(([i, a, b] for i, (a, b) in enumerate(zip(again, triton_path)) if a != b), None),
         })
     alignment = alignment_probe() if "na2d" in groups else None
+    swap = config_swap_probe() if "na2d" in groups else None
     chose = [launcher.fn.__name__ for launcher in found if hasattr(launcher, "configs") and len(launcher.configs) > 1
              and getattr(launcher, "best_config", None) is launcher.configs[-1]]
-    print(json.dumps({"results": results, "autotuned_to_their_last_config": chose, "alignment": alignment,
+    print(json.dumps({"results": results, "autotuned_to_their_last_config": chose, "alignment": alignment, "config_swap": swap,
                       "triton": triton.__version__}))
 
 

@@ -107,6 +107,8 @@ def test_cached_launches_equal_tritons_on_a_stand_in_hopper(group):
     if group == "na2d":
         probe = summary["alignment"]
         assert probe["matches"] and probe["handles_differ"], probe
+        swap = summary["config_swap"]  # a forced tile (bench_na2d --tma-tiles) reaches the launcher
+        assert swap["forced_matches"] and swap["changed"], swap
 
 
 @pytest.mark.cuda
