@@ -12,9 +12,10 @@ from . import triton as na2d_triton
 
 HOST_TIME = HostTimeRefusal(
     "the TMA main loop takes about half the CUDA kernels' device time at the NAD stages (forward 0.081 against "
-    "0.154 ms at 512^2 x 1 bf16, H200) but more host time a call (its tensor descriptors; 0.15 against 0.04 ms "
-    "for an eager call at 32^2, H100), so backend=None takes it only inside surge_ops.device_time_only(), "
-    "where calls are captured and replayed (a CUDA graph: SurGe.infer's); name it to use it elsewhere")
+    "0.154 ms at 512^2 x 1 bf16, H200) but more host time a call (its tensor descriptors and Triton's launch: "
+    "0.15-0.18 against 0.02-0.04 ms for an eager call at 32^2), so backend=None takes it only inside "
+    "surge_ops.device_time_only(), where calls are captured and replayed (a CUDA graph: SurGe.infer's); "
+    "name it to use it elsewhere")
 
 
 class TritonTmaBackend(na2d_triton.TritonBackend):
