@@ -76,6 +76,7 @@ from surge_ops import _launch  # noqa: E402
 from benchmarks import harness, plots  # noqa: E402
 from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
+from surge.models import weight_casts  # noqa: E402
 
 NAME = "decoder"
 
@@ -1447,6 +1448,10 @@ def parse_args(argv=None):
                         help="how surge_ops launches its Triton kernels: cached (the default: a repeated call's "
                              "compiled kernel straight to Triton's launcher) or triton (Triton's own per-call path; "
                              "as SURGE_TRITON_LAUNCH=triton)")
+    parser.add_argument("--weight-casts", choices=("cached", "autocast"), default="cached",
+                        help="the decoders' weight casts under autocast at inference: cached (the default: cast once "
+                             "per weight version, surge.models.weight_casts; bf16 rows only) or autocast (recast at "
+                             "every call, as torch does)")
     parser.add_argument("--compile-budget-s", type=float, default=None,
                         help="stop starting new compilations after this many seconds (default: unlimited; --quick: 120)")
     parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
@@ -1522,11 +1527,11 @@ def main(argv=None) -> pathlib.Path:
         print(f"wrote {path}")
         return path
     measured_ceilings = ceilings(device, args.policies)
-    with _launch.launch_path(args.triton_launch):
+    with _launch.launch_path(args.triton_launch), weight_casts.enabled(args.weight_casts == "cached"):
         rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
-             "triton_launch": args.triton_launch,
+             "triton_launch": args.triton_launch, "weight_casts": args.weight_casts,
              "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"
                       + (f"; CUDA graphs: {GRAPHS_DISPATCH_NOTE[args.graphs_dispatch]}." if args.compile_mode == CUDA_GRAPHS

@@ -22,6 +22,7 @@ Examples:
   python benchmarks/bench_dispatch.py --device cpu --stub
   python benchmarks/bench_dispatch.py --backends cuda triton triton-tma --dtype bf16 --head-dim 64 --profile 15
   python benchmarks/bench_dispatch.py --decoder --triton-launch cached triton   # a whole eager decoder forward
+  python benchmarks/bench_dispatch.py --decoder --weight-casts cached autocast
 """
 
 from __future__ import annotations
@@ -197,21 +198,28 @@ def forward_census(forward, device: torch.device) -> dict:
     return census
 
 
+WEIGHT_CASTS = {"cached": True, "autocast": False}  # surge.models.weight_casts on, or autocast casting every call
+
+
 def interleaved_decoder_rows(args) -> list[dict]:
-    """Host and wall time of one eager decoder forward per launch path, the paths alternating block by
-    block (a host that drifts moves every path alike), the median over blocks."""
+    """Host and wall time of one eager decoder forward per launch path and weight-cast mode, the
+    combinations alternating block by block (a host that drifts moves every one alike), the median
+    over blocks."""
+    from surge.models import weight_casts
+
     forwards = decoder_forwards(args.device, args.decoder_size, args.decoder_scale)
     device = torch.device(args.device)
-    samples = {(label, launch): ([], []) for label in forwards for launch in args.triton_launch}
-    for launch in args.triton_launch:  # compiles, autotunes and fills each path's caches
-        with _launch.launch_path(launch):
+    modes = list(itertools.product(args.triton_launch, args.weight_casts))
+    samples = {(label, *mode): ([], []) for label in forwards for mode in modes}
+    for launch, casts in modes:  # compiles, autotunes and fills each path's caches
+        with _launch.launch_path(launch), weight_casts.enabled(WEIGHT_CASTS[casts]):
             for forward in forwards.values():
                 forward()
     harness.synchronize(device)
     for _ in range(args.decoder_blocks):
-        for (label, launch), (host, wall) in samples.items():
+        for (label, launch, casts), (host, wall) in samples.items():
             forward = forwards[label]
-            with _launch.launch_path(launch):
+            with _launch.launch_path(launch), weight_casts.enabled(WEIGHT_CASTS[casts]):
                 harness.synchronize(device)
                 start = time.perf_counter()
                 for _ in range(args.decoder_calls):
@@ -221,14 +229,19 @@ def interleaved_decoder_rows(args) -> list[dict]:
                 done = time.perf_counter()
             host.append((issued - start) / args.decoder_calls * 1e3)
             wall.append((done - start) / args.decoder_calls * 1e3)
-    census = {label: forward_census(forward, device) for label, forward in forwards.items()}
+    census = {}
+    for label, forward in forwards.items():
+        for casts in args.weight_casts:
+            with weight_casts.enabled(WEIGHT_CASTS[casts]):
+                census[label, casts] = forward_census(forward, device)
     rows = []
-    for (label, launch), (host, wall) in samples.items():
+    for (label, launch, casts), (host, wall) in samples.items():
         rows.append({"op": f"{label} decoder {args.decoder_size}px bf16", "backend": "default", "triton_launch": launch,
-                     "path": "eager forward", "host_ms": statistics.median(host), "wall_ms": statistics.median(wall),
-                     "wall_ms_spread": max(wall) - min(wall), **census[label]})
-        print(f"{label:12s} {launch:6s} eager forward host {rows[-1]['host_ms']:7.2f} ms  wall {rows[-1]['wall_ms']:7.2f} ms"
-              f"  ({census[label]})")
+                     "weight_casts": casts, "path": "eager forward", "host_ms": statistics.median(host),
+                     "wall_ms": statistics.median(wall), "wall_ms_spread": max(wall) - min(wall),
+                     **census[label, casts]})
+        print(f"{label:12s} {launch:6s} {casts:8s} eager forward host {rows[-1]['host_ms']:7.2f} ms  "
+              f"wall {rows[-1]['wall_ms']:7.2f} ms  ({census[label, casts]})")
     return rows
 
 
@@ -251,6 +264,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="instead: host and wall time of an eager bf16 decoder forward (NAD and ConvStack-L) "
                              "per --triton-launch path, the paths alternating block by block, and what one forward "
                              "dispatches (torch ops, surge_ops calls, casts, on a GPU kernels)")
+    parser.add_argument("--weight-casts", nargs="+", choices=list(WEIGHT_CASTS), default=["cached"],
+                        help="--decoder: the decoders' weight casts under autocast, each timed in turn: cached (the "
+                             "default: cast once per weight version, surge.models.weight_casts) or autocast (recast "
+                             "every call)")
     parser.add_argument("--decoder-size", type=int, default=512, help="--decoder: image side (a multiple of 16)")
     parser.add_argument("--decoder-scale", choices=("paper", "tiny"), default="paper",
                         help="--decoder: the decoders' widths (bench_decoder.py's scales; tiny for a CPU)")
@@ -271,7 +288,7 @@ def main(argv=None) -> None:
         args.backends = ["stub"]
     if args.decoder:
         extra = {"decoder_size": args.decoder_size, "decoder_scale": args.decoder_scale, "blocks": args.decoder_blocks, "calls": args.decoder_calls,
-                 "triton_launch": args.triton_launch}
+                 "triton_launch": args.triton_launch, "weight_casts": args.weight_casts}
         path = harness.write_results("dispatch_decoder", interleaved_decoder_rows(args), device=args.device,
                                      extra=extra, out_dir=args.out)
         print("written:", path)

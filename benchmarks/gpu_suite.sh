@@ -35,10 +35,11 @@
 #             DINOv2-L; ConvStack-L at its best (torch.compile reduce-overhead) in the same run; the GPU
 #             tests of graph replay; host time per call of each na2d backend with cProfile;
 #             torch.compile's graph breaks in the NAD on the GPU paths (~8 min and the build)
-#   host      host time: the cached Triton launcher's and the TMA refusal's GPU tests; an eager decoder
-#             forward per launch path, interleaved, with its census (ops, casts, kernels); each na2d
-#             backend's launch per path with cProfile; eager and training rows with the by-part table;
-#             the captured decoder again (~7 min and the build)
+#   host      host time: the GPU tests of the cached weight casts, the cached Triton launcher and the TMA
+#             refusal; an eager decoder forward with the weight casts cached and recast each call,
+#             interleaved, with its census (ops, casts, kernels); the captured decoder, and bf16 again
+#             with autocast's per-call casts; eager and training rows with the by-part table; each na2d
+#             backend's launch per path with cProfile, last (~8 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -88,17 +89,19 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_BREAKS:=--graph-breaks --policies bf16 --backends block triton-tma+tail --sizes 512}"
     : "${LIMIT_BENCH_BREAKS:=100}" ;;
   host)
-    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=170}"
-    : "${TEST_PATHS:=tests/surge_ops/test_launch.py tests/surge_ops/test_na2d_tma.py tests/surge/test_cuda_graphs.py::test_activation_bound_is_below_the_measured_peak}"
-    : "${BENCHES:=dispatch@decoderhost dispatch@launch decoder@eagerhost decoder@graphshost}"
-    : "${BENCH_ARGS_DECODERHOST:=--decoder --triton-launch cached triton --decoder-blocks 12 --decoder-calls 5}"
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
+    : "${TEST_PATHS:=tests/surge/test_weight_casts.py tests/surge_ops/test_launch.py tests/surge_ops/test_na2d_tma.py tests/surge/test_cuda_graphs.py::test_activation_bound_is_below_the_measured_peak tests/surge/test_cuda_graphs.py::test_graph_replay_gives_the_eager_output}"
+    : "${BENCHES:=dispatch@decoderhost decoder@graphshost decoder@graphsautocast decoder@eagerhost dispatch@launch}"
+    : "${BENCH_ARGS_DECODERHOST:=--decoder --triton-launch cached --weight-casts cached autocast --decoder-blocks 12 --decoder-calls 5}"
     : "${LIMIT_BENCH_DECODERHOST:=90}"
-    : "${BENCH_ARGS_LAUNCH:=--backends triton triton-tma cuda --triton-launch triton cached --dtype bf16 --head-dim 64 --side 32 --iters 300 --profile 15}"
-    : "${LIMIT_BENCH_LAUNCH:=150}"
+    : "${BENCH_ARGS_GRAPHSHOST:=--policies bf16 tf32 --backends block triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_GRAPHSHOST:=100}"
+    : "${BENCH_ARGS_GRAPHSAUTOCAST:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2 --weight-casts autocast}"
+    : "${LIMIT_BENCH_GRAPHSAUTOCAST:=60}"
     : "${BENCH_ARGS_EAGERHOST:=--policies bf16 --backends block --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --by-part}"
     : "${LIMIT_BENCH_EAGERHOST:=100}"
-    : "${BENCH_ARGS_GRAPHSHOST:=--policies bf16 tf32 --backends block triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
-    : "${LIMIT_BENCH_GRAPHSHOST:=100}" ;;
+    : "${BENCH_ARGS_LAUNCH:=--backends triton triton-tma cuda --triton-launch triton cached --dtype bf16 --head-dim 64 --side 32 --iters 300 --profile 15}"
+    : "${LIMIT_BENCH_LAUNCH:=150}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
     : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"

@@ -70,5 +70,18 @@ def test_decoder_forwards_alternate_the_launch_paths(tmp_path):
     assert all(0 < r["host_ms"] <= r["wall_ms"] for r in rows)
     nad, conv = (next(r for r in rows if r["op"].startswith(name)) for name in ("NAD", "ConvStack-L"))
     assert nad["surge_ops_calls"] > 0 == conv["surge_ops_calls"]  # NAD's attention; ConvStack-L has none
-    assert nad["casts"] > 0 and conv["casts"] > 0  # bf16 autocast recasts the fp32 weights every forward
+    assert nad["casts"] > 0 and conv["casts"] > 0  # the inputs' casts (the weights' are cached)
     assert nad["torch_ops"] > nad["casts"] and conv["torch_ops"] > conv["casts"]
+
+
+def test_decoder_forwards_alternate_the_weight_cast_modes(tmp_path):
+    bench.main(["--device", "cpu", "--decoder", "--decoder-scale", "tiny", "--decoder-size", "64", "--decoder-blocks", "1",
+                "--decoder-calls", "1", "--weight-casts", "cached", "autocast", "--out", str(tmp_path)])
+    (result,) = tmp_path.glob("dispatch_decoder_*.json")
+    rows = {(r["op"].split()[0], r["weight_casts"]): r for r in json.loads(result.read_text())["rows"]}
+    assert set(rows) == {(name, casts) for name in ("NAD", "ConvStack-L") for casts in ("cached", "autocast")}
+    for name in ("NAD", "ConvStack-L"):
+        # autocast recasts every weight and bias each forward; cached, only the inputs are cast
+        cached, autocast = rows[name, "cached"], rows[name, "autocast"]
+        assert 0 < cached["casts"] < autocast["casts"]
+        assert autocast["torch_ops"] - cached["torch_ops"] >= autocast["casts"] - cached["casts"]

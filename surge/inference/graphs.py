@@ -39,6 +39,8 @@ from torch.utils._pytree import tree_map
 
 import surge_ops
 
+from ..models import weight_casts
+
 
 @dataclasses.dataclass(frozen=True)
 class GraphKey:
@@ -77,7 +79,8 @@ class CudaGraphCall(EagerReplay):
     """``fn`` captured into a ``torch.cuda.CUDAGraph`` on static copies of ``inputs``: each call copies
     its inputs in, replays, and returns clones of the static outputs. ``warmup`` eager runs on a side
     stream come first (lazy initialisation, cuBLAS workspaces and Triton autotuning must not happen
-    inside the capture)."""
+    inside the capture; the decoder's weight casts are made there too, so the graph reads the cached
+    casts, which each call refreshes first if their weight changed: ``surge.models.weight_casts``)."""
 
     def __init__(self, fn: Callable, inputs: Sequence[Tensor], pool=None, warmup: int = 2):
         super().__init__(fn, inputs)
@@ -88,12 +91,13 @@ class CudaGraphCall(EagerReplay):
                 fn(*self.static_inputs)
         torch.cuda.current_stream().wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph, pool=pool):
+        with torch.cuda.graph(self.graph, pool=pool), weight_casts.recording() as self.weight_casts:
             self.static_outputs = fn(*self.static_inputs)
 
     def __call__(self, inputs: Sequence[Tensor]) -> Any:
         for static, new in zip(self.static_inputs, inputs, strict=True):
             static.copy_(new)
+        weight_casts.refresh(self.weight_casts)  # the graph reads cached casts: weights changed since are recast in place
         self.graph.replay()
         return _clone_outputs(self.static_outputs)
 

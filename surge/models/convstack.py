@@ -13,6 +13,7 @@ from typing import Sequence
 from torch import Tensor, nn
 
 from .. import validation as check
+from . import weight_casts
 from .layers import StagedDecoder, UpsampleBlock, check_decoder_widths, check_upsampling, odd_kernel, per_stage, run_block
 
 
@@ -22,9 +23,9 @@ class ResidualConvBlock(nn.Module):
     def __init__(self, channels: int, kernel_size: int = 3, padding_mode: str = "zeros"):
         super().__init__()
         self.act1 = nn.ReLU()
-        self.conv1 = nn.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
+        self.conv1 = weight_casts.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
         self.act2 = nn.ReLU(inplace=True)  # on conv1's output, which nothing else reads (act1's input is the residual)
-        self.conv2 = nn.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
+        self.conv2 = weight_casts.Conv2d(channels, channels, kernel_size, padding=kernel_size // 2, padding_mode=padding_mode)
 
     def forward(self, x: Tensor) -> Tensor:
         return x + self.conv2(self.act2(self.conv1(self.act1(x))))
@@ -34,9 +35,9 @@ class ConvStackStage(nn.Module):
     def __init__(self, dim_in: int | None, dim_out: int | None, embed_dim: int, next_embed_dim: int | None, depth: int,
                  kernel_size: int, upsample_mode: str | None, upsample_refine_kernel_size: int | None):
         super().__init__()
-        self.input_projection = nn.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
+        self.input_projection = weight_casts.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
         self.blocks = nn.Sequential(*(ResidualConvBlock(embed_dim, kernel_size) for _ in range(depth)))
-        self.output_projection = nn.Linear(embed_dim, dim_out) if dim_out is not None else None
+        self.output_projection = weight_casts.Linear(embed_dim, dim_out) if dim_out is not None else None
         self.grad_checkpointing = False
         self.upsample = (
             UpsampleBlock(embed_dim, next_embed_dim, mode=upsample_mode, refine_kernel_size=upsample_refine_kernel_size)

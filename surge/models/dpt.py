@@ -23,6 +23,7 @@ from typing import Sequence
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import weight_casts
 from .convstack import ResidualConvBlock
 from .layers import SingleLevelDecoder, run_block
 
@@ -31,12 +32,12 @@ OUTPUT_SCALE = 16  # the decoder output is 16x the token grid, as every SurGe de
 
 def _resize_layer(channels: int, level: int) -> nn.Module:
     if level == 0:
-        return nn.ConvTranspose2d(channels, channels, kernel_size=4, stride=4)
+        return weight_casts.ConvTranspose2d(channels, channels, kernel_size=4, stride=4)
     if level == 1:
-        return nn.ConvTranspose2d(channels, channels, kernel_size=2, stride=2)
+        return weight_casts.ConvTranspose2d(channels, channels, kernel_size=2, stride=2)
     if level == 2:
         return nn.Identity()
-    return nn.Conv2d(channels, channels, kernel_size=3, stride=2, padding=1)
+    return weight_casts.Conv2d(channels, channels, kernel_size=3, stride=2, padding=1)
 
 
 class FusionBlock(nn.Module):
@@ -46,7 +47,7 @@ class FusionBlock(nn.Module):
         super().__init__()
         self.skip_unit = ResidualConvBlock(features) if with_skip else None
         self.unit = ResidualConvBlock(features)
-        self.out_conv = nn.Conv2d(features, features, kernel_size=1)
+        self.out_conv = weight_casts.Conv2d(features, features, kernel_size=1)
 
     def forward(self, x: Tensor, skip: Tensor | None, size: tuple[int, int]) -> Tensor:
         if skip is not None:
@@ -66,15 +67,15 @@ class DPTHead(SingleLevelDecoder):
             raise ValueError(f"out_channels needs one width per pyramid level (4), got {list(out_channels)}")
         if features < 2:
             raise ValueError(f"features must be >= 2, got {features}")
-        self.projects = nn.ModuleList(nn.Linear(dim_in, c) for c in out_channels)
+        self.projects = nn.ModuleList(weight_casts.Linear(dim_in, c) for c in out_channels)
         self.resize_layers = nn.ModuleList(_resize_layer(c, i) for i, c in enumerate(out_channels))
-        self.layers_rn = nn.ModuleList(nn.Conv2d(c, features, kernel_size=3, padding=1, bias=False) for c in out_channels)
+        self.layers_rn = nn.ModuleList(weight_casts.Conv2d(c, features, kernel_size=3, padding=1, bias=False) for c in out_channels)
         # fusions[i] ends at pyramid level i; the coarsest (3) has no skip input.
         self.fusions = nn.ModuleList(FusionBlock(features, with_skip=i < 3) for i in range(4))
-        self.output_conv1 = nn.Conv2d(features, features // 2, kernel_size=3, padding=1)
+        self.output_conv1 = weight_casts.Conv2d(features, features // 2, kernel_size=3, padding=1)
         self.output_conv2 = nn.Sequential(
-            nn.Conv2d(features // 2, head_hidden, kernel_size=3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(head_hidden, dim_out, kernel_size=1),
+            weight_casts.Conv2d(features // 2, head_hidden, kernel_size=3, padding=1), nn.ReLU(inplace=True),
+            weight_casts.Conv2d(head_hidden, dim_out, kernel_size=1),
         )
 
     @property

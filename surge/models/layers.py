@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .. import validation as check
+from . import weight_casts
 from .token_grid import minimum_token_grid
 
 UPSAMPLE_MODES = ("conv_transpose", "pixel_shuffle", "nearest", "bilinear")
@@ -117,7 +118,7 @@ class PixelShuffle2d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, scale_factor: int):
         super().__init__()
         self.scale_factor = scale_factor
-        self.proj = nn.Linear(in_channels, out_channels * scale_factor**2)
+        self.proj = weight_casts.Linear(in_channels, out_channels * scale_factor**2)
         with torch.no_grad():
             taps = self.proj.weight.view(scale_factor, scale_factor, out_channels, in_channels)
             taps[:] = taps[:1, :1].clone()
@@ -150,7 +151,7 @@ class UpsampleBlock(nn.Module):
     ):
         super().__init__()
         if mode == "conv_transpose":
-            self.resample = nn.ConvTranspose2d(in_channels, out_channels, kernel_size=scale_factor, stride=scale_factor)
+            self.resample = weight_casts.ConvTranspose2d(in_channels, out_channels, kernel_size=scale_factor, stride=scale_factor)
             with torch.no_grad():
                 self.resample.weight[:] = self.resample.weight[:, :, :1, :1].clone()
             resampled_channels = out_channels
@@ -170,7 +171,7 @@ class UpsampleBlock(nn.Module):
                     f"channels and needs a refine conv to reach {out_channels}", None)
             self.refine = nn.Identity()
         else:
-            self.refine = nn.Conv2d(
+            self.refine = weight_casts.Conv2d(
                 resampled_channels, out_channels, kernel_size=refine_kernel_size,
                 padding=refine_kernel_size // 2, padding_mode=refine_padding_mode,
             )

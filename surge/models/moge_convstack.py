@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from .convstack import ResidualConvBlock
 from .. import validation as check
+from . import weight_casts
 from .layers import UPSAMPLE_MODES, PointDecoder, UpsampleBlock, linear_width, optional_width, per_stage, run_block
 
 MOGE2_WIDTHS = (1024, 256, 128, 64, 32)
@@ -38,11 +39,11 @@ class ConvStackPass(nn.Module):
         super().__init__()
         n = len(widths)
         self.input_projections = nn.ModuleList(
-            nn.Linear(d, w) if d is not None else nn.Identity() for d, w in zip(dim_in, widths))
+            weight_casts.Linear(d, w) if d is not None else nn.Identity() for d, w in zip(dim_in, widths))
         self.blocks = nn.ModuleList(
             nn.Sequential(*(ResidualConvBlock(w, 3, padding_mode) for _ in range(blocks))) for w, blocks in zip(widths, depth))
         self.output_projections = nn.ModuleList(
-            nn.Linear(w, d) if d is not None else nn.Identity() for d, w in zip(dim_out, widths))
+            weight_casts.Linear(w, d) if d is not None else nn.Identity() for d, w in zip(dim_out, widths))
         self.resamplers = nn.ModuleList(
             UpsampleBlock(widths[i], widths[i + 1], mode=upsample_mode[i], refine_kernel_size=3, refine_padding_mode=padding_mode)
             for i in range(n - 1))

@@ -39,6 +39,7 @@ from surge_ops._checks import pair
 from surge_ops.qknorm_rope.rope import apply_rope, rope_tables
 
 from .. import validation as check
+from . import weight_casts
 from .layers import (
     ACTIVATIONS,
     NORM_LAYERS,
@@ -143,8 +144,8 @@ class NeighborhoodAttention2d(nn.Module):
         self.qk_norm = qk_norm
         self.q_norm = nn.LayerNorm(self.head_dim, eps=1e-6) if qk_norm else nn.Identity()
         self.k_norm = nn.LayerNorm(self.head_dim, eps=1e-6) if qk_norm else nn.Identity()
-        self.qkv = nn.Linear(embed_dim, embed_dim * 3, bias=qkv_bias)
-        self.proj = nn.Linear(embed_dim, embed_dim)
+        self.qkv = weight_casts.Linear(embed_dim, embed_dim * 3, bias=qkv_bias)
+        self.proj = weight_casts.Linear(embed_dim, embed_dim)
         self.proj_drop = nn.Dropout(proj_drop)
         self.execution = NADExecution()  # set with its block's (NADBlock.set_execution)
 
@@ -234,7 +235,7 @@ class NADBlock(nn.Module):
         self.ls1 = LayerScale(dim, init_values) if init_values is not None else nn.Identity()
         self.norm2 = make_norm_layer(norm_layer, dim)
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), make_activation(act_layer), nn.Linear(hidden, dim))
+        self.mlp = nn.Sequential(weight_casts.Linear(dim, hidden), make_activation(act_layer), weight_casts.Linear(hidden, dim))
         self.ls2 = LayerScale(dim, init_values) if init_values is not None else nn.Identity()
         self.execution = NADExecution()
 
@@ -268,10 +269,15 @@ class NADBlock(nn.Module):
         return self.can_fuse_tail and self.attn.can_fuse and self.attn.qkv.bias is not None
 
     def block_weights(self) -> surge_ops.NADBlockWeights:
+        """The block's parameters for ``surge_ops.nad_block``; at inference under autocast the four
+        matrices are their cached casts (the op rounds them to the same values; biases and norms it
+        reads in fp32)."""
         attn, (fc1, _, fc2) = self.attn, self.mlp
+        cast = weight_casts.autocast_weight
         return surge_ops.NADBlockWeights(
-            attn.qkv.weight, attn.qkv.bias, attn.q_norm.weight, attn.q_norm.bias, attn.k_norm.weight,
-            attn.k_norm.bias, attn.proj.weight, attn.proj.bias, fc1.weight, fc1.bias, fc2.weight, fc2.bias,
+            cast(attn.qkv.weight), attn.qkv.bias, attn.q_norm.weight, attn.q_norm.bias, attn.k_norm.weight,
+            attn.k_norm.bias, cast(attn.proj.weight), attn.proj.bias, cast(fc1.weight), fc1.bias, cast(fc2.weight),
+            fc2.bias,
         )
 
     def block_arguments(self) -> dict:
@@ -304,9 +310,10 @@ class NADBlock(nn.Module):
                                        **self.block_arguments())
         if execution.fused_tail and self.can_fuse_tail:
             fc1, _, fc2 = self.mlp
+            cast = weight_casts.autocast_weight
             return surge_ops.proj_residual_mlp(
-                self.attn.attend(x, rope), x, self.attn.proj.weight, self.attn.proj.bias, fc1.weight, fc1.bias,
-                fc2.weight, fc2.bias, backend=execution.tail_backend,
+                self.attn.attend(x, rope), x, cast(self.attn.proj.weight), self.attn.proj.bias, cast(fc1.weight),
+                fc1.bias, cast(fc2.weight), fc2.bias, backend=execution.tail_backend,
             )
         x = x + self.ls1(self.attn(self.norm1(x), rope))
         return x + self.ls2(self.mlp(self.norm2(x)))
@@ -338,7 +345,7 @@ class NADStage(nn.Module):
         super().__init__()
         self.head_dim = head_dim  # NAD checked that it divides embed_dim (and by 4 with RoPE)
         self.rope_temperature = effective_rope_temperature(kernel_size, dilation, rope_temperature_scale) if rope else None
-        self.input_projection = nn.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
+        self.input_projection = weight_casts.Linear(dim_in, embed_dim) if dim_in is not None else nn.Identity()
         self.input_scale = LayerScale(embed_dim, input_init_values) if input_init_values is not None else nn.Identity()
         self.blocks = nn.Sequential(*(
             NADBlock(
@@ -348,7 +355,7 @@ class NADStage(nn.Module):
             )
             for _ in range(depth)
         ))
-        self.output_projection = nn.Linear(embed_dim, dim_out) if dim_out is not None else None
+        self.output_projection = weight_casts.Linear(embed_dim, dim_out) if dim_out is not None else None
         self.grad_checkpointing = False
         self.upsample = (
             UpsampleBlock(
