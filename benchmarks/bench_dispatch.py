@@ -91,8 +91,9 @@ def backward_through(forward, leaves):
     return step
 
 
-def profile_top(fn, calls: int, top: int) -> str:
-    """The ``top`` functions by own time over ``calls`` calls of ``fn`` (cProfile), as a code block."""
+def profile_top(fn, calls: int, top: int, sort: str = "tottime") -> str:
+    """The ``top`` functions by own time (``sort="cumulative"``: by time inside them) over ``calls``
+    calls of ``fn`` (cProfile), as a code block."""
     fn()
     profiler = cProfile.Profile()
     profiler.enable()
@@ -100,7 +101,7 @@ def profile_top(fn, calls: int, top: int) -> str:
         fn()
     profiler.disable()
     text = io.StringIO()
-    pstats.Stats(profiler, stream=text).strip_dirs().sort_stats("tottime").print_stats(top)
+    pstats.Stats(profiler, stream=text).strip_dirs().sort_stats(sort).print_stats(top)
     body = text.getvalue()
     return "```\n" + body[body.find("ncalls") if "ncalls" in body else 0:].rstrip() + "\n```"
 
@@ -201,10 +202,11 @@ def forward_census(forward, device: torch.device) -> dict:
 WEIGHT_CASTS = {"cached": True, "autocast": False}  # surge.models.weight_casts on, or autocast casting every call
 
 
-def interleaved_decoder_rows(args) -> list[dict]:
+def interleaved_decoder_rows(args) -> tuple[list[dict], dict[str, str]]:
     """Host and wall time of one eager decoder forward per launch path and weight-cast mode, the
     combinations alternating block by block (a host that drifts moves every one alike), the median
-    over blocks."""
+    over blocks; with ``--profile N``, each decoder's N functions with the most own time and the N
+    with the most time inside them (cProfile, ten forwards with the first launch path and cast mode)."""
     from surge.models import weight_casts
 
     forwards = decoder_forwards(args.device, args.decoder_size, args.decoder_scale)
@@ -242,7 +244,15 @@ def interleaved_decoder_rows(args) -> list[dict]:
                      **census[label, casts]})
         print(f"{label:12s} {launch:6s} {casts:8s} eager forward host {rows[-1]['host_ms']:7.2f} ms  "
               f"wall {rows[-1]['wall_ms']:7.2f} ms  ({census[label, casts]})")
-    return rows
+    sections = {}
+    if args.profile:
+        launch, casts = modes[0]
+        with _launch.launch_path(launch), weight_casts.enabled(WEIGHT_CASTS[casts]):
+            for label, forward in forwards.items():
+                for sort, by in (("tottime", "own time"), ("cumulative", "time inside")):
+                    title = f"{label} eager forward ({launch} launch, {casts} casts): top {args.profile} by {by}"
+                    sections[f"{title} over 10 forwards"] = profile_top(forward, 10, args.profile, sort)
+    return rows, sections
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -254,7 +264,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--head-dim", type=int, default=32)
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also list the N functions with the most own time (cProfile) of each backend's "
-                             "'backend' and 'public (inference)' paths")
+                             "'backend' and 'public (inference)' paths (--decoder: of each decoder's forward, by own "
+                             "time and by time inside)")
     parser.add_argument("--triton-launch", nargs="+", choices=_launch.PATHS, default=[_launch.current_path()],
                         help="how the Triton backends launch, each timed in turn: cached (a repeated call's compiled "
                              "kernel straight to Triton's launcher, the default) or triton (Triton's own per-call path)")
@@ -289,8 +300,9 @@ def main(argv=None) -> None:
     if args.decoder:
         extra = {"decoder_size": args.decoder_size, "decoder_scale": args.decoder_scale, "blocks": args.decoder_blocks, "calls": args.decoder_calls,
                  "triton_launch": args.triton_launch, "weight_casts": args.weight_casts}
-        path = harness.write_results("dispatch_decoder", interleaved_decoder_rows(args), device=args.device,
-                                     extra=extra, out_dir=args.out)
+        rows, sections = interleaved_decoder_rows(args)
+        path = harness.write_results("dispatch_decoder", rows, device=args.device, extra=extra, out_dir=args.out,
+                                     sections=sections)
         print("written:", path)
         return
     rows, sections = [], {}

@@ -76,7 +76,11 @@ def test_decoder_forwards_alternate_the_launch_paths(tmp_path):
 
 def test_decoder_forwards_alternate_the_weight_cast_modes(tmp_path):
     bench.main(["--device", "cpu", "--decoder", "--decoder-scale", "tiny", "--decoder-size", "64", "--decoder-blocks", "1",
-                "--decoder-calls", "1", "--weight-casts", "cached", "autocast", "--out", str(tmp_path)])
+                "--decoder-calls", "1", "--weight-casts", "cached", "autocast", "--profile", "4", "--out", str(tmp_path)])
+    markdown = next(tmp_path.glob("dispatch_decoder_*.md")).read_text()
+    for label in ("NAD", "ConvStack-L"):
+        for by in ("own time", "time inside"):
+            assert f"{label} eager forward (cached launch, cached casts): top 4 by {by} over 10 forwards" in markdown
     (result,) = tmp_path.glob("dispatch_decoder_*.json")
     rows = {(r["op"].split()[0], r["weight_casts"]): r for r in json.loads(result.read_text())["rows"]}
     assert set(rows) == {(name, casts) for name in ("NAD", "ConvStack-L") for casts in ("cached", "autocast")}
