@@ -122,7 +122,7 @@ class CachedLauncher:
         from triton.runtime.driver import driver
 
         object.__setattr__(self, "_state", dict(
-            kernel=kernel, jit=jit, names=tuple(jit.arg_names), launches={}, knobs=knobs, driver=driver,
+            kernel=kernel, names=tuple(jit.arg_names), launches={}, knobs=knobs, driver=driver,
             autotuned=isinstance(kernel, Autotuner),
             defaults={p.name: p.default for p in jit.params if p.has_default},
             descriptor_type=_descriptor_type(),

@@ -252,32 +252,44 @@ class NADBlock(nn.Module):
     fused_block_max_width = property(lambda self: self.execution.block_max_width)
     fused_tail = property(lambda self: self.execution.fused_tail)
 
+    # These checks run on every forward (twice a block: the stage asks whether its RoPE tables are
+    # read), so they read submodules and parameters from their dicts: Module.__getattr__ costs about
+    # a microsecond a name, which was ~40 names a block.
     @property
     def can_fuse_tail(self) -> bool:
         """``surge_ops.proj_residual_mlp`` computes proj, both residual sums and a ReLU MLP with biases:
         the released block, when it has no pre-norms, LayerScales or active dropout."""
-        plain = all(isinstance(m, nn.Identity) for m in (self.norm1, self.ls1, self.norm2, self.ls2))
-        fc1, act, fc2 = self.mlp
-        no_dropout = not self.training or self.attn.proj_drop.p == 0
-        biases = all(layer.bias is not None for layer in (self.attn.proj, fc1, fc2))
-        return plain and type(act) is nn.ReLU and no_dropout and biases
+        modules = self._modules
+        identity = nn.Identity
+        if not (isinstance(modules["norm1"], identity) and isinstance(modules["ls1"], identity)
+                and isinstance(modules["norm2"], identity) and isinstance(modules["ls2"], identity)):
+            return False
+        attn = modules["attn"]._modules
+        if self.training and attn["proj_drop"].p != 0:
+            return False
+        fc1, act, fc2 = modules["mlp"]._modules.values()
+        return (type(act) is nn.ReLU and attn["proj"]._parameters["bias"] is not None
+                and fc1._parameters["bias"] is not None and fc2._parameters["bias"] is not None)
 
     @property
     def can_fuse_block(self) -> bool:
         """``surge_ops.nad_block`` computes the released block: the fused tail's conditions, QK LayerNorm
         with the released RoPE temperature, and a qkv bias."""
-        return self.can_fuse_tail and self.attn.can_fuse and self.attn.qkv.bias is not None
+        attn = self._modules["attn"]
+        return self.can_fuse_tail and attn.can_fuse and attn._modules["qkv"]._parameters["bias"] is not None
 
     def block_weights(self) -> surge_ops.NADBlockWeights:
         """The block's parameters for ``surge_ops.nad_block``; at inference under autocast the four
         matrices are their cached casts (the op rounds them to the same values; biases and norms it
         reads in fp32)."""
-        attn, (fc1, _, fc2) = self.attn, self.mlp
+        attn = self._modules["attn"]._modules
+        fc1, _, fc2 = self._modules["mlp"]._modules.values()
+        qkv, q_norm, k_norm, proj = (attn[name]._parameters for name in ("qkv", "q_norm", "k_norm", "proj"))
+        fc1, fc2 = fc1._parameters, fc2._parameters
         cast = weight_casts.autocast_weight
         return surge_ops.NADBlockWeights(
-            cast(attn.qkv.weight), attn.qkv.bias, attn.q_norm.weight, attn.q_norm.bias, attn.k_norm.weight,
-            attn.k_norm.bias, cast(attn.proj.weight), attn.proj.bias, cast(fc1.weight), fc1.bias, cast(fc2.weight),
-            fc2.bias,
+            cast(qkv["weight"]), qkv["bias"], q_norm["weight"], q_norm["bias"], k_norm["weight"], k_norm["bias"],
+            cast(proj["weight"]), proj["bias"], cast(fc1["weight"]), fc1["bias"], cast(fc2["weight"]), fc2["bias"],
         )
 
     def block_arguments(self) -> dict:
@@ -295,13 +307,13 @@ class NADBlock(nn.Module):
     def runs_fused_block(self, x: Tensor) -> bool:
         """Whether this call runs as one ``surge_ops.nad_block`` (:class:`NADExecution`'s rule)."""
         execution = self.execution
-        if not (execution.fused_block and self.can_fuse_block) or self.attn.embed_dim > execution.block_max_width:
+        if not execution.fused_block or self._modules["attn"].embed_dim > execution.block_max_width:
             return False
-        return execution.block_backend is not None or x.is_cuda
+        return (execution.block_backend is not None or x.is_cuda) and self.can_fuse_block
 
     def reads_rope_tables(self, x: Tensor) -> bool:
         """Whether this call reads the stage's RoPE tables (only the unfused attention does)."""
-        return not self.runs_fused_block(x) and not self.attn.runs_fused
+        return not self._modules["attn"].runs_fused and not self.runs_fused_block(x)
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         execution = self.execution

@@ -70,6 +70,7 @@ class PlainKernel(Backend):
         self.kernel, self.general = kernel, general
         self.name = kernel.name
         self.unavailable = kernel.unavailable
+        self.host_time = getattr(kernel, "host_time", None)
         self.auto_refusal = kernel.auto_refusal if general is None else self._auto_refusal
         self.forward = kernel.forward if general is None else self._forward
         self.backward = kernel.backward if general is None else self._backward

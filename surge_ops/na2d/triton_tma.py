@@ -28,9 +28,6 @@ class TritonTmaBackend(na2d_triton.TritonBackend):
     def unsupported(self, q, k, v, nb: Neighborhood, scale) -> str | None:
         return super().unsupported(q, k, v, nb, scale) or na2d_triton.tma_refusal(q, k, v, q, nb)
 
-    def auto_refusal(self, q, *args) -> str | None:
-        return super().auto_refusal(q, *args) or HOST_TIME
-
     def forward(self, q, k, v, nb: Neighborhood, scale: float):
         return na2d_triton.forward(q, k, v, nb, scale, main_loop="tma")
 

@@ -34,8 +34,5 @@ class TritonTmaBackend(TritonBackend):
             return "exact fp32 runs FMA dots, not the tensor cores the TMA main loop feeds"
         return None
 
-    def auto_refusal(self, x, weights, cfg) -> str | None:
-        return super().auto_refusal(x, weights, cfg) or HOST_TIME
-
 
 BACKEND = TritonTmaBackend()

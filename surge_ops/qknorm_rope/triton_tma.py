@@ -27,8 +27,5 @@ class TritonTmaBackend(TritonBackend):
         q, k, v = split_heads(qkv.contiguous() if qkv.stride(-1) != 1 else qkv, heads)
         return na2d_triton.tma_refusal(q, k, v, q, nb)
 
-    def auto_refusal(self, qkv, *args) -> str | None:
-        return super().auto_refusal(qkv, *args) or HOST_TIME
-
 
 BACKEND = TritonTmaBackend()

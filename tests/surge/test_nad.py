@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch import nn
 
 from surge.models import nad as nad_module
 from surge.models.nad import NAD, NADExecution
@@ -546,3 +547,35 @@ def test_natten_torch_compile_reaches_the_unfused_attention_for_16_bit_calls_onl
         model.set_execution(dataclasses.replace(model.execution, natten_torch_compile=True))(features)
         model.bfloat16()([f.bfloat16() if f is not None else None for f in features])
     assert seen == [(torch.float32, False)] * 3 + [(torch.float32, False)] * 3 + [(torch.bfloat16, True)] * 3
+
+
+def test_fusion_checks_follow_each_condition_and_later_module_edits():
+    """``can_fuse_tail`` / ``can_fuse_block`` (read from the module dicts on every forward) against
+    each condition of the released block, including submodules and biases replaced after building."""
+    from surge.models.nad import DEFAULT_ROPE_TEMPERATURE_SCALE, NADBlock, effective_rope_temperature
+
+    released = effective_rope_temperature(3, 1, DEFAULT_ROPE_TEMPERATURE_SCALE)
+
+    def block(**kwargs):
+        return NADBlock(16, num_heads=2, qk_norm=True, kernel_size=3, rope_temperature=released, **kwargs)
+
+    assert block().can_fuse_tail and block().can_fuse_block
+    assert not block(norm_layer="layer_norm").can_fuse_tail
+    assert not block(init_values=0.1).can_fuse_tail
+    assert not block(act_layer="gelu").can_fuse_tail
+    no_qkv_bias = block(qkv_bias=False)
+    assert no_qkv_bias.can_fuse_tail and not no_qkv_bias.can_fuse_block
+    dropout = block(proj_drop=0.1)
+    assert not dropout.train().can_fuse_tail and dropout.eval().can_fuse_tail
+    edited = block()
+    edited.mlp[1] = nn.GELU()
+    assert not edited.can_fuse_tail
+    edited = block()
+    edited.mlp[2].bias = None
+    assert not edited.can_fuse_tail and not edited.can_fuse_block
+    edited = block()
+    edited.attn.rope_temperature = released + 1.0  # not the temperature the fused op implements
+    assert edited.can_fuse_tail and not edited.can_fuse_block
+    edited = block()
+    edited.norm2 = nn.LayerNorm(16)
+    assert not edited.can_fuse_block and not edited.runs_fused_block(torch.zeros(1, 3, 3, 16))

@@ -195,9 +195,10 @@ def test_chosen_automatically_only_inside_device_time_only():
     assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
     with surge_ops.device_time_only():  # the interpreter's refusal still counts on the CPU
         assert dispatcher.select(None, q, q, q, nb, 1.0).name != "triton-tma"
-    assert dispatcher.get("triton-tma").auto_refusal(q.cuda() if torch.cuda.is_available() else q, q, q, nb, 1.0)
-    if torch.cuda.is_available():
-        assert dispatcher.get("triton-tma").auto_refusal(q.cuda(), q, q, nb, 1.0) == HOST_TIME
+    assert dispatcher.explain(q, q, q, nb, 1.0)["triton-tma"] is not None
+    if torch.cuda.is_available() and dispatcher.get("triton-tma").unavailable() is None:
+        q = q.cuda()  # eager: its host time refuses it before any check of the call
+        assert dispatcher.explain(q, q, q, nb, 1.0)["triton-tma"] == HOST_TIME
 
 
 @pytest.mark.cuda

@@ -452,11 +452,9 @@ def test_triton_tma_refuses_dilation_and_is_chosen_automatically_only_for_captur
     if backend.unavailable() is None:
         assert "dilation" in backend.unsupported(x, block.weights(), dilated)
     assert dispatcher.select(None, x, block.weights(), config_of(block, x)).name != "triton-tma"
-    if torch.cuda.is_available():
-        cfg = config_of(block, x.cuda())
-        assert backend.auto_refusal(x.cuda(), block.weights(), cfg) is not None
-        assert HOST_TIME in (backend.auto_refusal(x.cuda().bfloat16(), block.weights(), cfg._replace(
-            compute_dtype=torch.bfloat16)) or "")
+    if torch.cuda.is_available() and backend.unavailable() is None:  # eager: its host time refuses it
+        cfg = config_of(block, x.cuda())._replace(compute_dtype=torch.bfloat16)
+        assert dispatcher.explain(x.cuda().bfloat16(), block.weights(), cfg)["triton-tma"] == HOST_TIME
 
 
 @pytest.mark.cuda
