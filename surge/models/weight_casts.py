@@ -54,7 +54,6 @@ class _Weight:
 _weights: dict[int, _Weight] = {}
 _state = {"enabled": True, "recording": None}
 _TRACING_MODES = tuple(torch._C._TorchDispatchModeKey.__members__.values())  # fake, proxy, functional
-_PLAIN_TYPES = (Tensor, nn.Parameter)
 
 
 def _source(weight: Tensor) -> tuple:
@@ -76,7 +75,7 @@ def _entry(weight: Tensor) -> _Weight:
     entry = _weights.get(key)
     if entry is None or entry.ref() is not weight:
         entry = _weights[key] = _Weight(weight)
-        weakref.finalize(weight, _forget, key, entry)
+        weakref.finalize(weight, _forget, key, entry).atexit = False
     return entry
 
 
@@ -87,11 +86,11 @@ def _forget(key: int, entry: _Weight) -> None:
 
 def autocast_weight(weight: Tensor | None) -> Tensor | None:
     """``weight`` as autocast would cast it for a matmul: a cached copy in the autocast dtype when an
-    autocast region is active on its device, the weight is fp32 and the cast would not be recorded by
-    autograd; ``weight`` itself otherwise (autocast then casts it, as it always does)."""
+    autocast region is active on its device, the weight is an fp32 ``nn.Parameter`` and the cast would
+    not be recorded by autograd; ``weight`` itself otherwise (autocast then casts it, as it always does)."""
     if (weight is None or not _state["enabled"] or weight.dtype != torch.float32
-            or (weight.requires_grad and torch.is_grad_enabled()) or type(weight) not in _PLAIN_TYPES or _traced()):
-        return weight
+            or (weight.requires_grad and torch.is_grad_enabled()) or type(weight) is not nn.Parameter or _traced()):
+        return weight  # (a computed weight, e.g. a parametrization's, is a new tensor each call: not cached)
     entry = _weights.get(id(weight))
     if entry is None or entry.ref() is not weight:
         if weight.device.type not in AUTOCAST_DEVICE_TYPES:

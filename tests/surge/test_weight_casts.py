@@ -152,8 +152,27 @@ def test_the_weight_itself_outside_autocast_and_for_other_dtypes():
             with weight_casts.enabled(False):
                 assert cast(weight) is weight
             assert cast(weight).dtype == torch.bfloat16
+            plain = torch.randn(4, 4)
+            assert cast(plain) is plain  # not a parameter: a computed weight is new at every call
     with pytest.raises(TypeError, match="on must be a bool"):
         weight_casts.set_enabled("yes")
+
+
+def test_a_parametrized_weight_is_left_to_autocast():
+    from torch.nn.utils import parametrize
+
+    class Doubled(nn.Module):
+        def forward(self, weight):
+            return 2 * weight
+
+    layer = weight_casts.Linear(6, 4)
+    parametrize.register_parametrization(layer, "weight", Doubled())
+    x = torch.randn(3, 6)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(x)
+        expected = F.linear(x, 2 * layer.parametrizations.weight.original, layer.bias)
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    assert weight_casts.cached_bytes() == 4 * 2  # the bias alone
 
 
 def test_no_cast_is_cached_while_torch_compile_or_a_fake_tensor_mode_traces():
