@@ -79,6 +79,31 @@ def linear_width(layer: nn.Module | None, side: str) -> int | None:
     return None
 
 
+def hooked(*modules: nn.Module) -> bool:
+    """Whether a forward (pre-)hook would see these modules' calls: theirs or a global one."""
+    from torch.nn.modules import module as torch_module
+
+    if torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks for m in modules)
+
+
+def linear_relu(linear: nn.Linear, x: Tensor) -> Tensor:
+    """``relu(linear(x))`` for a Linear with a bias, as one op at inference: the GEMM applies the bias
+    and the ReLU to its accumulator (cuBLASLt's bias + ReLU epilogue on a GPU), so the hidden tensor
+    is written once and never read back by a ReLU kernel. The same values as the two calls (the ReLU
+    commutes with the rounding to x's dtype). With autograd recording (the fused op has no
+    derivative), under torch.compile (which fuses on its own) or for a Linear without bias it is the
+    two calls."""
+    weight, bias = linear.weight, linear.bias
+    if bias is None or torch.compiler.is_compiling() or (
+            torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)):
+        return torch.relu(linear(x))
+    cast = weight_casts.autocast_weight
+    flat = x.reshape(-1, x.shape[-1])
+    return torch._addmm_activation(cast(bias), flat, cast(weight).t()).view(*x.shape[:-1], weight.shape[0])
+
+
 class LayerScale(nn.Module):
     """Per-channel scale on the last dim (timm's LayerScale, parameter ``gamma``)."""
 

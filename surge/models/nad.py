@@ -48,6 +48,8 @@ from .layers import (
     UpsampleBlock,
     check_decoder_widths,
     check_upsampling,
+    hooked,
+    linear_relu,
     make_activation,
     make_norm_layer,
     per_stage,
@@ -328,7 +330,15 @@ class NADBlock(nn.Module):
                 fc1.bias, cast(fc2.weight), fc2.bias, backend=execution.tail_backend,
             )
         x = x + self.ls1(self.attn(self.norm1(x), rope))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        return x + self.ls2(self.run_mlp(self.norm2(x)))
+
+    def run_mlp(self, x: Tensor) -> Tensor:
+        """``self.mlp(x)``; a ReLU MLP's first Linear and ReLU as one GEMM at inference (``linear_relu``)
+        unless a forward hook watches them."""
+        fc1, act, fc2 = self._modules["mlp"]._modules.values()
+        if type(act) is nn.ReLU and fc1.bias is not None and not hooked(self.mlp, fc1, act):
+            return fc2(linear_relu(fc1, x))
+        return self.mlp(x)
 
 
 class NADStage(nn.Module):

@@ -579,3 +579,26 @@ def test_fusion_checks_follow_each_condition_and_later_module_edits():
     edited = block()
     edited.norm2 = nn.LayerNorm(16)
     assert not edited.can_fuse_block and not edited.runs_fused_block(torch.zeros(1, 3, 3, 16))
+
+
+@pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16-autocast"])
+def test_the_per_op_mlp_runs_linear_relu_at_inference_and_the_modules_under_a_hook(autocast, monkeypatch):
+    """The per-op blocks' fc1 + ReLU as one op at inference: the decoder's output bit for bit the
+    modules' (a forward hook on fc1 makes the block call them, and the hook sees every call)."""
+    fused_ops = []
+    real = torch._addmm_activation
+    monkeypatch.setattr(torch, "_addmm_activation", lambda *a, **k: fused_ops.append(1) or real(*a, **k))
+    model = NAD(**tiny_nad_kwargs(embed_dim=[16, 8, 8]), attention_backend="torch")
+    randomize_(model)
+    features = random_features(2, 3, 5, [12, 2, 2])
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        fused = model(features)[-1]
+        assert len(fused_ops) == len(model.blocks())
+        seen = []
+        handles = [block.mlp[0].register_forward_hook(lambda m, a, out: seen.append(out.shape))
+                   for block in model.blocks()]
+        chain = model(features)[-1]
+        for handle in handles:
+            handle.remove()
+    assert len(seen) == len(model.blocks()) and len(fused_ops) == len(model.blocks())  # none more under hooks
+    torch.testing.assert_close(fused, chain, rtol=0, atol=0)
