@@ -15,6 +15,8 @@ from torch import Tensor, nn
 
 from .. import validation as check
 from . import weight_casts
+from surge_ops.proj_residual_mlp.op import AUTOCAST_DEVICE_TYPES
+
 from .token_grid import minimum_token_grid
 
 UPSAMPLE_MODES = ("conv_transpose", "pixel_shuffle", "nearest", "bilinear")
@@ -99,9 +101,15 @@ def linear_relu(linear: nn.Linear, x: Tensor) -> Tensor:
     if bias is None or torch.compiler.is_compiling() or (
             torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)):
         return torch.relu(linear(x))
-    cast = weight_casts.autocast_weight
+    weight, bias = weight_casts.autocast_weight(weight), weight_casts.autocast_weight(bias)
+    device = x.device.type
+    autocast = device in AUTOCAST_DEVICE_TYPES and torch.is_autocast_enabled(device)
+    # the operands as autocast would hand them to the GEMM, or autocast does the Linear (the fused op
+    # is in CPU autocast's lists, not in CUDA's)
+    if not x.dtype == weight.dtype == bias.dtype or (autocast and x.dtype != torch.get_autocast_dtype(device)):
+        return torch.relu(linear(x))
     flat = x.reshape(-1, x.shape[-1])
-    return torch._addmm_activation(cast(bias), flat, cast(weight).t()).view(*x.shape[:-1], weight.shape[0])
+    return torch._addmm_activation(bias, flat, weight.t()).view(*x.shape[:-1], weight.shape[0])
 
 
 class LayerScale(nn.Module):

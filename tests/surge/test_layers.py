@@ -23,14 +23,25 @@ def random_linear(generator, n_in: int, n_out: int) -> weight_casts.Linear:
 
 @pytest.mark.parametrize("shape", [(7, 13), (2, 5, 3, 13), (1, 1, 13)], ids=["2d", "4d-channels-last", "one-row"])
 @pytest.mark.parametrize("autocast", [None, torch.bfloat16, torch.float16])
-def test_linear_relu_equals_relu_of_the_linear(shape, autocast):
+def test_linear_relu_equals_relu_of_the_linear(shape, autocast, monkeypatch):
     generator = torch.Generator().manual_seed(fresh_seed())
     layer = random_linear(generator, 13, 11)
     x = torch.randn(shape, generator=generator)
+    fused_ops = []
+    real = torch._addmm_activation
+    monkeypatch.setattr(torch, "_addmm_activation", lambda *a, **k: fused_ops.append(a[1].dtype) or real(*a, **k))
     with torch.no_grad(), torch.autocast("cpu", dtype=autocast or torch.bfloat16, enabled=autocast is not None):
+        if autocast is not None:
+            x = x.to(autocast)  # an activation under autocast: already in its dtype
         fused = linear_relu(layer, x)
+        assert fused_ops == [x.dtype]  # one op, on operands in the compute dtype
         with weight_casts.enabled(False):
+            # fp32 weights under autocast: autocast's Linear does the casts (CUDA autocast does not
+            # cast the fused op's operands), so the two calls run
             fused_recast = linear_relu(layer, x)
+            assert len(fused_ops) == (1 if autocast is not None else 2)
+            if autocast is not None:  # an fp32 input under autocast: the two calls, never an fp32 GEMM
+                assert linear_relu(layer, x.float()).dtype == autocast and len(fused_ops) == 1
         expected = F.relu(F.linear(x, layer.weight, layer.bias))
     assert fused.shape == (*shape[:-1], 11) and fused.dtype == expected.dtype
     torch.testing.assert_close(fused, expected, rtol=0, atol=0)
