@@ -35,8 +35,9 @@
 #             DINOv2-L; ConvStack-L at its best (torch.compile reduce-overhead) in the same run; the GPU
 #             tests of graph replay; host time per call of each na2d backend with cProfile;
 #             torch.compile's graph breaks in the NAD on the GPU paths (~8 min and the build)
-#   host      host time: the GPU tests of the cached weight casts, the cached Triton launcher and the TMA
-#             refusal; an eager decoder forward with the weight casts cached and recast each call,
+#   host      host time: the GPU tests of the one-GEMM fc1 + ReLU, the cached weight casts, the cached
+#             Triton launcher, graph replay and the precision policies; an eager decoder forward with
+#             the weight casts cached and recast each call,
 #             interleaved, with its census (ops, casts, kernels); the captured decoder, and bf16 again
 #             with autocast's per-call casts; eager and training rows with the by-part table; each na2d
 #             backend's launch per path with cProfile, last (~8 min and the build)
@@ -90,12 +91,12 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_BREAKS:=100}" ;;
   host)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=150}"
-    : "${TEST_PATHS:=tests/surge/test_weight_casts.py tests/surge_ops/test_launch.py tests/surge_ops/test_na2d_tma.py tests/surge/test_cuda_graphs.py::test_activation_bound_is_below_the_measured_peak tests/surge/test_cuda_graphs.py::test_graph_replay_gives_the_eager_output}"
+    : "${TEST_PATHS:=tests/surge/test_layers.py tests/surge/test_weight_casts.py tests/surge_ops/test_launch.py tests/surge/test_cuda_graphs.py tests/surge/test_decoder_precision.py}"
     : "${BENCHES:=dispatch@decoderhost decoder@graphshost decoder@graphsautocast decoder@eagerhost dispatch@launch}"
     : "${BENCH_ARGS_DECODERHOST:=--decoder --triton-launch cached --weight-casts cached autocast --decoder-blocks 12 --decoder-calls 5}"
     : "${LIMIT_BENCH_DECODERHOST:=90}"
     : "${BENCH_ARGS_GRAPHSHOST:=--policies bf16 tf32 --backends block triton-tma+tail --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
-    : "${LIMIT_BENCH_GRAPHSHOST:=100}"
+    : "${LIMIT_BENCH_GRAPHSHOST:=130}"
     : "${BENCH_ARGS_GRAPHSAUTOCAST:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --no-train --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2 --weight-casts autocast}"
     : "${LIMIT_BENCH_GRAPHSAUTOCAST:=60}"
     : "${BENCH_ARGS_EAGERHOST:=--policies bf16 --backends block --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --by-part}"
