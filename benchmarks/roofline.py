@@ -79,8 +79,8 @@ def flops_of(name: str, args, out) -> int:
     if name == "linear":
         x, weight = args[0], args[1]
         return 2 * x.numel() * weight.shape[0]
-    if name in ("mm", "addmm"):
-        a, b = args[-2], args[-1]
+    if name in ("mm", "addmm", "_addmm_activation"):  # the last: a Linear + ReLU as one GEMM (layers.linear_relu)
+        a, b = args[1:3] if name == "_addmm_activation" else args[-2:]
         return 2 * a.shape[0] * a.shape[1] * b.shape[1]
     if name == "conv2d":
         weight = args[1]
