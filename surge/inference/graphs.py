@@ -91,13 +91,13 @@ class CudaGraphCall(EagerReplay):
                 fn(*self.static_inputs)
         torch.cuda.current_stream().wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph, pool=pool), weight_casts.recording() as self.weight_casts:
+        with torch.cuda.graph(self.graph, pool=pool), weight_casts.recording() as self.casts_read:
             self.static_outputs = fn(*self.static_inputs)
 
     def __call__(self, inputs: Sequence[Tensor]) -> Any:
         for static, new in zip(self.static_inputs, inputs, strict=True):
             static.copy_(new)
-        weight_casts.refresh(self.weight_casts)  # the graph reads cached casts: weights changed since are recast in place
+        weight_casts.refresh(self.casts_read)  # the graph reads cached casts: weights changed since are recast in place
         self.graph.replay()
         return _clone_outputs(self.static_outputs)
 

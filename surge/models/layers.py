@@ -11,12 +11,14 @@ import functools
 from typing import Callable, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.modules import module as torch_module
+
+from surge_ops.proj_residual_mlp.op import compute_dtype_of
 
 from .. import validation as check
 from . import weight_casts
-from surge_ops.proj_residual_mlp.op import AUTOCAST_DEVICE_TYPES
-
 from .token_grid import minimum_token_grid
 
 UPSAMPLE_MODES = ("conv_transpose", "pixel_shuffle", "nearest", "bilinear")
@@ -83,8 +85,6 @@ def linear_width(layer: nn.Module | None, side: str) -> int | None:
 
 def hooked(*modules: nn.Module) -> bool:
     """Whether a forward (pre-)hook would see these modules' calls: theirs or a global one."""
-    from torch.nn.modules import module as torch_module
-
     if torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks:
         return True
     return any(m._forward_hooks or m._forward_pre_hooks for m in modules)
@@ -95,19 +95,17 @@ def linear_relu(linear: nn.Linear, x: Tensor) -> Tensor:
     and the ReLU to its accumulator (cuBLASLt's bias + ReLU epilogue on a GPU), so the hidden tensor
     is written once and never read back by a ReLU kernel. The same values as the two calls (the ReLU
     commutes with the rounding to x's dtype). With autograd recording (the fused op has no
-    derivative), under torch.compile (which fuses on its own) or for a Linear without bias it is the
-    two calls."""
+    derivative), under torch.compile (which fuses on its own), for a Linear without bias, or where
+    the operands are not all in the GEMM's dtype already (autocast then casts them for the Linear: it
+    casts the fused op's operands on the CPU, not on CUDA) it is the two calls, the ReLU in place as
+    the MLP's own (nothing else reads the Linear's output)."""
     weight, bias = linear.weight, linear.bias
     if bias is None or torch.compiler.is_compiling() or (
             torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)):
-        return torch.relu(linear(x))
+        return F.relu(linear(x), inplace=True)
     weight, bias = weight_casts.autocast_weight(weight), weight_casts.autocast_weight(bias)
-    device = x.device.type
-    autocast = device in AUTOCAST_DEVICE_TYPES and torch.is_autocast_enabled(device)
-    # the operands as autocast would hand them to the GEMM, or autocast does the Linear (the fused op
-    # is in CPU autocast's lists, not in CUDA's)
-    if not x.dtype == weight.dtype == bias.dtype or (autocast and x.dtype != torch.get_autocast_dtype(device)):
-        return torch.relu(linear(x))
+    if not x.dtype == weight.dtype == bias.dtype == compute_dtype_of(x):
+        return F.relu(linear(x), inplace=True)
     flat = x.reshape(-1, x.shape[-1])
     return torch._addmm_activation(bias, flat, weight.t()).view(*x.shape[:-1], weight.shape[0])
 

@@ -336,7 +336,7 @@ class NADBlock(nn.Module):
         """``self.mlp(x)``; a ReLU MLP's first Linear and ReLU as one GEMM at inference (``linear_relu``)
         unless a forward hook watches them."""
         fc1, act, fc2 = self._modules["mlp"]._modules.values()
-        if type(act) is nn.ReLU and fc1.bias is not None and not hooked(self.mlp, fc1, act):
+        if type(act) is nn.ReLU and not hooked(self.mlp, fc1, act):
             return fc2(linear_relu(fc1, x))
         return self.mlp(x)
 

@@ -70,12 +70,15 @@ def _traced() -> bool:
         torch._C._get_dispatch_mode(key) is not None for key in _TRACING_MODES)
 
 
-def _entry(weight: Tensor) -> _Weight:
+def _lookup(weight: Tensor) -> _Weight | None:
+    entry = _weights.get(id(weight))
+    return entry if entry is not None and entry.ref() is weight else None  # an id reused by a new tensor
+
+
+def _new_entry(weight: Tensor) -> _Weight:
     key = id(weight)
-    entry = _weights.get(key)
-    if entry is None or entry.ref() is not weight:
-        entry = _weights[key] = _Weight(weight)
-        weakref.finalize(weight, _forget, key, entry).atexit = False
+    entry = _weights[key] = _Weight(weight)
+    weakref.finalize(weight, _forget, key, entry).atexit = False
     return entry
 
 
@@ -91,11 +94,11 @@ def autocast_weight(weight: Tensor | None) -> Tensor | None:
     if (weight is None or not _state["enabled"] or weight.dtype != torch.float32
             or (weight.requires_grad and torch.is_grad_enabled()) or type(weight) is not nn.Parameter or _traced()):
         return weight  # (a computed weight, e.g. a parametrization's, is a new tensor each call: not cached)
-    entry = _weights.get(id(weight))
-    if entry is None or entry.ref() is not weight:
+    entry = _lookup(weight)
+    if entry is None:
         if weight.device.type not in AUTOCAST_DEVICE_TYPES:
             return weight
-        entry = _entry(weight)
+        entry = _new_entry(weight)
     device = entry.device_type
     if not torch.is_autocast_enabled(device):
         return weight
@@ -151,9 +154,8 @@ def refresh(used: dict) -> None:
 @contextlib.contextmanager
 def enabled(on: bool = True) -> Iterator[None]:
     """Turns the cache on or off inside the block (it is on by default); off, autocast casts every call."""
-    if not isinstance(on, bool):
-        raise TypeError(f"on must be a bool, got {on!r}")
-    previous, _state["enabled"] = _state["enabled"], on
+    previous = _state["enabled"]
+    set_enabled(on)
     try:
         yield
     finally:
@@ -182,10 +184,8 @@ def cached_bytes(device: torch.device | str | None = None) -> int:
 def forget(*weights: Tensor | None) -> None:
     """Drops the cached casts of ``weights`` (None entries are skipped)."""
     for weight in weights:
-        if weight is not None:
-            entry = _weights.get(id(weight))
-            if entry is not None and entry.ref() is weight:
-                del _weights[id(weight)]
+        if weight is not None and _lookup(weight) is not None:
+            del _weights[id(weight)]
 
 
 class _CastsForgottenOnApply:
