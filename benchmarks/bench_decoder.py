@@ -1094,30 +1094,37 @@ def best_backend(backends: Sequence[str]) -> str | None:
 
 def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: Compiler, top: int = 15) -> list[dict]:
     """Top CUDA kernels (CPU ops on a CPU) by self time, for each decoder at 512 px batch 1, as timed
-    (compiled where the row was)."""
+    (compiled where the row was): a forward in bf16 and fp32, and, with the training rows, a bf16
+    training step (eager), with the step's summed kernel time beside its host time: which of the two
+    sets the step's wall time."""
     device = settings.device
     size = 512 if 512 in args.sizes else args.sizes[0]
+    kinds = [("decoder", "bf16"), ("decoder", "fp32")] + ([("train", "bf16")] if not args.no_train else [])
     results = []
     for decoder in DECODERS:
         backend = NO_BACKEND if decoder == "convstack-l" else best_backend(args.backends)
-        for policy in ("bf16", "fp32"):
-            case = Case("decoder", "none", decoder, backend or "torch", policy, size, 1)
+        for mode, policy in kinds:
+            case = Case(mode, "none", decoder, backend or "torch", policy, size, 1)
             if backend is None or skip_reason(case, settings.scale):
                 continue
             with POLICIES[policy].flags():
                 workload = make_workload(case, settings.scale, device, models)
-            compiled = compiler.compiled.get(id(workload.module))
+            compiled = compiler.compiled.get(id(workload.module)) if mode == "decoder" else None
             call = workload.make_call(compiled) if compiled is not None else workload.once
+            # a training step opens its own autocast region and needs autograd
+            scope = ((POLICIES[policy].autocast_scope(device), torch.inference_mode()) if mode == "decoder"
+                     else (contextlib.nullcontext(), contextlib.nullcontext()))
             try:
-                with POLICIES[policy].flags(), POLICIES[policy].autocast_scope(device), torch.inference_mode():
+                with POLICIES[policy].flags(), scope[0], scope[1]:
                     profiled = harness.profile_step(call, calls=5, top=top, device=device)
                     if device.type == "cuda":  # the eager decoders wait for their host: where it goes
                         profiled["host_ops"] = harness.profile_step(call, calls=5, top=top, device=device,
                                                                     host=True)["host_ops"]
             except Exception as error:  # noqa: BLE001
-                results.append({"decoder": decoder, "backend": backend, "policy": policy, "error": one_line(error)})
+                results.append({"mode": mode, "decoder": decoder, "backend": backend, "policy": policy,
+                                "error": one_line(error)})
                 continue
-            results.append({"decoder": decoder, "backend": backend, "policy": policy, "size": size,
+            results.append({"mode": mode, "decoder": decoder, "backend": backend, "policy": policy, "size": size,
                             "compiled": compiled is not None, "calls_profiled": 5, **profiled})
     return results
 
@@ -1284,11 +1291,15 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
                   harness.markdown_table(parts_table(result["parts"])), ""]
     for prof in result.get("profiles", []):
         if "kernels" not in prof:
-            parts += [f"## Top kernels: {DECODER_LABEL[prof['decoder']]}, {prof['policy']}: {prof.get('error')}\n"]
+            parts += [f"## Top kernels: {DECODER_LABEL[prof['decoder']]} {prof.get('mode', 'decoder')}, "
+                      f"{prof['policy']}: {prof.get('error')}\n"]
             continue
-        title = (f"{DECODER_LABEL[prof['decoder']]} ({prof['backend']}), {prof['policy']}, {prof['size']} px, "
+        what = "training step" if prof.get("mode") == "train" else "forward"
+        title = (f"{DECODER_LABEL[prof['decoder']]} ({prof['backend']}) {what}, {prof['policy']}, {prof['size']} px, "
                  f"{'compiled' if prof.get('compiled') else 'eager'}")
-        parts += [f"## Top kernels: {title}\n", harness.markdown_table(prof["kernels"]), ""]
+        totals = (f"Per call (profiled, {prof['calls_profiled']} calls): host {prof['host_ms_per_call']:.3f} ms, "
+                  f"kernels {prof['device_ms_per_call']:.3f} ms.\n" if "device_ms_per_call" in prof else "")
+        parts += [f"## Top kernels: {title}\n", totals, harness.markdown_table(prof["kernels"]), ""]
         if prof.get("host_ops"):
             parts += [f"## Top host operations (self CPU time): {title}\n", harness.markdown_table(prof["host_ops"]), ""]
     md = json_path.with_suffix(".md")
@@ -1444,6 +1455,11 @@ def parse_args(argv=None):
                         help=f"--compile-mode {CUDA_GRAPHS}: which surge_ops backends a capture records; device-time "
                              "(as SurGe.infer): inside surge_ops.device_time_only(), the least device time whatever the "
                              "host time per launch (the TMA main loop on Hopper); eager: what an eager call picks")
+    parser.add_argument("--eager-dispatch", choices=("eager", "device-time"), default="eager",
+                        help="the eager and training rows: which surge_ops backends backend=None picks; eager (what a "
+                             "user's call gets: host time counts), or device-time (inside surge_ops.device_time_only(): "
+                             "the least device time, the TMA main loop on Hopper), to see which one a device-bound "
+                             "step such as training would rather have")
     parser.add_argument("--triton-launch", choices=_launch.PATHS, default=_launch.current_path(),
                         help="how surge_ops launches its Triton kernels: cached (the default: a repeated call's "
                              "compiled kernel straight to Triton's launcher) or triton (Triton's own per-call path; "
@@ -1527,15 +1543,19 @@ def main(argv=None) -> pathlib.Path:
         print(f"wrote {path}")
         return path
     measured_ceilings = ceilings(device, args.policies)
-    with _launch.launch_path(args.triton_launch), weight_casts.enabled(args.weight_casts == "cached"):
+    with (_launch.launch_path(args.triton_launch), weight_casts.enabled(args.weight_casts == "cached"),
+          surge_ops.device_time_only(args.eager_dispatch == "device-time")):
         rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
+             "eager_dispatch": args.eager_dispatch,
              "triton_launch": args.triton_launch, "weight_casts": args.weight_casts,
              "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"
-                      + (f"; CUDA graphs: {GRAPHS_DISPATCH_NOTE[args.graphs_dispatch]}." if args.compile_mode == CUDA_GRAPHS
-                         else ".")}
+                      + (f"; CUDA graphs: {GRAPHS_DISPATCH_NOTE[args.graphs_dispatch]}" if args.compile_mode == CUDA_GRAPHS
+                         else "")
+                      + ("; eager and training rows: backends chosen by device time (--eager-dispatch device-time)"
+                         if args.eager_dispatch == "device-time" else "") + "."}
     if args.scenes:
         try:
             extra["quality"], extra["quality_source"] = quality_rows(args, settings)

@@ -41,6 +41,10 @@
 #             interleaved, with its census (ops, casts, kernels); the captured decoder, and bf16 again
 #             with autocast's per-call casts; eager and training rows with the by-part table; each na2d
 #             backend's launch per path with cProfile, last (~8 min and the build)
+#   train     where a training step's time goes: the eager bf16 step and forward with the top kernels
+#             and host operations of each decoder (summed kernel time beside host time), then the same
+#             with the backends chosen by device time (--eager-dispatch device-time: the TMA main loop on
+#             Hopper), to see which a training step should take (~5 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -103,6 +107,13 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_EAGERHOST:=100}"
     : "${BENCH_ARGS_LAUNCH:=--backends triton triton-tma cuda --triton-launch triton cached --dtype bf16 --head-dim 64 --side 32 --iters 300 --profile 15}"
     : "${LIMIT_BENCH_LAUNCH:=150}" ;;
+  train)
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
+    : "${BENCHES:=decoder@train decoder@traindevice}"
+    : "${BENCH_ARGS_TRAIN:=--policies bf16 --backends block --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --profile}"
+    : "${LIMIT_BENCH_TRAIN:=150}"
+    : "${BENCH_ARGS_TRAINDEVICE:=--policies bf16 --backends block triton-tma+tail --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --profile --eager-dispatch device-time}"
+    : "${LIMIT_BENCH_TRAINDEVICE:=200}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
     : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"
@@ -115,7 +126,7 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_TF32:=--stages 512x64 256x128 --variants split triton --dtypes fp32 --tf32 --passes fwd --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
   "") ;;
-  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, general, captured, host, baseline)" >&2; exit 2 ;;
+  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, general, captured, host, train, baseline)" >&2; exit 2 ;;
 esac
 if [ -n "${SUITE_DRY_RUN:-}" ]; then  # what would run, and with which arguments; nothing runs
   for name in SUITE_STEPS SUITE_DEADLINE TEST_PATHS BENCHES $(compgen -v BENCH_ARGS_) $(compgen -v LIMIT_); do

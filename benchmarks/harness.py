@@ -140,7 +140,11 @@ def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, d
         host_ms = (time.perf_counter() - start) * 1e3 / calls
         synchronize(device)
     key = "host_ops" if host else "kernels"
-    return {"host_ms_per_call": host_ms, key: top_events(prof, on_gpu and not host, top, calls)}
+    result = {"host_ms_per_call": host_ms, key: top_events(prof, on_gpu and not host, top, calls)}
+    if on_gpu and not host:  # the summed kernel time: above the host time, the GPU sets the wall time
+        kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+        result["device_ms_per_call"] = sum(_self_device_us(e) for e in kernels) / 1e3 / calls
+    return result
 
 
 def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> float:

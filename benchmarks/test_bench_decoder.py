@@ -104,6 +104,8 @@ def test_script_end_to_end(benchmark, tmp_path):
     assert {q["policy"] for q in result["quality"]} == {"fp32", "bf16"}
     assert all(q["points_rel_l2"] < 0.1 for q in result["quality"])
     assert result["profiles"] and all(p["kernels"] for p in result["profiles"])
+    # with the training rows, each decoder's training step is profiled too
+    assert {(p["decoder"], p["mode"]) for p in result["profiles"]} >= {("nad", "train"), ("convstack-l", "train")}
     md = path.with_suffix(".md")
     assert md.exists() and "## All rows" in md.read_text()
     latency = path.with_name(path.stem + "_latency.png")
@@ -223,8 +225,29 @@ def test_report_lists_the_host_operations_of_a_profile(tmp_path):
     path.write_text(json.dumps(result))
     bench.main(["--plots-only", str(path)])
     md = path.with_suffix(".md").read_text()
-    assert "## Top host operations (self CPU time): NAD (cuda), bf16, 512 px, eager" in md
+    assert "## Top host operations (self CPU time): NAD (cuda) forward, bf16, 512 px, eager" in md
     assert "aten::linear" in md and md.count("## Top kernels") == len(result["profiles"])
+
+
+@pytest.mark.parametrize("dispatch", ["eager", "device-time"])
+def test_eager_dispatch_sets_the_ranking_of_every_row(tmp_path, monkeypatch, dispatch):
+    """--eager-dispatch device-time runs the whole matrix inside surge_ops.device_time_only(), and the
+    result says so; the default leaves the ranking as a user's eager call has it."""
+    from surge_ops import _dispatch
+
+    seen = []
+
+    def run_matrix(args, settings, ceilings_measured=None):
+        seen.append(_dispatch._device_time_only)
+        return [], [], []
+
+    monkeypatch.setattr(bench, "run_matrix", run_matrix)
+    path = bench.main(["--device", "cpu", "--quick", "--sizes", str(SIZE), "--compile", "none", "--scenes", "0",
+                       "--out", str(tmp_path), "--scale", SCALE_NAME, "--eager-dispatch", dispatch])
+    result = json.loads(path.read_text())
+    assert seen == [dispatch == "device-time"] and not _dispatch._device_time_only
+    assert result["eager_dispatch"] == dispatch
+    assert ("--eager-dispatch device-time" in result["notes"]) == (dispatch == "device-time")
 
 
 def test_merge_keeps_each_comparison_inside_its_run(tmp_path):
