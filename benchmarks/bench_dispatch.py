@@ -151,15 +151,20 @@ def fused_paths(backend: str | None, device: str, side: int, heads: int, head_di
     }
 
 
-def decoder_forwards(device: str, size: int, scale_name: str = "paper") -> dict:
+def decoder_forwards(device: str, size: int, scale_name: str = "paper", train: bool = False) -> dict:
     """Eager bf16 forwards of NAD (its default execution) and ConvStack-L, decoder alone, batch 1: what
-    ``--decoder`` times. ConvStack-L launches no Triton kernel, so it shows how far the host drifts."""
+    ``--decoder`` times; ``train``: their training steps instead (bench_decoder.py's: forward under
+    autocast, backward, AdamW). ConvStack-L launches no Triton kernel, so it shows how far the host drifts."""
     from benchmarks import bench_decoder as bd
 
     scale, policy = bd.SCALES[scale_name], bd.POLICIES["bf16"]
     features = bd.decoder_inputs(1, size // bd.UPSAMPLING, scale, device)
     forwards = {}
     for name in bd.DECODERS:
+        if train:
+            case = bd.Case("train", "none", name, bd.NO_BACKEND, "bf16", size, 1)  # NAD's default execution
+            forwards[bd.DECODER_LABEL[name]] = bd.make_workload(case, scale, torch.device(device)).once
+            continue
         decoder = bd.build_decoder(name, scale).to(device).eval()
 
         def forward(decoder=decoder):
@@ -209,8 +214,10 @@ def interleaved_decoder_rows(args) -> tuple[list[dict], dict[str, str]]:
     with the most time inside them (cProfile, ten forwards with the first launch path and cast mode)."""
     from surge.models import weight_casts
 
-    forwards = decoder_forwards(args.device, args.decoder_size, args.decoder_scale)
+    train = args.decoder_pass == "train"
+    forwards = decoder_forwards(args.device, args.decoder_size, args.decoder_scale, train)
     device = torch.device(args.device)
+    what = "training step" if train else "eager forward"
     modes = list(itertools.product(args.triton_launch, args.weight_casts))
     samples = {(label, *mode): ([], []) for label in forwards for mode in modes}
     for launch, casts in modes:  # compiles, autotunes and fills each path's caches
@@ -239,10 +246,10 @@ def interleaved_decoder_rows(args) -> tuple[list[dict], dict[str, str]]:
     rows = []
     for (label, launch, casts), (host, wall) in samples.items():
         rows.append({"op": f"{label} decoder {args.decoder_size}px bf16", "backend": "default", "triton_launch": launch,
-                     "weight_casts": casts, "path": "eager forward", "host_ms": statistics.median(host),
+                     "weight_casts": casts, "path": what, "host_ms": statistics.median(host),
                      "wall_ms": statistics.median(wall), "wall_ms_spread": max(wall) - min(wall),
                      **census[label, casts]})
-        print(f"{label:12s} {launch:6s} {casts:8s} eager forward host {rows[-1]['host_ms']:7.2f} ms  "
+        print(f"{label:12s} {launch:6s} {casts:8s} {what} host {rows[-1]['host_ms']:7.2f} ms  "
               f"wall {rows[-1]['wall_ms']:7.2f} ms  ({census[label, casts]})")
     sections = {}
     if args.profile:
@@ -250,8 +257,8 @@ def interleaved_decoder_rows(args) -> tuple[list[dict], dict[str, str]]:
         with _launch.launch_path(launch), weight_casts.enabled(WEIGHT_CASTS[casts]):
             for label, forward in forwards.items():
                 for sort, by in (("tottime", "own time"), ("cumulative", "time inside")):
-                    title = f"{label} eager forward ({launch} launch, {casts} casts): top {args.profile} by {by}"
-                    sections[f"{title} over 10 forwards"] = profile_top(forward, 10, args.profile, sort)
+                    title = f"{label} {what} ({launch} launch, {casts} casts): top {args.profile} by {by}"
+                    sections[f"{title} over 10 calls"] = profile_top(forward, 10, args.profile, sort)
     return rows, sections
 
 
@@ -279,6 +286,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="--decoder: the decoders' weight casts under autocast, each timed in turn: cached (the "
                              "default: cast once per weight version, surge.models.weight_casts) or autocast (recast "
                              "every call)")
+    parser.add_argument("--decoder-pass", choices=("forward", "train"), default="forward",
+                        help="--decoder: what is timed, counted and profiled: an inference forward, or a bf16 "
+                             "training step (forward under autocast, backward, AdamW; NAD with its fused blocks) "
+                             "whose backward's host time the forward's rows do not show")
     parser.add_argument("--decoder-size", type=int, default=512, help="--decoder: image side (a multiple of 16)")
     parser.add_argument("--decoder-scale", choices=("paper", "tiny"), default="paper",
                         help="--decoder: the decoders' widths (bench_decoder.py's scales; tiny for a CPU)")
@@ -298,7 +309,7 @@ def main(argv=None) -> None:
                 dispatcher.register(StubBackend())
         args.backends = ["stub"]
     if args.decoder:
-        extra = {"decoder_size": args.decoder_size, "decoder_scale": args.decoder_scale, "blocks": args.decoder_blocks, "calls": args.decoder_calls,
+        extra = {"decoder_pass": args.decoder_pass, "decoder_size": args.decoder_size, "decoder_scale": args.decoder_scale, "blocks": args.decoder_blocks, "calls": args.decoder_calls,
                  "triton_launch": args.triton_launch, "weight_casts": args.weight_casts}
         rows, sections = interleaved_decoder_rows(args)
         path = harness.write_results("dispatch_decoder", rows, device=args.device, extra=extra, out_dir=args.out,

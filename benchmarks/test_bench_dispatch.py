@@ -80,7 +80,7 @@ def test_decoder_forwards_alternate_the_weight_cast_modes(tmp_path):
     markdown = next(tmp_path.glob("dispatch_decoder_*.md")).read_text()
     for label in ("NAD", "ConvStack-L"):
         for by in ("own time", "time inside"):
-            assert f"{label} eager forward (cached launch, cached casts): top 4 by {by} over 10 forwards" in markdown
+            assert f"{label} eager forward (cached launch, cached casts): top 4 by {by} over 10 calls" in markdown
     (result,) = tmp_path.glob("dispatch_decoder_*.json")
     rows = {(r["op"].split()[0], r["weight_casts"]): r for r in json.loads(result.read_text())["rows"]}
     assert set(rows) == {(name, casts) for name in ("NAD", "ConvStack-L") for casts in ("cached", "autocast")}
@@ -89,3 +89,27 @@ def test_decoder_forwards_alternate_the_weight_cast_modes(tmp_path):
         cached, autocast = rows[name, "cached"], rows[name, "autocast"]
         assert 0 < cached["casts"] < autocast["casts"]
         assert autocast["torch_ops"] - cached["torch_ops"] >= autocast["casts"] - cached["casts"]
+
+
+def test_decoder_training_steps_are_timed_counted_and_profiled(tmp_path):
+    """--decoder-pass train: each decoder's training step (its backward and AdamW included) in place of
+    the forward; it dispatches more than the forward does, and every parameter gets its gradient."""
+    argv = ["--device", "cpu", "--decoder", "--decoder-scale", "tiny", "--decoder-size", "64", "--decoder-blocks", "1",
+            "--decoder-calls", "1", "--out", str(tmp_path)]
+    bench.main(argv + ["--profile", "3", "--decoder-pass", "train"])
+    (result,) = tmp_path.glob("dispatch_decoder_*.json")
+    steps = json.loads(result.read_text())
+    assert steps["decoder_pass"] == "train"
+    markdown = next(tmp_path.glob("dispatch_decoder_*.md")).read_text()
+    assert "NAD training step (cached launch, cached casts): top 3 by own time over 10 calls" in markdown
+    for path in tmp_path.iterdir():
+        path.unlink()
+    bench.main(argv)
+    (result,) = tmp_path.glob("dispatch_decoder_*.json")
+    forwards = {r["op"].split()[0]: r for r in json.loads(result.read_text())["rows"]}
+    for row in steps["rows"]:
+        name = row["op"].split()[0]
+        assert row["path"] == "training step" and forwards[name]["path"] == "eager forward"
+        assert row["torch_ops"] > 2 * forwards[name]["torch_ops"]
+        assert 0 < row["host_ms"] <= row["wall_ms"]
+
