@@ -41,10 +41,11 @@
 #             interleaved, with its census (ops, casts, kernels); the captured decoder, and bf16 again
 #             with autocast's per-call casts; eager and training rows with the by-part table; each na2d
 #             backend's launch per path with cProfile, last (~8 min and the build)
-#   train     where a training step's time goes: the eager bf16 step and forward with the top kernels
-#             and host operations of each decoder (summed kernel time beside host time), then the same
-#             with the backends chosen by device time (--eager-dispatch device-time: the TMA main loop on
-#             Hopper), to see which a training step should take (~5 min and the build)
+#   train     where a training step's time goes: its host time, op census and cProfile for both
+#             decoders (bench_dispatch --decoder-pass train); the eager bf16 step and forward with the top
+#             kernels and host operations (summed kernel time beside host time); the bias gradients'
+#             column sums each way (bench_bias_grads); nad_block forward + backward at the fused stages
+#             against the module chain (~6 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -109,11 +110,14 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_LAUNCH:=150}" ;;
   train)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
-    : "${BENCHES:=decoder@train decoder@traindevice}"
+    : "${BENCHES:=dispatch@trainhost decoder@train bias_grads nad_block@blocktrain}"
+    : "${BENCH_ARGS_TRAINHOST:=--decoder --decoder-pass train --decoder-blocks 5 --decoder-calls 3 --profile 45}"
+    : "${LIMIT_BENCH_TRAINHOST:=150}"
     : "${BENCH_ARGS_TRAIN:=--policies bf16 --backends block --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --profile}"
     : "${LIMIT_BENCH_TRAIN:=150}"
-    : "${BENCH_ARGS_TRAINDEVICE:=--policies bf16 --backends block triton-tma+tail --sizes 512 --batches 1 --encoders none --compile none --scenes 0 --iters 20 --warmup 5 --row-budget-s 3 --profile --eager-dispatch device-time}"
-    : "${LIMIT_BENCH_TRAINDEVICE:=200}" ;;
+    : "${BENCH_ARGS_BIAS_GRADS:=--iters 20}" "${LIMIT_BENCH_BIAS_GRADS:=60}"
+    : "${BENCH_ARGS_BLOCKTRAIN:=--stages 512x64 256x128 --variants split chain --passes fwd+bwd --iters 20}"
+    : "${LIMIT_BENCH_BLOCKTRAIN:=90}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
     : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"

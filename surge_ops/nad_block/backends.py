@@ -28,23 +28,28 @@ class Split:
     def __init__(self, core: str | None = None, tail: str | None = None):
         self.core, self.tail = core, tail
 
-    def forward(self, x, weights, cfg):
-        """(out, what the backward needs to differentiate the ops: qkv, the core's output and lse,
-        and the two backends)."""
+    def attention(self, x, weights, cfg):
+        """The block up to its tail: (qkv, the core's output and lse, the core's backend, the tail's
+        backend), what the backward differentiates the two ops with."""
         core_args = (weights.norm_params, cfg.heads, cfg.nb, cfg.eps, cfg.rope, cfg.scale)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             qkv = qkv_linear(x, weights, cfg.compute_dtype)
             core = core_dispatcher.select(self.core, qkv, *core_args)
             attn, lse = core.forward(qkv, *core_args)
             tail = tail_dispatcher.select(self.tail, attn, x, weights.tail, cfg.compute_dtype)
-            out = tail.forward(attn, x, weights.tail, cfg.compute_dtype)
-        return out, (qkv, attn, lse, core, tail)
+        return qkv, attn, lse, core, tail
+
+    def forward(self, x, weights, cfg):
+        _, attn, _, _, tail = self.attention(x, weights, cfg)
+        with torch.autocast(x.device.type, enabled=False), torch.no_grad():
+            return tail.forward(attn, x, weights.tail, cfg.compute_dtype)
 
     def backward(self, grad_out, x, weights, cfg):
         if x.numel() == 0:
             return [torch.zeros_like(t) for t in (x, *weights)]
         cd = cfg.compute_dtype
-        _, (qkv, attn, lse, core, tail) = self.forward(x, weights, cfg)
+        # the tail's backward recomputes its own forward from (attn, x): only the attention is rerun here
+        qkv, attn, lse, core, tail = self.attention(x, weights, cfg)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             d_attn, d_x, *d_tail = tail.backward(grad_out, attn, x, weights.tail, cd)
             d_qkv, *d_norm = core.backward(d_attn.contiguous(), qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb,
@@ -71,7 +76,7 @@ class SplitBackend(Backend):
         return self._forward(x, weights, cfg)
 
     def _forward(self, x, weights, cfg):
-        return self.split.forward(x, weights, cfg)[0]
+        return self.split.forward(x, weights, cfg)
 
     def backward(self, grad_out, x, weights, cfg):
         return self.split.backward(grad_out, x, weights, cfg)

@@ -160,6 +160,31 @@ def test_a_training_step_keeps_only_the_block_input():
     assert sum(t.numel() for t in saved if t.untyped_storage().data_ptr() not in inputs) > 10 * x.numel()
 
 
+def test_the_backward_reruns_the_attention_but_not_the_tail(monkeypatch):
+    """The backward recomputes qkv and the attention core, whose outputs the tail's backward needs; the
+    tail's forward is not rerun (its backward recomputes what it needs from attn and x)."""
+    from surge_ops.proj_residual_mlp.op import dispatcher as tail_dispatcher
+    from surge_ops.qknorm_rope.op import dispatcher as core_dispatcher
+
+    calls = []
+    for name, dispatcher in (("core", core_dispatcher), ("tail", tail_dispatcher)):
+        backend = dispatcher.get("torch")
+        for method in ("forward", "backward"):
+            original = getattr(backend, method)
+
+            def counted(*args, _original=original, _what=f"{name} {method}"):
+                calls.append(_what)
+                return _original(*args)
+
+            monkeypatch.setattr(backend, method, counted)
+    block, x = make_case(CASES["small"])
+    out = block.call(x.requires_grad_(), "split")
+    assert calls == ["core forward", "tail forward"]
+    calls.clear()
+    out.backward(torch.randn_like(out))
+    assert calls == ["core forward", "tail backward", "core backward"]
+
+
 @pytest.mark.parametrize("backend", ["torch", "split"])
 def test_autocast_matches_the_module_chain(backend):
     """bf16 autocast with fp32 x and parameters: Linear operands in bf16, the fp32 stream stays fp32,
