@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from .._backend import Backend
+from .._reductions import column_sums
 from ..proj_residual_mlp.op import dispatcher as tail_dispatcher
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.op import dispatcher as core_dispatcher
@@ -59,7 +60,7 @@ class Split:
             x_c = x.reshape(-1, x.shape[-1]).to(cd)
             d_x = d_x + (d_qkv @ weights.qkv_weight.to(cd)).reshape(x.shape).to(d_x.dtype)
             d_qkv_weight = d_qkv.T @ x_c
-            d_qkv_bias = d_qkv.sum(0, dtype=torch.promote_types(cd, torch.float32))
+            d_qkv_bias = column_sums(d_qkv, torch.promote_types(cd, torch.float32))
         grads = (d_x, d_qkv_weight, d_qkv_bias, *d_norm, *d_tail)
         return [g.to(t.dtype) for g, t in zip(grads, (x, *weights))]
 
