@@ -178,7 +178,9 @@ def decoder_forwards(device: str, size: int, scale_name: str = "paper", train: b
 def forward_census(forward, device: torch.device) -> dict:
     """What one forward asks of the host: the torch ops it dispatches (a dispatch mode sees the
     surge_ops calls as their custom ops), the casts among them (``_to_copy``: autocast recasting
-    weights each forward), and on a GPU the kernels it launches (the profiler's count)."""
+    weights each forward), and on a GPU the kernels it launches (the profiler's count). Of a training
+    step the ops are the calling thread's: on a GPU autograd runs the backward on its device thread,
+    which the dispatch mode does not see (the kernel count has the backward's too)."""
     import collections
 
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -200,7 +202,7 @@ def forward_census(forward, device: torch.device) -> dict:
         with profile(activities=[ProfilerActivity.CUDA]) as prof:
             forward()
             harness.synchronize(device)
-        census["kernels"] = sum(1 for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
+        census["kernels"] = len(harness.device_kernels(prof.events()))
     return census
 
 

@@ -106,6 +106,13 @@ def _self_device_us(event) -> float:
     return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
 
 
+def device_kernels(events) -> list:
+    """The device-side events of a profile that are kernels or copies: not the GPU-side spans of
+    ``record_function`` ranges (``Optimizer.step#AdamW.step``), whose time is their kernels' again."""
+    return [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA
+            and not getattr(e, "is_user_annotation", False)]
+
+
 def top_events(prof, on_gpu: bool, top: int, calls: int) -> list[dict]:
     """The ``top`` events of a torch profile by self time (CUDA kernels on a GPU, CPU ops on a CPU),
     each with its time per profiled call and its share of the total."""
@@ -115,7 +122,7 @@ def top_events(prof, on_gpu: bool, top: int, calls: int) -> list[dict]:
 
     events = [e for e in prof.key_averages() if self_us(e) > 0]
     if on_gpu:
-        events = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA] or events
+        events = device_kernels(events) or events
     total = sum(self_us(e) for e in events) or 1.0
     events.sort(key=self_us, reverse=True)
     return [{"kernel": e.key[:160], "calls": e.count, "ms_per_call": self_us(e) / 1e3 / calls,
@@ -142,7 +149,7 @@ def profile_step(step: Callable[[], object], *, calls: int = 5, top: int = 10, d
     key = "host_ops" if host else "kernels"
     result = {"host_ms_per_call": host_ms, key: top_events(prof, on_gpu and not host, top, calls)}
     if on_gpu and not host:  # the summed kernel time: above the host time, the GPU sets the wall time
-        kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+        kernels = device_kernels(prof.key_averages())
         result["device_ms_per_call"] = sum(_self_device_us(e) for e in kernels) / 1e3 / calls
     return result
 
@@ -162,7 +169,7 @@ def device_ms(fn: Callable[[], object], *, calls: int = 5, device="cuda") -> flo
         for _ in range(calls):
             fn()
         synchronize(device)
-    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    kernels = device_kernels(prof.key_averages())
     total_us = sum(_self_device_us(e) for e in kernels)
     return total_us / 1e3 / calls
 

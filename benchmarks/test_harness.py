@@ -41,6 +41,19 @@ def test_natten_compiles_flex_only_where_natten_allows_it_and_for_16_bits(monkey
     assert [harness.natten_torch_compile(d) for d in (torch.bfloat16, torch.float16, torch.float32)] == [True, True, False]
 
 
+def test_device_kernels_leave_out_the_gpu_spans_of_ranges_and_host_events():
+    """A training step's profile files ``Optimizer.step#AdamW.step`` as a device event spanning its
+    kernels: summed with them it counted the optimizer's kernel time twice."""
+    from types import SimpleNamespace as Event
+
+    cuda, cpu = torch.autograd.DeviceType.CUDA, torch.autograd.DeviceType.CPU
+    kernel = Event(key="multi_tensor_apply_kernel", device_type=cuda, is_user_annotation=False)
+    span = Event(key="Optimizer.step#AdamW.step", device_type=cuda, is_user_annotation=True)
+    older = Event(key="gemm", device_type=cuda)  # a torch without the attribute: a kernel
+    host = Event(key="aten::mm", device_type=cpu, is_user_annotation=False)
+    assert harness.device_kernels([kernel, span, older, host]) == [kernel, older]
+
+
 def test_range_kernel_ms_sums_the_kernels_inside_a_range_and_not_its_span():
     """A part's range holds ops whose kernels are its busy time; the profiler also files the range's own
     span on the GPU timeline (idle gaps included) as a kernel named like the range: skipped."""
