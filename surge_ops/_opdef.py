@@ -56,6 +56,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import torch
 from torch import Tensor
 
+from ._autocast import autocast_on
 from ._dispatch import Dispatcher, records_grad
 
 
@@ -218,7 +219,15 @@ class OpDef:
     def eager(self, backend, tensors: tuple, config: tuple):
         """The op on ``backend`` without the custom ops (for plain eager calls; see ``plain_eager``):
         through :attr:`eager_function` when autograd records, else the backend's forward alone.
-        ``tensors`` are flat (a group's fields one by one, ``None`` for an absent optional one)."""
+        ``tensors`` are flat (a group's fields one by one, ``None`` for an absent optional one). The
+        backend runs outside autocast, as inside the custom ops (``_autocast``)."""
+        device = tensors[0].device.type
+        if autocast_on(device):
+            with torch.autocast(device, enabled=False):
+                return self._eager(backend, tensors, config)
+        return self._eager(backend, tensors, config)
+
+    def _eager(self, backend, tensors: tuple, config: tuple):
         index = self._input_index
         if records_grad(*tensors) if index is None else records_grad(*[tensors[i] for i in index]):
             if not self._constant_index:
@@ -317,11 +326,18 @@ class OpDef:
                 result = formula(tuple([grad.contiguous() for grad in grads]), saved)
                 return (None, None, None, *(result if all_inputs is None else all_inputs(result)))
 
+        def backward_outside_autocast(ctx, *grads):  # a backward run inside an autocast region (CPU autograd)
+            device = grads[0].device.type
+            if autocast_on(device):
+                with torch.autocast(device, enabled=False):
+                    return backward(ctx, *grads)
+            return backward(ctx, *grads)
+
         title = "".join(part.capitalize() for part in op.name.split("::")[-1].split("_"))
         return type(f"Eager{title}", (torch.autograd.Function,), {
             "__doc__": f"{op.name}'s autograd straight onto the backend, for plain eager calls (surge_ops._opdef).",
             "forward": staticmethod(forward),
-            "backward": staticmethod(backward),
+            "backward": staticmethod(backward_outside_autocast),
         })
 
     def _output_grads(self, grads, outputs) -> tuple:

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.modules import module as torch_module
 
-from surge_ops.proj_residual_mlp.op import compute_dtype_of
+from surge_ops._autocast import compute_dtype_of
 
 from .. import validation as check
 from . import weight_casts

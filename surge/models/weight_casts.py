@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from surge_ops.proj_residual_mlp.op import AUTOCAST_DEVICE_TYPES
+from surge_ops._autocast import AUTOCAST_DEVICE_TYPES
 
 
 class _Cast:

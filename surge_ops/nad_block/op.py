@@ -19,7 +19,7 @@ from .._validation import InvalidType, InvalidValue
 from .._backend import NADBlockBackend
 from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
-from ..proj_residual_mlp.op import compute_dtype_of
+from .._autocast import compute_dtype_of
 from ..proj_residual_mlp.reference import residual_dtype
 from . import triton, triton_tma
 from .backends import SplitBackend, TorchBackend

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from .. import _checks
 from .._validation import InvalidValue
+from .._autocast import compute_dtype_of
 from .._backend import BlockTailBackend
 from .._dispatch import Dispatcher, plain_eager
 from .._opdef import OpDef
@@ -49,31 +50,6 @@ def check_inputs(attn: Tensor, x: Tensor, weights: BlockTailWeights) -> None:
             raise InvalidValue(name, f"must be on x's device {x.device}", shown=f"{w.device}")
     if attn.device != x.device:
         raise InvalidValue("attn", f"must be on x's device {x.device}", shown=f"{attn.device}")
-
-
-def _autocast_device_types() -> frozenset[str]:
-    found = set()
-    for device in ("cpu", "cuda", "xpu", "mps", "hpu", "mtia", "xla", "privateuseone"):
-        try:
-            if torch.amp.is_autocast_available(device):
-                found.add(device)
-        except RuntimeError:  # a device type this build does not know
-            pass
-    return frozenset(found)
-
-
-# Looked up once, outside any traced code: torch.amp.is_autocast_available is a C builtin that
-# torch.compile cannot trace in some releases (2.11 on the H100: a graph break at every NAD block, each
-# block then its own frame, recompiled per width and module until the recompile limit ran it eagerly).
-AUTOCAST_DEVICE_TYPES = _autocast_device_types()
-
-
-def compute_dtype_of(attn: Tensor) -> torch.dtype:
-    """The Linear layers' operand dtype: the autocast dtype inside an autocast region, else attn's."""
-    device = attn.device.type
-    if device in AUTOCAST_DEVICE_TYPES and torch.is_autocast_enabled(device):
-        return torch.get_autocast_dtype(device)
-    return attn.dtype
 
 
 def proj_residual_mlp(
