@@ -41,11 +41,13 @@
 #             interleaved, with its census (ops, casts, kernels); the captured decoder, and bf16 again
 #             with autocast's per-call casts; eager and training rows with the by-part table; each na2d
 #             backend's launch per path with cProfile, last (~8 min and the build)
-#   train     where a training step's time goes: its host time, op census and cProfile for both
+#   train     the GPU tests of the fused backward's column sums (and the block tail's backward at the
+#             stage shapes, which takes them); where a training step's time goes: its host time, op
+#             census and cProfile for both
 #             decoders (bench_dispatch --decoder-pass train); the eager bf16 step and forward with the top
 #             kernels and host operations (summed kernel time beside host time); the bias gradients'
 #             column sums each way (bench_bias_grads); nad_block forward + backward at the fused stages
-#             against the module chain (~6 min and the build)
+#             against the module chain (~8 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -109,7 +111,8 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_LAUNCH:=--backends triton triton-tma cuda --triton-launch triton cached --dtype bf16 --head-dim 64 --side 32 --iters 300 --profile 15}"
     : "${LIMIT_BENCH_LAUNCH:=150}" ;;
   train)
-    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=120}"
+    : "${TEST_PATHS:=tests/surge_ops/test_reductions.py tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes}"
     : "${BENCHES:=dispatch@trainhost decoder@train bias_grads nad_block@blocktrain}"
     : "${BENCH_ARGS_TRAINHOST:=--decoder --decoder-pass train --decoder-blocks 5 --decoder-calls 3 --profile 45}"
     : "${LIMIT_BENCH_TRAINHOST:=150}"
