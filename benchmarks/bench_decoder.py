@@ -1111,11 +1111,11 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
                 workload = make_workload(case, settings.scale, device, models)
             compiled = compiler.compiled.get(id(workload.module)) if mode == "decoder" else None
             call = workload.make_call(compiled) if compiled is not None else workload.once
-            # a training step opens its own autocast region and needs autograd
-            scope = ((POLICIES[policy].autocast_scope(device), torch.inference_mode()) if mode == "decoder"
-                     else (contextlib.nullcontext(), contextlib.nullcontext()))
             try:
-                with POLICIES[policy].flags(), scope[0], scope[1]:
+                with POLICIES[policy].flags(), contextlib.ExitStack() as scope:
+                    if mode == "decoder":  # a training step opens its own autocast region and needs autograd
+                        scope.enter_context(POLICIES[policy].autocast_scope(device))
+                        scope.enter_context(torch.inference_mode())
                     profiled = harness.profile_step(call, calls=5, top=top, device=device)
                     if device.type == "cuda":  # the eager decoders wait for their host: where it goes
                         profiled["host_ops"] = harness.profile_step(call, calls=5, top=top, device=device,

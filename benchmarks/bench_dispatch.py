@@ -158,13 +158,12 @@ def decoder_forwards(device: str, size: int, scale_name: str = "paper", train: b
     from benchmarks import bench_decoder as bd
 
     scale, policy = bd.SCALES[scale_name], bd.POLICIES["bf16"]
+    if train:  # NAD's default execution, as the forwards have it
+        return {bd.DECODER_LABEL[name]: bd.make_workload(bd.Case("train", "none", name, bd.NO_BACKEND, "bf16", size, 1),
+                                                         scale, torch.device(device)).once for name in bd.DECODERS}
     features = bd.decoder_inputs(1, size // bd.UPSAMPLING, scale, device)
     forwards = {}
     for name in bd.DECODERS:
-        if train:
-            case = bd.Case("train", "none", name, bd.NO_BACKEND, "bf16", size, 1)  # NAD's default execution
-            forwards[bd.DECODER_LABEL[name]] = bd.make_workload(case, scale, torch.device(device)).once
-            continue
         decoder = bd.build_decoder(name, scale).to(device).eval()
 
         def forward(decoder=decoder):

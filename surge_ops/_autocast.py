@@ -1,11 +1,11 @@
-"""Autocast and the ops: the compute dtype the Linear-fusing ops take from it, and the regions the
+"""Autocast and the ops: the compute dtype the Linear-fusing ops take from it, and the region the
 backends run in.
 
 An op of ``surge_ops`` reads autocast once, at its call (``compute_dtype_of``: the Linear layers'
 operand dtype of ``proj_residual_mlp`` and ``nad_block``), and its backends run outside it
-(``OpDef.eager``, as inside the custom ops): every backend then computes the same whatever autocast
-is on, as the kernels do. Without it, a torch reference backend's matmuls ran in bf16 under CPU autocast on fp32 inputs
-(``na2d`` 0.025 off, ``na2d_qknorm_rope`` 0.021), where the op promises its inputs' precision.
+(``outside_autocast``: ``OpDef``'s eager path, as inside the custom ops), so that every backend
+computes the same whatever autocast is on, as the kernels do: a torch reference's matmuls under CPU
+autocast would otherwise run in bf16 on fp32 inputs, where the op promises its inputs' precision.
 """
 
 from __future__ import annotations
@@ -42,3 +42,10 @@ def compute_dtype_of(attn: Tensor) -> torch.dtype:
         return torch.get_autocast_dtype(device)
     return attn.dtype
 
+
+def outside_autocast(device_type: str, fn, *args):
+    """``fn(*args)`` with autocast off on ``device_type`` (called as it is where autocast is off already)."""
+    if autocast_on(device_type):
+        with torch.autocast(device_type, enabled=False):
+            return fn(*args)
+    return fn(*args)

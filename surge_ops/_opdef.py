@@ -56,7 +56,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import torch
 from torch import Tensor
 
-from ._autocast import autocast_on
+from ._autocast import outside_autocast
 from ._dispatch import Dispatcher, records_grad
 
 
@@ -220,12 +220,8 @@ class OpDef:
         """The op on ``backend`` without the custom ops (for plain eager calls; see ``plain_eager``):
         through :attr:`eager_function` when autograd records, else the backend's forward alone.
         ``tensors`` are flat (a group's fields one by one, ``None`` for an absent optional one). The
-        backend runs outside autocast, as inside the custom ops (``_autocast``)."""
-        device = tensors[0].device.type
-        if autocast_on(device):
-            with torch.autocast(device, enabled=False):
-                return self._eager(backend, tensors, config)
-        return self._eager(backend, tensors, config)
+        backend runs outside autocast, as inside the custom ops (``_autocast.outside_autocast``)."""
+        return outside_autocast(tensors[0].device.type, self._eager, backend, tensors, config)
 
     def _eager(self, backend, tensors: tuple, config: tuple):
         index = self._input_index
@@ -327,11 +323,7 @@ class OpDef:
                 return (None, None, None, *(result if all_inputs is None else all_inputs(result)))
 
         def backward_outside_autocast(ctx, *grads):  # a backward run inside an autocast region (CPU autograd)
-            device = grads[0].device.type
-            if autocast_on(device):
-                with torch.autocast(device, enabled=False):
-                    return backward(ctx, *grads)
-            return backward(ctx, *grads)
+            return outside_autocast(grads[0].device.type, backward, ctx, *grads)
 
         title = "".join(part.capitalize() for part in op.name.split("::")[-1].split("_"))
         return type(f"Eager{title}", (torch.autograd.Function,), {

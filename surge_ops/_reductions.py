@@ -24,8 +24,8 @@ def _ones_row(like: torch.Tensor, length: int) -> torch.Tensor:
         # outside any inference-mode or autograd context, so the cached row serves every later call;
         # not kept when made during a CUDA graph capture (its memory would be the graph's)
         with torch.inference_mode(False), torch.no_grad():
-            row = torch.ones(1, max(length, 2 * row.shape[1] if row is not None else length),
-                             dtype=like.dtype, device=like.device)
+            size = length if row is None else max(length, 2 * row.shape[1])
+            row = torch.ones(1, size, dtype=like.dtype, device=like.device)
         if like.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
             return row[:, :length]
         _ones[key] = row
