@@ -75,6 +75,7 @@ import surge_ops  # noqa: E402
 from surge_ops import _launch  # noqa: E402
 from benchmarks import harness, plots  # noqa: E402
 from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
+from surge.train.captured_step import CapturedStep  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
 from surge.models import weight_casts  # noqa: E402
 
@@ -447,6 +448,8 @@ class Workload:
     # Bytes this row's model holds between calls (weights, inputs, optimizer state): the base of its
     # peak memory. Not torch.cuda.memory_allocated(), which also counts the other cached models.
     resident_bytes: Callable[[], int]
+    # train rows: the whole step (forward, loss, backward, AdamW) captured into a CUDA graph
+    captured_step: "Callable[[], CapturedStep] | None" = None
 
 
 def parameter_bytes(module: nn.Module) -> int:
@@ -522,11 +525,10 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=device.type != "meta")
     policy = POLICIES[case.policy]
 
-    def make_call(fn):
-        def step():
-            optimizer.zero_grad(set_to_none=True)
+    def make_step(fn, optimizer):
+        def step(*features):
             with policy.autocast_scope(device):
-                points = fn(inputs)
+                points = fn(list(features))
             loss = points.float().square().mean()
             loss.backward()
             if device.type != "meta":
@@ -535,13 +537,33 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
 
         return step
 
+    def make_call(fn):
+        step = make_step(fn, optimizer)
+
+        def zeroed_step():
+            optimizer.zero_grad(set_to_none=True)
+            return step(*inputs)
+
+        return zeroed_step
+
+    def captured_step() -> CapturedStep:
+        # its own optimizer: capturable AdamW keeps its step count on the GPU (the eager rows' does not;
+        # a CPU has no capture, and AdamW no capturable mode there)
+        capturable = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=True, capturable=device.type == "cuda")
+        captured = CapturedStep(make_step(model, capturable), inputs, capturable)
+        optimizer.state.clear()  # the eager rows' moments: not this row's memory
+        optimizers.append(capturable)
+        return captured
+
+    optimizers = [optimizer]
+
     # Parameters read forward and backward, gradients written and read, AdamW's moments read and written.
     def resident() -> int:  # AdamW's moments exist after the first step
-        state = [t for s in optimizer.state.values() for t in s.values()]
+        state = [t for o in optimizers for s in o.state.values() for t in s.values()]
         return parameter_bytes(model) + tensor_bytes(inputs) + tensor_bytes(state)
 
     return Workload(model, make_call(model), 7 * parameter_bytes(model) + 2 * tensor_bytes(inputs), make_call,
-                    resident)
+                    resident, captured_step)
 
 
 class ModelCache:
@@ -643,6 +665,33 @@ def replay_error(eager: Callable[[], object], replay: Callable[[], object]) -> f
     return error
 
 
+UPDATE_TOLERANCE = 1e-2  # AdamW's first updates are about lr * sign(gradient): a gradient near 0 may flip one
+
+
+def step_replay_error(step: CapturedStep) -> tuple[float, float]:
+    """A captured training step against the same step run eagerly from the same state: the relative
+    error of the loss and the relative L2 distance of the parameter updates. The state (parameters,
+    AdamW's moments and step count) is put back after the eager step, so the replay starts where it
+    did; raises when either is more than rounding."""
+    state = step.state_tensors()
+    before = [t.clone() for t in state]
+    step.optimizer.zero_grad(set_to_none=True)
+    want_loss = step.step(*step.static_inputs).detach().double()
+    want = [p.detach().double() - b.double() for p, b in zip(step.parameters, before)]
+    with torch.no_grad():
+        for t, b in zip(state, before):
+            t.copy_(b)
+    got_loss = step(*step.static_inputs).detach().double()
+    got = [p.detach().double() - b.double() for p, b in zip(step.parameters, before)]
+    loss_error = ((got_loss - want_loss).abs() / want_loss.abs().clamp_min(1e-30)).item()
+    want_flat, got_flat = torch.cat([w.flatten() for w in want]), torch.cat([g.flatten() for g in got])
+    update_error = ((got_flat - want_flat).norm() / want_flat.norm().clamp_min(1e-30)).item()
+    if not (loss_error <= REPLAY_TOLERANCE and update_error <= UPDATE_TOLERANCE):
+        raise RuntimeError(f"the captured step differs from the eager step: loss by {loss_error:.2e} (at most "
+                           f"{REPLAY_TOLERANCE:g}), parameter updates by {update_error:.2e} (at most {UPDATE_TOLERANCE:g})")
+    return loss_error, update_error
+
+
 class Compiler:
     """torch.compile(dynamic=True) per model (or, in the ``cuda-graphs`` mode, a CUDA graph capture of the
     eager model), within a budget of compile seconds; failures fall back."""
@@ -657,8 +706,8 @@ class Compiler:
     def reason_not_to(self, case: Case, module: nn.Module) -> str | None:
         if self.mode == "none":
             return "--compile none"
-        if case.mode == "train":
-            return "training rows run eager"
+        if case.mode == "train" and self.compile_mode != CUDA_GRAPHS:
+            return f"training rows run eager or, with --compile-mode {CUDA_GRAPHS}, captured whole"
         if self.mode == "auto" and not case.paper_row:
             return "--compile auto compiles the 512 px batch-1 rows only"
         if id(module) in self.failed:
@@ -666,6 +715,10 @@ class Compiler:
         if id(module) not in self.compiled and self.spent_s >= self.budget_s:
             return f"compile budget of {self.budget_s:.0f} s spent"
         return None
+
+    def step_dispatch(self):
+        """The backend choice a captured training step makes: by device time, or as an eager call."""
+        return surge_ops.device_time_only(self.graphs_dispatch == "device-time")
 
     @property
     def captures_graphs(self) -> bool:
@@ -743,12 +796,21 @@ def measure(case: Case, settings: Settings, models: ModelCache, compiler: Compil
             call = workload.once
             reason = compiler.reason_not_to(case, workload.module)
             if reason is None:
-                compiled_call = workload.make_call(compiler.wrap(workload.module))
                 t0 = time.perf_counter()
                 try:
-                    # a capture's peak: its warm-ups and the graph's pool, which it holds from then on
-                    capture_mib = harness.peak_memory_mib(compiled_call, device)
-                    if compiler.captures_graphs:
+                    if case.mode == "train":
+                        captured = []
+                        with compiler.step_dispatch():
+                            # a capture's peak: its warm-up steps and the graph's pool, held from then on
+                            capture_mib = harness.peak_memory_mib(lambda: captured.append(workload.captured_step()),
+                                                                  device)
+                            row["replay_rel_l2"], row["replay_update_rel_l2"] = step_replay_error(captured[0])
+                        compiled_call = functools.partial(captured[0], *captured[0].static_inputs)
+                    else:
+                        compiled_call = workload.make_call(compiler.wrap(workload.module))
+                        # a capture's peak: its warm-ups and the graph's pool, which it holds from then on
+                        capture_mib = harness.peak_memory_mib(compiled_call, device)
+                    if compiler.captures_graphs and case.mode != "train":
                         with compiler.wrap(workload.module).same_dispatch():  # the kernels the capture chose
                             reference = workload.once()
                         row["replay_rel_l2"] = replay_error(lambda: reference, compiled_call)
@@ -1441,13 +1503,16 @@ def parse_args(argv=None):
                              "(default: paper on cuda, tiny on cpu)")
     parser.add_argument("--compile", choices=("auto", "all", "none"), default="auto",
                         help="auto: compile the 512 px batch-1 inference rows (the paper's protocol) while the "
-                             "budget lasts, eager elsewhere; all: every inference row; none: eager only")
+                             "budget lasts, eager elsewhere; all: every inference row (with --compile-mode "
+                             f"{CUDA_GRAPHS}, every training row too); none: eager only")
     parser.add_argument("--compile-mode", choices=("default", "reduce-overhead", "max-autotune-no-cudagraphs", CUDA_GRAPHS),
                         default="default",
                         help="torch.compile mode of the compiled rows: default is the paper's protocol; reduce-overhead "
                              "replays CUDA graphs, which removes the per-call host time of every op (ours and cuDNN's); "
                              f"{CUDA_GRAPHS} is no torch.compile: the eager model captured into a CUDA graph per input "
-                             "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes)")
+                             "shape and replayed, as SurGe.infer runs (seconds to capture where Inductor takes minutes); a "
+                             "training row's whole step (forward, loss, backward, capturable AdamW) as one graph "
+                             "(surge.train.captured_step), checked against the same step run eagerly")
     parser.add_argument("--graph-breaks", action="store_true",
                         help="only trace the NAD of each --backends and --policies with torch._dynamo.explain "
                              "(512 px, batch 1) and write its graphs, graph breaks and their reasons; no timing")

@@ -48,6 +48,10 @@
 #             kernels and host operations (summed kernel time beside host time); the bias gradients'
 #             column sums each way (bench_bias_grads); nad_block forward + backward at the fused stages
 #             against the module chain (~8 min and the build)
+#   trainstep the whole bf16 training step captured as one CUDA graph (surge.train.captured_step) for
+#             both decoders, beside the captured forward, against the same rows eager in the same run,
+#             and NAD's step captured with the eager choice of backends; the GPU tests of the captured
+#             step (NAD's fused blocks in bf16 and fp32 against eager steps) (~7 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -121,6 +125,16 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_BIAS_GRADS:=--iters 20}" "${LIMIT_BENCH_BIAS_GRADS:=60}"
     : "${BENCH_ARGS_BLOCKTRAIN:=--stages 512x64 256x128 --variants split chain --passes fwd+bwd --iters 20}"
     : "${LIMIT_BENCH_BLOCKTRAIN:=90}" ;;
+  trainstep)
+    : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=100}"
+    : "${TEST_PATHS:=tests/surge/test_captured_step.py}"
+    : "${BENCHES:=decoder@trainstep decoder@traineager decoder@trainstepeager}"
+    : "${BENCH_ARGS_TRAINSTEP:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_TRAINSTEP:=200}"
+    : "${BENCH_ARGS_TRAINEAGER:=--policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_TRAINEAGER:=100}"
+    : "${BENCH_ARGS_TRAINSTEPEAGER:=--graphs-dispatch eager --decoders nad --policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_TRAINSTEPEAGER:=120}" ;;
   baseline)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build bench}"
     : "${BENCHES:=decoder@graphs decoder@compiled decoder@train nad_block@tf32}"
@@ -133,7 +147,7 @@ case "${SUITE_PRESET:-}" in
     : "${BENCH_ARGS_TF32:=--stages 512x64 256x128 --variants split triton --dtypes fp32 --tf32 --passes fwd --iters 20}"
     : "${LIMIT_BENCH_TF32:=60}" ;;
   "") ;;
-  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, general, captured, host, train, baseline)" >&2; exit 2 ;;
+  *) echo "gpu_suite.sh: unknown SUITE_PRESET '${SUITE_PRESET}' (tma, general, captured, host, train, trainstep, baseline)" >&2; exit 2 ;;
 esac
 if [ -n "${SUITE_DRY_RUN:-}" ]; then  # what would run, and with which arguments; nothing runs
   for name in SUITE_STEPS SUITE_DEADLINE TEST_PATHS BENCHES $(compgen -v BENCH_ARGS_) $(compgen -v LIMIT_); do

@@ -397,7 +397,8 @@ def test_graphed_module_captures_and_checks_under_its_dispatch(dispatch):
 @pytest.mark.slow
 def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
     """--compile all --compile-mode cuda-graphs: every inference row runs through GraphedModule (no
-    torch.compile), is recorded as such, and the training rows stay eager."""
+    torch.compile), every training row as one CapturedStep (forward, loss, backward, AdamW), each
+    recorded as such and checked against its eager twin first."""
     argv = ["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--batches", "1", "--policies", "fp32", "bf16",
             "--backends", "torch", "--encoders", "none", "dinov2-l", "--compile", "all", "--compile-mode",
             bench.CUDA_GRAPHS, "--iters", "2", "--warmup", "1", "--scenes", "0", "--out", str(tmp_path)]
@@ -405,11 +406,12 @@ def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
     result = json.loads(path.read_text())
     assert result["compile_mode"] == bench.CUDA_GRAPHS
     rows = [r for r in result["rows"] if "ms" in r]
-    inference = [r for r in rows if r["mode"] != "train"]
-    assert inference and all(r["compiled"] for r in inference), [r.get("compile_note") for r in inference]
-    assert all(not r["compiled"] for r in rows if r["mode"] == "train")
-    assert all(bench.ran(r) == "CUDA graphs" for r in inference)
-    assert all(r["replay_rel_l2"] <= bench.REPLAY_TOLERANCE for r in inference)
+    assert rows and all(r["compiled"] for r in rows), [r.get("compile_note") for r in rows]
+    assert all(bench.ran(r) == "CUDA graphs" for r in rows)
+    assert all(r["replay_rel_l2"] <= bench.REPLAY_TOLERANCE for r in rows)
+    train = [r for r in rows if r["mode"] == "train"]
+    assert {r["decoder"] for r in train} == set(bench.DECODERS)
+    assert all(r["replay_update_rel_l2"] <= bench.UPDATE_TOLERANCE for r in train)
     assert "CUDA graphs" in path.with_suffix(".md").read_text()
 
 

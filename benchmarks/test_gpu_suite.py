@@ -19,7 +19,7 @@ def resolved(preset: str) -> dict[str, str]:
     return dict(line.split("=", 1) for line in done.stdout.splitlines())
 
 
-@pytest.mark.parametrize("preset", ["tma", "general", "captured", "host", "train", "baseline"])
+@pytest.mark.parametrize("preset", ["tma", "general", "captured", "host", "train", "trainstep", "baseline"])
 def test_every_preset_benchmark_has_arguments_its_script_accepts(preset):
     variables = resolved(preset)
     assert variables["SUITE_DEADLINE"] and int(variables["SUITE_DEADLINE"]) <= 580  # inside one 600 s call
