@@ -533,7 +533,9 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
             loss.backward()
             if device.type != "meta":
                 optimizer.step()
-            return loss
+            # detached: a loss kept by the caller would keep the step's autograd graph, and with it the
+            # parameters' AccumulateGrad nodes and their stream, alive into a later capture, which then fails
+            return loss.detach()
 
         return step
 

@@ -20,8 +20,11 @@ the pattern of PyTorch's whole-network capture:
 What a captured step cannot do: anything that syncs with the host (``.item()``, ``bool(tensor)``,
 a data-dependent shape), a shape that changes between calls (capture one ``CapturedStep`` per
 shape), a parameter or optimizer state replaced rather than updated in place (``load_state_dict``
-into fresh tensors). On a CPU, or with ``capture=False``, the same contract runs eagerly -- what the
-CPU tests check.
+into fresh tensors). Before constructing one, drop every tensor that still holds an earlier eager
+step's autograd graph (an undetached loss): it keeps the parameters' gradient accumulators, and the
+stream they were made on, alive into the capture, which then fails. A failed capture raises, and
+leaves torch's CUDA random generator unusable in that process (a torch limitation): start a new
+one. On a CPU, or with ``capture=False``, the same contract runs eagerly -- what the CPU tests check.
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ class CapturedStep:
         with torch.cuda.stream(side):
             for _ in range(warmup):
                 self.optimizer.zero_grad(set_to_none=True)
-                self.step(*self.static_inputs)
+                self.step(*self.static_inputs)  # its outputs dropped: nothing of a warm-up graph outlives it
         torch.cuda.current_stream().wait_stream(side)
         self.optimizer.zero_grad(set_to_none=True)
         self.graph = torch.cuda.CUDAGraph()

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import pathlib
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -120,20 +123,35 @@ def test_an_optimizer_that_cannot_be_captured_is_refused_before_any_step():
     assert all(torch.equal(p, b) for p, b in zip(model.parameters(), before))  # no warm-up step ran
 
 
+SYNCING_STEP = """
+import torch
+from torch import nn
+from surge.train.captured_step import CapturedStep
+
+model = nn.Linear(6, 3).cuda()
+optimizer = torch.optim.AdamW(model.parameters(), capturable=True)
+
+def syncing(x, target):
+    loss = (model(x) - target).square().mean()
+    if loss.item() > 0:  # a host sync: not capturable
+        loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+try:
+    CapturedStep(syncing, [torch.randn(2, 6, device="cuda"), torch.randn(2, 3, device="cuda")], optimizer)
+except RuntimeError as error:
+    print("refused:", error)
+"""
+
+
 @pytest.mark.cuda
 def test_a_step_that_syncs_with_the_host_cannot_be_captured():
-    model = _mlp().cuda()
-    optimizer = torch.optim.AdamW(model.parameters(), capturable=True)
-
-    def syncing(x, target):
-        loss = (model(x) - target).square().mean()
-        if loss.item() > 0:  # a host sync: not capturable
-            loss.backward()
-        optimizer.step()
-        return loss
-
-    with pytest.raises(RuntimeError, match="could not be captured into a CUDA graph"):
-        CapturedStep(syncing, [torch.randn(2, 6, device="cuda"), torch.randn(2, 3, device="cuda")], optimizer)
+    # its own process: a failed capture leaves torch's CUDA random generator unusable in the process
+    done = subprocess.run([sys.executable, "-c", SYNCING_STEP], capture_output=True, text=True, timeout=120,
+                          cwd=pathlib.Path(__file__).resolve().parents[2])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "refused: the training step could not be captured into a CUDA graph" in done.stdout, done.stdout
 
 
 def _gpu_nad(width_blocks: bool) -> nn.Module:
