@@ -413,7 +413,7 @@ STAGE_CASES = [(512, 64, "bf16"), (512, 64, "tf32"), (512, 64, "fp32"), (256, 12
 @pytest.mark.parametrize("side, C, policy", STAGE_CASES, ids=["-".join(map(str, c)) for c in STAGE_CASES])
 def test_triton_at_the_nad_stage_shapes(side, C, policy):
     """The stages the fused block runs at in a 512 x 512 NAD (batch 1), forward against the float64
-    chain; the backward (through the split ops' kernels) against the chain's autograd."""
+    chain (the backward, which runs the split ops' kernels: the next test)."""
     from .kernel_checks import TF32_TOLERANCE, matmul_tf32
 
     backend_device("triton")
@@ -426,6 +426,30 @@ def test_triton_at_the_nad_stage_shapes(side, C, policy):
     with torch.no_grad():
         want = float64_chain(block)(x.double())
     assert rel_err(got, want) < (TF32_TOLERANCE if tf32 else TOLERANCE[dtype])
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("side, C", [(512, 64), (256, 128), (128, 256)], ids=["512-64", "256-128", "128-256"])
+def test_backward_at_the_nad_stage_shapes_under_autocast(side, C):
+    """A training step's fused blocks at the stages of a 512 x 512 NAD: bf16 autocast, fp32 x and
+    parameters; every gradient (the bias gradients as one GEMM row each: ``column_sums``) as close to
+    float64 as the module chain's own."""
+    backend_device("split")
+    torch.manual_seed(side + C)
+    block, x = make_case((1, side, side, C, C // 64, 9, 1), torch.float32, "cuda")
+    block.clear_the_relu_kink(x)
+    x = x.requires_grad_()
+    params = list(block.weights())
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        chain, got = block(x), block.call(x, "split")
+    grad_out = torch.randn_like(chain)
+    exact = float64_chain(block)
+    x64 = x.detach().double().requires_grad_()
+    want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())
+    for name, g, c, w in zip(["x", *NADBlockWeights._fields], torch.autograd.grad(got, [x, *params], grad_out),
+                             torch.autograd.grad(chain, [x, *params], grad_out), want):
+        assert g.dtype == c.dtype, name
+        assert rel_err(g, w) < 2 * rel_err(c, w) + 1e-3, (name, rel_err(g, w), rel_err(c, w))
 
 
 # The triton-tma backend: the block kernel with the key/value halo fetched in TMA bands (dilation 1).
