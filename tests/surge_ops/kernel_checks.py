@@ -76,13 +76,17 @@ def relu_kink_clearance(z: torch.Tensor, margin: float = 0.02) -> torch.Tensor:
     """The smallest shift of each ReLU unit's bias (columns of the float64 pre-activations ``z``,
     [tokens, units]) that puts every pre-activation at least ``margin`` from 0. ReLU's derivative jumps
     there: two correct 16-bit computations whose pre-activations differ by a rounding (about 1e-3) can
-    put a unit on either side of it, and one flipped unit moves its token's gradient by a whole row."""
-    shifts = []
-    for column in z.T:
-        candidates = torch.cat([torch.zeros(1, dtype=z.dtype, device=z.device), -column - margin, -column + margin])
-        shifts.append(next(d for d in sorted(candidates.tolist(), key=abs)
-                           if (column + d).abs().min() >= margin * 0.999))
-    return torch.tensor(shifts, dtype=z.dtype, device=z.device)
+    put a unit on either side of it, and one flipped unit moves its token's gradient by a whole row.
+
+    A shift d works when -d lies in a gap of the column's sorted values at least ``margin`` from both
+    sides (below the smallest, between two, above the largest): the answer is the point of those gaps
+    nearest 0, found for every column at once (a stage-sized map has 262144 tokens)."""
+    ordered = z.sort(dim=0).values
+    infinite = torch.full_like(ordered[:1], float("inf"))
+    low, high = torch.cat([-infinite, ordered + margin]), torch.cat([ordered - margin, infinite])
+    nearest = torch.minimum(torch.maximum(torch.zeros_like(low), low), high)  # of each gap, to 0
+    distance = torch.where(low <= high, nearest.abs(), infinite)
+    return -nearest.gather(0, distance.argmin(dim=0, keepdim=True))[0]
 
 
 @contextlib.contextmanager
