@@ -15,7 +15,7 @@ the pattern of PyTorch's whole-network capture:
   to them) each replay; they live in the graph's memory from then on (``gradients``);
 * the optimizer must take part in capture: ``capturable=True`` for Adam/AdamW (its step count then
   lives on the GPU). A learning rate given as a Python float is baked into the graph; give it as a
-  tensor and change it in place to schedule it.
+  tensor and change it in place to schedule it (not yet covered by a GPU test).
 
 What a captured step cannot do: anything that syncs with the host (``.item()``, ``bool(tensor)``,
 a data-dependent shape), a shape that changes between calls (capture one ``CapturedStep`` per
