@@ -192,13 +192,20 @@ def test_autocast_matches_the_module_chain(backend):
     make both up to a few % off; no ReLU unit lies near its kink)."""
     device = backend_device(backend)
     block, x = make_case((2, 6, 5, 32, 2, 3, 1), torch.float32, device)
+    got, chain = autocast_gradients_against_float64(block, x, backend)
+    assert got.dtype == chain.dtype == torch.float32
+    assert rel_err(got, chain) < 5e-3
+
+
+def autocast_gradients_against_float64(block: ReleasedBlock, x, backend: str):
+    """Runs the block on ``backend`` and as the module chain under bf16 autocast, and checks every
+    gradient (x and the 12 weights) against the float64 chain: at most twice the module chain's own
+    error, plus 1e-3 (fc1's units moved off their ReLU kink first). Returns both outputs."""
     block.clear_the_relu_kink(x)
     x = x.requires_grad_()
     params = list(block.weights())
-    with torch.autocast(device, dtype=torch.bfloat16):
+    with torch.autocast(x.device.type, dtype=torch.bfloat16):
         chain, got = block(x), block.call(x, backend)
-    assert got.dtype == chain.dtype == torch.float32
-    assert rel_err(got, chain) < 5e-3
     grad_out = torch.randn_like(chain)
     exact = float64_chain(block)
     x64 = x.detach().double().requires_grad_()
@@ -207,6 +214,7 @@ def test_autocast_matches_the_module_chain(backend):
                              torch.autograd.grad(chain, [x, *params], grad_out), want):
         assert g.dtype == c.dtype, name
         assert rel_err(g, w) < 2 * rel_err(c, w) + 1e-3, (name, rel_err(g, w), rel_err(c, w))
+    return got.detach(), chain.detach()
 
 
 def test_triton_under_autocast_matches_the_module_chain():
@@ -437,19 +445,7 @@ def test_backward_at_the_nad_stage_shapes_under_autocast(side, C):
     backend_device("split")
     torch.manual_seed(side + C)
     block, x = make_case((1, side, side, C, C // 64, 9, 1), torch.float32, "cuda")
-    block.clear_the_relu_kink(x)
-    x = x.requires_grad_()
-    params = list(block.weights())
-    with torch.autocast("cuda", dtype=torch.bfloat16):
-        chain, got = block(x), block.call(x, "split")
-    grad_out = torch.randn_like(chain)
-    exact = float64_chain(block)
-    x64 = x.detach().double().requires_grad_()
-    want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())
-    for name, g, c, w in zip(["x", *NADBlockWeights._fields], torch.autograd.grad(got, [x, *params], grad_out),
-                             torch.autograd.grad(chain, [x, *params], grad_out), want):
-        assert g.dtype == c.dtype, name
-        assert rel_err(g, w) < 2 * rel_err(c, w) + 1e-3, (name, rel_err(g, w), rel_err(c, w))
+    autocast_gradients_against_float64(block, x, "split")
 
 
 # The triton-tma backend: the block kernel with the key/value halo fetched in TMA bands (dilation 1).
