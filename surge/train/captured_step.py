@@ -107,6 +107,9 @@ class CapturedStep:
             self.optimizer.zero_grad(set_to_none=True)
             return self.step(*self.static_inputs)
         self.graph.replay()
+        for parameter, gradient in zip(self.parameters, self.gradients):
+            if parameter.grad is not gradient:  # an eager step in between rebinds .grad: show this step's
+                parameter.grad = gradient
         return tree_map(lambda t: t.clone() if isinstance(t, Tensor) else t, self.static_outputs)
 
     def state_tensors(self) -> list[Tensor]:

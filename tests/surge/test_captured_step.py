@@ -209,3 +209,27 @@ def test_captured_nad_steps_equal_eager_steps(dtype):
     updates = [(p.detach() - s, q.detach() - s) for p, q, s in zip(captured_model.parameters(), eager_model.parameters(), start)]
     got, want = (torch.cat([u[i].flatten() for u in updates]) for i in (0, 1))
     assert (got - want).norm() <= 1e-2 * want.norm(), (got - want).norm() / want.norm()
+
+
+@pytest.mark.cuda
+def test_an_eager_step_in_between_leaves_the_replay_and_its_gradients_intact():
+    """An eager step on the same model and optimizer rebinds every .grad; the next replay still reads
+    and writes its own gradients, and .grad shows them again afterwards."""
+    torch.manual_seed(0)
+    model = _mlp().cuda()
+    twin = copy.deepcopy(model)
+    optimizer, twin_optimizer = (torch.optim.AdamW(m.parameters(), lr=1e-2, capturable=True) for m in (model, twin))
+    batches = [(torch.randn(5, 6, device="cuda"), torch.randn(5, 3, device="cuda")) for _ in range(3)]
+    step = CapturedStep(_step_fn(model, optimizer), batches[0], optimizer, warmup=1)
+    twin_optimizer.zero_grad(set_to_none=True)
+    _step_fn(twin, twin_optimizer)(*batches[0])  # the warm-up step, on the twin
+    for x, target in batches:
+        optimizer.zero_grad(set_to_none=True)
+        step.step(x, target)  # eager, rebinding .grad
+        _plain_step(twin, twin_optimizer, x, target)
+        got = step(x, target)
+        want = _plain_step(twin, twin_optimizer, x, target)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+        assert all(p.grad is g for p, g in zip(model.parameters(), step.gradients))
+        for p, q in zip(model.parameters(), twin.parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
