@@ -426,6 +426,35 @@ def test_a_replay_that_computes_something_else_is_refused():
         bench.replay_error(lambda: (x, x), lambda: (x, torch.randn(64, 16)))
 
 
+def test_a_captured_step_that_trains_something_else_is_refused():
+    """A captured training row first runs one step eagerly and one replayed from the same state (the
+    parameters and AdamW's moments put back in between): equal steps pass with their errors; a step
+    whose second run differs (here: its learning rate changes between the two) is an error."""
+    from surge.train.captured_step import CapturedStep
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(4, 2)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x = torch.randn(8, 4)
+
+    def step(x):
+        loss = model(x).square().mean()
+        loss.backward()
+        optimizer.step()
+        return loss.detach()
+
+    captured = CapturedStep(step, [x], optimizer)
+    captured(x)  # AdamW's state exists: the check must put it back too
+    assert bench.step_replay_error(captured) == (0.0, 0.0)
+
+    def drifting(x):
+        optimizer.param_groups[0]["lr"] *= 3  # each run trains differently
+        return step(x)
+
+    with pytest.raises(RuntimeError, match="the captured step differs from the eager step"):
+        bench.step_replay_error(CapturedStep(drifting, [x], optimizer))
+
+
 def test_block_backend_names_the_widest_fused_block():
     """'block' keeps the model's default width, 'block-256' fuses blocks up to 256 channels; a bad width
     is a usage error naming the option."""
