@@ -1158,9 +1158,9 @@ def best_backend(backends: Sequence[str]) -> str | None:
 
 def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: Compiler, top: int = 15) -> list[dict]:
     """Top CUDA kernels (CPU ops on a CPU) by self time, for each decoder at 512 px batch 1, as timed
-    (compiled where the row was): a forward in bf16 and fp32, and, with the training rows, a bf16
-    training step (eager), with the step's summed kernel time beside its host time: which of the two
-    sets the step's wall time."""
+    (compiled or captured where the row was): a forward in bf16 and fp32, and, with the training rows,
+    a bf16 training step (eager, or captured whole in the cuda-graphs mode), with the step's summed
+    kernel time beside its host time: which of the two sets the step's wall time."""
     device = settings.device
     size = 512 if 512 in args.sizes else args.sizes[0]
     kinds = [("decoder", "bf16"), ("decoder", "fp32")] + ([("train", "bf16")] if not args.no_train else [])
@@ -1175,11 +1175,16 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
                 workload = make_workload(case, settings.scale, device, models)
             compiled = compiler.compiled.get(id(workload.module)) if mode == "decoder" else None
             call = workload.make_call(compiled) if compiled is not None else workload.once
+            captured = mode == "train" and compiler.captures_graphs and compiler.reason_not_to(case, workload.module) is None
             try:
                 with POLICIES[policy].flags(), contextlib.ExitStack() as scope:
                     if mode == "decoder":  # a training step opens its own autocast region and needs autograd
                         scope.enter_context(POLICIES[policy].autocast_scope(device))
                         scope.enter_context(torch.inference_mode())
+                    if captured:  # as its row ran: the whole step replayed (its capture's warm-ups untimed)
+                        with compiler.step_dispatch():
+                            step = workload.captured_step()
+                        call = functools.partial(step, *step.static_inputs)
                     profiled = harness.profile_step(call, calls=5, top=top, device=device)
                     if device.type == "cuda":  # the eager decoders wait for their host: where it goes
                         profiled["host_ops"] = harness.profile_step(call, calls=5, top=top, device=device,
@@ -1188,8 +1193,10 @@ def profile_top_kernels(args, settings: Settings, models: ModelCache, compiler: 
                 results.append({"mode": mode, "decoder": decoder, "backend": backend, "policy": policy,
                                 "error": one_line(error)})
                 continue
+            how = "CUDA graphs" if captured or (compiled is not None and compiler.captures_graphs) else (
+                "compiled" if compiled is not None else "eager")
             results.append({"mode": mode, "decoder": decoder, "backend": backend, "policy": policy, "size": size,
-                            "compiled": compiled is not None, "calls_profiled": 5, **profiled})
+                            "compiled": compiled is not None or captured, "ran": how, "calls_profiled": 5, **profiled})
     return results
 
 
@@ -1359,8 +1366,8 @@ def write_report(result: dict, json_path: pathlib.Path) -> pathlib.Path:
                       f"{prof['policy']}: {prof.get('error')}\n"]
             continue
         what = "training step" if prof.get("mode") == "train" else "forward"
-        title = (f"{DECODER_LABEL[prof['decoder']]} ({prof['backend']}) {what}, {prof['policy']}, {prof['size']} px, "
-                 f"{'compiled' if prof.get('compiled') else 'eager'}")
+        how = prof.get("ran", "compiled" if prof.get("compiled") else "eager")  # results before "ran" was kept
+        title = f"{DECODER_LABEL[prof['decoder']]} ({prof['backend']}) {what}, {prof['policy']}, {prof['size']} px, {how}"
         totals = (f"Per call (profiled, {prof['calls_profiled']} calls): host {prof['host_ms_per_call']:.3f} ms, "
                   f"kernels {prof['device_ms_per_call']:.3f} ms.\n" if "device_ms_per_call" in prof else "")
         parts += [f"## Top kernels: {title}\n", totals, harness.markdown_table(prof["kernels"]), ""]

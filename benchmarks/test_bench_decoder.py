@@ -401,10 +401,13 @@ def test_cuda_graphs_mode_labels_its_rows_and_matches_eager(tmp_path):
     recorded as such and checked against its eager twin first."""
     argv = ["--device", "cpu", "--scale", "tiny", "--sizes", "64", "--batches", "1", "--policies", "fp32", "bf16",
             "--backends", "torch", "--encoders", "none", "dinov2-l", "--compile", "all", "--compile-mode",
-            bench.CUDA_GRAPHS, "--iters", "2", "--warmup", "1", "--scenes", "0", "--out", str(tmp_path)]
+            bench.CUDA_GRAPHS, "--iters", "2", "--warmup", "1", "--scenes", "0", "--profile", "--out", str(tmp_path)]
     path = bench.main(argv)
     result = json.loads(path.read_text())
     assert result["compile_mode"] == bench.CUDA_GRAPHS
+    # the profiles run what the rows ran: the training step captured whole too
+    assert {(p["decoder"], p["mode"], p["ran"]) for p in result["profiles"]} >= {
+        (decoder, mode, "CUDA graphs") for decoder in bench.DECODERS for mode in ("decoder", "train")}
     rows = [r for r in result["rows"] if "ms" in r]
     assert rows and all(r["compiled"] for r in rows), [r.get("compile_note") for r in rows]
     assert all(bench.ran(r) == "CUDA graphs" for r in rows)
