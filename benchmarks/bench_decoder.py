@@ -523,6 +523,7 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
     model.decoder.set_grad_checkpointing(case.grad_checkpointing)  # the cached model serves both kinds of row
     inputs = decoder_inputs(case.batch, case.size // UPSAMPLING, scale, device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=device.type != "meta")
+    optimizers = [optimizer]  # the eager rows', then a captured row's own
     policy = POLICIES[case.policy]
 
     def make_step(fn, optimizer):
@@ -556,8 +557,6 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
         optimizer.state.clear()  # the eager rows' moments: not this row's memory
         optimizers.append(capturable)
         return captured
-
-    optimizers = [optimizer]
 
     # Parameters read forward and backward, gradients written and read, AdamW's moments read and written.
     def resident() -> int:  # AdamW's moments exist after the first step

@@ -64,10 +64,9 @@ class CapturedStep:
         self.step, self.optimizer = step, optimizer
         self.parameters = _parameters(optimizer)
         self.static_inputs = [t.detach().clone() for t in inputs]
-        self.captured = capture and all(t.device.type == "cuda" for t in inputs)
         self.graph = None
         self.gradients: list[Tensor | None] = []
-        if self.captured:
+        if capture and all(t.device.type == "cuda" for t in inputs):
             not_capturable = [i for i, group in enumerate(optimizer.param_groups) if group.get("capturable") is False]
             if not_capturable:
                 raise check.InvalidValue(
@@ -111,6 +110,11 @@ class CapturedStep:
             if parameter.grad is not gradient:  # an eager step in between rebinds .grad: show this step's
                 parameter.grad = gradient
         return tree_map(lambda t: t.clone() if isinstance(t, Tensor) else t, self.static_outputs)
+
+    @property
+    def captured(self) -> bool:
+        """Whether calls replay a CUDA graph (else each runs the step eagerly)."""
+        return self.graph is not None
 
     def state_tensors(self) -> list[Tensor]:
         """The tensors a step changes in place: the parameters and the optimizer's state (a snapshot of

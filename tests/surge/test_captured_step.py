@@ -27,11 +27,9 @@ def _mlp() -> nn.Module:
     return nn.Sequential(nn.Linear(6, 16), nn.GELU(), nn.Linear(16, 3))
 
 
-def _step_fn(model: nn.Module, optimizer: torch.optim.Optimizer, autocast_dtype=None):
+def _step_fn(model: nn.Module, optimizer: torch.optim.Optimizer):
     def step(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        with torch.autocast(x.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None):
-            out = model(x)
-        loss = (out.float() - target).square().mean()
+        loss = (model(x) - target).square().mean()
         loss.backward()
         optimizer.step()
         return loss.detach()
