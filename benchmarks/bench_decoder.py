@@ -518,11 +518,24 @@ def model_workload(case: Case, scale: Scale, device, models) -> Workload:
     return Workload(model, make_call(model), resident + out_bytes, make_call, lambda: resident)
 
 
+ADAMW_FORMS = ("fused", "foreach")
+_adamw = {"form": "fused"}  # --adamw
+
+
+def adamw(parameters, device: torch.device, capturable: bool = False) -> torch.optim.AdamW:
+    """The training rows' AdamW in ``--adamw``'s form on a GPU: fused (the trainer's there) or foreach;
+    a CPU takes foreach, the meta device the per-tensor loop. ``capturable``: a captured step's."""
+    options = {"fused": True} if _adamw["form"] == "fused" and device.type == "cuda" else {"foreach": device.type != "meta"}
+    if capturable:
+        options["capturable"] = device.type == "cuda"  # a CPU has no capture, and AdamW no capturable mode there
+    return torch.optim.AdamW(parameters, lr=1e-4, **options)
+
+
 def train_workload(case: Case, scale: Scale, device, models) -> Workload:
     model = _decoder(case, scale, device, models).train()
     model.decoder.set_grad_checkpointing(case.grad_checkpointing)  # the cached model serves both kinds of row
     inputs = decoder_inputs(case.batch, case.size // UPSAMPLING, scale, device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=device.type != "meta")
+    optimizer = adamw(model.parameters(), device)
     optimizers = [optimizer]  # the eager rows', then a captured row's own
     policy = POLICIES[case.policy]
 
@@ -550,9 +563,8 @@ def train_workload(case: Case, scale: Scale, device, models) -> Workload:
         return zeroed_step
 
     def captured_step() -> CapturedStep:
-        # its own optimizer: capturable AdamW keeps its step count on the GPU (the eager rows' does not;
-        # a CPU has no capture, and AdamW no capturable mode there)
-        capturable = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=True, capturable=device.type == "cuda")
+        # its own optimizer: capturable AdamW keeps its step count on the GPU (the eager rows' does not)
+        capturable = adamw(model.parameters(), device, capturable=True)
         captured = CapturedStep(make_step(model, capturable), inputs, capturable)
         optimizer.state.clear()  # the eager rows' moments: not this row's memory
         optimizers.append(capturable)
@@ -1524,6 +1536,9 @@ def parse_args(argv=None):
     parser.add_argument("--graph-breaks", action="store_true",
                         help="only trace the NAD of each --backends and --policies with torch._dynamo.explain "
                              "(512 px, batch 1) and write its graphs, graph breaks and their reasons; no timing")
+    parser.add_argument("--adamw", choices=ADAMW_FORMS, default="fused",
+                        help="the training rows' AdamW on a GPU: fused (one kernel for all parameters, the trainer's "
+                             "default there) or foreach (torch's multi-tensor default)")
     parser.add_argument("--graphs-dispatch", choices=("device-time", "eager"), default="device-time",
                         help=f"--compile-mode {CUDA_GRAPHS}: which surge_ops backends a capture records; device-time "
                              "(as SurGe.infer): inside surge_ops.device_time_only(), the least device time whatever the "
@@ -1616,12 +1631,13 @@ def main(argv=None) -> pathlib.Path:
         print(f"wrote {path}")
         return path
     measured_ceilings = ceilings(device, args.policies)
+    _adamw["form"] = args.adamw
     with (_launch.launch_path(args.triton_launch), weight_casts.enabled(args.weight_casts == "cached"),
           surge_ops.device_time_only(args.eager_dispatch == "device-time")):
         rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
-             "eager_dispatch": args.eager_dispatch,
+             "eager_dispatch": args.eager_dispatch, "adamw": args.adamw,
              "triton_launch": args.triton_launch, "weight_casts": args.weight_casts,
              "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"

@@ -93,7 +93,7 @@ def test_script_end_to_end(benchmark, tmp_path):
     path = benchmark.pedantic(bench.main, args=(argv,), rounds=1, iterations=1)
     result = json.loads(path.read_text())
     rows = result["rows"]
-    assert result["env"]["command"] and result["env"]["card"]
+    assert result["env"]["command"] and result["env"]["card"] and result["adamw"] == "fused"
     assert {r["mode"] for r in rows} == {"decoder", "model", "train"}
     timed = [r for r in rows if "ms" in r]
     assert timed and all(r["ms"] > 0 and r["iters"] == 3 for r in timed)
@@ -113,6 +113,21 @@ def test_script_end_to_end(benchmark, tmp_path):
     latency.unlink()
     bench.main(["--plots-only", str(path)])
     assert latency.exists()
+
+
+@pytest.mark.parametrize("form", bench.ADAMW_FORMS)
+def test_adamw_takes_its_form_on_a_gpu_only(monkeypatch, form):
+    """--adamw: fused or foreach on a GPU (capturable for a captured step); foreach on a CPU whatever
+    the form, the per-tensor loop on the meta device (where neither multi-tensor form runs)."""
+    monkeypatch.setitem(bench._adamw, "form", form)
+    parameters = [torch.nn.Parameter(torch.zeros(3))]
+    cpu = bench.adamw(parameters, torch.device("cpu"), capturable=True).defaults
+    assert cpu["foreach"] and not cpu["fused"] and not cpu["capturable"]
+    meta = bench.adamw([torch.nn.Parameter(torch.zeros(3, device="meta"))], torch.device("meta")).defaults
+    assert not meta["foreach"] and not meta["fused"]
+    if DEVICE.type == "cuda":
+        gpu = bench.adamw([torch.nn.Parameter(torch.zeros(3, device="cuda"))], DEVICE, capturable=True).defaults
+        assert gpu["capturable"] and bool(gpu["fused"]) == (form == "fused") and bool(gpu["foreach"]) == (form == "foreach")
 
 
 def test_tail_suffix_fuses_every_block_tail():

@@ -1,11 +1,15 @@
-"""Column sums of the backward kernels' row-major gradients: a bias's gradient is its output gradient
-summed over the tokens, a ``[tokens, channels]`` tensor reduced over its long axis.
+"""The backward's reductions over the tokens: a bias's gradient is its output gradient summed over
+the tokens (a ``[tokens, channels]`` tensor reduced over its long axis), a weight's the product of
+that gradient with the layer's input over the tokens.
 
 torch's ``sum(0)`` of a 16-bit tensor into fp32 runs at 3-11x the tensor's bytes over the copy
 bandwidth at the NAD stages' shapes; the same sum as one GEMM row, ``ones[1, M] @ t`` with fp32
 accumulation and an fp32 result (``torch.mm(..., out_dtype=torch.float32)``), runs at 1.0-1.6x
 (``benchmarks/bench_bias_grads.py``, H100, 2026-12-25: 0.041 against 0.152 ms at 262144 x 192).
-That form runs where it exists (CUDA, 16-bit inputs, an fp32 sum asked for); elsewhere ``sum``.
+A weight gradient of 16-bit operands likewise comes out of its GEMM in fp32 (:func:`mm_into`), where
+the 16-bit product would be rounded and then cast by another kernel to the fp32 weight's dtype.
+Those forms run where they exist (CUDA, 16-bit operands, an fp32 result asked for); elsewhere the
+product in the operands' dtype, then cast (what autograd computes for a Linear under autocast).
 """
 
 from __future__ import annotations
@@ -32,10 +36,24 @@ def _ones_row(like: torch.Tensor, length: int) -> torch.Tensor:
     return row[:, :length]
 
 
+def fp32_gemm(a: torch.Tensor, b: torch.Tensor, dtype: torch.dtype) -> bool:
+    """Whether ``a @ b`` into ``dtype`` comes straight out of one GEMM with an fp32 result."""
+    return (dtype == torch.float32 and a.device.type == "cuda" and a.dtype in _SIXTEEN_BIT and b.dtype == a.dtype
+            and a.dim() == 2 and b.dim() == 2 and not torch.compiler.is_compiling())
+
+
+def mm_into(a: torch.Tensor, b: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``a @ b`` of 2-D operands of one dtype, in ``dtype``: fp32 straight from the GEMM for 16-bit
+    operands on CUDA (no 16-bit rounding, no cast kernel), else the product in the operands' dtype,
+    then cast."""
+    if fp32_gemm(a, b, dtype):
+        return torch.mm(a, b, out_dtype=torch.float32)
+    return (a @ b).to(dtype)
+
+
 def gemm_sums(t: torch.Tensor, dtype: torch.dtype) -> bool:
     """Whether :func:`column_sums` takes the GEMM form for ``t`` summed into ``dtype``."""
-    return (t.device.type == "cuda" and t.dtype in _SIXTEEN_BIT and dtype == torch.float32 and t.dim() == 2
-            and t.stride(1) == 1 and t.shape[0] > 0 and not torch.compiler.is_compiling())
+    return fp32_gemm(t, t, dtype) and t.stride(1) == 1 and t.shape[0] > 0
 
 
 def column_sums(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

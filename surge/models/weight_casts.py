@@ -32,6 +32,8 @@ from torch import Tensor, nn
 
 from surge_ops._autocast import AUTOCAST_DEVICE_TYPES
 
+from . import gemm_grads
+
 
 class _Cast:
     __slots__ = ("tensor", "source")
@@ -199,10 +201,15 @@ class _CastsForgottenOnApply:
 
 
 class Linear(_CastsForgottenOnApply, nn.Linear):
-    """``nn.Linear`` whose weight and bias come from :func:`autocast_weight` (same parameters and names)."""
+    """``nn.Linear`` whose weight and bias come from :func:`autocast_weight` (same parameters and names);
+    in a 16-bit autocast training step on a GPU its parameter gradients come out of fp32-result GEMMs
+    (:mod:`surge.models.gemm_grads`)."""
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.linear(x, autocast_weight(self.weight), autocast_weight(self.bias))
+        weight, bias = self.weight, self.bias
+        if gemm_grads.applies(x, weight, bias):
+            return gemm_grads.linear(x, weight, bias)
+        return F.linear(x, autocast_weight(weight), autocast_weight(bias))
 
 
 class Conv2d(_CastsForgottenOnApply, nn.Conv2d):

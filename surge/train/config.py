@@ -167,6 +167,9 @@ class OptimConfig:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     eps: float = 1e-8
     grad_clip: float = 1.0
+    # AdamW's fused kernel (one launch for every parameter; the same update to rounding) or its
+    # multi-tensor form (False); None: fused on a GPU
+    fused: bool | None = None
 
     def validate(self) -> None:
         check.positive("decoder_lr", self.decoder_lr)
@@ -175,6 +178,8 @@ class OptimConfig:
         check.sequence("betas", self.betas, lambda n, v: check.in_range(n, v, 0, 1, inclusive=(True, False)), length=2)
         check.positive("eps", self.eps)
         check.non_negative("grad_clip", self.grad_clip)
+        if self.fused is not None:
+            check.boolean("fused", self.fused)
 
 
 @dataclass

@@ -264,9 +264,10 @@ class Trainer:
                 raise ConfigError(f"fused_block_max_width applies to the NAD decoder; this model's is "
                                   f"{type(head).__name__} (leave it unset or set it to 0)")
             head.set_execution(dataclasses.replace(head.execution, block_max_width=width))
+        fused = config.optim.fused
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, config.optim), betas=tuple(config.optim.betas), eps=config.optim.eps,
-            weight_decay=config.optim.weight_decay
+            weight_decay=config.optim.weight_decay, fused=self.device.type == "cuda" if fused is None else fused,
         )
         self.schedule = LRSchedule(config.schedule, config.steps)
         self.losses = LossSet(label_weights=config.loss.effective_label_weights(), terms=config.loss.effective_terms(),

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from .._backend import Backend
-from .._reductions import column_sums
+from .._reductions import column_sums, mm_into
 from ..proj_residual_mlp.op import dispatcher as tail_dispatcher
 from ..proj_residual_mlp.reference import residual_dtype
 from ..qknorm_rope.op import dispatcher as core_dispatcher
@@ -49,20 +49,24 @@ class Split:
         if x.numel() == 0:
             return [torch.zeros_like(t) for t in (x, *weights)]
         cd = cfg.compute_dtype
+        qkv_weight = weights.qkv_weight
+        with torch.no_grad():  # cast once: the rerun's qkv Linear and its backward both read it
+            weights = weights._replace(qkv_weight=qkv_weight.to(cd))
         # the tail's backward recomputes its own forward from (attn, x): only the attention is rerun here
         qkv, attn, lse, core, tail = self.attention(x, weights, cfg)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             d_attn, d_x, *d_tail = tail.backward(grad_out, attn, x, weights.tail, cd)
             d_qkv, *d_norm = core.backward(d_attn.contiguous(), qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb,
                                            cfg.eps, cfg.rope, cfg.scale)
-            # the qkv Linear, as autograd differentiates F.linear on operands cast to cd
+            # the qkv Linear, as autograd differentiates F.linear on operands cast to cd; the products
+            # land in their gradients' dtypes straight from the GEMM where it can (_reductions.mm_into)
             d_qkv = d_qkv.reshape(-1, d_qkv.shape[-1]).to(cd)
             x_c = x.reshape(-1, x.shape[-1]).to(cd)
-            d_x = d_x + (d_qkv @ weights.qkv_weight.to(cd)).reshape(x.shape).to(d_x.dtype)
-            d_qkv_weight = d_qkv.T @ x_c
+            d_x = d_x + mm_into(d_qkv, weights.qkv_weight, d_x.dtype).reshape(x.shape)
+            d_qkv_weight = mm_into(d_qkv.T, x_c, qkv_weight.dtype)
             d_qkv_bias = column_sums(d_qkv, torch.promote_types(cd, torch.float32))
         grads = (d_x, d_qkv_weight, d_qkv_bias, *d_norm, *d_tail)
-        return [g.to(t.dtype) for g, t in zip(grads, (x, *weights))]
+        return [g.to(t.dtype) for g, t in zip(grads, (x, qkv_weight, *weights[1:]))]
 
 
 class SplitBackend(Backend):

@@ -9,7 +9,7 @@ import torch
 
 from .._backend import Backend
 from .._limits import TRITON_BLOCK_WIDTHS as WIDTHS
-from .._reductions import column_sums
+from .._reductions import column_sums, mm_into
 from .._triton import cdiv, device_refusal, dot_precision, interpreter_refusal, triton_unavailable
 from .reference import proj_residual_mlp_reference_backward, residual_dtype
 
@@ -109,13 +109,15 @@ class TritonBackend(Backend):
         )
         d_y_c, g_c = d_y.to(compute_dtype), g.to(compute_dtype)
         sum_dtype = torch.promote_types(compute_dtype, torch.float32)
+        # the weight gradients in their weights' dtypes straight from the GEMM where it can (mm_into)
         if store_hidden:  # the reference's formulas on the stored hidden
-            fc_grads = (d_z.T @ y_c, column_sums(d_z, sum_dtype), g_c.T @ h)
+            fc_grads = (mm_into(d_z.T, y_c, weights.fc1_weight.dtype), column_sums(d_z, sum_dtype),
+                        mm_into(g_c.T, h, weights.fc2_weight.dtype))
         else:
             fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dict(shapes, COMPUTE=tk.TL_DTYPES[compute_dtype]))
         # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
-        grads = (d_a.view(attn.shape), d_y.view(x.shape), d_y_c.T @ a.to(compute_dtype), column_sums(d_y_c, sum_dtype),
-                 *fc_grads, column_sums(g_c, sum_dtype))
+        grads = (d_a.view(attn.shape), d_y.view(x.shape), mm_into(d_y_c.T, a.to(compute_dtype), weights.proj_weight.dtype),
+                 column_sums(d_y_c, sum_dtype), *fc_grads, column_sums(g_c, sum_dtype))
         return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
 
     @staticmethod

@@ -390,6 +390,27 @@ def test_a_kill_while_committing_a_checkpoint_keeps_the_previous_one_and_the_nex
     assert not [p.name for p in checkpoints.iterdir() if p.name.startswith(".")]
 
 
+def test_fused_adamw_trains_the_weights_of_the_multi_tensor_form(tmp_path):
+    """optim.fused: AdamW's fused kernel (the default on a GPU) updates as its multi-tensor form does,
+    to rounding; off a GPU the default is the multi-tensor form."""
+    fresh = Trainer(config_from_dict(tiny_config(tmp_path / "initial")))
+    initial = state(fresh)
+    fresh.close()
+    default, _ = run(tiny_config(tmp_path / "default", steps=3))
+    fused, _ = run(tiny_config(tmp_path / "fused", steps=3, **{"optim.fused": True}))
+    assert not default.optimizer.defaults["fused"] and fused.optimizer.defaults["fused"]
+    moved = {key: (value - initial[key], fused.model.state_dict()[key] - initial[key])
+             for key, value in state(default).items() if value.is_floating_point()}
+    assert any(bool(update.abs().max() > 0) for update, _ in moved.values())
+    # AdamW's first updates are about lr * sign(gradient): a gradient within rounding of 0 may flip one
+    # element's, so the updates are compared as wholes
+    change = sum(float((f - d).square().sum()) for d, f in moved.values()) ** 0.5
+    size = sum(float(d.square().sum()) for d, _ in moved.values()) ** 0.5
+    assert change <= 1e-2 * size
+    with pytest.raises(ConfigError, match="fused must be a bool"):
+        config_from_dict(tiny_config(tmp_path / "bad", **{"optim.fused": "yes"}))
+
+
 def test_runtime_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="device is 'cuda', but torch sees no CUDA device"):
         if torch.cuda.is_available():

@@ -1,4 +1,5 @@
-"""``surge_ops._reductions.column_sums``: the backward kernels' bias gradients, against float64."""
+"""``surge_ops._reductions``: the backward kernels' bias gradients (``column_sums``) and weight
+gradients (``mm_into``), against float64."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import pytest
 import torch
 
 from surge_ops import _reductions
-from surge_ops._reductions import column_sums, gemm_sums
+from surge_ops._reductions import column_sums, fp32_gemm, gemm_sums, mm_into
+from tests.seeding import fresh_seed
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16, torch.float64])
@@ -16,6 +18,16 @@ def test_off_the_gpu_it_is_torchs_sum(dtype):
     got = column_sums(t, want.dtype)
     assert not gemm_sums(t, want.dtype)
     assert got.dtype == want.dtype and torch.equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
+def test_off_the_gpu_mm_into_is_the_product_then_cast(dtype):
+    generator = torch.Generator().manual_seed(fresh_seed(1))
+    a, b = (torch.randn(*shape, generator=generator).to(dtype) for shape in ((29, 11), (29, 6)))
+    got = mm_into(a.T, b, torch.float32)
+    assert not fp32_gemm(a.T, b, torch.float32)
+    assert got.dtype == torch.float32 and torch.equal(got, (a.T @ b).float())
+    assert torch.equal(mm_into(a.T, b, dtype), a.T @ b)
 
 
 def test_the_ones_row_grows_and_serves_every_mode(monkeypatch):
@@ -66,3 +78,21 @@ def test_a_captured_sum_replays_on_new_data(monkeypatch):
     torch.cuda.synchronize()
     exact = t.double().sum(0)
     assert ((out.double() - exact).abs() <= 1e-5 * exact.abs().clamp_min(1.0) + 1e-4).all()
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("tokens, n, k", [(262144, 192, 64), (16384, 1024, 256), (1000, 37, 2), (1, 8, 8)])
+def test_on_the_gpu_mm_into_gives_fp32_products(dtype, tokens, n, k):
+    """A weight gradient's form, ``d_out.T @ inputs`` (a transposed operand), and an input gradient's,
+    ``d_out @ weight``, at the NAD shapes and odd ones: fp32 out, within fp32 sums of float64."""
+    generator = torch.Generator(device="cuda").manual_seed(fresh_seed(2))
+    d_out, inputs = (torch.randn(tokens, w, device="cuda", generator=generator).to(dtype) for w in (n, k))
+    weight = torch.randn(n, k, device="cuda", generator=generator).to(dtype)
+    for a, b in ((d_out.T, inputs), (d_out, weight)):
+        assert fp32_gemm(a, b, torch.float32)
+        got = mm_into(a, b, torch.float32)
+        exact = a.double() @ b.double()
+        assert got.dtype == torch.float32 and got.shape == exact.shape
+        scale = exact.abs().max().clamp_min(1.0)
+        assert float((got.double() - exact).abs().max() / scale) <= 1e-6 * a.shape[1] ** 0.5
