@@ -29,12 +29,13 @@ class Split:
     def __init__(self, core: str | None = None, tail: str | None = None):
         self.core, self.tail = core, tail
 
-    def attention(self, x, weights, cfg):
+    def attention(self, x, weights, cfg, x_c=None):
         """The block up to its tail: (qkv, the core's output and lse, the core's backend, the tail's
-        backend), what the backward differentiates the two ops with."""
+        backend), what the backward differentiates the two ops with. ``x_c``: x already in the compute
+        dtype, when the caller has it."""
         core_args = (weights.norm_params, cfg.heads, cfg.nb, cfg.eps, cfg.rope, cfg.scale)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
-            qkv = qkv_linear(x, weights, cfg.compute_dtype)
+            qkv = qkv_linear(x if x_c is None else x_c, weights, cfg.compute_dtype)
             core = core_dispatcher.select(self.core, qkv, *core_args)
             attn, lse = core.forward(qkv, *core_args)
             tail = tail_dispatcher.select(self.tail, attn, x, weights.tail, cfg.compute_dtype)
@@ -50,10 +51,11 @@ class Split:
             return [torch.zeros_like(t) for t in (x, *weights)]
         cd = cfg.compute_dtype
         qkv_weight = weights.qkv_weight
-        with torch.no_grad():  # cast once: the rerun's qkv Linear and its backward both read it
+        with torch.no_grad():  # cast once: the rerun's qkv Linear and its backward both read them
             weights = weights._replace(qkv_weight=qkv_weight.to(cd))
+            x_c = x.to(cd)
         # the tail's backward recomputes its own forward from (attn, x): only the attention is rerun here
-        qkv, attn, lse, core, tail = self.attention(x, weights, cfg)
+        qkv, attn, lse, core, tail = self.attention(x, weights, cfg, x_c)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             d_attn, d_x, *d_tail = tail.backward(grad_out, attn, x, weights.tail, cd)
             d_qkv, *d_norm = core.backward(d_attn.contiguous(), qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb,
@@ -61,9 +63,8 @@ class Split:
             # the qkv Linear, as autograd differentiates F.linear on operands cast to cd; the products
             # land in their gradients' dtypes straight from the GEMM where it can (_reductions.mm_into)
             d_qkv = d_qkv.reshape(-1, d_qkv.shape[-1]).to(cd)
-            x_c = x.reshape(-1, x.shape[-1]).to(cd)
             d_x = d_x + mm_into(d_qkv, weights.qkv_weight, d_x.dtype).reshape(x.shape)
-            d_qkv_weight = mm_into(d_qkv.T, x_c, qkv_weight.dtype)
+            d_qkv_weight = mm_into(d_qkv.T, x_c.reshape(-1, x.shape[-1]), qkv_weight.dtype)
             d_qkv_bias = column_sums(d_qkv, torch.promote_types(cd, torch.float32))
         grads = (d_x, d_qkv_weight, d_qkv_bias, *d_norm, *d_tail)
         return [g.to(t.dtype) for g, t in zip(grads, (x, qkv_weight, *weights[1:]))]

@@ -100,28 +100,33 @@ class TritonBackend(Backend):
         store_hidden = C >= STORE_HIDDEN_FROM_WIDTH
         # without STORE_HIDDEN the kernel never touches h and d z: any tensor serves as their pointers
         h, d_z = (empty((M, hidden), compute_dtype, x.device) for _ in range(2)) if store_hidden else (y_c, y_c)
+        # the weight gradients' operands in the compute dtype, written by the row kernel beside d y
+        # (not cast by two more kernels); where g or d y is in it already, itself
+        store_g_c, store_d_y_c = g.dtype != compute_dtype, d_y.dtype != compute_dtype
+        g_c = empty((M, C), compute_dtype, x.device) if store_g_c else g
+        d_y_c = empty((M, C), compute_dtype, x.device) if store_d_y_c else d_y
         w = kernel_weights(weights, compute_dtype)
         shapes = dict(C=C, HIDDEN=hidden, PRECISION=dot_precision(compute_dtype))
         tk.proj_residual_mlp_bwd_rows[row_grid(M)](
-            a, xr, g, d_a, d_y, y_c, h, d_z, *w[:5], M, a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0),
-            d_y.stride(0), y_c.stride(0), h.stride(0), STORE_HIDDEN=store_hidden,
+            a, xr, g, d_a, d_y, y_c, g_c if store_g_c else y_c, d_y_c if store_d_y_c else y_c, h, d_z, *w[:5], M,
+            a.stride(0), xr.stride(0), g.stride(0), d_a.stride(0), d_y.stride(0), y_c.stride(0), h.stride(0),
+            STORE_HIDDEN=store_hidden, STORE_G_C=store_g_c, STORE_D_Y_C=store_d_y_c,
             **tk.dtype_arguments(compute_dtype, residual_dtype(x, compute_dtype)), **shapes,
         )
-        d_y_c, g_c = d_y.to(compute_dtype), g.to(compute_dtype)
         sum_dtype = torch.promote_types(compute_dtype, torch.float32)
         # the weight gradients in their weights' dtypes straight from the GEMM where it can (mm_into)
         if store_hidden:  # the reference's formulas on the stored hidden
             fc_grads = (mm_into(d_z.T, y_c, weights.fc1_weight.dtype), column_sums(d_z, sum_dtype),
                         mm_into(g_c.T, h, weights.fc2_weight.dtype))
         else:
-            fc_grads = self._fc_weight_grads(y_c, g, w, M, C, hidden, dict(shapes, COMPUTE=tk.TL_DTYPES[compute_dtype]))
+            fc_grads = self._fc_weight_grads(y_c, g_c, w, M, C, hidden, dict(shapes, COMPUTE=tk.TL_DTYPES[compute_dtype]))
         # proj's weight and the biases: C-wide maps, plain torch (the reference's formulas)
         grads = (d_a.view(attn.shape), d_y.view(x.shape), mm_into(d_y_c.T, a.to(compute_dtype), weights.proj_weight.dtype),
                  column_sums(d_y_c, sum_dtype), *fc_grads, column_sums(g_c, sum_dtype))
         return tuple(grad.to(t.dtype) for grad, t in zip(grads, (attn, x, *weights)))
 
     @staticmethod
-    def _fc_weight_grads(y_c, g, w, M, C, hidden, constants):
+    def _fc_weight_grads(y_c, g_c, w, M, C, hidden, constants):
         """(d fc1_w, d fc1_b, d fc2_w) from the weight kernel: fp32 partials over row chunks, summed."""
         from . import triton_kernels as tk
 
@@ -131,8 +136,8 @@ class TritonBackend(Backend):
         partial_b1 = empty((chunks, hidden), torch.float32, y_c.device)
         partial_w2 = empty((chunks, C, hidden), torch.float32, y_c.device)
         tk.proj_residual_mlp_bwd_weights[(chunks, hidden // block_h)](
-            y_c, g, w[2], w[3], w[4], partial_w1, partial_b1, partial_w2, M, rows_per_chunk, y_c.stride(0),
-            g.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **constants,
+            y_c, g_c, w[2], w[3], w[4], partial_w1, partial_b1, partial_w2, M, rows_per_chunk, y_c.stride(0),
+            g_c.stride(0), BLOCK_M=block_m, BLOCK_H=block_h, num_warps=warps, **constants,
         )
         return partial_w1.sum(0), partial_b1.sum(0), partial_w2.sum(0)
 

@@ -156,23 +156,28 @@ def _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C: tl.constexpr, HIDDE
                  prune_configs_by=None if INTERPRET else {"early_config_prune": _prune})
 @triton.jit
 def proj_residual_mlp_bwd_rows(
-    A, X, G, D_A, D_Y, Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
+    A, X, G, D_A, D_Y, Y_C, G_C, D_Y_C, H_OUT, D_Z_OUT, PROJ_W, PROJ_B, FC1_W, FC1_B, FC2_W, M,
     stride_a, stride_x, stride_g, stride_da, stride_dy, stride_yc, stride_hidden,
     C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, OUT_DTYPE: tl.constexpr, DTYPES: tl.constexpr,
-    PRECISION: tl.constexpr, STORE_HIDDEN: tl.constexpr,
+    PRECISION: tl.constexpr, STORE_HIDDEN: tl.constexpr, STORE_G_C: tl.constexpr, STORE_D_Y_C: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_K: tl.constexpr,
 ):
     """d x, d attn and y (compute dtype) of BLOCK_M rows; with STORE_HIDDEN also h and d z, for
-    the weight gradients by matmul."""
+    the weight gradients by matmul; with STORE_G_C / STORE_D_Y_C the incoming gradient and d y in the
+    compute dtype (the weight gradients' operands; where they already are, nothing: G and D_Y serve).
+    Y_C, G_C and D_Y_C share one row stride."""
     rows = tl.program_id(0).to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = (rows < M)[:, None]
     cols = tl.arange(0, C)
     y = _residual_stream(A, X, PROJ_W, PROJ_B, rows, row_ok, stride_a, stride_x, C, COMPUTE, OUT_DTYPE, PRECISION,
                          BLOCK_M, BLOCK_K)
     y_c = to_dtype(y, COMPUTE)
-    tl.store(Y_C + rows[:, None] * stride_yc + cols[None, :], y_c, mask=row_ok)
+    compute_rows = rows[:, None] * stride_yc + cols[None, :]
+    tl.store(Y_C + compute_rows, y_c, mask=row_ok)
     g = tl.load(G + rows[:, None] * stride_g + cols[None, :], mask=row_ok, other=0.0)
     g_c = to_dtype(g, COMPUTE)
+    if STORE_G_C:
+        tl.store(G_C + compute_rows, g_c, mask=row_ok)
 
     d_fc1_in = tl.zeros((BLOCK_M, C), dtype=tl.float32)  # d z @ fc1_w, the hidden's share of d y
     for h0 in range(0, HIDDEN, BLOCK_H):
@@ -188,6 +193,8 @@ def proj_residual_mlp_bwd_rows(
     tl.store(D_Y + rows[:, None] * stride_dy + cols[None, :], d_y.to(D_Y.dtype.element_ty), mask=row_ok)
 
     d_y_c = to_dtype(d_y, COMPUTE)
+    if STORE_D_Y_C:
+        tl.store(D_Y_C + compute_rows, d_y_c, mask=row_ok)
     for k0 in range(0, C, BLOCK_K):  # d attn[:, ks] = d y @ proj_w[:, ks]
         ks = k0 + tl.arange(0, BLOCK_K)
         w = tl.load(PROJ_W + cols[:, None] * C + ks[None, :])  # [C, BLOCK_K]
@@ -198,7 +205,7 @@ def proj_residual_mlp_bwd_rows(
 @cached_launch
 @triton.jit
 def proj_residual_mlp_bwd_weights(
-    Y_C, G, FC1_W, FC1_B, FC2_W, D_FC1_W, D_FC1_B, D_FC2_W, M, rows_per_chunk,
+    Y_C, G_C, FC1_W, FC1_B, FC2_W, D_FC1_W, D_FC1_B, D_FC2_W, M, rows_per_chunk,
     stride_yc, stride_g,
     C: tl.constexpr, HIDDEN: tl.constexpr, COMPUTE: tl.constexpr, PRECISION: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_H: tl.constexpr,
@@ -216,7 +223,7 @@ def proj_residual_mlp_bwd_weights(
         rows = start + r0 + tl.arange(0, BLOCK_M)
         row_ok = (rows < M)[:, None]  # masked rows have g = 0, so d z = 0 and g^T h = 0 there
         y_c = tl.load(Y_C + rows[:, None] * stride_yc + cols[None, :], mask=row_ok, other=0.0)
-        g_c = to_dtype(tl.load(G + rows[:, None] * stride_g + cols[None, :], mask=row_ok, other=0.0), COMPUTE)
+        g_c = to_dtype(tl.load(G_C + rows[:, None] * stride_g + cols[None, :], mask=row_ok, other=0.0), COMPUTE)
         h, d_z = _hidden_grad_slice(y_c, g_c, FC1_W, FC1_B, FC2_W, hs, C, HIDDEN, COMPUTE, PRECISION)
         d_w1 += dot(tl.trans(d_z), y_c, PRECISION)
         d_w2 += dot(tl.trans(g_c), h, PRECISION)
