@@ -77,7 +77,7 @@ from benchmarks import harness, plots  # noqa: E402
 from surge.inference.graphs import GraphCache, capture_cuda_graph, capture_eagerly  # noqa: E402
 from surge.train.captured_step import CapturedStep  # noqa: E402
 from surge.inference.precision import DECODER_PRECISIONS, DecoderPrecision  # noqa: E402
-from surge.models import weight_casts  # noqa: E402
+from surge.models import gemm_grads, weight_casts  # noqa: E402
 
 NAME = "decoder"
 
@@ -167,7 +167,7 @@ class Attention:
     """How the NAD computes attention: the fused op or the unfused chain, on a surge_ops backend."""
 
     fused: bool
-    backend: str
+    backend: str | None  # None: the op's automatic choice
     tail: bool = False  # each block's proj + MLP + residuals as one surge_ops.proj_residual_mlp
     block: bool = False  # each block one surge_ops.nad_block call (backend=None); the rest is then unused
     block_max_width: int | None = None  # the widest block that runs fused (None: the model's default)
@@ -179,7 +179,9 @@ class Attention:
             if name != BLOCK_BACKEND and not (width.isdigit() and int(width) > 0):
                 raise ValueError(f"backend {name!r}: the fused blocks' width after '{BLOCK_BACKEND}-' must be an "
                                  "int >= 1, e.g. block-256")
-            return cls(fused=True, backend="cuda", block=True, block_max_width=int(width) if width else None)
+            # the other blocks on the model's automatic choice, as SurGe runs them (CUDA eager, the TMA
+            # main loop inside a capture)
+            return cls(fused=True, backend=None, block=True, block_max_width=int(width) if width else None)
         base, tail = name.removesuffix(TAIL_SUFFIX), name.endswith(TAIL_SUFFIX)
         if base == "natten":
             return cls(fused=False, backend="natten", tail=tail)  # natten has no fused QK-norm + RoPE
@@ -1536,6 +1538,10 @@ def parse_args(argv=None):
     parser.add_argument("--graph-breaks", action="store_true",
                         help="only trace the NAD of each --backends and --policies with torch._dynamo.explain "
                              "(512 px, batch 1) and write its graphs, graph breaks and their reasons; no timing")
+    parser.add_argument("--param-grads", choices=("gemm", "autograd"), default="gemm",
+                        help="the decoders' Linear layers in a 16-bit training step on a GPU: their weight and bias "
+                             "gradients as fp32-result GEMMs (surge.models.gemm_grads, the default) or autograd's "
+                             "(16-bit GEMMs and torch's sum, then casts)")
     parser.add_argument("--adamw", choices=ADAMW_FORMS, default="fused",
                         help="the training rows' AdamW on a GPU: fused (one kernel for all parameters, the trainer's "
                              "default there) or foreach (torch's multi-tensor default)")
@@ -1598,7 +1604,7 @@ def parse_args(argv=None):
         except ValueError as error:
             parser.error(f"--backends: {error}")
         known = set(surge_ops_backends().get("na2d_qknorm_rope" if attention.fused else "na2d", ()))
-        if attention.backend not in known:
+        if attention.backend is not None and attention.backend not in known:
             parser.error(f"--backends: unknown backend {backend!r} (known: {', '.join(sorted(known))})")
     if args.weights is not None and not (args.weights / "config.json").is_file():
         parser.error(f"--weights: {args.weights} holds no config.json (expected a SurGe folder: config.json + "
@@ -1633,11 +1639,11 @@ def main(argv=None) -> pathlib.Path:
     measured_ceilings = ceilings(device, args.policies)
     _adamw["form"] = args.adamw
     with (_launch.launch_path(args.triton_launch), weight_casts.enabled(args.weight_casts == "cached"),
-          surge_ops.device_time_only(args.eager_dispatch == "device-time")):
+          gemm_grads.enabled(args.param_grads == "gemm"), surge_ops.device_time_only(args.eager_dispatch == "device-time")):
         rows, profiles, parts = run_matrix(args, settings, measured_ceilings)
     extra = {"scale": dataclasses.asdict(settings.scale), "natten": natten_note(), "compile": args.compile,
              "compile_mode": args.compile_mode, "graphs_dispatch": args.graphs_dispatch,
-             "eager_dispatch": args.eager_dispatch, "adamw": args.adamw,
+             "eager_dispatch": args.eager_dispatch, "adamw": args.adamw, "param_grads": args.param_grads,
              "triton_launch": args.triton_launch, "weight_casts": args.weight_casts,
              "cudnn_benchmark": args.cudnn_benchmark,
              "notes": f"Scale {args.scale}; {natten_note()}; model rows: encoder bf16 autocast, policy on the decoder"

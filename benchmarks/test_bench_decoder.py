@@ -93,7 +93,8 @@ def test_script_end_to_end(benchmark, tmp_path):
     path = benchmark.pedantic(bench.main, args=(argv,), rounds=1, iterations=1)
     result = json.loads(path.read_text())
     rows = result["rows"]
-    assert result["env"]["command"] and result["env"]["card"] and result["adamw"] == "fused"
+    assert result["env"]["command"] and result["env"]["card"]
+    assert result["adamw"] == "fused" and result["param_grads"] == "gemm"
     assert {r["mode"] for r in rows} == {"decoder", "model", "train"}
     timed = [r for r in rows if "ms" in r]
     assert timed and all(r["ms"] > 0 and r["iters"] == 3 for r in timed)
@@ -477,11 +478,13 @@ def test_block_backend_names_the_widest_fused_block():
     """'block' keeps the model's default width, 'block-256' fuses blocks up to 256 channels; a bad width
     is a usage error naming the option."""
     assert bench.Attention.parse("block").block_max_width is None
-    assert bench.Attention.parse("block-256") == bench.Attention(fused=True, backend="cuda", block=True,
+    assert bench.Attention.parse("block-256") == bench.Attention(fused=True, backend=None, block=True,
                                                                  block_max_width=256)
     model = bench.Head(bench.build_decoder("nad", bench.SCALES["tiny"]))
     bench.set_attention(model, bench.Attention.parse("block-256"))
     assert {b.fused_block_max_width for b in model.decoder.blocks()} == {256}
+    # the blocks left per op take the model's automatic attention backend, as SurGe runs them
+    assert {b.execution.attention_backend for b in model.decoder.blocks()} == {None}
     bench.set_attention(model, bench.Attention.parse("block"))
     from surge.models.nad import FUSED_BLOCK_MAX_WIDTH
 

@@ -14,9 +14,13 @@ The forward is the autocast Linear's: the same casts, the same GEMM, the same ou
 keeps what autograd keeps (the input and the weight, in the compute dtype). It runs only where it
 pays (:func:`applies`: CUDA, 16-bit autocast, fp32 weights, autograd recording, not under
 ``torch.compile``, which fuses the backward its own way); everywhere else the layer is ``F.linear``.
+:func:`enabled` turns it off for a block (autograd then differentiates every layer, as torch does).
 """
 
 from __future__ import annotations
+
+import contextlib
+from typing import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -28,11 +32,24 @@ from surge_ops._reductions import column_sums, mm_into
 
 _SIXTEEN_BIT = (torch.bfloat16, torch.float16)
 _DEVICE_TYPES = ("cuda",)  # where the fp32-result GEMMs exist (tests widen it to run the math on a CPU)
+_state = {"enabled": True}
+
+
+@contextlib.contextmanager
+def enabled(on: bool = True) -> Iterator[None]:
+    """Turns this backward on or off inside the block (on by default)."""
+    if not isinstance(on, bool):
+        raise TypeError(f"on must be a bool, got {on!r}")
+    previous, _state["enabled"] = _state["enabled"], on
+    try:
+        yield
+    finally:
+        _state["enabled"] = previous
 
 
 def applies(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
     """Whether :func:`linear` differentiates this call (else ``F.linear`` under autocast is the layer)."""
-    if not (torch.is_grad_enabled() and weight.requires_grad) or x.dim() < 2:
+    if not (torch.is_grad_enabled() and weight.requires_grad and _state["enabled"]) or x.dim() < 2:
         return False
     if x.device.type not in _DEVICE_TYPES or weight.dtype != torch.float32:
         return False

@@ -99,6 +99,10 @@ def test_it_applies_only_where_it_pays(on_the_cpu):
         assert not gemm_grads.applies(x, nn.Parameter(weight.detach().double()), bias)
         assert not gemm_grads.applies(x, weight, nn.Parameter(bias.detach().half()))
     assert not gemm_grads.applies(x, weight, bias)  # no autocast: F.linear differentiates it exactly
+    with torch.autocast("cpu", dtype=torch.bfloat16), gemm_grads.enabled(False):
+        assert not gemm_grads.applies(x, weight, bias)
+    with pytest.raises(TypeError, match="on must be a bool"), gemm_grads.enabled("no"):
+        pass
 
 
 def test_off_a_gpu_autograd_differentiates_the_layer():
