@@ -29,20 +29,23 @@ class Split:
     def __init__(self, core: str | None = None, tail: str | None = None):
         self.core, self.tail = core, tail
 
-    def attention(self, x, weights, cfg, x_c=None):
+    def attention(self, x, weights, cfg, x_c=None, for_backward=False):
         """The block up to its tail: (qkv, the core's output and lse, the core's backend, the tail's
-        backend), what the backward differentiates the two ops with. ``x_c``: x already in the compute
-        dtype, when the caller has it."""
+        backend, what the core kept for its backward), what the backward differentiates the two ops
+        with. ``x_c``: x already in the compute dtype, when the caller has it; ``for_backward``: the
+        core's backward follows (a core backend with a ``rerun`` keeps what that backward would
+        recompute)."""
         core_args = (weights.norm_params, cfg.heads, cfg.nb, cfg.eps, cfg.rope, cfg.scale)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             qkv = qkv_linear(x if x_c is None else x_c, weights, cfg.compute_dtype)
             core = core_dispatcher.select(self.core, qkv, *core_args)
-            attn, lse = core.forward(qkv, *core_args)
+            rerun = getattr(core, "rerun", None) if for_backward else None
+            attn, lse, saved = rerun(qkv, *core_args) if rerun is not None else (*core.forward(qkv, *core_args), None)
             tail = tail_dispatcher.select(self.tail, attn, x, weights.tail, cfg.compute_dtype)
-        return qkv, attn, lse, core, tail
+        return qkv, attn, lse, core, tail, saved
 
     def forward(self, x, weights, cfg):
-        _, attn, _, _, tail = self.attention(x, weights, cfg)
+        _, attn, _, _, tail, _ = self.attention(x, weights, cfg)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             return tail.forward(attn, x, weights.tail, cfg.compute_dtype)
 
@@ -55,11 +58,12 @@ class Split:
             weights = weights._replace(qkv_weight=qkv_weight.to(cd))
             x_c = x.to(cd)
         # the tail's backward recomputes its own forward from (attn, x): only the attention is rerun here
-        qkv, attn, lse, core, tail = self.attention(x, weights, cfg, x_c)
+        qkv, attn, lse, core, tail, saved = self.attention(x, weights, cfg, x_c, for_backward=True)
         with torch.autocast(x.device.type, enabled=False), torch.no_grad():
             d_attn, d_x, *d_tail = tail.backward(grad_out, attn, x, weights.tail, cd)
-            d_qkv, *d_norm = core.backward(d_attn.contiguous(), qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb,
-                                           cfg.eps, cfg.rope, cfg.scale)
+            core_args = (qkv, weights.norm_params, attn, lse, cfg.heads, cfg.nb, cfg.eps, cfg.rope, cfg.scale)
+            kept = {} if saved is None else {"saved": saved}
+            d_qkv, *d_norm = core.backward(d_attn.contiguous(), *core_args, **kept)
             # the qkv Linear, as autograd differentiates F.linear on operands cast to cd; the products
             # land in their gradients' dtypes straight from the GEMM where it can (_reductions.mm_into)
             d_qkv = d_qkv.reshape(-1, d_qkv.shape[-1]).to(cd)

@@ -45,7 +45,11 @@ def split_heads(qkv: torch.Tensor, heads: int):
     return qkv.view(B, X, Y, 3, heads, C // (3 * heads)).unbind(3)
 
 
-def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float, main_loop="gather"):
+def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float, main_loop="gather",
+            keep: bool = False):
+    """(out, lse); with ``keep``, (out, lse, normalised): the TMA main loop's normalised, rotated
+    (q, k), which ``backward`` then takes instead of recomputing them (None for the gather kernel,
+    which normalises on chip)."""
     qkv = qkv.contiguous()
     B, X, Y, C = qkv.shape
     D = C // (3 * heads)
@@ -58,13 +62,13 @@ def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bo
         q_n = _normalise_rows(q, q_weight, q_bias, (sin, cos), eps, rope)
         k_n = _normalise_rows(k, k_weight, k_bias, (sin, cos), eps, rope)
         _, lse = na2d_triton.forward(q_n, k_n, v, nb, scale, out=out_heads, main_loop="tma")
-        return out, lse
+        return (out, lse, (q_n, k_n)) if keep else (out, lse)
     if main_loop != "gather":
         raise ValueError(f"main_loop must be 'gather' or 'tma', got {main_loop!r}")
     _, lse = na2d_triton.forward(
         q, k, v, nb, scale, out=out_heads, norm_args=(*norm_params, sin, cos, eps), rope=rope, main_loop="gather"
     )
-    return out, lse
+    return (out, lse, None) if keep else (out, lse)
 
 
 def _blocks(rows: int) -> int:
@@ -101,15 +105,18 @@ def _norm_rope_backward(x_view, grad, dx_view, weight, tables, eps, rope):
 
 
 def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float,
-             main_loop="gather"):
+             main_loop="gather", normalised=None):
+    """(d qkv, d norm_params...); ``normalised``: forward(keep=True)'s (q, k) of this very qkv, if kept."""
     qkv = qkv.contiguous()
     B, X, Y, C = qkv.shape
     D = C // (3 * heads)
     q, k, v = split_heads(qkv, heads)
     q_weight, q_bias, k_weight, k_bias = norm_params
     tables = rope_tables(X, Y, D, nb, qkv.device)
-    q_n = _normalise_rows(q, q_weight, q_bias, tables, eps, rope)
-    k_n = _normalise_rows(k, k_weight, k_bias, tables, eps, rope)
+    if normalised is None:
+        normalised = (_normalise_rows(q, q_weight, q_bias, tables, eps, rope),
+                      _normalise_rows(k, k_weight, k_bias, tables, eps, rope))
+    q_n, k_n = normalised
 
     dqkv = na2d_triton.empty_like(qkv)
     dq_view, dk_view, dv_view = split_heads(dqkv, heads)
@@ -147,8 +154,15 @@ class TritonBackend(Backend):
     def forward(self, qkv, norm_params, heads, nb, eps, rope, scale):
         return forward(qkv, norm_params, heads, nb, eps, rope, scale, self.main_loop)
 
-    def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale):
-        return backward(grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale, self.main_loop)
+    def rerun(self, qkv, norm_params, heads, nb, eps, rope, scale):
+        """The forward of a backward that follows at once (``nad_block``'s recomputing backward):
+        (out, lse, saved), ``saved`` for ``backward(..., saved=saved)`` (the TMA main loop's normalised
+        q and k: two row passes the backward does not repeat)."""
+        return forward(qkv, norm_params, heads, nb, eps, rope, scale, self.main_loop, keep=True)
+
+    def backward(self, grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale, saved=None):
+        return backward(grad_out, qkv, norm_params, out, lse, heads, nb, eps, rope, scale, self.main_loop,
+                        normalised=saved)
 
 
 BACKEND = TritonBackend()

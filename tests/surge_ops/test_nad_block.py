@@ -185,6 +185,34 @@ def test_the_backward_reruns_the_attention_but_not_the_tail(monkeypatch):
     assert calls == ["core forward", "tail backward", "core backward"]
 
 
+def test_the_backward_on_the_tma_core_keeps_its_rerun_normalised_q_and_k(monkeypatch):
+    """With the TMA main loop as the core (what a capture takes on Hopper), the backward's rerun keeps
+    the normalised, rotated q and k for the core's backward: two LayerNorm + RoPE row passes a block
+    (not four), and every gradient still matches the float64 chain."""
+    from surge_ops.nad_block.backends import Split, SplitBackend
+    from surge_ops.qknorm_rope import triton as core_triton
+
+    if surge_ops.backends()["na2d_qknorm_rope"]["triton-tma"] is not None or interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter")
+    row_passes = []
+    original = core_triton._normalise_rows
+    monkeypatch.setattr(core_triton, "_normalise_rows", lambda *a: row_passes.append(1) or original(*a))
+    monkeypatch.setitem(dispatcher._backends, "split", SplitBackend(Split(core="triton-tma", tail="torch")))
+    block, x = make_case((2, 5, 7, 32, 2, 3, 1))
+    x = x.requires_grad_()
+    params = list(block.weights())
+    grad_out = torch.randn_like(x)
+    out = block.call(x, "split")
+    assert len(row_passes) == 2  # the forward: q and k
+    got = torch.autograd.grad(out, [x, *params], grad_out)
+    assert len(row_passes) == 4  # the rerun's, kept for the core's backward
+    exact = float64_chain(block)
+    x64 = x.detach().double().requires_grad_()
+    want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())
+    for name, g, w in zip(["x", *NADBlockWeights._fields], got, want):
+        assert rel_err(g, w) < TOLERANCE[torch.float32], (name, rel_err(g, w))
+
+
 @pytest.mark.parametrize("backend", ["torch", "split"])
 def test_autocast_matches_the_module_chain(backend):
     """bf16 autocast with fp32 x and parameters: Linear operands in bf16, the fp32 stream stays fp32,
