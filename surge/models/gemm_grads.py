@@ -28,9 +28,8 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from surge_ops._autocast import compute_dtype_of
-from surge_ops._reductions import column_sums, mm_into
+from surge_ops._reductions import _SIXTEEN_BIT, column_sums, mm_into
 
-_SIXTEEN_BIT = (torch.bfloat16, torch.float16)
 _DEVICE_TYPES = ("cuda",)  # where the fp32-result GEMMs exist (tests widen it to run the math on a CPU)
 _state = {"enabled": True}
 

@@ -39,14 +39,15 @@ def float64_gradients(x, weight, grad, dtype):
     return (g_rows @ w_c).view(x.shape), g_rows.T @ rows, g_rows.sum(0)
 
 
-def assert_close_to(got, exact, dtype, rounded: bool, terms: int):
+def assert_close_to(got, exact, dtype, rounded: bool, terms: int, name: str = ""):
     """Within one rounding to ``dtype`` of the exact value (``rounded``), else within fp32 sums of
     ``terms`` products; scaled by the value's size."""
     unit = 2.0 ** -8 if dtype == torch.bfloat16 else 2.0 ** -11
     tolerance = unit if rounded else 1e-6 * terms**0.5
     scale = exact.abs().max().clamp_min(1e-30)
-    assert got.dtype == torch.float32 and got.shape == exact.shape
-    assert float((got.double() - exact).abs().max() / scale) <= tolerance
+    assert got.dtype == torch.float32 and got.shape == exact.shape, name
+    error = float((got.double() - exact).abs().max() / scale)
+    assert error <= tolerance, (name, error, tolerance)
 
 
 @pytest.mark.parametrize("dtype", SIXTEEN_BIT)
@@ -70,8 +71,8 @@ def test_the_gradients_against_float64_and_autograd(on_the_cpu, dtype, shape, ou
     exact = float64_gradients(x, weight, grad, dtype)
     tokens = x.numel() // shape[-1]
     for name, got, autograd, truth, rounded in zip(("x", "weight", "bias"), ours, theirs, exact, (True, True, False)):
-        assert_close_to(got, truth, dtype, rounded, tokens)
-        assert_close_to(autograd, truth, dtype, True, tokens)  # the reference is right at this tolerance too
+        assert_close_to(got, truth, dtype, rounded, tokens, name)
+        assert_close_to(autograd, truth, dtype, True, tokens, f"autograd's {name}")  # right at this tolerance too
 
 
 def test_what_is_not_asked_for_is_not_computed(on_the_cpu):
@@ -171,5 +172,6 @@ def test_on_the_gpu_at_the_decoder_shapes(dtype, tokens, width, out_features):
         assert torch.equal(out, F.linear(x, weight, bias))
     grad = torch.randn(out.shape, device="cuda", generator=generator).to(dtype)
     got = torch.autograd.grad(out, (x, weight, bias), grad)
-    for value, exact, terms in zip(got, float64_gradients(x, weight, grad, dtype), (out_features, tokens, tokens)):
-        assert_close_to(value, exact, dtype, False, terms)
+    for name, value, exact, terms in zip(("x", "weight", "bias"), got, float64_gradients(x, weight, grad, dtype),
+                                         (out_features, tokens, tokens)):
+        assert_close_to(value, exact, dtype, False, terms, name)
