@@ -183,10 +183,18 @@ def _norm_rope(x, W, Bias, eps, rows, cols, valid, SIN, COS, X, OUT_DTYPE: tl.co
     reference computes them. Returns fp32 values exactly representable in OUT_DTYPE.
     """
     d = tl.arange(0, D)
+    w, b = tl.load(W + d).to(tl.float32), tl.load(Bias + d).to(tl.float32)
+    return _norm_rope_by(x, w, b, eps, rows, cols, valid, SIN, COS, X, OUT_DTYPE, D, ROPE)
+
+
+@triton.jit
+def _norm_rope_by(x, w, b, eps, rows, cols, valid, SIN, COS, X, OUT_DTYPE: tl.constexpr,
+                  D: tl.constexpr, ROPE: tl.constexpr):
+    """:func:`_norm_rope` with the LayerNorm's weight and bias already loaded (fp32 [D])."""
     mean = tl.sum(x, 1) / D
     centered = x - mean[:, None]
     rstd = 1.0 / tl.sqrt(tl.sum(centered * centered, 1) / D + eps)
-    y = centered * rstd[:, None] * tl.load(W + d).to(tl.float32)[None, :] + tl.load(Bias + d).to(tl.float32)[None, :]
+    y = centered * rstd[:, None] * w[None, :] + b[None, :]
     y = _to(y, OUT_DTYPE).to(tl.float32)
     if ROPE:
         y = _rotate(y, rows, cols, valid, SIN, COS, X, 1.0, D)
@@ -408,9 +416,9 @@ def _na2d_bwd_dkdv_kernel(
 
 
 @triton.jit
-def _rows_of_block(X, Y, H, R, BLOCK_R: tl.constexpr):
+def _rows_of_block(block, X, Y, H, R, BLOCK_R: tl.constexpr):
     """Rows r = ((b*X + x)*Y + y)*H + h of one block and their token positions."""
-    r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
+    r = block * BLOCK_R + tl.arange(0, BLOCK_R)
     valid = r < R
     token = r // H
     return r, valid, token, (token // Y) % X, token % Y
@@ -418,50 +426,94 @@ def _rows_of_block(X, Y, H, R, BLOCK_R: tl.constexpr):
 
 @triton.jit
 def _norm_rope_rows_kernel(
-    SRC, DST, W, Bias, SIN, COS, eps, X, Y, H, R, src_token_stride, dst_token_stride,
+    SRC, DST, QW, QB, KW, KB, SIN, COS, eps, X, Y, H, R, src_token_stride, k_offset,
     D: tl.constexpr, ROPE: tl.constexpr, BLOCK_R: tl.constexpr,
 ):
-    """DST[row] = RoPE(LayerNorm(SRC[row])) for the rows of q or k inside the packed qkv."""
-    r, valid, token, x, y = _rows_of_block(X, Y, H, R, BLOCK_R)
-    h = r % H
-    src = token.to(tl.int64) * src_token_stride + h * D
-    xin = _load_rows(SRC, src, valid, D).to(tl.float32)
-    out = _norm_rope(xin, W, Bias, eps, x, y, valid, SIN, COS, X, DST.dtype.element_ty, D, ROPE)
-    dst = token.to(tl.int64) * dst_token_stride + h * D
+    """DST[0] = RoPE(LayerNorm_q(q)), DST[1] = RoPE(LayerNorm_k(k)) for the q and k of the packed qkv
+    (k starts ``k_offset`` elements after q); program (block, which), which = 0 for q, 1 for k.
+    ``DST`` is contiguous [2, R, D]."""
+    which = tl.program_id(1)
     d = tl.arange(0, D)
+    if which == 0:  # the weights as loaded values: q's and k's may have different dtypes
+        w, b = tl.load(QW + d).to(tl.float32), tl.load(QB + d).to(tl.float32)
+    else:
+        w, b = tl.load(KW + d).to(tl.float32), tl.load(KB + d).to(tl.float32)
+    r, valid, token, x, y = _rows_of_block(tl.program_id(0), X, Y, H, R, BLOCK_R)
+    h = r % H
+    src = token.to(tl.int64) * src_token_stride + h * D + which * k_offset
+    xin = _load_rows(SRC, src, valid, D).to(tl.float32)
+    out = _norm_rope_by(xin, w, b, eps, x, y, valid, SIN, COS, X, DST.dtype.element_ty, D, ROPE)
+    dst = (which.to(tl.int64) * R + r) * D
     tl.store(DST + dst[:, None] + d[None, :], _to(out, DST.dtype.element_ty), mask=valid[:, None])
 
 
 @triton.jit
 def _norm_rope_rows_bwd_kernel(
-    SRC, GRAD, DSRC, W, SIN, COS, DW_PART, DB_PART, eps, X, Y, H, R, src_token_stride,
+    SRC, GRAD, DSRC, QW, KW, SIN, COS, PARTIALS, eps, X, Y, H, R, src_token_stride, k_offset, blocks_per_program,
     D: tl.constexpr, ROPE: tl.constexpr, BLOCK_R: tl.constexpr,
 ):
-    """Back-propagates the gradient of RoPE(LayerNorm(x)) to x; per-block partial sums for the
-    LayerNorm weight and bias (reduced on the host, so the result does not depend on timing).
+    """Back-propagates the gradients of RoPE(LayerNorm(q)) and RoPE(LayerNorm(k)) to q and k;
+    program (p, which) takes ``blocks_per_program`` row blocks of q (which = 0) or k (1) and writes
+    its partial sums for that LayerNorm's weight and bias to PARTIALS[p, 2 * which] and
+    [p, 2 * which + 1] (reduced by :func:`_sum_partials_kernel` in a fixed order: the result does not
+    depend on timing).
 
-    ``GRAD`` is contiguous [R, D] fp32; ``DSRC`` shares SRC's layout (the packed dqkv)."""
-    r, valid, token, x, y = _rows_of_block(X, Y, H, R, BLOCK_R)
-    h = r % H
+    ``GRAD`` is contiguous [2, R, D] fp32 (q's rows, then k's); ``DSRC`` shares SRC's layout (the
+    packed dqkv); ``PARTIALS`` is contiguous [programs, 4, D] fp32."""
+    which = tl.program_id(1)
     d = tl.arange(0, D)
-    src = token.to(tl.int64) * src_token_stride + h * D
-    xin = _load_rows(SRC, src, valid, D).to(tl.float32)
-    grad = _load_rows(GRAD, r.to(tl.int64) * D, valid, D).to(tl.float32)
-    if ROPE:
-        # RoPE is a rotation: its transpose rotates by the opposite angle.
-        grad = _rotate(grad, x, y, valid, SIN, COS, X, -1.0, D)
-    mean = tl.sum(xin, 1) / D
-    centered = xin - mean[:, None]
-    rstd = 1.0 / tl.sqrt(tl.sum(centered * centered, 1) / D + eps)
-    normed = centered * rstd[:, None]
-    dnormed = grad * tl.load(W + d).to(tl.float32)[None, :]
-    dx = rstd[:, None] * (
-        dnormed - (tl.sum(dnormed, 1) / D)[:, None] - normed * (tl.sum(dnormed * normed, 1) / D)[:, None]
-    )
-    tl.store(DSRC + src[:, None] + d[None, :], _to(dx, DSRC.dtype.element_ty), mask=valid[:, None])
-    grad = tl.where(valid[:, None], grad, 0.0)
-    tl.store(DW_PART + tl.program_id(0) * D + d, tl.sum(grad * normed, 0))
-    tl.store(DB_PART + tl.program_id(0) * D + d, tl.sum(grad, 0))
+    if which == 0:
+        w = tl.load(QW + d).to(tl.float32)
+    else:
+        w = tl.load(KW + d).to(tl.float32)
+    d_weight = tl.zeros([D], dtype=tl.float32)
+    d_bias = tl.zeros([D], dtype=tl.float32)
+    for i in range(blocks_per_program):
+        r, valid, token, x, y = _rows_of_block(tl.program_id(0) * blocks_per_program + i, X, Y, H, R, BLOCK_R)
+        h = r % H
+        src = token.to(tl.int64) * src_token_stride + h * D + which * k_offset
+        xin = _load_rows(SRC, src, valid, D).to(tl.float32)
+        grad = _load_rows(GRAD, (which.to(tl.int64) * R + r) * D, valid, D).to(tl.float32)
+        if ROPE:
+            # RoPE is a rotation: its transpose rotates by the opposite angle.
+            grad = _rotate(grad, x, y, valid, SIN, COS, X, -1.0, D)
+        mean = tl.sum(xin, 1) / D
+        centered = xin - mean[:, None]
+        rstd = 1.0 / tl.sqrt(tl.sum(centered * centered, 1) / D + eps)
+        normed = centered * rstd[:, None]
+        dnormed = grad * w[None, :]
+        dx = rstd[:, None] * (
+            dnormed - (tl.sum(dnormed, 1) / D)[:, None] - normed * (tl.sum(dnormed * normed, 1) / D)[:, None]
+        )
+        tl.store(DSRC + src[:, None] + d[None, :], _to(dx, DSRC.dtype.element_ty), mask=valid[:, None])
+        grad = tl.where(valid[:, None], grad, 0.0)
+        d_weight += tl.sum(grad * normed, 0)
+        d_bias += tl.sum(grad, 0)
+    partial = PARTIALS + (tl.program_id(0) * 4 + 2 * which) * D + d
+    tl.store(partial, d_weight)
+    tl.store(partial + D, d_bias)
+
+
+@triton.jit
+def _sum_partials_kernel(PARTIALS, DQW, DQB, DKW, DKB, P, D: tl.constexpr, BLOCK_P: tl.constexpr):
+    """The four LayerNorm parameter gradients, each into its own tensor and dtype: PARTIALS
+    [P, 4, D] fp32 summed over P in a fixed order; program g sums column g (q weight, q bias,
+    k weight, k bias)."""
+    g = tl.program_id(0)
+    d = tl.arange(0, D)
+    total = tl.zeros([BLOCK_P, D], dtype=tl.float32)
+    for start in range(0, P, BLOCK_P):
+        p = start + tl.arange(0, BLOCK_P)
+        total += tl.load(PARTIALS + (p[:, None] * 4 + g) * D + d[None, :], mask=(p < P)[:, None], other=0.0)
+    total_d = tl.sum(total, 0)
+    if g == 0:
+        tl.store(DQW + d, total_d.to(DQW.dtype.element_ty))
+    elif g == 1:
+        tl.store(DQB + d, total_d.to(DQB.dtype.element_ty))
+    elif g == 2:
+        tl.store(DKW + d, total_d.to(DKW.dtype.element_ty))
+    else:
+        tl.store(DKB + d, total_d.to(DKB.dtype.element_ty))
 
 
 def autotuned(kernel, block_name: str, keys=("D", "KX", "KY", "PRECISION")):
@@ -476,3 +528,4 @@ na2d_bwd_dq = autotuned(_na2d_bwd_dq_kernel, "BLOCK_N")
 na2d_bwd_dkdv = autotuned(_na2d_bwd_dkdv_kernel, "BLOCK_M")
 norm_rope_rows = cached_launch(_norm_rope_rows_kernel)
 norm_rope_rows_bwd = cached_launch(_norm_rope_rows_bwd_kernel)
+sum_partials = cached_launch(_sum_partials_kernel)

@@ -10,7 +10,10 @@ runs the TMA backward kernels.
 Backward: the normalised, rotated q and k are materialised once by a small row kernel, the na2d
 backward kernels run on them (dv lands directly in the packed dqkv), and a second row kernel
 rotates dq and dk back (by -angle) and back-propagates through LayerNorm, writing dqkv and
-per-block partial parameter gradients that torch sums.
+per-program partial parameter gradients that a last small kernel sums into the four gradients.
+Each row kernel takes q and k in one launch (program axis 1), and the backward's programs loop over
+several row blocks, so that its partial sums stay few (:data:`ROW_PROGRAMS`): a backward makes
+three launches beside the na2d kernels' (it made six, four of them torch sums; at 512^2 of 8x more partials).
 """
 
 from __future__ import annotations
@@ -25,6 +28,10 @@ from ..na2d import triton as na2d_triton
 from .rope import band_frequencies, neighborhood_temperature
 
 ROWS_PER_BLOCK = 32
+# the backward row kernel's programs for q (and as many for k) at most: each loops over enough row
+# blocks to stay within it, and writes one partial sum per LayerNorm parameter
+ROW_PROGRAMS = 1024
+PARTIAL_ROWS_PER_STEP = 64  # rows of partial sums the sum kernel adds per step (a power of 2)
 
 
 @functools.lru_cache(maxsize=32)
@@ -58,9 +65,7 @@ def forward(qkv, norm_params, heads: int, nb: Neighborhood, eps: float, rope: bo
     out = na2d_triton.empty((B, X, Y, heads * D), qkv.dtype, qkv.device)
     out_heads = out.view(B, X, Y, heads, D)
     if main_loop == "tma":
-        q_weight, q_bias, k_weight, k_bias = norm_params
-        q_n = _normalise_rows(q, q_weight, q_bias, (sin, cos), eps, rope)
-        k_n = _normalise_rows(k, k_weight, k_bias, (sin, cos), eps, rope)
+        q_n, k_n = _normalise_rows(q, k, norm_params, (sin, cos), eps, rope)
         _, lse = na2d_triton.forward(q_n, k_n, v, nb, scale, out=out_heads, main_loop="tma")
         return (out, lse, (q_n, k_n)) if keep else (out, lse)
     if main_loop != "gather":
@@ -75,33 +80,49 @@ def _blocks(rows: int) -> int:
     return -(-rows // ROWS_PER_BLOCK)
 
 
-def _normalise_rows(x_view, weight, bias, tables, eps, rope):
-    """RoPE(LayerNorm(x)) materialised as a contiguous [B, X, Y, H, D] tensor of x's dtype."""
+def _normalise_rows(q_view, k_view, norm_params, tables, eps, rope):
+    """(RoPE(LayerNorm_q(q)), RoPE(LayerNorm_k(k))), each a contiguous [B, X, Y, H, D] tensor of
+    q's dtype (one launch)."""
     from ..na2d import triton_kernels as tk
 
-    B, X, Y, H, D = x_view.shape
-    dst = na2d_triton.empty(x_view.shape, x_view.dtype, x_view.device)
+    B, X, Y, H, D = q_view.shape
+    normalised = na2d_triton.empty((2, *q_view.shape), q_view.dtype, q_view.device)
     rows = B * X * Y * H
-    tk.norm_rope_rows[(_blocks(rows),)](
-        x_view, dst, weight, bias, *tables, eps, X, Y, H, rows, x_view.stride(2), H * D,
+    tk.norm_rope_rows[(_blocks(rows), 2)](
+        q_view, normalised, *norm_params, *tables, eps, X, Y, H, rows, q_view.stride(2), _k_offset(q_view, k_view),
         D=D, ROPE=rope, BLOCK_R=ROWS_PER_BLOCK,
     )
-    return dst
+    return normalised.unbind(0)
 
 
-def _norm_rope_backward(x_view, grad, dx_view, weight, tables, eps, rope):
-    """Writes d x into ``dx_view``; returns (d weight, d bias) in fp32."""
+def _k_offset(q_view, k_view) -> int:
+    """Elements from q's first to k's first, in the packed tensor both view (the row kernels take
+    q's pointer and this offset)."""
+    assert q_view.stride() == k_view.stride() and q_view.dtype == k_view.dtype
+    return (k_view.data_ptr() - q_view.data_ptr()) // q_view.element_size()
+
+
+def _norm_rope_backward(q_view, k_view, grads, dq_view, dk_view, norm_params, tables, eps, rope):
+    """Writes d q into ``dq_view`` and d k into ``dk_view`` (``grads``: [2, B, X, Y, H, D] fp32, the
+    gradients of the normalised, rotated q and k); returns the four LayerNorm parameter gradients,
+    each in its parameter's dtype."""
     from ..na2d import triton_kernels as tk
 
-    B, X, Y, H, D = x_view.shape
+    B, X, Y, H, D = q_view.shape
     rows = B * X * Y * H
     blocks = _blocks(rows)
-    partials = na2d_triton.empty((2, blocks, D), torch.float32, x_view.device)
-    tk.norm_rope_rows_bwd[(blocks,)](
-        x_view, grad, dx_view, weight, *tables, partials[0], partials[1], eps, X, Y, H, rows, x_view.stride(2),
-        D=D, ROPE=rope, BLOCK_R=ROWS_PER_BLOCK,
+    blocks_per_program = max(1, -(-blocks // ROW_PROGRAMS))
+    programs = -(-blocks // blocks_per_program)
+    partials = na2d_triton.empty((programs, 4, D), torch.float32, q_view.device)
+    q_weight, _, k_weight, _ = norm_params
+    assert _k_offset(dq_view, dk_view) == _k_offset(q_view, k_view) and dq_view.stride() == q_view.stride()
+    tk.norm_rope_rows_bwd[(programs, 2)](
+        q_view, grads, dq_view, q_weight, k_weight, *tables, partials, eps, X, Y, H, rows, q_view.stride(2),
+        _k_offset(q_view, k_view), blocks_per_program, D=D, ROPE=rope, BLOCK_R=ROWS_PER_BLOCK,
     )
-    return partials[0].sum(0), partials[1].sum(0)
+    param_grads = [na2d_triton.empty(p.shape, p.dtype, p.device) for p in norm_params]
+    tk.sum_partials[(4,)](partials, *param_grads, programs, D=D, BLOCK_P=PARTIAL_ROWS_PER_STEP)
+    return param_grads
 
 
 def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float,
@@ -111,26 +132,20 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
     B, X, Y, C = qkv.shape
     D = C // (3 * heads)
     q, k, v = split_heads(qkv, heads)
-    q_weight, q_bias, k_weight, k_bias = norm_params
     tables = rope_tables(X, Y, D, nb, qkv.device)
     if normalised is None:
-        normalised = (_normalise_rows(q, q_weight, q_bias, tables, eps, rope),
-                      _normalise_rows(k, k_weight, k_bias, tables, eps, rope))
+        normalised = _normalise_rows(q, k, norm_params, tables, eps, rope)
     q_n, k_n = normalised
 
     dqkv = na2d_triton.empty_like(qkv)
     dq_view, dk_view, dv_view = split_heads(dqkv, heads)
-    dq_n = na2d_triton.empty(q.shape, torch.float32, qkv.device)
-    dk_n = na2d_triton.empty_like(dq_n)
+    dq_n, dk_n = d_normalised = na2d_triton.empty((2, *q.shape), torch.float32, qkv.device)
     shape5 = (B, X, Y, heads, D)
     na2d_triton.backward(
         grad_out.reshape(shape5), q_n, k_n, v, out.reshape(shape5), lse, nb, scale, grads=(dq_n, dk_n, dv_view),
         main_loop=main_loop,
     )
-    dq_weight, dq_bias = _norm_rope_backward(q, dq_n, dq_view, q_weight, tables, eps, rope)
-    dk_weight, dk_bias = _norm_rope_backward(k, dk_n, dk_view, k_weight, tables, eps, rope)
-    grads = (dq_weight, dq_bias, dk_weight, dk_bias)
-    return (dqkv, *(g.to(p.dtype) for g, p in zip(grads, norm_params)))
+    return (dqkv, *_norm_rope_backward(q, k, d_normalised, dq_view, dk_view, norm_params, tables, eps, rope))
 
 
 class TritonBackend(Backend):

@@ -3,7 +3,7 @@ compile's kernel, config, registers, local (spill) bytes and whether its PTX hol
 bulk tensor copies. Run by test_triton_compiles_for_hopper.py in a process without TRITON_INTERPRET
 (under the interpreter, @triton.jit gives functions Triton's compiler cannot take).
 
-    python tests/surge_ops/hopper_compile.py tma block-tma general-1 general-2 general-3 unfused [--all-tiles]
+    python tests/surge_ops/hopper_compile.py tma block-tma general-1 general-2 general-3 unfused rows [--all-tiles]
 """
 
 from __future__ import annotations
@@ -140,6 +140,20 @@ def unfused_cases(all_tiles: bool):
     yield tk._bias_grad_kernel, dict(KX=7, KY=7, KZ=1, BM=bm, BR=br), 4, 2, fp32("W", "PART"), None
 
 
+def row_cases(all_tiles: bool):
+    """na2d_qknorm_rope's LayerNorm + RoPE row kernels, bf16 q and k, q's and k's parameters of two
+    dtypes (the kernels load each as its own)."""
+    from surge_ops.na2d import triton_kernels as tk
+
+    params = {"QW": "fp32", "QB": "fp32", "KW": "bf16", "KB": "bf16", "SIN": "fp32", "COS": "fp32"}
+    rows = dict(D=64, ROPE=True, BLOCK_R=32)
+    yield tk._norm_rope_rows_kernel, rows, 4, 3, {"SRC": "bf16", "DST": "bf16", **params}, None
+    yield (tk._norm_rope_rows_bwd_kernel, rows, 4, 3, {"SRC": "bf16", "GRAD": "fp32", "DSRC": "bf16",
+           "PARTIALS": "fp32", **params}, None)
+    yield (tk._sum_partials_kernel, dict(D=64, BLOCK_P=64), 4, 3, {"PARTIALS": "fp32", "DQW": "fp32", "DQB": "fp32",
+           "DKW": "bf16", "DKB": "bf16"}, None)
+
+
 def main(argv: list[str]) -> list[dict]:
     all_tiles = "--all-tiles" in argv
     results = []
@@ -150,6 +164,8 @@ def main(argv: list[str]) -> list[dict]:
             cases = block_cases(all_tiles)
         elif family == "unfused":
             cases = unfused_cases(all_tiles)
+        elif family == "rows":
+            cases = row_cases(all_tiles)
         else:
             cases = general_cases(int(family.removeprefix("general-")), all_tiles)
         for fn, constexprs, warps, stages, pointers, descriptors in cases:

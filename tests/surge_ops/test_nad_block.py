@@ -187,8 +187,9 @@ def test_the_backward_reruns_the_attention_but_not_the_tail(monkeypatch):
 
 def test_the_backward_on_the_tma_core_keeps_its_rerun_normalised_q_and_k(monkeypatch):
     """With the TMA main loop as the core (what a capture takes on Hopper), the backward's rerun keeps
-    the normalised, rotated q and k for the core's backward: two LayerNorm + RoPE row passes a block
-    (not four), and every gradient still matches the float64 chain."""
+    the normalised, rotated q and k for the core's backward: two LayerNorm + RoPE row passes over q
+    and k a block (not four; each pass is one launch for both), and every gradient still matches the
+    float64 chain."""
     from surge_ops.nad_block.backends import Split, SplitBackend
     from surge_ops.qknorm_rope import triton as core_triton
 
@@ -203,9 +204,9 @@ def test_the_backward_on_the_tma_core_keeps_its_rerun_normalised_q_and_k(monkeyp
     params = list(block.weights())
     grad_out = torch.randn_like(x)
     out = block.call(x, "split")
-    assert len(row_passes) == 2  # the forward: q and k
+    assert len(row_passes) == 1  # the forward's
     got = torch.autograd.grad(out, [x, *params], grad_out)
-    assert len(row_passes) == 4  # the rerun's, kept for the core's backward
+    assert len(row_passes) == 2  # and the rerun's, kept for the core's backward
     exact = float64_chain(block)
     x64 = x.detach().double().requires_grad_()
     want = torch.autograd.grad(exact(x64), [x64, *exact.weights()], grad_out.double())

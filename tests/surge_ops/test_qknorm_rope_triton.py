@@ -115,6 +115,42 @@ def test_every_gpu_tile_stays_in_bounds_and_matches_float64(dtype, tiles, monkey
             check_against_reference(qkv, params, H, kernel_size)
 
 
+@pytest.mark.parametrize("row_programs,partial_rows", [(5, 2), (1, 64), (100, 4)],
+                         ids=["blocks-left-over", "one-program", "a-program-a-block"])
+def test_backward_row_programs_loop_over_row_blocks(row_programs, partial_rows, monkeypatch):
+    """The backward row kernel's programs each loop over several row blocks (the last over fewer
+    valid ones), and the sum kernel adds their partials in steps that leave some over: every load and
+    store in bounds, every gradient against float64."""
+    if interpreter_builder() is None:
+        pytest.skip("needs the Triton interpreter")
+    monkeypatch.setattr(fused_triton, "ROW_PROGRAMS", row_programs)
+    monkeypatch.setattr(fused_triton, "PARTIAL_ROWS_PER_STEP", partial_rows)
+    B, X, Y, H, D = 2, 11, 13, 2, 16  # 572 rows: 18 blocks of 32, the last one partial
+    qkv, params = make_inputs(B, X, Y, H, D, torch.float32, seed=3)
+    with bounds_checked():
+        check_against_reference(qkv, params, H, 5)
+
+
+def test_parameters_of_other_dtypes_than_qkv_and_each_other():
+    """Autocast hands the op bf16 qkv and fp32 LayerNorm parameters; a user may mix them further: each
+    parameter's gradient comes back in its own dtype, q's and k's weights read as their own."""
+    B, X, Y, H, D = 1, 9, 10, 2, 16
+    qkv, params = make_inputs(B, X, Y, H, D, torch.bfloat16, seed=4)
+    dtypes = (torch.float32, torch.bfloat16, torch.float16, torch.float32)
+    params = [p.to(dtype) for p, dtype in zip(params, dtypes)]
+    nb = neighborhood(5, 1, False, (X, Y))
+    args = (H, nb, 1e-6, True, D**-0.5)
+    out, lse = fused_triton.BACKEND.forward(qkv, params, *args)
+    grad_out = torch.randn_like(out)
+    grads = fused_triton.BACKEND.backward(grad_out, qkv, params, out, lse, *args)
+    assert [g.dtype for g in grads] == [torch.bfloat16, *dtypes]
+    qkv64, params64 = qkv.double(), [p.double() for p in params]
+    ref_out, _ = na2d_qknorm_rope_reference(qkv64, params64, *args)
+    ref_grads = na2d_qknorm_rope_reference_backward(grad_out.double(), qkv64, params64, *args)
+    errors = {"out": rel_err(out, ref_out), **fused_grad_errors(grads, ref_grads, True)}
+    assert_fused_within(errors, torch.bfloat16)
+
+
 def test_public_op_autograd():
     H, D = 2, 16
     qkv, params = make_inputs(1, 9, 10, H, D, torch.float32, seed=2)

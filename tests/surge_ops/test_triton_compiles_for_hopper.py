@@ -75,3 +75,11 @@ def test_unfused_ops_kernels_compile_without_spills(all_tiles):
     assert len({r["kernel"] for r in results}) == 5
     for r in results:
         assert r["local"] == 0, r
+
+
+def test_qk_norm_row_kernels_compile_without_spills():
+    results = compiled("rows", all_tiles=False)
+    assert {r["kernel"] for r in results} == {"_norm_rope_rows_kernel", "_norm_rope_rows_bwd_kernel",
+                                             "_sum_partials_kernel"}
+    for r in results:
+        assert r["local"] == 0, r
