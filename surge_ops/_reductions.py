@@ -1,6 +1,7 @@
 """The backward's reductions over the tokens: a bias's gradient is its output gradient summed over
-the tokens (a ``[tokens, channels]`` tensor reduced over its long axis), a weight's the product of
-that gradient with the layer's input over the tokens.
+the tokens (a ``[tokens, channels]`` tensor reduced over its long axis, or a conv's ``[N, C, H, W]``
+over all but its channels), a weight's the product of that gradient with the layer's input over the
+tokens.
 
 torch's ``sum(0)`` of a 16-bit tensor into fp32 runs at 3-11x the tensor's bytes over the copy
 bandwidth at the NAD stages' shapes; the same sum as one GEMM row, ``ones[1, M] @ t`` with fp32
@@ -61,3 +62,19 @@ def column_sums(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     if gemm_sums(t, dtype):
         return torch.mm(_ones_row(t, t.shape[0]), t, out_dtype=torch.float32)[0]
     return t.sum(0, dtype=dtype)
+
+
+def channel_sums(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The sum of an ``[N, C, *spatial]`` ``t`` over every dim but the channels, into ``dtype`` (a conv
+    bias's gradient): :func:`column_sums` of its ``[tokens, C]`` rows when ``t`` is channels-last; for a
+    contiguous ``t``, where the GEMM form applies, its ``[N * C, pixels]`` planes times a ones column."""
+    channels = t.shape[1]
+    rows = t.movedim(1, -1)
+    if rows.is_contiguous():
+        return column_sums(rows.reshape(-1, channels), dtype)
+    if t.is_contiguous() and t.numel() > 0:
+        planes = t.view(t.shape[0] * channels, -1)
+        if gemm_sums(planes, dtype):
+            sums = torch.mm(planes, _ones_row(t, planes.shape[1]).T, out_dtype=torch.float32).view(-1, channels)
+            return sums[0] if sums.shape[0] == 1 else sums.sum(0)
+    return t.sum([d for d in range(t.dim()) if d != 1], dtype=dtype)

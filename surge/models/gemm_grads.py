@@ -1,5 +1,5 @@
-"""Linear layers whose backward, under 16-bit autocast on a GPU, takes its parameter gradients in fp32
-straight from GEMMs.
+"""Linear and conv layers whose backward, under 16-bit autocast on a GPU, takes its parameter gradients
+in fp32 straight from GEMMs.
 
 Autograd differentiates an autocast Linear through its casts: the weight's gradient is a 16-bit
 GEMM, rounded, then cast to the fp32 weight by a second kernel; the bias's is torch's ``sum(0)`` of
@@ -9,6 +9,11 @@ training step at 512 px those bias sums alone took 1.1 ms of device time (49 of 
 2026-12-25). Here each of the three gradients is one GEMM with an fp32 result
 (``surge_ops._reductions``: ``mm_into``, and ``column_sums`` for the bias, a GEMM with a ones row):
 no 16-bit rounding of a gradient, no cast kernel, and the sum at about its bytes' time.
+
+A conv (:func:`conv`) keeps cuDNN's input and weight gradients (``convolution_backward``, what
+autograd calls, the weight's still rounded to 16 bits and cast) and takes only its bias gradient as a
+GEMM (``channel_sums``): autograd's is torch's sum over ``N, H, W``, the largest single cost of a bf16
+ConvStack-L training step (38 of them, 1.4 ms of its 10 ms, H200 profile, 2026-12-25).
 
 The forward is the autocast Linear's: the same casts, the same GEMM, the same output; the backward
 keeps what autograd keeps (the input and the weight, in the compute dtype). It runs only where it
@@ -20,7 +25,7 @@ pays (:func:`applies`: CUDA, 16-bit autocast, fp32 weights, autograd recording, 
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -28,7 +33,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from surge_ops._autocast import compute_dtype_of
-from surge_ops._reductions import _SIXTEEN_BIT, column_sums, mm_into
+from surge_ops._reductions import _SIXTEEN_BIT, channel_sums, column_sums, mm_into
 
 _DEVICE_TYPES = ("cuda",)  # where the fp32-result GEMMs exist (tests widen it to run the math on a CPU)
 _state = {"enabled": True}
@@ -90,3 +95,50 @@ class _AutocastLinear(torch.autograd.Function):
         if bias_dtype is not None and ctx.needs_input_grad[2]:
             d_bias = column_sums(g, torch.float32).to(bias_dtype)
         return d_x, d_weight, d_bias, None
+
+
+class ConvGeometry(NamedTuple):
+    """``torch.convolution``'s arguments beside the tensors (integer padding: a padding mode other
+    than zeros is applied to the input first, as ``nn.Conv2d`` does)."""
+
+    stride: tuple[int, ...]
+    padding: tuple[int, ...]
+    dilation: tuple[int, ...]
+    transposed: bool
+    output_padding: tuple[int, ...]
+    groups: int
+
+
+def conv(x: Tensor, weight: Tensor, bias: Tensor | None, geometry: ConvGeometry) -> Tensor:
+    """``torch.convolution(x, weight, bias, *geometry)`` under the active autocast (a batched ``x``),
+    with the backward described above."""
+    return _AutocastConv.apply(x, weight, bias, compute_dtype_of(x), geometry)
+
+
+class _AutocastConv(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype,
+                geometry: ConvGeometry) -> Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            x_c, w_c = x.to(dtype), weight.to(dtype)
+            out = torch.convolution(x_c, w_c, None if bias is None else bias.to(dtype), *geometry)
+        ctx.save_for_backward(x_c, w_c)
+        ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
+        ctx.geometry = geometry
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):
+        x_c, w_c = ctx.saved_tensors
+        x_dtype, weight_dtype, bias_dtype = ctx.dtypes
+        g = grad.to(w_c.dtype)
+        d_x = d_weight = d_bias = None
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1], False]
+            d_x, d_weight, _ = torch.ops.aten.convolution_backward(g, x_c, w_c, None, *ctx.geometry, mask)
+            d_x = None if d_x is None else d_x.to(x_dtype)
+            d_weight = None if d_weight is None else d_weight.to(weight_dtype)
+        if bias_dtype is not None and ctx.needs_input_grad[2]:
+            d_bias = channel_sums(g, torch.float32).to(bias_dtype)
+        return d_x, d_weight, d_bias, None, None

@@ -212,18 +212,35 @@ class Linear(_CastsForgottenOnApply, nn.Linear):
         return F.linear(x, autocast_weight(weight), autocast_weight(bias))
 
 
+def _gemm_conv(x: Tensor, layer: nn.Module) -> bool:
+    """Whether ``layer`` (a conv of this module) takes :func:`gemm_grads.conv` for ``x``."""
+    return x.dim() == 4 and not isinstance(layer.padding, str) and gemm_grads.applies(x, layer.weight, layer.bias)
+
+
 class Conv2d(_CastsForgottenOnApply, nn.Conv2d):
-    """``nn.Conv2d`` whose weight and bias come from :func:`autocast_weight`."""
+    """``nn.Conv2d`` whose weight and bias come from :func:`autocast_weight`; in a 16-bit autocast
+    training step on a GPU its bias gradient comes out of a GEMM (:mod:`surge.models.gemm_grads`)."""
 
     def forward(self, x: Tensor) -> Tensor:
+        if _gemm_conv(x, self):
+            padding = self.padding
+            if self.padding_mode != "zeros":
+                x, padding = F.pad(x, self._reversed_padding_repeated_twice, mode=self.padding_mode), (0, 0)
+            geometry = gemm_grads.ConvGeometry(self.stride, padding, self.dilation, False, (0, 0), self.groups)
+            return gemm_grads.conv(x, self.weight, self.bias, geometry)
         return self._conv_forward(x, autocast_weight(self.weight), autocast_weight(self.bias))
 
 
 class ConvTranspose2d(_CastsForgottenOnApply, nn.ConvTranspose2d):
-    """``nn.ConvTranspose2d`` whose weight and bias come from :func:`autocast_weight`."""
+    """``nn.ConvTranspose2d`` whose weight and bias come from :func:`autocast_weight` (and its bias
+    gradient, as :class:`Conv2d`'s, from a GEMM in training)."""
 
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
         output_padding = self._output_padding(x, output_size, self.stride, self.padding, self.kernel_size, 2,
                                               self.dilation)
+        if _gemm_conv(x, self):
+            geometry = gemm_grads.ConvGeometry(self.stride, self.padding, self.dilation, True, tuple(output_padding),
+                                               self.groups)
+            return gemm_grads.conv(x, self.weight, self.bias, geometry)
         return F.conv_transpose2d(x, autocast_weight(self.weight), autocast_weight(self.bias), self.stride,
                                   self.padding, output_padding, self.groups, self.dilation)

@@ -1,6 +1,6 @@
-"""``surge.models.gemm_grads``: the decoders' Linear layers under 16-bit autocast, differentiated with
-fp32-result GEMMs. Its forward is autocast's Linear bit for bit; its gradients are checked against
-float64 math on the rounded operands and against autograd's own. On a CPU the math runs with the
+"""``surge.models.gemm_grads``: the decoders' Linear and conv layers under 16-bit autocast,
+differentiated with fp32-result GEMMs. Each forward is autocast's layer bit for bit; the gradients are
+checked against float64 math on the rounded operands and against autograd's own. On a CPU the math runs with the
 GEMMs' fallback (``_DEVICE_TYPES`` widened); the fp32-result GEMMs themselves on a GPU (``cuda``)."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from surge.models import gemm_grads, weight_casts
+from surge.models.convstack import ConvStackL
 from surge.models.nad import NAD
 from tests.seeding import fresh_seed
 
@@ -24,12 +25,12 @@ def on_the_cpu(monkeypatch):
     monkeypatch.setattr(gemm_grads, "_DEVICE_TYPES", ("cuda", "cpu"))
 
 
-def differentiated_here(out: torch.Tensor) -> bool:
-    """Whether ``out`` comes from this module's function (through the view back to the input's shape)."""
+def differentiated_here(out: torch.Tensor, function: str = "_AutocastLinear") -> bool:
+    """Whether ``out`` comes from this module's ``function`` (through the view back to the input's shape)."""
     fn = out.grad_fn
     if type(fn).__name__ == "ViewBackward0":
         fn = fn.next_functions[0][0]
-    return type(fn).__name__ == "_AutocastLinearBackward"
+    return type(fn).__name__ == f"{function}Backward"
 
 
 def float64_gradients(x, weight, grad, dtype):
@@ -148,6 +149,98 @@ def test_a_nad_training_step_matches_autograds(on_the_cpu, monkeypatch):
     monkeypatch.setattr(gemm_grads, "_DEVICE_TYPES", ())
     theirs = gradients()
     assert ours.keys() == theirs.keys()
+    for name, got in ours.items():
+        want = theirs[name]
+        scale = want.abs().max().clamp_min(1e-12)
+        assert float((got - want).abs().max() / scale) <= 2.0 ** -7, name
+
+
+CONVS = {
+    # name: (layer, input shape, channels-last input)
+    "conv3x3-nchw": (lambda: weight_casts.Conv2d(6, 10, 3, padding=1), (2, 6, 9, 7), False),
+    "conv3x3-channels-last": (lambda: weight_casts.Conv2d(6, 10, 3, padding=1), (2, 6, 9, 7), True),
+    "conv-stride2-groups": (lambda: weight_casts.Conv2d(8, 12, 3, stride=2, padding=1, groups=2), (1, 8, 11, 6), True),
+    "conv-reflect-padding": (lambda: weight_casts.Conv2d(4, 5, 3, padding=1, padding_mode="reflect"), (2, 4, 6, 8), True),
+    "conv1x1-no-bias": (lambda: weight_casts.Conv2d(7, 3, 1, bias=False), (1, 7, 5, 5), False),
+    "conv-transpose2x2": (lambda: weight_casts.ConvTranspose2d(6, 4, 2, stride=2), (2, 6, 5, 3), True),
+    "conv-transpose4x4-nchw": (lambda: weight_casts.ConvTranspose2d(5, 3, 4, stride=4), (1, 5, 3, 4), False),
+}
+
+
+def reference_layer(layer: nn.Module) -> nn.Module:
+    """torch's own layer with ``layer``'s parameters (autograd differentiates it)."""
+    kind = nn.ConvTranspose2d if isinstance(layer, nn.ConvTranspose2d) else nn.Conv2d
+    ref = kind(layer.in_channels, layer.out_channels, layer.kernel_size, stride=layer.stride, padding=layer.padding,
+               groups=layer.groups, bias=layer.bias is not None, padding_mode=layer.padding_mode)
+    ref.load_state_dict(layer.state_dict())
+    return ref
+
+
+@pytest.mark.parametrize("dtype", SIXTEEN_BIT)
+@pytest.mark.parametrize("case", CONVS, ids=list(CONVS))
+def test_the_decoders_convs_against_autograd_and_float64(on_the_cpu, case, dtype):
+    """``weight_casts.Conv2d`` / ``ConvTranspose2d`` in a 16-bit autocast training call: the forward is
+    torch's autocast layer bit for bit; d x and d weight are autograd's (the same
+    ``convolution_backward``), d bias an fp32 sum within fp32 rounding of the float64 sum of the
+    rounded output gradient (autograd's is rounded to 16 bits)."""
+    make, shape, channels_last = CONVS[case]
+    generator = torch.Generator().manual_seed(fresh_seed(6))
+    torch.manual_seed(fresh_seed(7))
+    layer = make()
+    ref = reference_layer(layer)
+    x = torch.randn(shape, generator=generator)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_()
+    with torch.autocast("cpu", dtype=dtype):
+        out = layer(x)
+        want = ref(x)
+    assert differentiated_here(out, "_AutocastConv")
+    assert out.dtype == dtype and torch.equal(out, want)
+    grad = torch.randn(out.shape, generator=generator).to(dtype)
+    params = [p for p in (layer.weight, layer.bias) if p is not None]
+    ours = torch.autograd.grad(out, [x, *params], grad)
+    theirs = torch.autograd.grad(want, [x, *ref.parameters()], grad)
+    for name, got, autograd in zip(("x", "weight"), ours, theirs):
+        assert got.dtype == torch.float32 and torch.equal(got, autograd), name
+    if layer.bias is not None:
+        exact = grad.double().sum((0, 2, 3))
+        assert_close_to(ours[2], exact, dtype, False, grad.numel() // grad.shape[1], "bias")
+
+
+def test_a_conv_that_does_not_apply_is_torchs(on_the_cpu):
+    """String padding, an unbatched input, inference and no autocast: torch's layer, its autograd."""
+    x = torch.randn(2, 4, 6, 6)
+    same = weight_casts.Conv2d(4, 4, 3, padding="same")
+    plain = weight_casts.Conv2d(4, 4, 3, padding=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not differentiated_here(same(x), "_AutocastConv")
+        assert not differentiated_here(plain(x[0]), "_AutocastConv")
+        with torch.no_grad():
+            assert plain(x).grad_fn is None
+    assert not differentiated_here(plain(x), "_AutocastConv")
+
+
+def test_a_convstack_training_step_matches_autograds(on_the_cpu, monkeypatch):
+    """A small ConvStack-L-shaped decoder (batch 2, non-square maps) under bf16 autocast: every
+    parameter's gradient with the GEMM-form conv and Linear backward within bf16 rounding of autograd's."""
+    torch.manual_seed(fresh_seed(8))
+    kwargs = dict(dim_in=[12, 2, 2], dim_out=[None, 5, 3], embed_dim=[16, 8, 8], depth=[2, 1, 1])
+    model = ConvStackL(**kwargs)  # conv-transpose upsampling with 3x3 refines (the paper's), 3x3 res blocks
+    randomize_(model)
+    features = random_features(2, 5, 7, kwargs["dim_in"])
+
+    def gradients():
+        model.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            outputs = model(features)
+        sum(o.float().square().mean() for o in outputs if o is not None).backward()
+        return {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+
+    ours = gradients()
+    monkeypatch.setattr(gemm_grads, "_DEVICE_TYPES", ())
+    theirs = gradients()
+    assert ours.keys() == theirs.keys() and any(name.endswith("bias") for name in ours)
     for name, got in ours.items():
         want = theirs[name]
         scale = want.abs().max().clamp_min(1e-12)

@@ -1,5 +1,5 @@
-"""``surge_ops._reductions``: the backward kernels' bias gradients (``column_sums``) and weight
-gradients (``mm_into``), against float64."""
+"""``surge_ops._reductions``: the backward kernels' bias gradients (``column_sums``, and a conv's
+``channel_sums``) and weight gradients (``mm_into``), against float64."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from surge_ops import _reductions
-from surge_ops._reductions import column_sums, fp32_gemm, gemm_sums, mm_into
+from surge_ops._reductions import channel_sums, column_sums, fp32_gemm, gemm_sums, mm_into
 from tests.seeding import fresh_seed
 
 
@@ -18,6 +18,30 @@ def test_off_the_gpu_it_is_torchs_sum(dtype):
     got = column_sums(t, want.dtype)
     assert not gemm_sums(t, want.dtype)
     assert got.dtype == want.dtype and torch.equal(got, want)
+
+
+def conv_gradient(shape, layout: str, dtype, device="cpu", generator=None) -> torch.Tensor:
+    """A conv output gradient [N, C, H, W] in NCHW (contiguous), channels-last or a strided slice of
+    a wider one (neither: torch's own sum)."""
+    N, C, H, W = shape
+    if layout == "sliced":
+        return torch.randn(N, C + 3, H, W, device=device, generator=generator).to(dtype)[:, 1:C + 1]
+    t = torch.randn(shape, device=device, generator=generator).to(dtype)
+    return t.contiguous(memory_format=torch.channels_last) if layout == "channels-last" else t
+
+
+LAYOUTS = ["nchw", "channels-last", "sliced"]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_off_the_gpu_channel_sums_is_torchs_sum(dtype, layout):
+    generator = torch.Generator().manual_seed(fresh_seed(3))
+    t = conv_gradient((3, 5, 7, 6), layout, dtype, generator=generator)
+    got = channel_sums(t, torch.float32)
+    assert got.dtype == torch.float32 and got.shape == (5,)
+    assert torch.allclose(got.double(), t.double().sum((0, 2, 3)), rtol=1e-6, atol=1e-5)
+    assert channel_sums(t[:0], torch.float32).tolist() == [0.0] * 5
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
@@ -96,3 +120,18 @@ def test_on_the_gpu_mm_into_gives_fp32_products(dtype, tokens, n, k):
         assert got.dtype == torch.float32 and got.shape == exact.shape
         scale = exact.abs().max().clamp_min(1.0)
         assert float((got.double() - exact).abs().max() / scale) <= 1e-6 * a.shape[1] ** 0.5
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("shape", [(1, 64, 512, 512), (2, 256, 64, 48), (1, 3, 17, 9), (3, 37, 5, 1)])
+def test_on_the_gpu_channel_sums_match_float64(shape, layout):
+    """A conv bias's gradient at the decoders' shapes (the 512^2 stage's 64 channels, a batch of two,
+    an output head's 3 channels, odd sizes), each layout, bf16 in, fp32 out."""
+    generator = torch.Generator(device="cuda").manual_seed(fresh_seed(4))
+    t = conv_gradient(shape, layout, torch.bfloat16, "cuda", generator)
+    got = channel_sums(t, torch.float32)
+    exact = t.double().sum((0, 2, 3))
+    terms = t.numel() // shape[1]
+    assert got.dtype == torch.float32 and got.shape == (shape[1],)
+    assert ((got.double() - exact).abs() <= 1e-5 * exact.abs().clamp_min(1.0) + 1e-6 * terms**0.5).all()
