@@ -1539,9 +1539,9 @@ def parse_args(argv=None):
                         help="only trace the NAD of each --backends and --policies with torch._dynamo.explain "
                              "(512 px, batch 1) and write its graphs, graph breaks and their reasons; no timing")
     parser.add_argument("--param-grads", choices=("gemm", "autograd"), default="gemm",
-                        help="the decoders' Linear layers in a 16-bit training step on a GPU: their weight and bias "
-                             "gradients as fp32-result GEMMs (surge.models.gemm_grads, the default) or autograd's "
-                             "(16-bit GEMMs and torch's sum, then casts)")
+                        help="the decoders' Linear and conv layers in a 16-bit training step on a GPU: their "
+                             "parameter gradients as fp32-result GEMMs (surge.models.gemm_grads, the default; a "
+                             "conv's bias only) or autograd's (16-bit GEMMs and torch's sum, then casts)")
     parser.add_argument("--adamw", choices=ADAMW_FORMS, default="fused",
                         help="the training rows' AdamW on a GPU: fused (one kernel for all parameters, the trainer's "
                              "default there) or foreach (torch's multi-tensor default)")
