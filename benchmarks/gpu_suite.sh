@@ -49,13 +49,14 @@
 #             column sums each way (bench_bias_grads); nad_block forward + backward at the fused stages
 #             against the module chain (~8 min and the build)
 #   trainstep the whole bf16 training step captured as one CUDA graph (surge.train.captured_step) for
-#             both decoders, beside the captured forward, against the same rows eager in the same run
-#             (fused AdamW, and the eager rows again with the foreach form), NAD's captured step again with
-#             autograd's parameter gradients (--param-grads autograd); the GPU tests of the
-#             fp32-result parameter-gradient GEMMs (surge.models.gemm_grads, surge_ops._reductions), of
-#             the captured step (NAD's fused blocks in bf16 and fp32 against eager steps), of the fused
-#             blocks' backward at the stage shapes under bf16 autocast and of the tail's at 256^2 and
-#             128^2 in bf16; last, the kernels of each captured step and forward (--profile) (~9 min and the build)
+#             both decoders, beside the captured forward; both captured steps again with autograd's
+#             parameter gradients (--param-grads autograd: the Linears' and the convs' bias GEMMs off);
+#             the kernels of each captured step and forward (--profile); the eager rows (fused AdamW);
+#             the GPU tests of the fp32-result parameter-gradient GEMMs and the convs' bias sums
+#             (surge.models.gemm_grads, surge_ops._reductions), of the captured step (NAD's fused blocks
+#             in bf16 and fp32 against eager steps), of the fused core's Triton backends (the LayerNorm +
+#             RoPE row kernels) at the stage shapes, of the fused blocks' backward at the stage shapes
+#             under bf16 autocast and of the tail's at 256^2 and 128^2 in bf16 (~9 min and the build)
 #   baseline  the decoder's reference rows (DESIGN section 7): CUDA graphs and compiled, bf16 / tf32 /
 #             fp32-strict, with DINOv2-L; bf16 training with 128- and 256-wide fused blocks; tf32 nad_block;
 #             the per-part table (~9.5 min)
@@ -131,12 +132,12 @@ case "${SUITE_PRESET:-}" in
     : "${LIMIT_BENCH_BLOCKTRAIN:=90}" ;;
   trainstep)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=200}"
-    : "${TEST_PATHS:=tests/surge/test_gemm_grads.py tests/surge_ops/test_reductions.py tests/surge/test_captured_step.py tests/surge_ops/test_nad_block.py::test_backward_at_the_nad_stage_shapes_under_autocast tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[256-128-bf16] tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[128-256-bf16]}"
-    : "${BENCHES:=decoder@trainstep decoder@trainstepautograd decoder@traineager decoder@traineagerforeach decoder@trainstepprofile}"
+    : "${TEST_PATHS:=tests/surge/test_gemm_grads.py tests/surge_ops/test_reductions.py tests/surge/test_captured_step.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_nad_block.py::test_backward_at_the_nad_stage_shapes_under_autocast tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[256-128-bf16] tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[128-256-bf16]}"
+    : "${BENCHES:=decoder@trainstep decoder@trainstepautograd decoder@trainstepprofile decoder@traineager}"
     : "${BENCH_ARGS_TRAINSTEP:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINSTEP:=200}"
-    : "${BENCH_ARGS_TRAINSTEPAUTOGRAD:=--param-grads autograd --decoders nad --policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
-    : "${LIMIT_BENCH_TRAINSTEPAUTOGRAD:=120}"
+    : "${BENCH_ARGS_TRAINSTEPAUTOGRAD:=--param-grads autograd --policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_TRAINSTEPAUTOGRAD:=180}"
     : "${BENCH_ARGS_TRAINEAGER:=--policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINEAGER:=100}"
     : "${BENCH_ARGS_TRAINEAGERFOREACH:=--adamw foreach --policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"

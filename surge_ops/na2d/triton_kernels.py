@@ -458,7 +458,7 @@ def _norm_rope_rows_bwd_kernel(
     [p, 2 * which + 1] (reduced by :func:`_sum_partials_kernel` in a fixed order: the result does not
     depend on timing).
 
-    ``GRAD`` is contiguous [2, R, D] fp32 (q's rows, then k's); ``DSRC`` shares SRC's layout (the
+    ``GRAD`` is contiguous [2, R, D] (q's rows, then k's; fp32 or bf16); ``DSRC`` shares SRC's layout (the
     packed dqkv); ``PARTIALS`` is contiguous [programs, 4, D] fp32."""
     which = tl.program_id(1)
     d = tl.arange(0, D)

@@ -103,7 +103,7 @@ def _k_offset(q_view, k_view) -> int:
 
 
 def _norm_rope_backward(q_view, k_view, grads, dq_view, dk_view, norm_params, tables, eps, rope):
-    """Writes d q into ``dq_view`` and d k into ``dk_view`` (``grads``: [2, B, X, Y, H, D] fp32, the
+    """Writes d q into ``dq_view`` and d k into ``dk_view`` (``grads``: [2, B, X, Y, H, D], the
     gradients of the normalised, rotated q and k); returns the four LayerNorm parameter gradients,
     each in its parameter's dtype."""
     from ..na2d import triton_kernels as tk
@@ -125,6 +125,15 @@ def _norm_rope_backward(q_view, k_view, grads, dq_view, dk_view, norm_params, ta
     return param_grads
 
 
+def _normalised_grad_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype of the gradients of the normalised, rotated q and k between the na2d backward and
+    the LayerNorm backward: bf16 for bf16 (what a chain of torch ops would hand on, and half the
+    bytes of the largest tensors the row kernel reads; the CPU tests' errors move from 5.0e-3 to
+    5.2e-3), fp32 otherwise (fp16's range: d of the normalised q is d q times q's spread, which can
+    pass 65504 where d q does not)."""
+    return torch.bfloat16 if dtype == torch.bfloat16 else torch.float32
+
+
 def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood, eps: float, rope: bool, scale: float,
              main_loop="gather", normalised=None):
     """(d qkv, d norm_params...); ``normalised``: forward(keep=True)'s (q, k) of this very qkv, if kept."""
@@ -139,7 +148,7 @@ def backward(grad_out, qkv, norm_params, out, lse, heads: int, nb: Neighborhood,
 
     dqkv = na2d_triton.empty_like(qkv)
     dq_view, dk_view, dv_view = split_heads(dqkv, heads)
-    dq_n, dk_n = d_normalised = na2d_triton.empty((2, *q.shape), torch.float32, qkv.device)
+    dq_n, dk_n = d_normalised = na2d_triton.empty((2, *q.shape), _normalised_grad_dtype(qkv.dtype), qkv.device)
     shape5 = (B, X, Y, heads, D)
     na2d_triton.backward(
         grad_out.reshape(shape5), q_n, k_n, v, out.reshape(shape5), lse, nb, scale, grads=(dq_n, dk_n, dv_view),

@@ -268,3 +268,38 @@ def test_on_the_gpu_at_the_decoder_shapes(dtype, tokens, width, out_features):
     for name, value, exact, terms in zip(("x", "weight", "bias"), got, float64_gradients(x, weight, grad, dtype),
                                          (out_features, tokens, tokens)):
         assert_close_to(value, exact, dtype, False, terms, name)
+
+
+GPU_CONVS = {
+    # name: (layer, input side, channels-last input): a 256^2 x 64 stage's refine conv, an upsampler
+    "conv3x3-channels-last": (lambda: weight_casts.Conv2d(64, 64, 3, padding=1), 256, True),
+    "conv3x3-nchw": (lambda: weight_casts.Conv2d(64, 64, 3, padding=1), 256, False),
+    "conv-transpose2x2": (lambda: weight_casts.ConvTranspose2d(64, 32, 2, stride=2), 128, True),
+}
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("case", GPU_CONVS, ids=list(GPU_CONVS))
+def test_the_convs_on_the_gpu(case):
+    """The decoders' convs at stage shapes in bf16 on a GPU (cuDNN's input and weight gradients, the
+    bias as a GEMM): d x and d weight within bf16 rounding of autograd's, d bias within fp32 sums of
+    the float64 sum."""
+    make, side, channels_last = GPU_CONVS[case]
+    layer = make().cuda()
+    ref = reference_layer(layer).cuda()
+    generator = torch.Generator(device="cuda").manual_seed(fresh_seed(9))
+    x = torch.randn(1, layer.in_channels, side, side, device="cuda", generator=generator)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_()
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        out = layer(x)
+        want = ref(x)
+    assert differentiated_here(out, "_AutocastConv") and torch.equal(out, want)
+    grad = torch.randn(out.shape, device="cuda", generator=generator).to(torch.bfloat16)
+    ours = torch.autograd.grad(out, [x, layer.weight, layer.bias], grad)
+    theirs = torch.autograd.grad(want, [x, ref.weight, ref.bias], grad)
+    for name, got, autograd in zip(("x", "weight"), ours, theirs):
+        scale = autograd.abs().max().clamp_min(1e-12)
+        assert float((got - autograd).abs().max() / scale) <= 2.0 ** -7, name
+    assert_close_to(ours[2], grad.double().sum((0, 2, 3)), torch.bfloat16, False, grad.numel() // grad.shape[1], "bias")

@@ -148,7 +148,7 @@ def row_cases(all_tiles: bool):
     params = {"QW": "fp32", "QB": "fp32", "KW": "bf16", "KB": "bf16", "SIN": "fp32", "COS": "fp32"}
     rows = dict(D=64, ROPE=True, BLOCK_R=32)
     yield tk._norm_rope_rows_kernel, rows, 4, 3, {"SRC": "bf16", "DST": "bf16", **params}, None
-    yield (tk._norm_rope_rows_bwd_kernel, rows, 4, 3, {"SRC": "bf16", "GRAD": "fp32", "DSRC": "bf16",
+    yield (tk._norm_rope_rows_bwd_kernel, rows, 4, 3, {"SRC": "bf16", "GRAD": "bf16", "DSRC": "bf16",
            "PARTIALS": "fp32", **params}, None)
     yield (tk._sum_partials_kernel, dict(D=64, BLOCK_P=64), 4, 3, {"PARTIALS": "fp32", "DQW": "fp32", "DQB": "fp32",
            "DKW": "bf16", "DKB": "bf16"}, None)

@@ -151,6 +151,23 @@ def test_parameters_of_other_dtypes_than_qkv_and_each_other():
     assert_fused_within(errors, torch.bfloat16)
 
 
+@pytest.mark.parametrize("dtype, handed_on", [(torch.bfloat16, torch.bfloat16), (torch.float16, torch.float32),
+                                               (torch.float32, torch.float32)], ids=["bf16", "fp16", "fp32"])
+def test_the_normalised_gradients_keep_bf16_and_fp32_range(dtype, handed_on, monkeypatch):
+    """Between the na2d backward and the LayerNorm backward the gradients of the normalised q and k
+    are bf16 for bf16 (half the bytes), fp32 for fp16 (they can pass fp16's range where d qkv does
+    not: q's spread scales them) and fp32."""
+    seen = []
+    original = na2d_triton.backward
+    monkeypatch.setattr(na2d_triton, "backward", lambda *a, grads, **kw: seen.append(grads[0].dtype) or original(
+        *a, grads=grads, **kw))
+    qkv, params = make_inputs(1, 7, 9, 1, 16, dtype, seed=5)
+    args = (1, neighborhood(5, 1, False, (7, 9)), 1e-6, True, 0.25)
+    out, lse = fused_triton.BACKEND.forward(qkv, params, *args)
+    grads = fused_triton.BACKEND.backward(torch.randn_like(out), qkv, params, out, lse, *args)
+    assert seen == [handed_on] and all(bool(g.isfinite().all()) for g in grads)
+
+
 def test_public_op_autograd():
     H, D = 2, 16
     qkv, params = make_inputs(1, 9, 10, H, D, torch.float32, seed=2)
