@@ -70,23 +70,32 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return rows.view(*x.shape[:-1], weight.shape[0])
 
 
+def _cast_and_save(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype):
+    """x, weight and bias cast to ``dtype`` as autocast casts them; x's and weight's casts and the
+    three dtypes saved for the backward (what autograd keeps for an autocast layer)."""
+    x_c, w_c = x.to(dtype), weight.to(dtype)
+    ctx.save_for_backward(x_c, w_c)
+    ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
+    return x_c, w_c, None if bias is None else bias.to(dtype)
+
+
+def _saved(ctx, grad: Tensor):
+    """(x cast, weight cast, the output gradient in their dtype, the dtypes of x, weight and bias)."""
+    x_c, w_c = ctx.saved_tensors
+    return x_c, w_c, grad.to(w_c.dtype), ctx.dtypes
+
+
 class _AutocastLinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype) -> Tensor:
         """``x``: ``[tokens, in_features]``."""
         with torch.autocast(x.device.type, enabled=False):
-            x_c, w_c = x.to(dtype), weight.to(dtype)
-            out = F.linear(x_c, w_c, None if bias is None else bias.to(dtype))
-        ctx.save_for_backward(x_c, w_c)
-        ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
-        return out
+            return F.linear(*_cast_and_save(ctx, x, weight, bias, dtype))
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):
-        x_c, w_c = ctx.saved_tensors
-        x_dtype, weight_dtype, bias_dtype = ctx.dtypes
-        g = grad.to(w_c.dtype)
+        x_c, w_c, g, (x_dtype, weight_dtype, bias_dtype) = _saved(ctx, grad)
         d_x = d_weight = d_bias = None
         if ctx.needs_input_grad[0]:
             d_x = mm_into(g, w_c, x_dtype)
@@ -119,20 +128,14 @@ class _AutocastConv(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype,
                 geometry: ConvGeometry) -> Tensor:
-        with torch.autocast(x.device.type, enabled=False):
-            x_c, w_c = x.to(dtype), weight.to(dtype)
-            out = torch.convolution(x_c, w_c, None if bias is None else bias.to(dtype), *geometry)
-        ctx.save_for_backward(x_c, w_c)
-        ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
         ctx.geometry = geometry
-        return out
+        with torch.autocast(x.device.type, enabled=False):
+            return torch.convolution(*_cast_and_save(ctx, x, weight, bias, dtype), *geometry)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):
-        x_c, w_c = ctx.saved_tensors
-        x_dtype, weight_dtype, bias_dtype = ctx.dtypes
-        g = grad.to(w_c.dtype)
+        x_c, w_c, g, (x_dtype, weight_dtype, bias_dtype) = _saved(ctx, grad)
         d_x = d_weight = d_bias = None
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
             mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1], False]
