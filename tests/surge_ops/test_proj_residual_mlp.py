@@ -61,9 +61,17 @@ def make_case(lead, C, hidden, dtype=torch.float32, device="cpu"):
     return module, attn, x
 
 
-def clear_the_relu_kink(module: BlockTail, attn, x, margin: float = 0.02) -> None:
-    """Shifts each fc1 bias so that every pre-activation of these inputs is at least ``margin`` from 0
-    in float64 (kernel_checks.relu_kink_clearance)."""
+# How far from 0 every fc1 pre-activation is put, by the precision the layers compute in: a bf16
+# pre-activation is off its float64 value by up to 0.05 at C = 128 (2000 draws of the stored-hidden
+# case), and a bf16 bias rounds the shift added to it (|b| 2^-9); at 0.02 one draw in about 2000 kept
+# a unit within 0.0196 of 0 that bf16 flipped (fc1's gradients 4x the tolerance off float64).
+KINK_MARGIN = {torch.float32: 0.02, torch.bfloat16: 0.1}
+
+
+def clear_the_relu_kink(module: BlockTail, attn, x, compute_dtype: torch.dtype = torch.float32) -> None:
+    """Shifts each fc1 bias so that every pre-activation of these inputs is at least the margin of
+    ``compute_dtype`` from 0 in float64 (kernel_checks.relu_kink_clearance)."""
+    margin = KINK_MARGIN[compute_dtype]
     with torch.no_grad():
         y = x.double() + F.linear(attn.double(), module.proj.weight.double(), module.proj.bias.double())
         z = F.linear(y, module.mlp[0].weight.double(), module.mlp[0].bias.double()).reshape(-1, module.mlp[0].out_features)
@@ -165,7 +173,7 @@ def test_autocast_gradients_match_the_module_chain(backend):
     device = backend_device(backend)
     module, attn, x = make_case((2, 3, 7), 32, 128, device=device)
     attn = attn.bfloat16()
-    clear_the_relu_kink(module, attn, x)
+    clear_the_relu_kink(module, attn, x, torch.bfloat16)
     x = x.requires_grad_()
     params = list(module.weights())
     with torch.autocast(device, dtype=torch.bfloat16):
@@ -222,7 +230,7 @@ def test_gradients_match_the_module_chain(backend, case, dtype):
     lead, C, hidden = GRAD_CASES[case]
     module, attn, x = make_case(lead, C, hidden, dtype, device)
     module.to(dtype)
-    clear_the_relu_kink(module, attn, x)
+    clear_the_relu_kink(module, attn, x, dtype)
     attn, x = attn.requires_grad_(), x.requires_grad_()
     grad_out = torch.randn_like(x)
     params = list(module.weights())
