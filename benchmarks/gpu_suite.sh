@@ -51,7 +51,9 @@
 #   trainstep the whole bf16 training step captured as one CUDA graph (surge.train.captured_step) for
 #             both decoders, beside the captured forward; both captured steps again with autograd's
 #             parameter gradients (--param-grads autograd: the Linears' and the convs' bias GEMMs off);
-#             the kernels of each captured step and forward (--profile); the eager rows (fused AdamW);
+#             the kernels of each captured step and forward (--profile); the eager rows (fused AdamW),
+#             with and without the GEMM gradients (their Python Functions cost host time a call, which
+#             an eager, host-bound step pays);
 #             the GPU tests of the fp32-result parameter-gradient GEMMs and the convs' bias sums
 #             (surge.models.gemm_grads, surge_ops._reductions), of the captured step (NAD's fused blocks
 #             in bf16 and fp32 against eager steps), of the fused core's Triton backends (the LayerNorm +
@@ -133,13 +135,15 @@ case "${SUITE_PRESET:-}" in
   trainstep)
     : "${SUITE_DEADLINE:=570}" "${SUITE_STEPS:=build test bench}" "${LIMIT_TEST:=200}"
     : "${TEST_PATHS:=tests/surge/test_gemm_grads.py tests/surge_ops/test_reductions.py tests/surge/test_captured_step.py tests/surge_ops/test_qknorm_rope_triton.py::test_nad_stage_shapes_tma_main_loop_cuda tests/surge_ops/test_nad_block.py::test_backward_at_the_nad_stage_shapes_under_autocast tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[256-128-bf16] tests/surge_ops/test_proj_residual_mlp.py::test_triton_at_the_nad_stage_shapes[128-256-bf16]}"
-    : "${BENCHES:=decoder@trainstep decoder@trainstepautograd decoder@trainstepprofile decoder@traineager}"
+    : "${BENCHES:=decoder@trainstep decoder@trainstepautograd decoder@trainstepprofile decoder@traineager decoder@traineagerautograd}"
     : "${BENCH_ARGS_TRAINSTEP:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINSTEP:=200}"
     : "${BENCH_ARGS_TRAINSTEPAUTOGRAD:=--param-grads autograd --policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINSTEPAUTOGRAD:=180}"
     : "${BENCH_ARGS_TRAINEAGER:=--policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINEAGER:=100}"
+    : "${BENCH_ARGS_TRAINEAGERAUTOGRAD:=--param-grads autograd --policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
+    : "${LIMIT_BENCH_TRAINEAGERAUTOGRAD:=100}"
     : "${BENCH_ARGS_TRAINEAGERFOREACH:=--adamw foreach --policies bf16 --backends block --compile none --sizes 512 --batches 1 --encoders none --scenes 0 --iters 20 --warmup 5 --row-budget-s 2}"
     : "${LIMIT_BENCH_TRAINEAGERFOREACH:=90}"
     : "${BENCH_ARGS_TRAINSTEPPROFILE:=--policies bf16 --backends block --compile all --compile-mode cuda-graphs --sizes 512 --batches 1 --encoders none --scenes 0 --iters 5 --warmup 2 --row-budget-s 1 --profile}"
