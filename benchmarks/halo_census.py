@@ -5,7 +5,7 @@ Every query of a k x k neighbourhood needs k^2 scores (81 at k = 9). The TMA ker
 tiles instead: the forward and the dq kernel score each query tile (TX x TY queries) against whole
 bands of its key halo (HR rows of HC columns, HC the halo's width rounded up to a power of two), the
 dk/dv kernel each key tile against boxes of the queries that see it. This script walks the same
-schedule the kernels walk (the same window rules, the same band and box counts) and reports, for
+schedule the kernels walk (the torch reference's windows, the kernels' band and box counts) and reports, for
 each NAD stage and each autotuning tile,
 
 * ``scored / query``: scores computed per query (the tensor-core work and the softmax's elementwise
@@ -31,6 +31,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from surge_ops.na.reference import window_starts  # noqa: E402
 from surge_ops.na2d import tma_kernels  # noqa: E402
 
 # (map side, heads) of NAD's stages at 512 px, head dim 64 (tests/surge_ops/kernel_checks.NAD_STAGES)
@@ -38,17 +39,16 @@ NAD_STAGES = [(512, 1), (256, 2), (128, 4), (64, 8), (32, 16)]
 KERNELS = {"forward": tma_kernels.TILES, "dq": tma_kernels.DQ_TILES, "dkdv": tma_kernels.DKDV_TILES}
 
 
-def window_start(i: int, length: int, k: int) -> int:
-    """First key of query i's window on one axis (NATTEN's rule, non-causal)."""
-    return min(max(i - k // 2, 0), length - k)
-
-
-def first_query_seeing(j: int, length: int, k: int) -> int:
-    return 0 if j - k + 1 <= 0 else j - k + 1 + k // 2
-
-
-def last_query_seeing(j: int, length: int, k: int) -> int:
-    return length - 1 if j >= length - k else min(j + k // 2, length - 1)
+def axis_windows(length: int, k: int) -> tuple[list[int], list[int], list[int]]:
+    """Along one axis: each query's window start (the torch reference's windows, NATTEN's rule,
+    non-causal, no dilation: the TMA kernels' case), and for each key the first and the last query
+    whose window holds it."""
+    starts = window_starts(length, k, 1, False)[2].tolist()
+    first, last = [length] * length, [-1] * length
+    for q, start in enumerate(starts):
+        for j in range(start, start + k):
+            first[j], last[j] = min(first[j], q), max(last[j], q)
+    return starts, first, last
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,21 +83,19 @@ def census(kernel: str, X: int, Y: int, k: int, tile: tuple) -> Census:
     hc = tma_kernels.halo_width(ty, k)
     hr = tma_kernels.band_rows(band, ty, k)
     m, n = tx * ty, hr * hc
+    (starts_x, first_x, last_x), (_, first_y, last_y) = axis_windows(X, k), axis_windows(Y, k)
     if kernel in ("forward", "dq"):
         # a query tile's bands: its halo's rows (the first query's window start to the last one's end)
         # in steps of HR; every tile of a tile row has the same, and the band is HC wide throughout
-        bands = sum(_steps(max(window_start(x0, X, k), 0), window_start(min(x0 + tx, X) - 1, X, k) + k, hr)
-                    for x0 in range(0, X, tx))
+        bands = sum(_steps(starts_x[x0], starts_x[min(x0 + tx, X) - 1] + k, hr) for x0 in range(0, X, tx))
         boxes = bands * -(-Y // ty)
     elif kernel == "dkdv":
-        def box_steps(origin: int, size: int, length: int, step: int) -> int:
-            # a key tile's query boxes along one axis: the queries seeing its first to its last key
-            first = first_query_seeing(origin, length, k)
-            end = last_query_seeing(min(origin + size, length) - 1, length, k) + 1
-            return _steps(first, end, step)
+        # a key tile's query boxes along one axis: the queries seeing its first to its last key
+        def box_steps(first: list[int], last: list[int], size: int, step: int) -> int:
+            return sum(_steps(first[o], last[min(o + size, len(first)) - 1] + 1, step)
+                       for o in range(0, len(first), size))
 
-        boxes = (sum(box_steps(x0, tx, X, hr) for x0 in range(0, X, tx))
-                 * sum(box_steps(y0, ty, Y, hc) for y0 in range(0, Y, ty)))
+        boxes = box_steps(first_x, last_x, tx, hr) * box_steps(first_y, last_y, ty, hc)
     else:
         raise ValueError(f"kernel must be one of {sorted(KERNELS)}, got {kernel!r}")
     return Census(scored=boxes * m * n, needed=X * Y * k * k, rows_loaded=boxes * n, tokens=X * Y)

@@ -11,22 +11,19 @@ from benchmarks import halo_census
 from surge_ops._checks import neighborhood
 from surge_ops.na2d import tma_kernels
 from surge_ops.na2d import triton as na2d_triton
-from surge_ops.na.reference import axis_window
 from tests.seeding import fresh_seed
 from tests.surge_ops.triton_bounds import interpreter_builder
 
 
-def test_the_window_rules_are_the_references():
-    """The model's window start and its inverse (the first and last query seeing a key) are the torch
-    reference's windows (``surge_ops.na.reference.axis_window``); ``needed`` is k^2 per query."""
+def test_the_inverse_windows_are_the_kernels_rule():
+    """The first and last query seeing each key, derived from the reference's windows, are the rule
+    the dk/dv kernel computes (``_first_query_seeing`` / ``_last_query_seeing``, written out here);
+    ``needed`` is k^2 per query."""
     for length, k in ((9, 9), (13, 5), (32, 9), (11, 4)):
-        index, valid = axis_window(length, k, 1, False)
-        assert bool(valid.all())
-        for i in range(length):
-            assert halo_census.window_start(i, length, k) == int(index[i, 0])
-            seeing = [q for q in range(length) if i in index[q].tolist()]
-            assert (halo_census.first_query_seeing(i, length, k),
-                    halo_census.last_query_seeing(i, length, k)) == (seeing[0], seeing[-1])
+        _, first, last = halo_census.axis_windows(length, k)
+        for j in range(length):
+            assert first[j] == (0 if j - k + 1 <= 0 else j - k + 1 + k // 2)
+            assert last[j] == (length - 1 if j >= length - k else min(j + k // 2, length - 1))
     assert halo_census.census("forward", 20, 17, 5, (8, 8, 128)).needed == 20 * 17 * 25
 
 

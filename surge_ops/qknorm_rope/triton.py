@@ -115,10 +115,11 @@ def _norm_rope_backward(q_view, k_view, grads, dq_view, dk_view, norm_params, ta
     programs = -(-blocks // blocks_per_program)
     partials = na2d_triton.empty((programs, 4, D), torch.float32, q_view.device)
     q_weight, _, k_weight, _ = norm_params
-    assert _k_offset(dq_view, dk_view) == _k_offset(q_view, k_view) and dq_view.stride() == q_view.stride()
+    k_offset = _k_offset(q_view, k_view)  # the kernel finds dk from dq's pointer the same way
+    assert _k_offset(dq_view, dk_view) == k_offset and dq_view.stride() == q_view.stride()
     tk.norm_rope_rows_bwd[(programs, 2)](
         q_view, grads, dq_view, q_weight, k_weight, *tables, partials, eps, X, Y, H, rows, q_view.stride(2),
-        _k_offset(q_view, k_view), blocks_per_program, D=D, ROPE=rope, BLOCK_R=ROWS_PER_BLOCK,
+        k_offset, blocks_per_program, D=D, ROPE=rope, BLOCK_R=ROWS_PER_BLOCK,
     )
     param_grads = [na2d_triton.empty(p.shape, p.dtype, p.device) for p in norm_params]
     tk.sum_partials[(4,)](partials, *param_grads, programs, D=D, BLOCK_P=PARTIAL_ROWS_PER_STEP)
